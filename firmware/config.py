@@ -1,0 +1,220 @@
+"""Controller configuration (config/controller.yaml): schema, loader, and the
+conversion of its real-valued settings into the firmware's integer parameters.
+
+This is configuration-time code: it may use floats.  Everything the interrupt
+path sees comes out of ``build_params`` as int32 values in named Q formats
+(firmware/fixed.py); the conversion rounds half away from zero and refuses a
+value that does not fit, naming the file and key.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from rig.config import CONFIG_DIR, Section
+from rig.schema import Bool, Check, ConfigError, Int, List, Map, Num, Str, load
+
+from .fixed import INT32_MAX, Q16
+
+DEFAULT_CONTROLLER = CONFIG_DIR / "controller.yaml"
+
+#: DBC ControllerMode value of each mode name (OperatorCommand.Mode too).
+MODES = {"open_loop": 0, "p": 1, "pd": 2, "pid": 3, "piecewise": 4}
+MODE_NAMES = {v: k for k, v in MODES.items()}
+
+_GAINS = {
+    "kp": Num(lo=0.0, hi=1000.0, doc="proportional gain, PID units per count of delta e"),
+    "ki": Num(lo=0.0, hi=1000.0, doc="integral gain, PID units per count of e per tick"),
+    "kd": Num(lo=0.0, hi=1000.0, doc="derivative gain, PID units per count of delta^2 e"),
+    "epsilon_counts": Int(lo=1, hi=100000, unit="counts", doc="integral separation threshold"),
+}
+
+
+def _segments_rule(segs: list) -> tuple[str, str] | None:
+    if segs[0]["from_count"] != 0:
+        return ("[0].from_count", f"{segs[0]['from_count']} must be 0 (the first segment starts at the index)")
+    for i in range(1, len(segs)):
+        if not segs[i]["from_count"] > segs[i - 1]["from_count"]:
+            return (f"[{i}].from_count", f"{segs[i]['from_count']} does not increase "
+                    f"(previous segment starts at {segs[i - 1]['from_count']})")
+    return None
+
+
+def _pid_rule(p: dict) -> tuple[str, str] | None:
+    # The PID output u is Q15.16 in PID units: |u| < 2**15 units.
+    units = p["output_limit_counts"] * (1 << p["output_shift"])
+    if units >= 1 << 15:
+        return ("output_limit_counts", f"{p['output_limit_counts']} counts is {units} PID units at output_shift "
+                f"{p['output_shift']}; the Q15.16 output holds < 32768 (allowed <= {((1 << 15) - 1) >> p['output_shift']} counts)")
+    if p["rate_limit_counts_per_tick"] > p["output_limit_counts"]:
+        return ("rate_limit_counts_per_tick", f"{p['rate_limit_counts_per_tick']} exceeds output_limit_counts "
+                f"{p['output_limit_counts']}")
+    return None
+
+
+CONTROLLER_SCHEMA = Map(fields={
+    "mode": Str(choices=tuple(MODES)),
+    "auto_start": Bool(),
+    "armed_output": Str(choices=("feedforward", "hold")),
+    "safe_state": Str(choices=("hold", "quick_stop")),
+    "pid": Check(inner=Map(fields={
+        "output_shift": Int(lo=0, hi=12, doc="one PID unit = 2**-output_shift counts of punch correction"),
+        "active": Str(choices=("window", "always")),
+        "fixed": Map(fields=dict(_GAINS)),
+        "segments": Check(
+            inner=List(item=Map(fields={"from_count": Int(lo=0, hi=(1 << 20) - 1, unit="crank counts"), **_GAINS}),
+                       min_len=1, max_len=32),
+            rule=_segments_rule),
+        "output_limit_counts": Num(lo=0.0, hi=32767.0, unit="counts"),
+        "rate_limit_counts_per_tick": Num(lo=0.0, hi=32767.0, unit="counts/tick"),
+    }), rule=_pid_rule),
+    "slider": Map(fields={
+        "rate_limit_cu_per_tick": Int(lo=1, hi=1 << 24, unit="cu/tick"),
+    }),
+    "supervisor": Map(fields={
+        "sensor_timeout": Map(fields={
+            "pulses": Int(lo=2, hi=100000, unit="pulse periods"),
+            "max_ms": Int(lo=1, hi=10000, unit="ms"),
+        }),
+        "e2e": Check(inner=Map(fields={
+            "window": Int(lo=1, hi=32, unit="frames"),
+            "max_errors": Int(lo=0, hi=32, unit="frames"),
+        }), rule=lambda e: ("max_errors", f"{e['max_errors']} must be below window {e['window']}")
+            if e["max_errors"] >= e["window"] else None),
+        "encoder_jump": Map(fields={"max_counts_per_tick": Int(lo=1, hi=100000, unit="counts/tick")}),
+        "following_error": Map(fields={
+            "limit_counts": Int(lo=1, hi=32767, unit="counts"),
+            "time_ms": Int(lo=0, hi=100000, unit="ms"),
+        }),
+        "servo_heartbeat_timeout_ms": Int(lo=10, hi=100000, unit="ms"),
+    }),
+    "node": Map(fields={
+        "status_period_ms": Int(lo=1, hi=10000, unit="ms"),
+        "timing_period_ms": Int(lo=1, hi=10000, unit="ms"),
+        "heartbeat_period_ms": Int(lo=1, hi=10000, unit="ms"),
+        "deadline_pulses": Int(lo=1, hi=100, unit="pulse periods"),
+        "telemetry_ring_records": Int(lo=16, hi=1 << 24, unit="records"),
+    }),
+})
+
+
+def load_controller(path: str | Path = DEFAULT_CONTROLLER, *, data: Any = None) -> Section:
+    """Load and validate the controller file; ``data`` validates a parsed
+    mapping as if it came from ``path`` (tests)."""
+    kw = {} if data is None else {"data": data}
+    return Section(load(path, CONTROLLER_SCHEMA, **kw))
+
+
+def to_q(value: float, q: int, *, file: str = "", key: str = "", lo: int = -(1 << 31), hi: int = INT32_MAX) -> int:
+    """Real value -> Qn int32, rounded half away from zero; out of lo..hi is a
+    ConfigError naming file and key."""
+    scaled = value * (1 << q)
+    raw = int(math.floor(abs(scaled) + 0.5))
+    raw = raw if scaled >= 0 else -raw
+    if not lo <= raw <= hi:
+        raise ConfigError(file, key, f"{value!r} does not fit Q{q} int32 (raw {raw}, allowed {lo} .. {hi})")
+    return raw
+
+
+@dataclass(frozen=True)
+class Gains:
+    """One gain segment in firmware units: Q16 gains, Q0 epsilon."""
+
+    from_count: int
+    kp: int
+    ki: int
+    kd: int
+    eps: int
+
+
+@dataclass(frozen=True)
+class ControllerParams:
+    """Everything the ISR, PID and supervisor read, as ints (Q noted)."""
+
+    mode: int                   # DBC ControllerMode value
+    auto_start: bool
+    armed_hold: bool            # armed_output == hold
+    safe_quick_stop: bool       # safe_state == quick_stop
+    output_shift: int
+    pid_always: bool            # pid.active == always
+    fixed: Gains
+    segments: tuple[Gains, ...]
+    u_limit: int                # Q16 PID units
+    du_limit: int               # Q16 PID units per tick
+    slider_rate_cu: int         # Q0 cu per tick
+    timeout_pulses: int
+    timeout_max_us: int
+    e2e_window: int
+    e2e_max_errors: int
+    jump_counts: int
+    ferr_limit: int             # counts
+    ferr_time_us: int
+    servo_hb_timeout_us: int
+    status_period_us: int
+    timing_period_us: int
+    heartbeat_period_us: int
+    deadline_pulses: int
+    ring_records: int
+    source: str = ""
+
+
+def _gains(g: Any, frm: int, file: str, key: str) -> Gains:
+    return Gains(
+        from_count=frm,
+        kp=to_q(g.kp, Q16, file=file, key=f"{key}.kp"),
+        ki=to_q(g.ki, Q16, file=file, key=f"{key}.ki"),
+        kd=to_q(g.kd, Q16, file=file, key=f"{key}.kd"),
+        eps=int(g.epsilon_counts),
+    )
+
+
+def build_params(cfg: Section, *, source: str | None = None) -> ControllerParams:
+    """Convert a validated controller Section into integer parameters."""
+    file = source or str(DEFAULT_CONTROLLER)
+    pid, sup, node = cfg.pid, cfg.supervisor, cfg.node
+    shift = pid.output_shift
+    return ControllerParams(
+        mode=MODES[cfg.mode],
+        auto_start=cfg.auto_start,
+        armed_hold=cfg.armed_output == "hold",
+        safe_quick_stop=cfg.safe_state == "quick_stop",
+        output_shift=shift,
+        pid_always=pid.active == "always",
+        fixed=_gains(pid.fixed, 0, file, "pid.fixed"),
+        segments=tuple(_gains(s, s.from_count, file, f"pid.segments[{i}]") for i, s in enumerate(pid.segments)),
+        u_limit=to_q(pid.output_limit_counts * (1 << shift), Q16, file=file, key="pid.output_limit_counts", lo=0),
+        du_limit=to_q(pid.rate_limit_counts_per_tick * (1 << shift), Q16, file=file,
+                      key="pid.rate_limit_counts_per_tick", lo=0),
+        slider_rate_cu=cfg.slider.rate_limit_cu_per_tick,
+        timeout_pulses=sup.sensor_timeout.pulses,
+        timeout_max_us=sup.sensor_timeout.max_ms * 1000,
+        e2e_window=sup.e2e.window,
+        e2e_max_errors=sup.e2e.max_errors,
+        jump_counts=sup.encoder_jump.max_counts_per_tick,
+        ferr_limit=sup.following_error.limit_counts,
+        ferr_time_us=sup.following_error.time_ms * 1000,
+        servo_hb_timeout_us=sup.servo_heartbeat_timeout_ms * 1000,
+        status_period_us=node.status_period_ms * 1000,
+        timing_period_us=node.timing_period_ms * 1000,
+        heartbeat_period_us=node.heartbeat_period_ms * 1000,
+        deadline_pulses=node.deadline_pulses,
+        ring_records=node.telemetry_ring_records,
+        source=file,
+    )
+
+
+def check_against_image(params: ControllerParams, n: int) -> None:
+    """Late range checks that need the image's pulses per revolution."""
+    for i, s in enumerate(params.segments):
+        if s.from_count >= n:
+            raise ConfigError(params.source, f"pid.segments[{i}].from_count",
+                              f"{s.from_count} is out of range (allowed integer 0 .. {n - 1} crank counts "
+                              f"for an image of {n} pulses per revolution)")
+
+
+def load_params(path: str | Path = DEFAULT_CONTROLLER) -> ControllerParams:
+    """Load, validate and convert a controller file in one step."""
+    return build_params(load_controller(path), source=str(path))

@@ -1,0 +1,196 @@
+"""Integral-separated, piecewise, incremental PID in fixed point (paper §4.2).
+
+Algorithm, in the order ``Pid.step`` runs it (paper eqs. 11-14):
+
+1. Δe(k) = e(k) − e(k−1);  Δ²e(k) = Δe(k) − Δe(k−1)              (Q0 counts)
+2. P = Kp·Δe(k);  D = Kd·Δ²e(k)                                   (eq. 14)
+3. integral separation (§4.2): I = Ki·e(k) if |e(k)| <= ε else 0   (PD only)
+4. anti-windup: I = 0 when it would push an output that is already at its
+   limit (own limit, or the slider clamp downstream reported by the ISR)
+   further out
+5. Δu(k) = P + I + D, clamped to ±rate limit per tick
+6. u(k) = u(k−1) + Δu(k), clamped to ±output limit                (eq. 14)
+
+Gains come per call (the ISR picks the segment of crank count k, §4.4
+"piecewise PID"); switching segments is bumpless by construction of the
+incremental form: a new Kp multiplies Δe(k), not e(k), so u(k) does not jump
+by (Kp' − Kp)·e(k) as the positional form (eq. 12) would; the accumulated
+u(k−1), e(k−1) and Δe(k−1) carry across the switch.
+
+Numbers (fixed.py): e in Q0 counts; Kp, Ki, Kd in Q15.16; every term, Δu and
+u in Q15.16 PID units.  Products Q16 x Q0 are exact in 64 bits and saturated
+to int32 (no shift, no rounding); sums saturate.  ε is Q0 counts.
+
+Unit of the PID output -- why one PID unit is 1/32 of a linear-encoder count
+------------------------------------------------------------------------------
+One PID unit (PU) is 2**-S linear-encoder counts of punch correction, S =
+``pid.output_shift`` (default 5: 1 PU = 1/32 count = 0.625 µm at the punch).
+The ISR turns the correction into slider command units with the image's
+g(k) = ∂s/∂y (cu per count, about 870 cu/count through the dwell), so 1 PU is
+about 27 cu = 2.1 µm of slider there, and the loop gain from correction to
+punch is 1 whatever the crank angle (the paper's nonlinearity, §4.4, is taken
+out by g(k)).
+
+The paper's gains (Kp 2, Ki 1, Kd 0.5) were tuned on a loop closed once per
+crank pulse, T = 300 µs at 20 r/min.  Read in plain counts (S = 0), Ki = 1
+adds the whole error to the correction every 300 µs: an integral rate
+λ = Ki/T = 3333 /s.  The servo does not follow that: its amplifier closes
+speed and position loops of a few tens of Hz, an equivalent lag τ of several
+milliseconds (10-30 ticks) plus one or two ticks of CAN frame delay.  An
+integrator in front of a first-order lag closes as τs² + s + λ, damping
+ζ = 1/(2·sqrt(λτ)): with S = 0 and τ = 5 ms, ζ = 0.12, and with the frame
+delay the loop is unstable -- the oscillation the lead warned about.  With
+S = 5, λ = Ki·2**-5/T = 104 /s: ζ = 0.69 at τ = 5 ms (0.49 at 10 ms), and an
+error decays in about 1/λ ≈ 10 ms ≈ 32 ticks, a tenth of the 400-tick
+(14.4°) dwell, so "±1 count at BDC" (§4.4, Fig. 19) is reachable inside the
+dwell.  The proportional part is then Kp·2**-5 ≈ 0.06-0.09 count of
+correction per count of error: a weak P, which is what the paper saw --
+P (Kp 3) and PD (Kp 3, Kd 1) alone let the punch leave BDC (Fig. 18) and the
+integral action held it.  Kd 0.5 on Δ²e adds a little phase lead against the
+±1-count quantisation of y.  The switch at crank count 6300 (180°, mid-dwell)
+to Ki 0.5 halves λ (ζ up by √2) for the second half of the dwell, Kp 3 keeps
+the P share.  The output shift is configuration, because τ belongs to the
+amplifier: a stiffer servo allows a smaller S.  tests/test_firmware_loop.py
+closes the loop around a lagging servo model and shows S = 5 settling and
+S = 0 oscillating.
+
+The saturations are fixed.sat32 written out in line (a call per clamp would
+double the cost of a step in Python); tests check them against fixed.py.
+
+Porting to C: ``struct pid`` with the ``__slots__`` below as int32_t fields;
+``step`` returns u and leaves the terms and flags in the struct (no tuple).
+"""
+
+from __future__ import annotations
+
+from .fixed import INT32_MAX, INT32_MIN
+
+# Status bits of one step (telemetry flags, low byte).
+F_INTEGRAL = 1 << 0      # |e| <= ε: PID (integral on); clear: PD (separated)
+F_I_HELD = 1 << 1        # anti-windup: integral withheld at a saturated output
+F_RATE = 1 << 2          # Δu clamped to the rate limit
+F_SAT_HI = 1 << 3        # u clamped to +limit
+F_SAT_LO = 1 << 4        # u clamped to -limit
+
+
+class Pid:
+    """State and last outputs of the incremental PID (a C struct)."""
+
+    __slots__ = ("u_limit", "du_limit", "e1", "de1", "u", "p", "i", "d", "du", "flags")
+
+    def __init__(self, u_limit: int, du_limit: int) -> None:
+        self.u_limit = u_limit      # Q16 PU, >= 0
+        self.du_limit = du_limit    # Q16 PU per tick, >= 0
+        self.e1 = 0                 # e(k-1), Q0 counts
+        self.de1 = 0                # Δe(k-1), Q0 counts
+        self.u = 0                  # u(k-1), Q16 PU
+        self.p = 0
+        self.i = 0
+        self.d = 0
+        self.du = 0
+        self.flags = 0
+
+    def start(self, e: int) -> None:
+        """Engage bumplessly at error e: e(k-1) = e and Δe(k-1) = 0, so the
+        first step has no proportional or derivative kick; u is kept."""
+        self.e1 = e
+        self.de1 = 0
+
+    def fade(self) -> int:
+        """Loop open (outside the window, or not RUNNING): move u towards 0
+        by at most the rate limit, so the correction leaves without a step.
+        Returns u.  Q16 PU.  Overflow: none (|u| <= u_limit)."""
+        u = self.u
+        lim = self.du_limit
+        if u > lim:
+            u -= lim
+        elif u < -lim:
+            u += lim
+        else:
+            u = 0
+        self.u = u
+        self.p = 0
+        self.i = 0
+        self.d = 0
+        self.du = 0
+        self.flags = 0
+        return u
+
+    def step(self, e: int, kp: int, ki: int, kd: int, eps: int, ext_sat: int) -> int:
+        """One tick of eq. 14 at error e (Q0 counts) with Q16 gains and
+        threshold eps (Q0).  ext_sat is +1/-1 when the slider command was
+        clamped last tick in the direction of +u/-u (0 otherwise).
+        Returns u(k), Q16 PU.  All sums saturate at int32; u is bounded by
+        ±u_limit."""
+        # 1. differences (saturating subtracts)
+        de = e - self.e1
+        if de > INT32_MAX:
+            de = INT32_MAX
+        elif de < INT32_MIN:
+            de = INT32_MIN
+        dde = de - self.de1
+        if dde > INT32_MAX:
+            dde = INT32_MAX
+        elif dde < INT32_MIN:
+            dde = INT32_MIN
+        # 2. P and D: Q16 x Q0 -> Q16, exact, saturated
+        p = kp * de
+        if p > INT32_MAX:
+            p = INT32_MAX
+        elif p < INT32_MIN:
+            p = INT32_MIN
+        d = kd * dde
+        if d > INT32_MAX:
+            d = INT32_MAX
+        elif d < INT32_MIN:
+            d = INT32_MIN
+        flags = 0
+        # 3. integral separation
+        if -eps <= e <= eps:
+            i = ki * e
+            if i > INT32_MAX:
+                i = INT32_MAX
+            elif i < INT32_MIN:
+                i = INT32_MIN
+            flags = F_INTEGRAL
+        else:
+            i = 0
+        # 4. anti-windup: no integral push into an active saturation
+        u = self.u
+        lim = self.u_limit
+        if i > 0 and (u >= lim or ext_sat > 0):
+            i = 0
+            flags |= F_I_HELD
+        elif i < 0 and (u <= -lim or ext_sat < 0):
+            i = 0
+            flags |= F_I_HELD
+        # 5. increment, saturated, then rate limited
+        du = p + i + d
+        if du > INT32_MAX:
+            du = INT32_MAX
+        elif du < INT32_MIN:
+            du = INT32_MIN
+        rl = self.du_limit
+        if du > rl:
+            du = rl
+            flags |= F_RATE
+        elif du < -rl:
+            du = -rl
+            flags |= F_RATE
+        # 6. accumulate in 64 bits (C: int64_t), clamp to ±lim (inside int32)
+        u += du
+        if u > lim:
+            u = lim
+            flags |= F_SAT_HI
+        elif u < -lim:
+            u = -lim
+            flags |= F_SAT_LO
+        self.e1 = e
+        self.de1 = de
+        self.u = u
+        self.p = p
+        self.i = i
+        self.d = d
+        self.du = du
+        self.flags = flags
+        return u
