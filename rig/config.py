@@ -131,6 +131,15 @@ def _drive_rule(s: dict) -> tuple[str, str] | None:
     return None
 
 
+def _workpiece_rule(s: dict) -> tuple[str, str] | None:
+    if not s["full_depth_mm"] < s["top_surface_mm"]:
+        return (
+            "full_depth_mm",
+            f"{s['full_depth_mm']} mm must be below top_surface_mm {s['top_surface_mm']} mm (y is up)",
+        )
+    return None
+
+
 MACHINE_SCHEMA = Map(
     fields={
         "linkage": Map(fields=_linkage_fields(dev=False)),
@@ -155,6 +164,7 @@ MACHINE_SCHEMA = Map(
                 "efficiency": Num(lo=0.3, hi=1.0),
                 "screw_inertia_kgm2": Num(lo=0.0, hi=1.0, unit="kg*m^2"),
                 "slider_mass_kg": Num(lo=0.1, hi=5000.0, unit="kg"),
+                "backlash_mm": Num(lo=0.0, hi=0.5, unit="mm"),
             }
         ),
         "crank_drive": Check(
@@ -167,6 +177,10 @@ MACHINE_SCHEMA = Map(
                     "belt_ratio": Num(lo=1.0, hi=20.0),
                     "flywheel_inertia_kgm2": Num(lo=0.01, hi=10000.0, unit="kg*m^2"),
                     "gear_ratio": Num(lo=1.0, hi=200.0),
+                    "motor_rotor_inertia_kgm2": Num(lo=1e-5, hi=100.0, unit="kg*m^2"),
+                    "crank_inertia_kgm2": Num(lo=0.0, hi=1e5, unit="kg*m^2"),
+                    "drive_efficiency": Num(lo=0.5, hi=1.0),
+                    "idle_loss_kw": Num(lo=0.0, hi=500.0, unit="kW"),
                 }
             ),
             rule=_drive_rule,
@@ -181,6 +195,7 @@ MACHINE_SCHEMA = Map(
             fields={
                 "mm_per_count": Num(lo=1e-4, hi=1.0, unit="mm/count"),
                 "zero_position_mm": Num(lo=-3000.0, hi=3000.0, unit="mm"),
+                "noise_rms_mm": Num(lo=0.0, hi=0.1, unit="mm"),
             }
         ),
         "servo_command": Check(
@@ -193,6 +208,48 @@ MACHINE_SCHEMA = Map(
             ),
             rule=_command_rule,
         ),
+        # Plant dynamics (plant/): amplifier loops, frame, workpiece, start state.
+        "amplifier": Map(
+            fields={
+                "sample_us": Num(lo=10.0, hi=1000.0, unit="us"),
+                "position_gain_rad_s": Num(lo=1.0, hi=1000.0, unit="rad/s"),
+                "feed_forward_gain": Num(lo=0.0, hi=1.0),
+                "speed_gain_rad_s": Num(lo=10.0, hi=10000.0, unit="rad/s"),
+                "speed_integral_ms": Num(lo=0.5, hi=1000.0, unit="ms"),
+                "current_lag_ms": Num(lo=0.01, hi=10.0, unit="ms"),
+                "command_latency_us": Num(lo=0.0, hi=10000.0, unit="us"),
+                "command_timeout_ms": Num(lo=1.0, hi=10000.0, unit="ms"),
+                "quick_stop_ms": Num(lo=1.0, hi=10000.0, unit="ms"),
+                "following_error_limit_rev": Num(lo=0.01, hi=1000.0, unit="rev"),
+                "brake_torque_nm": Num(lo=0.0, hi=3000.0, unit="N*m"),
+            }
+        ),
+        "frame": Map(
+            fields={
+                "stiffness_kn_per_mm": Num(lo=1.0, hi=1e6, unit="kN/mm"),
+                "ram_mass_kg": Num(lo=0.0, hi=1e5, unit="kg"),
+            }
+        ),
+        "workpiece": Check(
+            inner=Map(
+                fields={
+                    "top_surface_mm": Num(lo=-3000.0, hi=3000.0, unit="mm"),
+                    "full_depth_mm": Num(lo=-3000.0, hi=3000.0, unit="mm"),
+                    "peak_force_kn": Num(lo=0.0, hi=2500.0, unit="kN"),
+                    "hardening_exponent": Num(lo=1.0, hi=4.0),
+                    "elastic_stiffness_kn_per_mm": Num(lo=1.0, hi=1e6, unit="kN/mm"),
+                }
+            ),
+            rule=_workpiece_rule,
+        ),
+        "simulation": Map(
+            fields={
+                "crank_speed_rpm": Num(lo=1.0, hi=120.0, unit="r/min"),
+                "start_crank_pulse": Int(lo=0, hi=(1 << 20) - 1, unit="pulses"),
+                "start_slider_mm": Num(lo=-500.0, hi=500.0, unit="mm"),
+                "noise_seed": Int(lo=0, hi=(1 << 63) - 1),
+            }
+        ),
     }
 )
 
@@ -203,6 +260,12 @@ def _machine_rule(m: dict) -> tuple[str, str] | None:
         return (
             "crank_encoder.index_offset_pulses",
             f"{ce['index_offset_pulses']} is out of range (allowed integer 0 .. {ce['pulses_per_rev'] - 1} pulses)",
+        )
+    start = m["simulation"]["start_crank_pulse"]
+    if start >= ce["pulses_per_rev"]:
+        return (
+            "simulation.start_crank_pulse",
+            f"{start} is out of range (allowed integer 0 .. {ce['pulses_per_rev'] - 1} pulses)",
         )
     return None
 
@@ -276,10 +339,6 @@ def _profile_rule(p: dict) -> tuple[str, str] | None:
     w = p["window_deg"]
     if not w["start"] < w["end"]:
         return ("window_deg.end", f"{w['end']} must be greater than start {w['start']}")
-    step = 360.0 / p["segments"]
-    for key in ("start", "end"):
-        if abs(w[key] / step - round(w[key] / step)) > 1e-9:
-            return (f"window_deg.{key}", f"{w[key]} deg is not on the {p['segments']}-segment grid ({step:g} deg)")
     return None
 
 
@@ -296,6 +355,7 @@ PROFILE_SCHEMA = Check(
                     "end": Num(lo=0.0, hi=360.0, unit="deg"),
                 }
             ),
+            "return_blend_deg": Num(lo=1.0, hi=170.0, unit="deg"),
             "via_points": List(item=VIA_POINT, min_len=3, max_len=1000),
             "dwells": List(
                 item=Map(fields={"from_point": Int(lo=1, hi=1000), "to_point": Int(lo=1, hi=1000)}),

@@ -1,0 +1,51 @@
+"""``press plan``: plan a profile and write its report, plots, image and summary."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from rig.config import DEFAULT_MACHINE, DEFAULT_PROFILE
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "plan",
+        help="plan a motion profile offline and write the firmware table image",
+        description="Trajectory planning and optimisation (paper §2-3): spline, inverse kinematics, "
+        "criterion box, revision, torque estimate, table image.",
+    )
+    p.add_argument("profile", nargs="?", default=str(DEFAULT_PROFILE), help="profile YAML (default: %(default)s)")
+    p.add_argument("--machine", default=str(DEFAULT_MACHINE), help="machine YAML (default: %(default)s)")
+    p.add_argument("--out", default="out/plan", help="output directory (default: %(default)s)")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.set_defaults(func=run)
+
+
+def image_path(out: Path, profile_name: str) -> Path:
+    return out / f"{profile_name}.img"
+
+
+def run(args: argparse.Namespace) -> int:
+    from .criterion import RevisionError
+    from .plan import plan_files
+    from .report import text_report, write_plots, write_summary
+
+    out = Path(args.out)
+    try:
+        p = plan_files(args.machine, args.profile)
+    except RevisionError as exc:
+        print(f"press plan: {args.profile}: {exc}", file=sys.stderr)
+        return 1
+    out.mkdir(parents=True, exist_ok=True)
+    img = p.image(args.profile, args.machine)
+    ipath = image_path(out, p.profile.name)
+    img.write(ipath)
+    plots = [] if args.no_plots else write_plots(p, out)
+    write_summary(p, out / "summary.json", {"image": str(ipath), "plots": [str(x) for x in plots],
+                                              "profile_file": str(args.profile), "machine_file": str(args.machine)})
+    print(text_report(p))
+    print(f"wrote {ipath} ({len(img.to_bytes())} bytes), {out / 'summary.json'}"
+          + (f", {len(plots)} plots" if plots else ""))
+    return 0

@@ -1,0 +1,248 @@
+"""The offline planner: via points to the firmware's table image (§2-3).
+
+Steps, in the order ``plan`` runs them:
+  1. Punch trajectory from the via points by the cubic spline (eqs. 1-7),
+     the dwell straight (``punch.PunchPath``).
+  2. Servo trajectory by inverse kinematics over the whole cycle (Fig. 4) and
+     optimised (§3, Fig. 5): exact inverse kinematics inside the working
+     window, near-uniform motion outside (``servo.SliderTrajectory``).
+  3. Forward kinematics of the optimised slider: the punch path between
+     points 3 and 6 is unchanged (Fig. 6).
+  4. Discretise at the profile's grid (251 points); velocity, acceleration
+     and jerk of the servo in time at the crank speed.
+  5. Criterion box (Fig. 8) and revision (Figs. 9-11) of the violators.
+  6. Kineto-static servo torque (Fig. 7) with the profile's forming load.
+  7. Per crank pulse (10,000 per revolution): the slider by a periodic C2
+     cubic through the revised points, the reference punch position r(k) by
+     forward kinematics of it (so reference and feed-forward agree), the
+     feed-forward u_c(k) and the local gain ds/dy.  Entry k is crank count
+     k, i.e. pulse p = (k + index_offset) mod n after TDC.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.interpolate import CubicSpline
+
+from firmware.table_image import TableImage
+from plant.mechanism import Mechanism, nominal_mechanism
+from rig.config import file_sha256
+
+from .criterion import BoxResult, Revision, criterion_box, revise
+from .punch import PunchPath
+from .servo import RAD, SliderTrajectory, timing
+from .torque import forming_force_n, servo_torque
+
+
+def counts_from_mm(y_mm, zero_mm: float, mm_per_count: float) -> np.ndarray:
+    """Linear-encoder count of punch height y: round half up of
+    (y - zero) / resolution (the same rule as the plant's encoder)."""
+    return np.floor((np.asarray(y_mm, float) - zero_mm) / mm_per_count + 0.5).astype(np.int64)
+
+
+@dataclass
+class Plan:
+    machine: object
+    profile: object
+    mech: Mechanism
+    punch: PunchPath
+    slider: SliderTrajectory
+    dt: float                      # s between discretised points
+    grid_deg: np.ndarray           # 250 angles (the 251st is the first + 360)
+    y_plan: np.ndarray             # planned punch at the grid
+    s_ik: np.ndarray               # servo by IK over the whole cycle (Fig. 4)
+    s_opt: np.ndarray              # optimised servo (Fig. 5)
+    s_rev: np.ndarray              # after revision
+    protected: np.ndarray          # dwell points (never revised)
+    box_before: BoxResult
+    box_after: BoxResult
+    revisions: list[Revision]
+    passes: int
+    torque_nm: np.ndarray          # at the grid, after revision
+    torque_before_nm: np.ndarray
+    # Per crank pulse, indexed by pulse p after TDC (not crank count k).
+    pulse_deg: np.ndarray
+    s_pulse: np.ndarray
+    y_ref_pulse: np.ndarray
+    dy_ds_pulse: np.ndarray
+    figures: dict = field(default_factory=dict)
+    planning_time_s: float = 0.0
+
+    # -- per-pulse tables in crank-count order -------------------------
+    def _by_count(self, arr: np.ndarray) -> np.ndarray:
+        off = self.machine.crank_encoder.index_offset_pulses
+        n = len(arr)
+        k = np.arange(n)
+        return arr[(k + off) % n]
+
+    def count_of_pulse(self, p):
+        ce = self.machine.crank_encoder
+        return (np.asarray(p) - ce.index_offset_pulses) % ce.pulses_per_rev
+
+    def table_arrays(self):
+        """(r(k) counts, u_c(k) servo command units, g(k) Q16.16) by crank count."""
+        m = self.machine
+        le = m.linear_encoder
+        units_per_mm = m.servo_command.units_per_motor_rev / m.ballscrew.lead_mm
+        r = counts_from_mm(self.y_ref_pulse, le.zero_position_mm, le.mm_per_count)
+        uc = np.round(self.s_pulse * units_per_mm).astype(np.int64)
+        g = np.round((1.0 / self.dy_ds_pulse) * le.mm_per_count * units_per_mm * 65536.0).astype(np.int64)
+        return self._by_count(r), self._by_count(uc), self._by_count(g)
+
+    def image(self, profile_path, machine_path) -> TableImage:
+        m = self.machine
+        r, uc, g = self.table_arrays()
+        units_per_mm = m.servo_command.units_per_motor_rev / m.ballscrew.lead_mm
+        n = m.crank_encoder.pulses_per_rev
+        pulse = lambda deg: int(round(deg / 360.0 * n)) % n  # noqa: E731
+        (d0, d1, _), = self.punch.dwell_ranges()[:1] or [(0.0, 0.0, 0.0)]
+        return TableImage(
+            n=n,
+            index_offset_pulses=m.crank_encoder.index_offset_pulses,
+            mm_per_count_nm=int(round(m.linear_encoder.mm_per_count * 1e6)),
+            units_per_motor_rev=m.servo_command.units_per_motor_rev,
+            lead_nm=int(round(m.ballscrew.lead_mm * 1e6)),
+            crank_speed_mrpm=int(round(self.profile.crank_speed_rpm * 1000)),
+            slider_min_cu=int(math.ceil(m.servo_command.slider_min_mm * units_per_mm)),
+            slider_max_cu=int(math.floor(m.servo_command.slider_max_mm * units_per_mm)),
+            dwell_start_k=int(self.count_of_pulse(pulse(d0))),
+            dwell_end_k=int(self.count_of_pulse(pulse(d1))),
+            window_start_k=int(self.count_of_pulse(pulse(self.profile.window_deg.start))),
+            window_end_k=int(self.count_of_pulse(pulse(self.profile.window_deg.end))),
+            profile_sha256=bytes.fromhex(file_sha256(profile_path)),
+            machine_sha256=bytes.fromhex(file_sha256(machine_path)),
+            ref=tuple(int(v) for v in r),
+            uc=tuple(int(v) for v in uc),
+            gain=tuple(int(v) for v in g),
+        )
+
+
+def plan(machine, profile, mech: Mechanism | None = None) -> Plan:
+    t0 = time.perf_counter()
+    mech = mech or nominal_mechanism(machine)
+    lead = machine.ballscrew.lead_mm
+    rpm = profile.crank_speed_rpm
+    deg_per_s = 6.0 * rpm
+
+    # 1-2. Punch path, servo by IK everywhere and optimised.
+    punch = PunchPath(profile)
+    w = (profile.window_deg.start, profile.window_deg.end)
+    slider = SliderTrajectory(mech, punch, w, profile.return_blend_deg)
+
+    # 4. Discretise.
+    nseg = profile.segments
+    step = 360.0 / nseg
+    grid = np.arange(nseg) * step
+    dt = step / deg_per_s
+    y_plan = punch(grid)
+    s_ik = slider.ik_everywhere(grid)
+    s_opt = slider(grid)
+
+    # 5. Criterion box and revision; dwell points are protected.
+    protected = np.zeros(nseg, bool)
+    for d0, d1, _ in punch.dwell_ranges():
+        protected |= (grid >= d0 - 1e-9) & (grid <= d1 + 1e-9)
+    lim = profile.servo_limits
+    box_before = criterion_box(s_opt, dt, lead, lim.max_accel_rad_s2, lim.max_jerk_rad_s3)
+    s_rev, revisions, passes = revise(
+        s_opt, protected, dt, lead, lim.max_accel_rad_s2, lim.max_jerk_rad_s3,
+        profile.revision.candidates, profile.revision.max_passes, grid,
+    )
+    box_after = criterion_box(s_rev, dt, lead, lim.max_accel_rad_s2, lim.max_jerk_rad_s3)
+
+    # 6. Torque at the grid (before and after revision).
+    fl = profile.forming_load
+    depth = min(p.position_mm for p in profile.via_points)
+
+    def torque(s):
+        omega, alpha, _ = timing(s, dt, lead)
+        y = mech.forward(grid * RAD, s)
+        _, dy_ds = mech.jacobian(grid * RAD, s)
+        f = forming_force_n(y, fl.onset_position_mm, depth, fl.peak_force_kn)
+        return servo_torque(machine, alpha, omega, dy_ds, f)[0]
+
+    torque_before = torque(s_opt)
+    torque_after = torque(s_rev)
+
+    # 7. Per pulse.
+    n = machine.crank_encoder.pulses_per_rev
+    pulse_deg = np.arange(n) * (360.0 / n)
+    spline = CubicSpline(np.append(grid, 360.0), np.append(s_rev, s_rev[0]), bc_type="periodic")
+    s_pulse = spline(pulse_deg)
+    y_ref = mech.forward(pulse_deg * RAD, s_pulse)
+    _, dy_ds = mech.jacobian(pulse_deg * RAD, s_pulse)
+
+    out = Plan(
+        machine=machine, profile=profile, mech=mech, punch=punch, slider=slider, dt=dt, grid_deg=grid,
+        y_plan=y_plan, s_ik=s_ik, s_opt=s_opt, s_rev=s_rev, protected=protected, box_before=box_before,
+        box_after=box_after, revisions=revisions, passes=passes, torque_nm=torque_after,
+        torque_before_nm=torque_before, pulse_deg=pulse_deg, s_pulse=s_pulse, y_ref_pulse=y_ref,
+        dy_ds_pulse=dy_ds,
+    )
+    out.figures = _figures(out, spline)
+    out.planning_time_s = time.perf_counter() - t0
+    return out
+
+
+def _figures(p: Plan, spline: CubicSpline) -> dict:
+    m, prof = p.machine, p.profile
+    lead = m.ballscrew.lead_mm
+    deg_per_s = 6.0 * prof.crank_speed_rpm
+    v_pulse = spline(p.pulse_deg, 1) * deg_per_s            # mm/s of slider
+    omega, alpha, jerk = timing(p.s_rev, p.dt, lead)
+    rated = m.servo.rated_torque_nm
+    vias = {v.point: v for v in prof.via_points}
+    # Punch path unchanged between points 3 and 6 (Fig. 6), on the grid.
+    a3, a6 = vias[3].angle_deg, vias[len(vias) - 2].angle_deg
+    forming = (p.grid_deg >= a3) & (p.grid_deg <= a6)
+    y_opt = p.mech.forward(p.grid_deg * RAD, p.s_opt)
+    y_rev = p.mech.forward(p.grid_deg * RAD, p.s_rev)
+    # Per pulse: the reference against the planned punch inside the window.
+    win = p.slider.inside(p.pulse_deg)
+    ref_dev = np.abs(p.y_ref_pulse - p.punch(p.pulse_deg))
+    d0, d1, dwell_y = p.punch.dwell_ranges()[0] if p.punch.dwell_ranges() else (0, 0, 0)
+    in_dwell = (p.pulse_deg >= d0) & (p.pulse_deg <= d1)
+    return {
+        "peak_slider_speed_mm_s": float(np.abs(v_pulse).max()),
+        "peak_servo_speed_rpm": float(np.abs(v_pulse).max() / lead * 60.0),
+        "peak_servo_accel_rad_s2": float(np.abs(alpha).max()),
+        "peak_servo_jerk_rad_s3": float(np.abs(jerk).max()),
+        "peak_torque_nm": float(np.abs(p.torque_nm).max()),
+        "peak_torque_pct_rated": float(np.abs(p.torque_nm).max() / rated * 100.0),
+        "peak_torque_before_revision_nm": float(np.abs(p.torque_before_nm).max()),
+        "max_torque_nm": m.servo.max_torque_nm,
+        "torque_within_max": bool(np.abs(p.torque_nm).max() <= m.servo.max_torque_nm),
+        "servo_speed_within_limit": bool(np.abs(v_pulse).max() / lead * 60.0 <= prof.servo_limits.max_speed_rpm),
+        "slider_range_mm": [float(p.s_pulse.min()), float(p.s_pulse.max())],
+        "slider_range_ik_everywhere_mm": [float(p.s_ik.min()), float(p.s_ik.max())],
+        "slider_within_soft_limits": bool(
+            p.s_pulse.min() >= m.servo_command.slider_min_mm and p.s_pulse.max() <= m.servo_command.slider_max_mm
+        ),
+        "punch_change_points_3_to_6_mm": float(np.abs(y_opt[forming] - p.y_plan[forming]).max()),
+        "punch_change_points_3_to_6_after_revision_mm": float(np.abs(y_rev[forming] - p.y_plan[forming]).max()),
+        "reference_vs_plan_in_window_mm": float(ref_dev[win].max()),
+        "reference_vs_plan_in_dwell_mm": float(ref_dev[in_dwell].max()) if in_dwell.any() else 0.0,
+        "dwell_slider_travel_mm": float(np.ptp(p.s_pulse[in_dwell])) if in_dwell.any() else 0.0,
+        "violators_before": [int(i) + 1 for i in p.box_before.violators],
+        "violators_after": [int(i) + 1 for i in p.box_after.violators],
+        "revision_passes": p.passes,
+        "revisions": [
+            {"point": r.point, "angle_deg": round(r.angle_deg, 4), "before_mm": r.before_mm, "after_mm": r.after_mm,
+             "feasible": r.feasible, "pass": r.pass_no}
+            for r in p.revisions
+        ],
+        "return_velocity_mm_per_deg": float(p.slider.blend.vc),
+    }
+
+
+def plan_files(machine_path: str | Path, profile_path: str | Path):
+    from rig.config import load_machine, load_profile
+
+    machine = load_machine(machine_path)
+    profile = load_profile(profile_path)
+    return plan(machine, profile)
