@@ -78,7 +78,7 @@ def test_optimised_servo_leaves_points_3_to_6_unchanged(the_plan):
     for edge in (160.0, 200.0):
         th = np.array([edge - 1e-4, edge + 1e-4])
         s = the_plan.slider(th)
-        assert abs(s[1] - s[0]) < 2e-3 * 1e-4 * 10
+        assert abs(s[1] - s[0]) < 1e-3   # 2e-4 deg apart at ~0.6 mm/deg
         v = (the_plan.slider(th + 1e-3) - the_plan.slider(th - 1e-3)) / 2e-3
         assert abs(v[1] - v[0]) < 1e-3
 
