@@ -42,7 +42,10 @@ slider:
 
 supervisor:
   sensor_timeout: {pulses: 30, max_ms: 50}
-  e2e: {window: 32, max_errors: 3}
+  # E2E: fault when more than max_errors of the last `window` sensor frames
+  # failed (window <= 31: a bit field in an int32); an alive-counter jump up
+  # to max_delta_counter is "frames lost", beyond it a wrong sequence.
+  e2e: {window: 31, max_errors: 3, max_delta_counter: 3}
   # The punch moves at most ~1.5 counts per crank pulse from the crank alone;
   # 20 leaves room for the slider and speed fluctuation.
   encoder_jump: {max_counts_per_tick: 20}

@@ -80,8 +80,10 @@ CONTROLLER_SCHEMA = Map(fields={
             "max_ms": Int(lo=1, hi=10000, unit="ms"),
         }),
         "e2e": Check(inner=Map(fields={
-            "window": Int(lo=1, hi=32, unit="frames"),
-            "max_errors": Int(lo=0, hi=32, unit="frames"),
+            "window": Int(lo=1, hi=31, unit="frames"),
+            "max_errors": Int(lo=0, hi=31, unit="frames"),
+            "max_delta_counter": Int(lo=1, hi=14, unit="frames",
+                                     doc="alive-counter jump still accepted as frames lost (bus.e2e)"),
         }), rule=lambda e: ("max_errors", f"{e['max_errors']} must be below window {e['window']}")
             if e["max_errors"] >= e["window"] else None),
         "encoder_jump": Map(fields={"max_counts_per_tick": Int(lo=1, hi=100000, unit="counts/tick")}),
@@ -149,6 +151,7 @@ class ControllerParams:
     timeout_max_us: int
     e2e_window: int
     e2e_max_errors: int
+    e2e_max_delta: int
     jump_counts: int
     ferr_limit: int             # counts
     ferr_time_us: int
@@ -193,6 +196,7 @@ def build_params(cfg: Section, *, source: str | None = None) -> ControllerParams
         timeout_max_us=sup.sensor_timeout.max_ms * 1000,
         e2e_window=sup.e2e.window,
         e2e_max_errors=sup.e2e.max_errors,
+        e2e_max_delta=sup.e2e.max_delta_counter,
         jump_counts=sup.encoder_jump.max_counts_per_tick,
         ferr_limit=sup.following_error.limit_counts,
         ferr_time_us=sup.following_error.time_ms * 1000,

@@ -62,7 +62,7 @@ FAULTS: tuple[FaultInfo, ...] = (
               "table image header"),
     FaultInfo(SERVO_HEARTBEAT, "servo_heartbeat", "FaultServoHeartbeat",
               "no AmplifierHeartbeat (0x702) for more than `timeout_ms` after one was seen, "
-              "or the amplifier reports an NMT state other than Operational",
+              "or one reporting BootUp or Stopped (the amplifier rebooted or was stopped), while ARMED or RUNNING",
               "supervisor.servo_heartbeat_timeout_ms"),
     FaultInfo(SERVO_FAULT, "servo_fault", "FaultServoFault",
               "a valid ServoStatus (0x182) with Fault = 1 (its FaultCode goes to the summary)",

@@ -1,0 +1,380 @@
+"""The interrupt service routine: one call per crank pulse (paper §4.3, Fig. 16).
+
+``Isr.on_sensor_frame(data, now_us) -> bytes`` takes the SensorFrame payload
+and its arrival time (wrapped int32 µs, passed in: no clock is read here) and
+returns the ServoCommand payload that answers it.  Steps, in code order:
+
+1. Sensor frame: E2E check (bus.e2e via the injected port), unpack the raw
+   signals, CrankCount k and LinearCount y(k).  An E2E failure counts in the
+   E2E window; the frame's data is not used (the command holds).
+   Plausibility: EncoderFault, k within 0..n-1, k advanced by 1 (OK) or by
+   2..15 (frames lost), |Δy| within the physical bound times Δk.
+2. Table look-up (firmware/table_image.py, loaded and CRC-verified once;
+   BadImage keeps the controller in INIT): r(k), u_c(k), g(k).
+3. e(k) = r(k) − y(k) (saturating).  The PID (pid.py, eq. 14 with
+   integral separation and piecewise gains by crank count) runs when
+   RUNNING, in a closed mode and inside the working window; otherwise its
+   output fades to 0 at its rate limit.  The output u (Q16 PID units,
+   2**-S counts of punch correction) becomes slider command units with
+   g(k) = ∂s/∂y: corr = u·g / 2**(32+S), one rounded 64-bit product.
+4. u_p(k) = u_c(k) + corr (ARMED feed-forward, RUNNING) or the held target
+   (ARMED hold, FAULT safe state), limited to the slider rate (per crank
+   pulse elapsed) and clamped to the image's soft limits (a clamp latches
+   SoftLimit).  The clamp direction is fed back to the PID's anti-windup.
+   Following error |e| > limit for longer than the time latches a fault
+   (RUNNING only).
+5. Pack and E2E-protect the ServoCommand: Enable, QuickStop, CrankCountEcho
+   = the frame's CrankCount (every frame is answered; the plant's lockstep
+   waits for the echo), TargetPosition = u_p(k).
+6. One telemetry record (telemetry.py) with one ``pack_into``.
+
+Output per state: INIT Enable 0 (target: the servo's reported position, so
+the first enable is bumpless); ARMED Enable, feed-forward or hold; RUNNING
+Enable, closed loop; FAULT Enable (+ QuickStop if configured) at the last
+safe target.
+
+Integer arithmetic only, and no object is created in this path beyond
+Python's own ints and the returned payload (the codec's and the E2E
+port's work is the bus layer's): tests/test_firmware_nofloat.py checks the
+modules' syntax and runs every state value against int32.  The
+saturations are fixed.py's, written in line for speed.
+"""
+
+from __future__ import annotations
+
+from . import faults as F
+from . import telemetry as T
+from .config import ControllerParams, MODES
+from .fixed import INT32_MAX, INT32_MIN
+from .pid import Pid
+from .supervisor import ARMED, FAULT, INIT, RUNNING, Supervisor
+
+MODE_OPEN = MODES["open_loop"]
+MODE_P = MODES["p"]
+MODE_PD = MODES["pd"]
+MODE_PID = MODES["pid"]
+MODE_PIECEWISE = MODES["piecewise"]
+
+RECORD_SIZE = T.SIZE
+F_USED = T.F_USED
+
+
+class Ports:
+    """The bus layer as the ISR sees it (plugged in by firmware/ports.py).
+
+    check(data) -> int     E2E status of a SensorFrame payload
+    unpack(data) -> tuple  raw SensorFrame signals in DBC order
+    pack(*raw) -> bytes    ServoCommand payload from raw signals (DBC order)
+    protect(data) -> bytes the payload with alive counter and CRC filled in
+    ok, some_lost          the check statuses whose data may be used
+    """
+
+    __slots__ = ("check", "unpack", "pack", "protect", "ok", "some_lost")
+
+    def __init__(self, check, unpack, pack, protect, ok: int, some_lost: int) -> None:
+        self.check = check
+        self.unpack = unpack
+        self.pack = pack
+        self.protect = protect
+        self.ok = ok
+        self.some_lost = some_lost
+
+
+def gain_tables(params: ControllerParams, mode: int) -> tuple[tuple[int, ...], ...]:
+    """(kp, ki, kd, eps) per segment for a mode (configuration time)."""
+    if mode == MODE_PIECEWISE:
+        segs = params.segments
+    else:
+        segs = (params.fixed,)
+    kp = tuple(s.kp for s in segs)
+    ki = tuple(s.ki if mode in (MODE_PID, MODE_PIECEWISE) else 0 for s in segs)
+    kd = tuple(s.kd if mode in (MODE_PD, MODE_PID, MODE_PIECEWISE) else 0 for s in segs)
+    eps = tuple(s.eps for s in segs)
+    return kp, ki, kd, eps
+
+
+def segment_table(params: ControllerParams, n: int) -> bytes:
+    """Segment index of every crank count (piecewise mode)."""
+    out = bytearray(n)
+    starts = [s.from_count for s in params.segments]
+    j = 0
+    for k in range(n):
+        while j + 1 < len(starts) and k >= starts[j + 1]:
+            j += 1
+        out[k] = j
+    return bytes(out)
+
+
+def window_table(image, n: int, always: bool) -> bytes:
+    """1 where the loop may close: the image's working window (cyclic), or
+    everywhere."""
+    if always:
+        return bytes([1]) * n
+    a, b = image.window_start_k, image.window_end_k
+    return bytes(1 if ((a <= k <= b) if a <= b else (k >= a or k <= b)) else 0 for k in range(n))
+
+
+class Isr:
+    """The controller's interrupt: state, tables and the per-pulse routine."""
+
+    __slots__ = (
+        # configuration and tables (flash)
+        "params", "n", "ref", "uc", "gain", "win", "seg", "tables", "kp", "ki", "kd", "eps",
+        "smin", "smax", "rate", "shift", "jump", "ferr_limit", "ferr_time_us",
+        "e2e_mask", "e2e_max", "armed_hold", "quick_stop", "ports",
+        # collaborators
+        "sup", "faults", "pid", "ring", "rec",
+        # state
+        "mode", "seq", "k_prev", "y_prev", "have_prev", "up_prev", "loop_was_on",
+        "ext_sat", "e2e_hist", "ferr_on", "ferr_t0", "servo_actual", "servo_actual_valid",
+        "last_e", "last_arrival", "image_ok",
+    )
+
+    def __init__(self, image, params: ControllerParams, sup: Supervisor, ring: T.Ring, ports: Ports) -> None:
+        self.params = params
+        self.sup = sup
+        self.faults = sup.faults
+        self.ring = ring
+        self.rec = T.RECORD.pack_into
+        self.ports = ports
+        self.image_ok = image is not None
+        n = image.n if image is not None else 1
+        self.n = n
+        if image is not None:
+            self.ref, self.uc, self.gain = image.ref, image.uc, image.gain
+            self.smin, self.smax = image.slider_min_cu, image.slider_max_cu
+            self.win = window_table(image, n, params.pid_always)
+        else:  # no image: INIT forever, outputs disabled
+            self.ref = self.uc = self.gain = (0,)
+            self.smin, self.smax = INT32_MIN, INT32_MAX
+            self.win = bytes(1)
+        self.seg = segment_table(params, n)
+        self.tables = {m: gain_tables(params, m) for m in MODES.values()}
+        self.rate = params.slider_rate_cu
+        self.shift = 32 + params.output_shift
+        self.jump = params.jump_counts
+        self.ferr_limit = params.ferr_limit
+        self.ferr_time_us = params.ferr_time_us
+        self.e2e_mask = (1 << params.e2e_window) - 1
+        self.e2e_max = params.e2e_max_errors
+        self.armed_hold = params.armed_hold
+        self.quick_stop = 1 if params.safe_quick_stop else 0
+        self.pid = Pid(params.u_limit, params.du_limit)
+        self.set_mode(params.mode)
+        self.seq = 0
+        self.k_prev = 0
+        self.y_prev = 0
+        self.have_prev = False
+        self.up_prev = 0
+        self.loop_was_on = False
+        self.ext_sat = 0
+        self.e2e_hist = 0
+        self.ferr_on = False
+        self.ferr_t0 = 0
+        self.servo_actual = 0
+        self.servo_actual_valid = False
+        self.last_e = 0
+        self.last_arrival = 0
+
+    # -- outside the interrupt ---------------------------------------------------
+    def set_mode(self, mode: int) -> None:
+        """Switch the closed-loop mode (call only while the loop is open)."""
+        self.mode = mode
+        self.kp, self.ki, self.kd, self.eps = self.tables[mode]
+
+    def on_servo_position(self, actual_cu: int) -> None:
+        """ServoPosition (0x282) ActualPosition: where INIT holds the target."""
+        self.servo_actual = actual_cu
+        self.servo_actual_valid = True
+
+    # -- the interrupt -------------------------------------------------------------
+    def on_sensor_frame(self, data, now_us: int) -> bytes:
+        ports = self.ports
+        sup = self.sup
+        pid = self.pid
+        status = ports.check(data)
+        (_crc, _alive, _index, enc_fault, k, _rev, y) = ports.unpack(data)
+        state = sup.state
+        n = self.n
+        flags = 0
+        used = status == ports.ok or status == ports.some_lost
+        # E2E window: one bit per frame, 1 = failed
+        hist = ((self.e2e_hist << 1) | (0 if used else 1)) & self.e2e_mask
+        self.e2e_hist = hist
+        if hist.bit_count() > self.e2e_max:
+            sup.latch(F.E2E, k, now_us)
+        # 1. plausibility of a frame that passed E2E
+        dk = 1
+        if used:
+            if enc_fault or k >= n:
+                sup.latch(F.SENSOR_PLAUSIBILITY, k, now_us)
+                used = False
+            elif self.have_prev:
+                dk = k - self.k_prev
+                if dk < 0:
+                    dk += n
+                if (status == ports.ok and dk != 1) or dk < 1 or dk > 15:
+                    sup.latch(F.SENSOR_PLAUSIBILITY, k, now_us)
+                    used = False
+                else:
+                    dy = y - self.y_prev
+                    if dy < 0:
+                        dy = -dy
+                    if dy > self.jump * dk:
+                        sup.latch(F.ENCODER_JUMP, k, now_us)
+            if used:
+                if self.have_prev and dk == 1:
+                    dt = (now_us - self.last_arrival) & 0xFFFFFFFF
+                    if dt > INT32_MAX:
+                        dt -= 0x100000000
+                    if dt > 0:
+                        # period EMA, weight 1/8 (arithmetic shift: floor)
+                        p = sup.period_us
+                        sup.period_us = dt if p == 0 else p + ((dt - p) >> 3)
+                self.k_prev = k
+                self.y_prev = y
+                self.have_prev = True
+                self.last_arrival = now_us
+                sup.sensor_seen = True
+                sup.sensor_last_us = now_us
+                sup.last_k = k
+                flags = F_USED
+        state = sup.state       # a latch above may have moved it to FAULT
+        up_prev = self.up_prev
+        # 2.-3. table look-up, error, PID
+        r = uc = g = e = corr = 0
+        seg = 0
+        if used and self.image_ok:
+            r = self.ref[k]
+            uc = self.uc[k]
+            g = self.gain[k]
+            e = r - y
+            if e > INT32_MAX:
+                e = INT32_MAX
+            elif e < INT32_MIN:
+                e = INT32_MIN
+            self.last_e = e
+            mode = self.mode
+            loop_on = state == RUNNING and mode != MODE_OPEN and self.win[k] == 1
+            if loop_on:
+                if mode == MODE_PIECEWISE:
+                    seg = self.seg[k]
+                if not self.loop_was_on:
+                    pid.start(e)
+                u = pid.step(e, self.kp[seg], self.ki[seg], self.kd[seg], self.eps[seg], self.ext_sat)
+                flags |= pid.flags | T.F_LOOP
+            else:
+                u = pid.fade()
+                if sup.mode_request >= 0:
+                    self.set_mode(sup.mode_request)
+                    sup.mode_request = -1
+            self.loop_was_on = loop_on
+            # corr = u * g / 2**(32+S), rounded half away from zero, saturated
+            c = u * g
+            s = self.shift
+            h = 1 << (s - 1)
+            c = (c + h) >> s if c >= 0 else -((h - c) >> s)
+            if c > INT32_MAX:
+                c = INT32_MAX
+            elif c < INT32_MIN:
+                c = INT32_MIN
+            corr = c
+            # following error (RUNNING only)
+            if state == RUNNING and (e > self.ferr_limit or e < -self.ferr_limit):
+                if not self.ferr_on:
+                    self.ferr_on = True
+                    self.ferr_t0 = now_us
+                else:
+                    dt = (now_us - self.ferr_t0) & 0xFFFFFFFF
+                    if dt > INT32_MAX:
+                        dt -= 0x100000000
+                    if dt > self.ferr_time_us:
+                        sup.latch(F.FOLLOWING_ERROR, k, now_us)
+            else:
+                self.ferr_on = False
+            state = sup.state
+        # 4. the slider target
+        enable = 1
+        qs = 0
+        ext = 0
+        if state == RUNNING or (state == ARMED and not self.armed_hold):
+            if used:
+                target = uc + corr
+                if target > INT32_MAX:
+                    target = INT32_MAX
+                elif target < INT32_MIN:
+                    target = INT32_MIN
+            else:
+                target = up_prev
+            lim = self.rate * dk
+            step = target - up_prev
+            if step > lim:
+                target = up_prev + lim
+                flags |= T.F_SLIDER_RATE
+                ext = 1
+            elif step < -lim:
+                target = up_prev - lim
+                flags |= T.F_SLIDER_RATE
+                ext = -1
+            soft = False
+            if target > self.smax:
+                target = self.smax
+                flags |= T.F_SOFT_MAX
+                ext = 1
+                soft = True
+                sup.latch(F.SOFT_LIMIT, k, now_us)
+            elif target < self.smin:
+                target = self.smin
+                flags |= T.F_SOFT_MIN
+                ext = -1
+                soft = True
+                sup.latch(F.SOFT_LIMIT, k, now_us)
+            if sup.state == FAULT:          # latched this tick: safe state now
+                if not soft:                # the clamped target is safe; else the last one
+                    target = up_prev
+                qs = self.quick_stop
+                ext = 0
+        elif state == ARMED or state == FAULT:
+            # ARMED hold, or the FAULT safe state: the last target sent, which
+            # was inside the soft limits (every target passes the clamp above)
+            target = up_prev
+            if state == FAULT:
+                qs = self.quick_stop
+        else:                               # INIT: disabled, target where the servo is
+            enable = 0
+            if self.servo_actual_valid:
+                target = self.servo_actual
+            elif used and self.image_ok:
+                target = uc
+            else:
+                target = up_prev
+        # anti-windup feedback in PID direction: g < 0 flips it
+        self.ext_sat = -ext if g < 0 else ext
+        self.up_prev = target
+        if enable:
+            flags |= T.F_ENABLE
+        if qs:
+            flags |= T.F_QUICKSTOP
+        # 5. the answer, echoing the frame's crank count
+        out = ports.protect(ports.pack(0, 0, enable, qs, k, target))
+        # 6. telemetry
+        ring = self.ring
+        seq = self.seq
+        head = ring.head
+        self.rec(ring.buf, head * RECORD_SIZE, seq, now_us, k, r, y, e,
+                 pid.p, pid.i, pid.d, pid.u, corr, uc, target, flags,
+                 sup.state | (self.mode << 4) | (seg << 8), self.faults.flags, status, 0, 0, sup.period_us)
+        head += 1
+        ring.head = 0 if head == ring.capacity else head
+        ring.written = (ring.written + 1) & 0x7FFFFFFF
+        self.seq = seq + 1 if seq < INT32_MAX else 0
+        return out
+
+
+def make_controller(image, params: ControllerParams, ports: Ports, *, ring_records: int | None = None) -> Isr:
+    """Registry + supervisor + telemetry ring + ISR for an image (None: the
+    image failed to load; the controller stays in INIT with BadImage)."""
+    registry = F.FaultRegistry()
+    sup = Supervisor(params, registry, image_ok=image is not None)
+    ring = T.Ring(ring_records or params.ring_records)
+    return Isr(image, params, sup, ring, ports)

@@ -1,0 +1,193 @@
+"""The supervisor: controller states, operator commands and timed faults.
+
+States (DBC ControllerState):
+
+    INIT ──Arm──▶ ARMED ──Start──▶ RUNNING
+     ▲              ▲  ◀──Stop───────┘ │
+     │              │                  │ any fault (from ARMED too)
+     │              └───FaultReset─── FAULT ◀┘
+     └────────FaultReset (arming conditions not met)
+
+* INIT: the ISR answers every sensor frame with Enable = 0.  Arm is accepted
+  when the table image verified (no BadImage), an amplifier heartbeat is
+  alive and no fault flag is set.
+* ARMED: Enable with the open-loop feed-forward u_c(k) and zero correction
+  (``armed_output: feedforward``), or hold the last target (``hold``).  A
+  hybrid press's crank keeps turning while armed, so the slider follows the
+  planned cam: when Start closes the loop the mechanism is already on the
+  plan and nothing jumps.  The sensor and servo are supervised; the
+  following error is not (the loop is open).
+* RUNNING: the loop is closed (mode, window: isr.py).
+* FAULT: the safe state of ``safe_state``: hold the last safe slider target,
+  or the same target with QuickStop.  Only FaultReset leaves it (clearing the
+  sticky flags; a cause still present latches again).
+
+Operator commands (DBC OperatorCmd): Start ARMED→RUNNING; Stop RUNNING→ARMED
+at once (the correction fades out at the PID rate limit), and Stop while
+ARMED latches OperatorStop (the operator wants the slider to stop: safe
+state); FaultReset FAULT→ARMED (or INIT when the arming conditions are not
+met) and clears flags in INIT; SetMode asks the ISR for a mode, applied at
+the next tick where the loop is open; Arm INIT→ARMED.  Commands not valid in
+the current state are counted in ``rejected`` and change nothing.
+
+``auto_start`` arms and starts once after power-up, as soon as arming is
+possible (a rig without an operator station).
+
+Timed faults are checked in ``poll(now_us)`` (the node calls it between
+frames, with time passed in; nothing here reads a clock): sensor timeout and
+amplifier heartbeat timeout.  Time stamps are wrapped int32 microseconds
+(fixed.sub_wrap differences).  Integer-only module (AST-checked).
+"""
+
+from __future__ import annotations
+
+from . import faults as F
+from .fixed import INT32_MAX
+
+INIT, ARMED, RUNNING, FAULT = 0, 1, 2, 3
+STATE_NAMES = ("INIT", "ARMED", "RUNNING", "FAULT")
+
+CMD_NONE, CMD_START, CMD_STOP, CMD_RESET, CMD_SETMODE, CMD_ARM = 0, 1, 2, 3, 4, 5
+NMT_BOOTUP, NMT_STOPPED, NMT_OPERATIONAL, NMT_PREOP = 0, 4, 5, 127
+
+
+def _wrapdiff(a: int, b: int) -> int:
+    """a - b of wrapped int32 µs stamps (fixed.sub_wrap, in line)."""
+    d = (a - b) & 0xFFFFFFFF
+    return d - 0x100000000 if d > INT32_MAX else d
+
+
+class Supervisor:
+    """State machine and timed supervision (a C struct plus functions)."""
+
+    __slots__ = (
+        "state", "faults", "image_ok", "auto_pending", "mode_request",
+        "hb_seen", "hb_last_us", "hb_nmt", "hb_timeout_us",
+        "servo_fault_code", "servo_ready",
+        "timeout_pulses", "timeout_max_us",
+        "sensor_seen", "sensor_last_us", "period_us", "last_k",
+        "rejected", "transitions",
+    )
+
+    def __init__(self, params, registry: F.FaultRegistry, image_ok: bool) -> None:
+        self.state = INIT
+        self.faults = registry
+        self.image_ok = image_ok
+        self.auto_pending = bool(params.auto_start)
+        self.mode_request = -1            # SetMode value waiting for the ISR, -1 none
+        self.hb_seen = False
+        self.hb_last_us = 0
+        self.hb_nmt = -1
+        self.hb_timeout_us = params.servo_hb_timeout_us
+        self.servo_fault_code = 0
+        self.servo_ready = False
+        self.timeout_pulses = params.timeout_pulses
+        self.timeout_max_us = params.timeout_max_us
+        self.sensor_seen = False          # the ISR keeps these three current
+        self.sensor_last_us = 0
+        self.period_us = 0                # measured crank-pulse period, µs
+        self.last_k = -1
+        self.rejected = 0
+        self.transitions = 0
+        if not image_ok:
+            registry.latch(F.BAD_IMAGE, -1, 0)
+
+    # -- faults -------------------------------------------------------------
+    def latch(self, bit: int, k: int, now_us: int) -> None:
+        """Set a sticky flag; from ARMED or RUNNING go to FAULT."""
+        self.faults.latch(bit, k, now_us)
+        if self.state == ARMED or self.state == RUNNING:
+            self.state = FAULT
+            self.transitions += 1
+
+    def can_arm(self, now_us: int) -> bool:
+        return (self.image_ok and self.faults.flags == 0 and self.hb_seen
+                and _wrapdiff(now_us, self.hb_last_us) <= self.hb_timeout_us
+                and self.hb_nmt != NMT_STOPPED)
+
+    # -- inputs -------------------------------------------------------------
+    def on_servo_heartbeat(self, nmt: int, now_us: int) -> None:
+        """AmplifierHeartbeat (0x702).  BootUp or Stopped while ARMED or
+        RUNNING means the amplifier rebooted or was stopped: a fault."""
+        self.hb_seen = True
+        self.hb_last_us = now_us
+        self.hb_nmt = nmt
+        if (nmt == NMT_BOOTUP or nmt == NMT_STOPPED) and (self.state == ARMED or self.state == RUNNING):
+            self.latch(F.SERVO_HEARTBEAT, self.last_k, now_us)
+
+    def on_servo_status(self, ready: int, fault: int, fault_code: int, now_us: int) -> None:
+        """A ServoStatus (0x182) that passed its E2E check."""
+        self.servo_ready = bool(ready)
+        if fault:
+            self.servo_fault_code = fault_code
+            self.latch(F.SERVO_FAULT, self.last_k, now_us)
+
+    def on_operator(self, cmd: int, mode: int, now_us: int) -> bool:
+        """An OperatorCommand that passed its E2E check.  Returns whether it
+        was accepted."""
+        st = self.state
+        if cmd == CMD_START and st == ARMED:
+            self.state = RUNNING
+        elif cmd == CMD_STOP and st == RUNNING:
+            self.state = ARMED
+        elif cmd == CMD_STOP and st == ARMED:
+            self.latch(F.OPERATOR_STOP, self.last_k, now_us)
+            return True
+        elif cmd == CMD_ARM and st == INIT and self.can_arm(now_us):
+            self._arm(now_us)
+        elif cmd == CMD_RESET and (st == FAULT or st == INIT):
+            self.faults.clear()
+            if not self.image_ok:
+                self.faults.latch(F.BAD_IMAGE, -1, now_us)
+            if st == FAULT and self.can_arm(now_us):
+                self._arm(now_us)
+            else:
+                self.state = INIT
+        elif cmd == CMD_SETMODE and 0 <= mode <= 4:
+            self.mode_request = mode
+            return True
+        elif cmd == CMD_NONE:
+            return True
+        else:
+            if self.rejected < INT32_MAX:
+                self.rejected += 1
+            return False
+        self.transitions += 1
+        return True
+
+    def _arm(self, now_us: int) -> None:
+        """Enter ARMED; the sensor timeout runs from here even if no sensor
+        frame has arrived yet."""
+        self.state = ARMED
+        if not self.sensor_seen:
+            self.sensor_seen = True
+            self.sensor_last_us = now_us
+
+    # -- timers -------------------------------------------------------------
+    def sensor_timeout_us(self) -> int:
+        """min(pulses x measured period, max_ms), or max_ms before a period
+        was measured."""
+        lim = self.timeout_max_us
+        p = self.period_us
+        if p > 0:
+            t = self.timeout_pulses * p
+            if t < lim:
+                lim = t
+        return lim
+
+    def poll(self, now_us: int) -> None:
+        """Timed supervision and auto start; call between frames."""
+        st = self.state
+        if st == ARMED or st == RUNNING:
+            if self.sensor_seen and _wrapdiff(now_us, self.sensor_last_us) > self.sensor_timeout_us():
+                self.latch(F.SENSOR_TIMEOUT, self.last_k, now_us)
+            if self.hb_seen and _wrapdiff(now_us, self.hb_last_us) > self.hb_timeout_us:
+                self.latch(F.SERVO_HEARTBEAT, self.last_k, now_us)
+        if self.auto_pending:
+            if self.state == INIT and self.can_arm(now_us):
+                self._arm(now_us)
+                self.transitions += 1
+            if self.state == ARMED:
+                self.state = RUNNING
+                self.transitions += 1
+                self.auto_pending = False
