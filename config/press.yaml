@@ -42,6 +42,10 @@ ballscrew:
   efficiency: 0.9
   screw_inertia_kgm2: 0.0048     # 50 mm x ~1 m steel screw
   slider_mass_kg: 120.0          # adjusting slider and nut
+  # Axial play between screw and nut (plant/ballscrew.py): a ground single nut
+  # without preload has 5..15 um; the slider rests on one flank under its
+  # weight and crosses to the other when the forming load reverses the force.
+  backlash_mm: 0.008
 
 crank_drive:                     # constant-speed motor, belt, flywheel, gearing
   motor_rated_power_kw: 4.0
@@ -51,6 +55,13 @@ crank_drive:                     # constant-speed motor, belt, flywheel, gearing
   belt_ratio: 3.6                # motor : flywheel
   flywheel_inertia_kgm2: 5.0     # at 400 r/min
   gear_ratio: 20.0               # flywheel : crank
+  # Dynamics of the drive (plant/crank_drive.py).  With the flywheel's
+  # 5 x 20^2 = 2000 kg m^2 these give the ~2100 kg m^2 at the crank of
+  # press-model.md.
+  motor_rotor_inertia_kgm2: 0.012  # 4 kW 4-pole (IEC 112M) rotor, catalogue 0.011..0.015; x 72^2 = 62 at the crank
+  crank_inertia_kgm2: 40.0       # crankshaft, bull gear and pinion shaft at the crank (design estimate)
+  drive_efficiency: 0.93         # V-belt ~0.96 x two spur stages 0.985^2
+  idle_loss_kw: 0.4              # no-load losses at speed (bearings, gears, belt, linkage): ~10 % of the motor rating
 
 crank_encoder:
   pulses_per_rev: 10000          # paper §4.3
@@ -63,6 +74,9 @@ linear_encoder:
   mm_per_count: 0.02             # paper §4.4
   # The punch position y (mm, crank-axis frame) that reads count 0.
   zero_position_mm: -705.46
+  # Read-head noise before quantisation (plant/sensors.py), Gaussian, rms.
+  # 0.5 um is typical of an interpolated optical scale; 0 turns it off.
+  noise_rms_mm: 0.0005
 
 servo_command:
   # One servo command unit is one count of the 17-bit motor encoder
@@ -71,3 +85,78 @@ servo_command:
   # Slider soft limits enforced by the controller (slider coordinate s).
   slider_min_mm: -5.0
   slider_max_mm: 62.0
+
+# ---------------------------------------------------------------------------
+# Plant dynamics (plant/): what the simulator needs beyond the drives' data.
+# ---------------------------------------------------------------------------
+
+amplifier:                       # MR-J2S-class amplifier of the slider servo (paper Fig. 15)
+  # The amplifier is digital: its position and speed loops run at this period,
+  # which is also the plant's fixed integration step (the linear parts are
+  # integrated exactly over each step, plant/servo_motor.py).  10 kHz resolves
+  # the speed loop below (omega*T = 0.08).
+  sample_us: 100.0
+  # Position loop: omega_ref = Kp (x_ref - x) + FF * dx_ref/dt.  70 rad/s is a
+  # middle auto-tuning response for a ballscrew axis of this inertia ratio;
+  # the speed feed-forward is set, as for contouring axes, to cut the droop
+  # (MR-J2S-class: 0..100 %, 100 % only with >= 1 s acceleration times, which
+  # this trajectory does not have).
+  position_gain_rad_s: 70.0
+  feed_forward_gain: 0.5
+  # Speed PI: torque* = J (Kv e + Kv/Ti integral e); MR-J2S-class amplifiers
+  # ship with a speed gain near 800 rad/s and an integral time near 50 ms.
+  # J is the true reflected inertia (auto-tuning estimates it).
+  speed_gain_rad_s: 817.0
+  speed_integral_ms: 48.0
+  # Current loop as a first-order lag of the torque: ~800 Hz bandwidth.
+  current_lag_ms: 0.2
+  # SensorFrame and ServoCommand, 8-byte frames of 111..135 bits at 1 Mbit/s
+  # (press-model.md, CAN facts), plus ~20 us of controller ISR: the target
+  # answering crank pulse k reaches the amplifier this long after the pulse.
+  command_latency_us: 250.0
+  # No valid ServoCommand for this long: the amplifier quick-stops (fault
+  # CommandTimeout).  20 ms is ~67 crank pulses at 20 rpm.
+  command_timeout_ms: 20.0
+  # Quick stop: the speed reference ramps to zero at this deceleration time
+  # from rated speed (2000 r/min in 100 ms = 2094 rad/s^2, inside the torque
+  # limit's 50.1 / 0.0133 = 3770 rad/s^2), then the position is held.
+  quick_stop_ms: 100.0
+  # |x_ref - x| beyond this many motor revolutions is the "error excessive"
+  # alarm (fault FollowingError, quick stop).
+  following_error_limit_rev: 10.0
+  # Holding brake (vertical axis), engaged while the servo is disabled; of
+  # the order of 2.5 x the rated torque for this motor size.
+  brake_torque_nm: 43.0
+
+frame:                           # plant/frame.py
+  # Press frame, linkage and pins at the punch, lumped: the punch rises by
+  # F / k relative to the die under the forming force F.  400 kN/mm makes the
+  # default 40 kN peak a 0.1 mm (5-count) deflection, and 245 kN (25 t) 0.6 mm.
+  stiffness_kn_per_mm: 400.0
+  # Ram (punch) with its share of the lower link: its weight tensions the
+  # linkage and preloads the ballscrew; its inertia force (< 60 N) is neglected.
+  ram_mass_kg: 250.0
+
+workpiece:                       # plant/forming.py: sheet forging, one blank per cycle
+  top_surface_mm: -783.1         # paper Table 3 point 3: the punch meets the blank
+  # The flow curve reaches peak_force_kn at this depth of plastic penetration
+  # (the planned dwell height, Table 3 points 4-5): 0.9 mm below the top.
+  full_depth_mm: -784.0
+  # 40 kN: the planner's kineto-static estimate (profile forming_load); 16 %
+  # of the 245 kN rating; the servo can hold ~94 kN at the punch (press-model.md).
+  peak_force_kn: 40.0
+  # Flow curve F = F_peak (p / p_full)^n of the plastic penetration p: the
+  # contact area and work hardening grow together (n between 1 and 2).
+  hardening_exponent: 1.5
+  # Elastic unloading of blank and die set; in series with the frame.
+  elastic_stiffness_kn_per_mm: 3000.0
+
+simulation:                      # plant start state and defaults of `press plant`
+  crank_speed_rpm: 20.0          # idle crank speed (paper 4.4); --rpm overrides
+  # The crank starts on this pulse after TDC, at idle speed (8700 = the
+  # encoder index, crank count 0).
+  start_crank_pulse: 8700
+  # Slider position at start (servo disabled, brake on); the rig passes the
+  # feed-forward's first value instead (--slider-mm).
+  start_slider_mm: 31.4478
+  noise_seed: 1                  # linear encoder noise; --seed overrides
