@@ -56,17 +56,20 @@ MODE_PID = MODES["pid"]
 MODE_PIECEWISE = MODES["piecewise"]
 
 RECORD_SIZE = T.SIZE
-F_USED = T.F_USED
+F_USED, F_LOOP, F_SLIDER_RATE = T.F_USED, T.F_LOOP, T.F_SLIDER_RATE
+F_SOFT_MAX, F_SOFT_MIN, F_ENABLE, F_QUICKSTOP = T.F_SOFT_MAX, T.F_SOFT_MIN, T.F_ENABLE, T.F_QUICKSTOP
+F_E2E, F_PLAUS, F_JUMP, F_FERR, F_SOFT = F.E2E, F.SENSOR_PLAUSIBILITY, F.ENCODER_JUMP, F.FOLLOWING_ERROR, F.SOFT_LIMIT
 
 
 class Ports:
     """The bus layer as the ISR sees it (plugged in by firmware/ports.py).
 
-    check(data) -> int     E2E status of a SensorFrame payload
-    unpack(data) -> tuple  raw SensorFrame signals in DBC order
-    pack(*raw) -> bytes    ServoCommand payload from raw signals (DBC order)
-    protect(data) -> bytes the payload with alive counter and CRC filled in
-    ok, some_lost          the check statuses whose data may be used
+    check(data) -> int         E2E status of a SensorFrame payload
+    unpack(data) -> tuple      raw SensorFrame signals in DBC order
+    pack(*raw) -> bytes        ServoCommand payload from raw signals (DBC order)
+    protect(bytearray) -> same alive counter and CRC written in place
+    ok, some_lost              the statuses whose data may be used; every
+                               status > some_lost is an error (bus.e2e order)
     """
 
     __slots__ = ("check", "unpack", "pack", "protect", "ok", "some_lost")
@@ -122,6 +125,7 @@ class Isr:
         "params", "n", "ref", "uc", "gain", "win", "seg", "tables", "kp", "ki", "kd", "eps",
         "smin", "smax", "rate", "shift", "jump", "ferr_limit", "ferr_time_us",
         "e2e_mask", "e2e_max", "armed_hold", "quick_stop", "ports",
+        "check", "unpack", "pack", "protect", "ok", "some_lost", "tx",
         # collaborators
         "sup", "faults", "pid", "ring", "rec",
         # state
@@ -137,6 +141,9 @@ class Isr:
         self.ring = ring
         self.rec = T.RECORD.pack_into
         self.ports = ports
+        self.check, self.unpack, self.pack, self.protect = ports.check, ports.unpack, ports.pack, ports.protect
+        self.ok, self.some_lost = ports.ok, ports.some_lost
+        self.tx = bytearray(8)   # ServoCommand mailbox
         self.image_ok = image is not None
         n = image.n if image is not None else 1
         self.n = n
@@ -188,49 +195,46 @@ class Isr:
         self.servo_actual_valid = True
 
     # -- the interrupt -------------------------------------------------------------
-    def on_sensor_frame(self, data, now_us: int) -> bytes:
-        ports = self.ports
+    def on_sensor_frame(self, data, now_us: int):
+        """Answer one SensorFrame payload arriving at now_us (wrapped int32
+        µs).  Returns the ServoCommand payload in the ISR's transmit buffer
+        (a preallocated bytearray, like a CAN mailbox: the next call
+        overwrites it, so send or copy it first; can.Message copies)."""
         sup = self.sup
         pid = self.pid
-        status = ports.check(data)
-        (_crc, _alive, _index, enc_fault, k, _rev, y) = ports.unpack(data)
-        state = sup.state
-        n = self.n
-        flags = 0
-        used = status == ports.ok or status == ports.some_lost
+        status = self.check(data)
+        (_crc, _alive, _index, enc_fault, k, _rev, y) = self.unpack(data)
+        used = status <= self.some_lost          # OK or OK_SOME_LOST (bus.e2e order)
         # E2E window: one bit per frame, 1 = failed
         hist = ((self.e2e_hist << 1) | (0 if used else 1)) & self.e2e_mask
         self.e2e_hist = hist
-        if hist.bit_count() > self.e2e_max:
-            sup.latch(F.E2E, k, now_us)
+        if hist and hist.bit_count() > self.e2e_max:
+            sup.latch(F_E2E, k, now_us)
         # 1. plausibility of a frame that passed E2E
         dk = 1
+        flags = 0
         if used:
-            if enc_fault or k >= n:
-                sup.latch(F.SENSOR_PLAUSIBILITY, k, now_us)
+            if enc_fault or k >= self.n:
+                sup.latch(F_PLAUS, k, now_us)
                 used = False
             elif self.have_prev:
                 dk = k - self.k_prev
                 if dk < 0:
-                    dk += n
-                if (status == ports.ok and dk != 1) or dk < 1 or dk > 15:
-                    sup.latch(F.SENSOR_PLAUSIBILITY, k, now_us)
+                    dk += self.n
+                if dk != 1 and (status == self.ok or dk < 1 or dk > 15):
+                    sup.latch(F_PLAUS, k, now_us)
                     used = False
                 else:
                     dy = y - self.y_prev
-                    if dy < 0:
-                        dy = -dy
-                    if dy > self.jump * dk:
-                        sup.latch(F.ENCODER_JUMP, k, now_us)
+                    if dy > self.jump * dk or -dy > self.jump * dk:
+                        sup.latch(F_JUMP, k, now_us)
+                    elif dk == 1:
+                        dt = (now_us - self.last_arrival) & 0xFFFFFFFF
+                        if 0 < dt <= INT32_MAX:
+                            # crank-pulse period EMA, weight 1/8 (arithmetic shift: floor)
+                            p = sup.period_us
+                            sup.period_us = dt if p == 0 else p + ((dt - p) >> 3)
             if used:
-                if self.have_prev and dk == 1:
-                    dt = (now_us - self.last_arrival) & 0xFFFFFFFF
-                    if dt > INT32_MAX:
-                        dt -= 0x100000000
-                    if dt > 0:
-                        # period EMA, weight 1/8 (arithmetic shift: floor)
-                        p = sup.period_us
-                        sup.period_us = dt if p == 0 else p + ((dt - p) >> 3)
                 self.k_prev = k
                 self.y_prev = y
                 self.have_prev = True
@@ -239,11 +243,10 @@ class Isr:
                 sup.sensor_last_us = now_us
                 sup.last_k = k
                 flags = F_USED
-        state = sup.state       # a latch above may have moved it to FAULT
+        state = sup.state                       # a latch above may have moved it to FAULT
         up_prev = self.up_prev
-        # 2.-3. table look-up, error, PID
-        r = uc = g = e = corr = 0
-        seg = 0
+        # 2.-3. table look-up, error, PID, correction
+        r = uc = g = e = corr = seg = 0
         if used and self.image_ok:
             r = self.ref[k]
             uc = self.uc[k]
@@ -254,45 +257,40 @@ class Isr:
             elif e < INT32_MIN:
                 e = INT32_MIN
             self.last_e = e
-            mode = self.mode
-            loop_on = state == RUNNING and mode != MODE_OPEN and self.win[k] == 1
-            if loop_on:
-                if mode == MODE_PIECEWISE:
+            if state == RUNNING and self.mode != MODE_OPEN and self.win[k]:
+                if self.mode == MODE_PIECEWISE:
                     seg = self.seg[k]
                 if not self.loop_was_on:
                     pid.start(e)
+                    self.loop_was_on = True
                 u = pid.step(e, self.kp[seg], self.ki[seg], self.kd[seg], self.eps[seg], self.ext_sat)
-                flags |= pid.flags | T.F_LOOP
+                flags |= pid.flags | F_LOOP
             else:
+                self.loop_was_on = False
                 u = pid.fade()
                 if sup.mode_request >= 0:
                     self.set_mode(sup.mode_request)
                     sup.mode_request = -1
-            self.loop_was_on = loop_on
-            # corr = u * g / 2**(32+S), rounded half away from zero, saturated
-            c = u * g
-            s = self.shift
-            h = 1 << (s - 1)
-            c = (c + h) >> s if c >= 0 else -((h - c) >> s)
-            if c > INT32_MAX:
-                c = INT32_MAX
-            elif c < INT32_MIN:
-                c = INT32_MIN
-            corr = c
+            if u:
+                # corr = u * g / 2**(32+S), rounded half away from zero, saturated
+                c = u * g
+                sh = self.shift
+                c = (c + (1 << (sh - 1))) >> sh if c >= 0 else -(((1 << (sh - 1)) - c) >> sh)
+                if c > INT32_MAX:
+                    c = INT32_MAX
+                elif c < INT32_MIN:
+                    c = INT32_MIN
+                corr = c
             # following error (RUNNING only)
-            if state == RUNNING and (e > self.ferr_limit or e < -self.ferr_limit):
+            if state == RUNNING and (e > self.ferr_limit or -e > self.ferr_limit):
                 if not self.ferr_on:
                     self.ferr_on = True
                     self.ferr_t0 = now_us
-                else:
-                    dt = (now_us - self.ferr_t0) & 0xFFFFFFFF
-                    if dt > INT32_MAX:
-                        dt -= 0x100000000
-                    if dt > self.ferr_time_us:
-                        sup.latch(F.FOLLOWING_ERROR, k, now_us)
+                elif ((now_us - self.ferr_t0) & 0xFFFFFFFF) > self.ferr_time_us:
+                    sup.latch(F_FERR, k, now_us)
+                    state = sup.state
             else:
                 self.ferr_on = False
-            state = sup.state
         # 4. the slider target
         enable = 1
         qs = 0
@@ -307,31 +305,27 @@ class Isr:
             else:
                 target = up_prev
             lim = self.rate * dk
-            step = target - up_prev
-            if step > lim:
+            if target - up_prev > lim:
                 target = up_prev + lim
-                flags |= T.F_SLIDER_RATE
+                flags |= F_SLIDER_RATE
                 ext = 1
-            elif step < -lim:
+            elif up_prev - target > lim:
                 target = up_prev - lim
-                flags |= T.F_SLIDER_RATE
+                flags |= F_SLIDER_RATE
                 ext = -1
-            soft = False
             if target > self.smax:
                 target = self.smax
-                flags |= T.F_SOFT_MAX
+                flags |= F_SOFT_MAX
                 ext = 1
-                soft = True
-                sup.latch(F.SOFT_LIMIT, k, now_us)
+                sup.latch(F_SOFT, k, now_us)
             elif target < self.smin:
                 target = self.smin
-                flags |= T.F_SOFT_MIN
+                flags |= F_SOFT_MIN
                 ext = -1
-                soft = True
-                sup.latch(F.SOFT_LIMIT, k, now_us)
-            if sup.state == FAULT:          # latched this tick: safe state now
-                if not soft:                # the clamped target is safe; else the last one
-                    target = up_prev
+                sup.latch(F_SOFT, k, now_us)
+            if sup.state == FAULT:              # latched this tick: safe state now
+                if not flags & (F_SOFT_MAX | F_SOFT_MIN):
+                    target = up_prev            # the clamped target is safe; else the last one
                 qs = self.quick_stop
                 ext = 0
         elif state == ARMED or state == FAULT:
@@ -340,7 +334,7 @@ class Isr:
             target = up_prev
             if state == FAULT:
                 qs = self.quick_stop
-        else:                               # INIT: disabled, target where the servo is
+        else:                                   # INIT: disabled, target where the servo is
             enable = 0
             if self.servo_actual_valid:
                 target = self.servo_actual
@@ -352,15 +346,17 @@ class Isr:
         self.ext_sat = -ext if g < 0 else ext
         self.up_prev = target
         if enable:
-            flags |= T.F_ENABLE
+            flags |= F_ENABLE
         if qs:
-            flags |= T.F_QUICKSTOP
+            flags |= F_QUICKSTOP
         # 5. the answer, echoing the frame's crank count
-        out = ports.protect(ports.pack(0, 0, enable, qs, k, target))
+        out = self.tx
+        out[:] = self.pack(0, 0, enable, qs, k, target)
+        self.protect(out)
         # 6. telemetry
         ring = self.ring
-        seq = self.seq
         head = ring.head
+        seq = self.seq
         self.rec(ring.buf, head * RECORD_SIZE, seq, now_us, k, r, y, e,
                  pid.p, pid.i, pid.d, pid.u, corr, uc, target, flags,
                  sup.state | (self.mode << 4) | (seg << 8), self.faults.flags, status, 0, 0, sup.period_us)

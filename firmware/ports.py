@@ -21,4 +21,4 @@ def sensor_ports(db: Database, codec: Codec | None = None, *, max_delta_counter:
     checker = e2e.checker_for(db, "SensorFrame", max_delta_counter=max_delta_counter)
     protector = e2e.protector_for(db, "ServoCommand")
     return Ports(checker.check, codec.packer("SensorFrame").unpack, codec.packer("ServoCommand").pack,
-                 protector.seal, int(e2e.OK), int(e2e.OK_SOME_LOST))
+                 protector.protect, int(e2e.OK), int(e2e.OK_SOME_LOST))

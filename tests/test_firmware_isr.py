@@ -38,7 +38,7 @@ class ScriptedCheck:
 def controller(**overrides):
     params = dataclasses.replace(load_params(), **overrides)
     check = ScriptedCheck()
-    ports = Ports(check, SENSOR.unpack, COMMAND.pack, lambda d: d, OK, SOME_LOST)
+    ports = Ports(check, SENSOR.unpack, COMMAND.pack, lambda d: None, int(OK), int(SOME_LOST))
     isr = make_controller(IMAGE, params, ports, ring_records=4096)
     return isr, check
 
@@ -187,7 +187,7 @@ def test_soft_limit_clamps_and_faults():
     assert IMAGE.uc[k0 + 50] > IMAGE.uc[k0] + 200
     img = dataclasses.replace(IMAGE, slider_max_cu=IMAGE.uc[k0] + 100)
     params = load_params()
-    ports = Ports(ScriptedCheck(), SENSOR.unpack, COMMAND.pack, lambda d: d, OK, SOME_LOST)
+    ports = Ports(ScriptedCheck(), SENSOR.unpack, COMMAND.pack, lambda d: None, int(OK), int(SOME_LOST))
     isr = make_controller(img, params, ports, ring_records=64)
     isr.on_servo_position(img.uc[k0])
     d = Driver(isr, ports.check, k0)
@@ -269,7 +269,7 @@ def test_fault_reset_rearms_and_ramps_back():
 
 def test_bad_image_stays_in_init():
     params = load_params()
-    ports = Ports(ScriptedCheck(), SENSOR.unpack, COMMAND.pack, lambda d: d, OK, SOME_LOST)
+    ports = Ports(ScriptedCheck(), SENSOR.unpack, COMMAND.pack, lambda d: None, int(OK), int(SOME_LOST))
     isr = make_controller(None, params, ports, ring_records=16)
     isr.sup.on_servo_heartbeat(5, 0)
     c = cmd(isr.on_sensor_frame(frame(5, 0), 300))
