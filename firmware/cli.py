@@ -1,0 +1,139 @@
+"""`press firmware`, `press firmware-vectors`, `press firmware-golden`."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from rig.config import REPO_ROOT
+from rig.schema import ConfigError
+
+from .config import DEFAULT_CONTROLLER, build_params, check_against_image, load_controller
+
+DEFAULT_IMAGE = "out/plan/sheet_forging.img"
+
+
+def _add_bus_arguments(p: argparse.ArgumentParser) -> None:
+    try:
+        from bus.transport import add_bus_arguments
+    except ModuleNotFoundError as exc:
+        if exc.name != "bus.transport":
+            raise
+        # bus/transport.py not there yet: python-can's own three options
+        p.add_argument("-i", "--interface", default="virtual", help="python-can interface (default: %(default)s)")
+        p.add_argument("-c", "--channel", default="press", help="python-can channel (default: %(default)s)")
+        p.add_argument("-b", "--bitrate", type=int, default=1_000_000, help="bit rate (default: %(default)s)")
+        return
+    add_bus_arguments(p)
+
+
+def _open_bus(args):
+    try:
+        from bus.transport import bus_from_args
+    except ModuleNotFoundError as exc:
+        if exc.name != "bus.transport":
+            raise
+        import can
+        return can.Bus(interface=args.interface, channel=args.channel, bitrate=args.bitrate)
+    return bus_from_args(args)
+
+
+def register(sub) -> None:
+    p = sub.add_parser("firmware", help="run the controller CAN node (fixed-point ISR, supervisor)",
+                       description="The controller node: answers every SensorFrame with a ServoCommand, "
+                                   "sends ControllerStatus/Timing/Heartbeat, writes telemetry.npz and "
+                                   "summary.json on exit (also on Ctrl-C / SIGTERM).")
+    p.add_argument("--config", default=str(DEFAULT_CONTROLLER), help="controller YAML (default: %(default)s)")
+    p.add_argument("--image", default=DEFAULT_IMAGE, help="table image from `press plan` (default: %(default)s)")
+    p.add_argument("--dbc", default=None, help="DBC file (default: config/press.dbc)")
+    p.add_argument("--out", default="runs/firmware", help="telemetry and summary directory (default: %(default)s)")
+    p.add_argument("--lockstep", action="store_true",
+                   help="timers from the crank tick count, not the clock (bit-for-bit reproducible)")
+    p.add_argument("--measure", action="store_true", help="measure ISR time and latency in lockstep mode too")
+    p.add_argument("--auto-start", action="store_true", help="arm and start without an operator station")
+    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    p.add_argument("--max-ticks", type=int, default=None, help="stop after this many sensor frames")
+    _add_bus_arguments(p)
+    p.set_defaults(func=cmd_firmware)
+
+    v = sub.add_parser("firmware-vectors", help="export fixed-point test vectors (CSV) for a C port")
+    v.add_argument("--out", default="out/firmware-vectors", help="output directory (default: %(default)s)")
+    v.add_argument("--seed", type=int, default=1, help="operand seed (default: %(default)s)")
+    v.add_argument("--count", type=int, default=400, help="random operands per op (default: %(default)s)")
+    v.set_defaults(func=cmd_vectors)
+
+    g = sub.add_parser("firmware-golden", help="check the ISR golden trace, or regenerate it (--write)")
+    g.add_argument("--write", action="store_true", help="regenerate tests/fixtures/firmware/golden_trace.csv")
+    g.set_defaults(func=cmd_golden)
+
+
+def load_image(path: str):
+    """(image, error message): a bad image is not fatal -- the node runs in
+    INIT with BadImage and refuses to arm."""
+    from .table_image import ImageError, TableImage
+    try:
+        return TableImage.load(path), None
+    except ImageError as exc:
+        return None, str(exc)
+
+
+def cmd_firmware(args) -> int:
+    from bus.dbc import DEFAULT_DBC, load_database
+
+    from .node import FirmwareNode
+
+    cfg = load_controller(args.config)
+    params = build_params(cfg, source=args.config)
+    if args.auto_start:
+        import dataclasses
+        params = dataclasses.replace(params, auto_start=True)
+    image, err = load_image(args.image)
+    if err:
+        print(f"press firmware: table image rejected, staying in INIT: {err}", file=sys.stderr)
+    else:
+        check_against_image(params, image.n)
+    db = load_database(args.dbc or DEFAULT_DBC)
+    bus = _open_bus(args)
+    try:
+        node = FirmwareNode(bus, image, params, db, lockstep=args.lockstep,
+                            measure=True if args.measure else None, out_dir=args.out, image_error=err,
+                            meta={"config": args.config, "image": args.image, "argv": sys.argv[1:]})
+        print(f"press firmware: {'lockstep' if args.lockstep else 'real-time'} on "
+              f"{getattr(args, 'interface', '?')}:{getattr(args, 'channel', '?')}, "
+              f"out {args.out}", file=sys.stderr)
+        rc = node.run(duration_s=args.duration, max_ticks=args.max_ticks)
+    finally:
+        bus.shutdown()
+    s = node.summary()
+    isr = s["isr_time"]
+    timing = f", ISR median {isr['median_us']:.1f} us p99 {isr['p99_us']:.1f} us" if isr else ""
+    print(f"press firmware: {s['ticks']} ticks, state {s['state']}, faults {s['faults']['active'] or 'none'}"
+          f"{timing}, late ticks {s['deadline_misses']}; wrote {Path(args.out) / 'summary.json'}", file=sys.stderr)
+    return rc
+
+
+def cmd_vectors(args) -> int:
+    from .vectors import export
+
+    for p in export(args.out, seed=args.seed, count=args.count):
+        print(p)
+    return 0
+
+
+def cmd_golden(args) -> int:
+    from . import golden
+
+    if args.write:
+        path = golden.write()
+        print(f"wrote {path.relative_to(REPO_ROOT)}: review the diff before committing")
+        return 0
+    diffs = golden.compare()
+    if diffs:
+        print("golden trace differs:\n" + "\n".join(diffs), file=sys.stderr)
+        return 1
+    print(f"golden trace {golden.TRACE.relative_to(REPO_ROOT)} matches")
+    return 0
+
+
+__all__ = ["register", "ConfigError"]

@@ -1,0 +1,424 @@
+"""The controller's CAN node (`press firmware`): the ISR on a python-can bus.
+
+Per received frame (``handle(msg, now_us)``):
+
+* SensorFrame 0x010 -> the "interrupt": ``Isr.on_sensor_frame`` and at once
+  the ServoCommand 0x020 answering it (every frame is answered; the command
+  echoes its CrankCount).  In real-time mode the node measures the ISR's
+  execution time and the latency from the frame's arrival at the node to
+  the command's send, stamps both into the tick's telemetry record, and
+  counts a late tick when the latency exceeds ``deadline_pulses`` measured
+  crank-pulse periods.
+* ServoStatus 0x182 (E2E checked), ServoPosition 0x282, AmplifierHeartbeat
+  0x702, OperatorCommand 0x030 (E2E checked) -> the supervisor / ISR.
+* a ServoCommand 0x020 that this node did not send -> CommandSpoof fault.
+
+Timers (``timers(now_us)``, driven by the time passed in): ControllerStatus
+0x181 every ``status_period_ms``, ControllerTiming 0x281 every
+``timing_period_ms``, ControllerHeartbeat 0x701 every
+``heartbeat_period_ms``; the supervisor's timeouts and auto start.
+
+Time: in real-time mode ``now_us`` is the node's monotonic clock (wrapped
+int32 µs since start).  In lockstep mode it is the number of sensor frames
+received times the nominal crank-pulse period of the image (300 µs at
+20 r/min): the timers and timeouts advance with the crank, not the wall
+clock, and execution times are not written into telemetry or frames
+(unless ``measure`` is set), so a lockstep run is bit-for-bit reproducible.
+
+``poll(now_us=None)`` handles every frame already queued (non-blocking
+``recv(0)``) and runs the timers: one process can drive this node and the
+plant on a python-can ``virtual`` bus in one thread.  ``run()`` blocks,
+handles SIGINT/SIGTERM, and always ends in ``close()``, which drains the
+telemetry (streamed to ``telemetry.bin`` while running) into
+``telemetry.npz`` and writes ``summary.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import time
+from pathlib import Path
+from typing import Any
+
+import can
+import numpy as np
+
+from bus import e2e
+from bus.codec import Codec
+
+from . import faults as F
+from . import telemetry as T
+from .config import MODE_NAMES, ControllerParams
+from .fixed import sat16, satu, wrap32
+from .isr import Isr, make_controller
+from .ports import sensor_ports
+from .supervisor import ARMED, FAULT, INIT, RUNNING, STATE_NAMES
+
+NMT_BOOTUP, NMT_OPERATIONAL, NMT_PREOP = 0, 5, 127
+DRAIN_EVERY = 4096          # records between telemetry drains to disk
+
+
+def nominal_period_us(image) -> int:
+    """Crank-pulse period at the image's planned speed, µs (integer)."""
+    if image is None or image.crank_speed_mrpm <= 0:
+        return 300
+    return max(1, (60_000_000 * 1000) // (image.crank_speed_mrpm * image.n))
+
+
+class _Stats:
+    """Streaming timing statistics (outside the ISR)."""
+
+    __slots__ = ("last", "worst", "n")
+
+    def __init__(self) -> None:
+        self.last = 0
+        self.worst = 0
+        self.n = 0
+
+    def add(self, v: int) -> None:
+        self.last = v
+        self.n += 1
+        if v > self.worst:
+            self.worst = v
+
+
+class FirmwareNode:
+    """The controller node around an Isr (see the module docstring)."""
+
+    def __init__(self, bus: can.BusABC, image, params: ControllerParams, db, *, lockstep: bool = False,
+                 measure: bool | None = None, out_dir: str | Path | None = None,
+                 image_error: str | None = None, meta: dict | None = None) -> None:
+        self.bus = bus
+        self.db = db
+        self.codec = Codec(db)
+        self.params = params
+        self.image = image
+        self.image_error = image_error
+        self.lockstep = lockstep
+        self.measure = (not lockstep) if measure is None else measure
+        self.meta = dict(meta or {})
+        self.isr: Isr = make_controller(image, params, sensor_ports(db, self.codec,
+                                                                    max_delta_counter=params.e2e_max_delta))
+        self.sup = self.isr.sup
+        self.period_us = nominal_period_us(image)
+        c = self.codec
+        self._sensor_id = c.packer("SensorFrame").frame_id
+        self._cmd_id = c.packer("ServoCommand").frame_id
+        self._status = c.packer("ControllerStatus")
+        self._timing = c.packer("ControllerTiming")
+        self._hb = c.packer("ControllerHeartbeat")
+        self._servo_status = c.packer("ServoStatus")
+        self._servo_pos = c.packer("ServoPosition")
+        self._amp_hb = c.packer("AmplifierHeartbeat")
+        self._operator = c.packer("OperatorCommand")
+        self._plant_hb_id = c.packer("PlantHeartbeat").frame_id
+        self._status_prot = e2e.protector_for(db, "ControllerStatus")
+        self._servo_check = e2e.checker_for(db, "ServoStatus")
+        self._op_check = e2e.checker_for(db, "OperatorCommand")
+        self._dispatch = {
+            self._sensor_id: self._on_sensor,
+            self._servo_status.frame_id: self._on_servo_status,
+            self._servo_pos.frame_id: self._on_servo_position,
+            self._amp_hb.frame_id: self._on_amp_heartbeat,
+            self._operator.frame_id: self._on_operator,
+            self._cmd_id: self._on_foreign_command,
+            self._plant_hb_id: self._on_plant_heartbeat,
+        }
+        self._cmd_msg = can.Message(arbitration_id=self._cmd_id, is_extended_id=False, dlc=8, data=bytes(8))
+        self._last_cmd = b""
+        # clocks and timers (µs, wrapped int32)
+        self._t0_ns = time.perf_counter_ns()
+        self._ticks = 0
+        self._next_status = 0
+        self._next_timing = 0
+        self._next_hb = 0
+        self._hb_sent = 0
+        # statistics
+        self.isr_ns = _Stats()
+        self.latency_ns = _Stats()
+        self.deadline_misses = 0
+        self.rx: dict[str, int] = {}
+        self.tx: dict[str, int] = {}
+        self.ignored = 0
+        self.operator_rejected_e2e = 0
+        self.servo_status_rejected_e2e = 0
+        self.plant_nmt: int | None = None
+        self.servo_fault_codes: set[int] = set()
+        self.stop_requested = False
+        self.closed = False
+        # telemetry on disk
+        self.out_dir = Path(out_dir) if out_dir else None
+        self._bin = None
+        if self.out_dir:
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+            self._bin = open(self.out_dir / "telemetry.bin", "wb")
+
+    # -- time ---------------------------------------------------------------------
+    def now_us(self) -> int:
+        """The node's current time (see the module docstring)."""
+        if self.lockstep:
+            return wrap32(self._ticks * self.period_us)
+        return wrap32((time.perf_counter_ns() - self._t0_ns) // 1000)
+
+    # -- receiving --------------------------------------------------------------
+    def handle(self, msg: can.Message, now_us: int | None = None) -> None:
+        """Dispatch one received frame."""
+        fn = self._dispatch.get(msg.arbitration_id)
+        if fn is None or msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
+            self.ignored += 1
+            return
+        fn(msg, now_us)
+
+    def _count(self, table: dict, name: str) -> None:
+        table[name] = table.get(name, 0) + 1
+
+    def _on_sensor(self, msg: can.Message, now_us: int | None) -> None:
+        t_arr = time.perf_counter_ns()
+        self._ticks += 1
+        if now_us is None:
+            now_us = self.now_us()
+        data = msg.data
+        if len(data) != 8:
+            self.ignored += 1
+            return
+        isr = self.isr
+        t0 = time.perf_counter_ns()
+        out = isr.on_sensor_frame(data, now_us)
+        t1 = time.perf_counter_ns()
+        m = self._cmd_msg
+        m.data = bytearray(out)
+        m.timestamp = 0.0
+        self.bus.send(m)
+        t2 = time.perf_counter_ns()
+        self._last_cmd = bytes(out)
+        self._count(self.tx, "ServoCommand")
+        self._count(self.rx, "SensorFrame")
+        if self.measure:
+            isr_ns = t1 - t0
+            lat = t2 - t_arr
+            self.isr_ns.add(isr_ns)
+            self.latency_ns.add(lat)
+            period = self.sup.period_us or self.period_us
+            if lat > self.params.deadline_pulses * period * 1000:
+                self.deadline_misses += 1
+            ring = isr.ring
+            T.TIMING.pack_into(ring.buf, ring.last_offset() + T.OFF_ISR_NS, min(isr_ns, 2**31 - 1),
+                               min(lat, 2**31 - 1))
+        if self._bin is not None and isr.ring.pending() >= DRAIN_EVERY:
+            self._bin.write(isr.ring.drain())
+
+    def _on_servo_status(self, msg, now_us):
+        now_us = self.now_us() if now_us is None else now_us
+        self._count(self.rx, "ServoStatus")
+        if self._servo_check.check(msg.data) > e2e.OK_SOME_LOST:
+            self.servo_status_rejected_e2e += 1
+            return
+        v = self._servo_status.unpack(msg.data)
+        ix = self._servo_status.index
+        fault = v[ix["Fault"]]
+        if fault:
+            self.servo_fault_codes.add(v[ix["FaultCode"]])
+        self.sup.on_servo_status(v[ix["Ready"]], fault, v[ix["FaultCode"]], now_us)
+
+    def _on_servo_position(self, msg, now_us):
+        self._count(self.rx, "ServoPosition")
+        v = self._servo_pos.unpack(msg.data)
+        self.isr.on_servo_position(v[self._servo_pos.index["ActualPosition"]])
+
+    def _on_amp_heartbeat(self, msg, now_us):
+        now_us = self.now_us() if now_us is None else now_us
+        self._count(self.rx, "AmplifierHeartbeat")
+        (nmt,) = self._amp_hb.unpack(msg.data)
+        self.sup.on_servo_heartbeat(nmt, now_us)
+
+    def _on_plant_heartbeat(self, msg, now_us):
+        self._count(self.rx, "PlantHeartbeat")
+        self.plant_nmt = msg.data[0] & 0x7F if msg.data else None
+
+    def _on_operator(self, msg, now_us):
+        now_us = self.now_us() if now_us is None else now_us
+        self._count(self.rx, "OperatorCommand")
+        if self._op_check.check(msg.data) > e2e.OK_SOME_LOST:
+            self.operator_rejected_e2e += 1
+            return
+        v = self._operator.unpack(msg.data)
+        ix = self._operator.index
+        self.sup.on_operator(v[ix["Command"]], v[ix["Mode"]], now_us)
+
+    def _on_foreign_command(self, msg, now_us):
+        # our own frame echoed back (receive_own_messages) is not a spoof
+        if not msg.is_rx or bytes(msg.data) == self._last_cmd:
+            return
+        now_us = self.now_us() if now_us is None else now_us
+        self._count(self.rx, "ServoCommand(foreign)")
+        self.sup.latch(F.COMMAND_SPOOF, self.sup.last_k, now_us)
+
+    # -- timers -----------------------------------------------------------------
+    @staticmethod
+    def _due(now: int, at: int) -> bool:
+        return wrap32(now - at) >= 0
+
+    def timers(self, now_us: int) -> None:
+        """Supervisor timeouts and the cyclic frames due at now_us."""
+        self.sup.poll(now_us)
+        p = self.params
+        if self._due(now_us, self._next_status):
+            self._send_status()
+            self._next_status = self._advance(self._next_status, p.status_period_us, now_us)
+        if self._due(now_us, self._next_timing):
+            self._send_timing()
+            self._next_timing = self._advance(self._next_timing, p.timing_period_us, now_us)
+        if self._due(now_us, self._next_hb):
+            self._send_heartbeat()
+            self._next_hb = self._advance(self._next_hb, p.heartbeat_period_us, now_us)
+
+    @staticmethod
+    def _advance(at: int, period: int, now: int) -> int:
+        nxt = wrap32(at + period)
+        if wrap32(now - nxt) >= 0:          # fell behind by a period or more: skip ahead
+            nxt = wrap32(now + period)
+        return nxt
+
+    def _send(self, packer, data: bytes) -> None:
+        self.bus.send(can.Message(arbitration_id=packer.frame_id, is_extended_id=False, data=data))
+        self._count(self.tx, packer.name)
+
+    def status_payload(self) -> bytes:
+        sup, flags = self.sup, self.isr.faults.flags
+        bits = [(flags >> i) & 1 for i in range(F.N_FAULTS)]
+        raw = self._status.pack(0, 0, sup.state, *bits, 0, sat16(self.isr.last_e), self.isr.mode,
+                                satu(self.deadline_misses, 4095))
+        return self._status_prot.seal(raw)
+
+    def _send_status(self) -> None:
+        self._send(self._status, self.status_payload())
+
+    def _send_timing(self) -> None:
+        def tenth_us(ns: int) -> int:
+            return satu((ns + 50) // 100, 65535)
+        a, b = self.isr_ns, self.latency_ns
+        self._send(self._timing, self._timing.pack(tenth_us(a.last), tenth_us(a.worst),
+                                                   tenth_us(b.last), tenth_us(b.worst)))
+
+    def _send_heartbeat(self) -> None:
+        st = self.sup.state
+        nmt = NMT_BOOTUP if self._hb_sent == 0 else (NMT_OPERATIONAL if st in (ARMED, RUNNING) else NMT_PREOP)
+        self._hb_sent += 1
+        self._send(self._hb, self._hb.pack(nmt))
+
+    # -- driving ----------------------------------------------------------------
+    def poll(self, now_us: int | None = None) -> int:
+        """Handle every frame already received (non-blocking), then the
+        timers.  Returns the number of frames handled."""
+        n = 0
+        recv = self.bus.recv
+        while True:
+            msg = recv(0)
+            if msg is None:
+                break
+            self.handle(msg, now_us)
+            n += 1
+        self.timers(self.now_us() if now_us is None else now_us)
+        return n
+
+    def run(self, duration_s: float | None = None, max_ticks: int | None = None) -> int:
+        """Blocking loop until SIGINT/SIGTERM, ``duration_s`` or ``max_ticks``
+        sensor frames; always closes.  Returns the process exit status (0, or
+        1 when the controller ended in FAULT)."""
+        old = {}
+
+        def stop(signum, frame):  # noqa: ARG001
+            self.stop_requested = True
+            self.meta["stopped_by"] = signal.Signals(signum).name
+
+        for s in (signal.SIGINT, signal.SIGTERM):
+            try:
+                old[s] = signal.signal(s, stop)
+            except ValueError:      # not the main thread: the caller handles signals
+                pass
+        end = None if duration_s is None else time.monotonic() + duration_s
+        try:
+            self.timers(self.now_us())
+            while not self.stop_requested:
+                msg = self.bus.recv(timeout=0.001)
+                if msg is not None:
+                    self.handle(msg)
+                    while True:
+                        msg = self.bus.recv(0)
+                        if msg is None:
+                            break
+                        self.handle(msg)
+                self.timers(self.now_us())
+                if end is not None and time.monotonic() >= end:
+                    self.meta.setdefault("stopped_by", "duration")
+                    break
+                if max_ticks is not None and self._ticks >= max_ticks:
+                    self.meta.setdefault("stopped_by", "max_ticks")
+                    break
+        finally:
+            for s, h in old.items():
+                signal.signal(s, h)
+            self.close()
+        return 1 if self.sup.state == FAULT else 0
+
+    # -- the end ----------------------------------------------------------------
+    def summary(self) -> dict[str, Any]:
+        recs = self._telemetry_array() if self.out_dir else self.isr.ring.records()
+        isr_ns = recs["isr_ns"][recs["isr_ns"] > 0] if len(recs) else np.zeros(0)
+        lat = recs["latency_ns"][recs["latency_ns"] > 0] if len(recs) else np.zeros(0)
+
+        def stats(a):
+            if len(a) == 0:
+                return None
+            return {"median_us": float(np.median(a)) / 1000, "p99_us": float(np.percentile(a, 99)) / 1000,
+                    "max_us": float(a.max()) / 1000, "n": int(len(a))}
+
+        return {
+            "state": STATE_NAMES[self.sup.state],
+            "mode": MODE_NAMES[self.isr.mode],
+            "faults": self.isr.faults.snapshot(),
+            "servo_fault_codes": sorted(self.servo_fault_codes),
+            "ticks": self._ticks,
+            "lockstep": self.lockstep,
+            "isr_time": stats(isr_ns),
+            "latency": stats(lat),
+            "deadline_misses": self.deadline_misses,
+            "deadline_pulses": self.params.deadline_pulses,
+            "measured_period_us": self.sup.period_us,
+            "nominal_period_us": self.period_us,
+            "rx": self.rx, "tx": self.tx, "ignored": self.ignored,
+            "operator_commands_rejected": self.sup.rejected,
+            "operator_e2e_rejected": self.operator_rejected_e2e,
+            "servo_status_e2e_rejected": self.servo_status_rejected_e2e,
+            "sensor_e2e_counts": dict(zip([s.name for s in e2e.E2EStatus], self._sensor_counts())),
+            "telemetry": {"records": int(len(recs)), "dropped": self.isr.ring.dropped,
+                          "fields": list(T.NAMES)},
+            "image_error": self.image_error,
+            "meta": self.meta,
+        }
+
+    def _sensor_counts(self) -> list[int]:
+        chk = getattr(self.isr.check, "__self__", None)
+        return list(chk.counts) if chk is not None and hasattr(chk, "counts") else []
+
+    def _telemetry_array(self) -> np.ndarray:
+        if self._bin is not None and not self._bin.closed:
+            self._bin.write(self.isr.ring.drain())
+            self._bin.flush()
+        raw = (self.out_dir / "telemetry.bin").read_bytes()
+        return T.to_array(raw[: len(raw) - len(raw) % T.SIZE])
+
+    def close(self) -> dict[str, Any] | None:
+        """Write telemetry and summary (idempotent)."""
+        if self.closed:
+            return None
+        self.closed = True
+        if self.out_dir is None:
+            return self.summary()
+        recs = self._telemetry_array()
+        self._bin.close()
+        np.savez(self.out_dir / "telemetry.npz", records=recs, fields=np.array(T.NAMES))
+        summ = self.summary()
+        (self.out_dir / "summary.json").write_text(json.dumps(summ, indent=2, default=str) + "\n")
+        return summ
