@@ -237,3 +237,73 @@ def nominal_mechanism(machine) -> Mechanism:
 def as_built_mechanism(machine) -> Mechanism:
     """The mechanism the plant simulates (nominal + as-built deviations)."""
     return Mechanism(Linkage.from_config(machine.linkage).deviated(machine.as_built))
+
+
+
+def _scalar_fail(what: str, theta1: float, s: float, why: str) -> KinematicsError:
+    return KinematicsError(f"{what}: {why} at theta1 = {math.degrees(theta1):.6f} deg, s = {s:.6f} mm")
+
+
+def scalar_kernel(mech: Mechanism):
+    """A function ``(theta1 [rad], s [mm]) -> (y, dy/dtheta1 [mm/rad], dy/ds)``
+    for one scalar point, with the linkage's constants bound.
+
+    The equations of ``Mechanism.forward`` and ``Mechanism.jacobian`` (module
+    docstring) on floats with ``math``: the plant calls it once per crank
+    pulse, where numpy's per-call overhead on 0-d arrays would dominate.  With
+    the unnormalised link vectors c2 = C - A, c4 = C - B, c5 = C - D, Cramer's
+    rule on the knee velocity reduces to
+
+        dy/dtheta1 = (c2y Ax - c2x Ay) (c5x c4y - c5y c4x) / (det c5y)
+        dy/ds      = -c4y (c5y c2x - c5x c2y) / (det c5y),  det = c2x c4y - c2y c4x
+
+    (dA/dtheta1 = (-Ay, Ax), dB/ds = (0, -1)).  Agrees with the vectorised
+    methods to rounding (tests); raises ``KinematicsError`` where they do
+    (workspace, SINGULAR_TOL)."""
+    r, phi0 = mech.r, mech.phi0
+    L2sq, L4sq, L5sq = mech.L2 * mech.L2, mech.L4 * mech.L4, mech.L5 * mech.L5
+    d24 = L2sq - L4sq
+    xB, xD, by0 = mech.xB, mech.xD, mech.yref + mech.sref
+    tol_h2 = (SINGULAR_TOL * mech.L2) ** 2
+    tol_q = (SINGULAR_TOL * mech.L5) ** 2
+    tol_det = SINGULAR_TOL * mech.L2 * mech.L4
+    cos, sin, sqrt = math.cos, math.sin, math.sqrt
+
+    def forward_jacobian(theta1: float, s: float) -> tuple[float, float, float]:
+        phi = phi0 + theta1
+        ax, ay = r * cos(phi), r * sin(phi)
+        by = by0 - s
+        dx, dy = xB - ax, by - ay
+        d2 = dx * dx + dy * dy
+        d = sqrt(d2)
+        a = (d24 + d2) / (2.0 * d)
+        h2 = L2sq - a * a
+        if not h2 > tol_h2:
+            raise _scalar_fail("forward kinematics", theta1, s, "outside the workspace or singular")
+        h = sqrt(h2)
+        cx = ax + (a * dx - h * dy) / d
+        cy = ay + (a * dy + h * dx) / d
+        c5x = cx - xD
+        q = L5sq - c5x * c5x
+        if not q > tol_q:
+            raise _scalar_fail("forward kinematics", theta1, s, "lower link cannot reach its guide")
+        c5y = sqrt(q)
+        c2x, c2y = cx - ax, cy - ay
+        c4x, c4y = cx - xB, cy - by
+        det = c2x * c4y - c2y * c4x
+        if not abs(det) > tol_det:
+            raise _scalar_fail("jacobian", theta1, s, "links 2 and 4 collinear")
+        k = det * c5y
+        return (cy - c5y,
+                (c2y * ax - c2x * ay) * (c5x * c4y - c5y * c4x) / k,
+                -c4y * (c5y * c2x - c5x * c2y) / k)
+
+    return forward_jacobian
+
+
+def forward_jacobian_scalar(mech: Mechanism, theta1: float, s: float) -> tuple[float, float, float]:
+    """(y, dy/dtheta1, dy/ds) at one scalar point (``scalar_kernel``, cached on the mechanism)."""
+    fj = mech.__dict__.get("_scalar_kernel")
+    if fj is None:
+        fj = mech.__dict__["_scalar_kernel"] = scalar_kernel(mech)
+    return fj(theta1, s)

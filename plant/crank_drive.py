@@ -1,0 +1,127 @@
+"""Crank drive: induction motor, belt, flywheel and gearing, lumped at the crank.
+
+The constant-speed motor (CSM) turns the flywheel through the belt and the
+crank through the gearing; the belt and the gears are taken as rigid, so the
+whole drive is one inertia at the crank (press-model.md, "Constant-speed motor
+and flywheel").
+
+Steps (run once per crank pulse by plant/press.py, in this order):
+  1. Motor torque, linear in slip below breakdown:
+        T_m = k_m (w_sync - N w),   k_m = T_rated / (w_sync0 - w_rated)
+     with N = belt_ratio * gear_ratio motor revolutions per crank revolution,
+     T_rated = P_rated / w_rated and the rated slip from motor_rated_speed_rpm.
+  2. Crank equation with the drive efficiency eta, the no-load losses as a
+     viscous torque c w (c = P_idle / w_nominal^2) and the load torque T_L
+     that the linkage reflects to the crank (plant/frame.py):
+        J w' = eta N T_m - c w - T_L = A - B w - T_L,
+        A = eta N k_m w_sync,  B = eta N^2 k_m + c.
+  3. For T_L held over one pulse the solution is exact:
+        w(t) = w_eq + (w0 - w_eq) e^(-t/tau),  w_eq = (A - T_L) / B,  tau = J / B
+        theta(t) = w_eq t + (w0 - w_eq) tau (1 - e^(-t/tau)).
+  4. The time to the next pulse boundary (1/pulses_per_rev of a revolution)
+     solves theta(t) = dtheta by Newton's method on step 3 from t = dtheta/w0
+     (theta' = w > 0 and the speed changes by < 1e-4 over a pulse, so the
+     start is within 1e-5 relative and two iterations reach rounding).
+
+The inverter: ``--rpm`` sets the idle crank speed.  The supply frequency is
+chosen so that the idle equilibrium (T_L = 0) is that speed; the slip slope
+k_m stays as rated (a V/f inverter keeps the slip speed per torque).  At the
+default 20 rpm the motor then turns 1440 r/min at idle plus the idle slip.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+
+class CrankStalled(RuntimeError):
+    """The crank's speed fell to zero: the load exceeds the drive (not a press of this class)."""
+
+
+@dataclass(frozen=True)
+class CrankDriveParams:
+    inertia_kgm2: float         # J, everything reflected to the crank
+    ratio: float                # N, motor revolutions per crank revolution
+    slip_gain_nms: float        # k_m, N m per rad/s of slip at the motor
+    efficiency: float           # eta, belt and gears
+    loss_nms: float             # c, N m per rad/s at the crank
+    rated_torque_motor_nm: float
+    rated_slip_rad_s: float     # at the motor
+    flywheel_ratio: float       # flywheel revolutions per crank revolution (gear_ratio)
+
+    @classmethod
+    def from_machine(cls, machine, nominal_crank_rad_s: float | None = None) -> "CrankDriveParams":
+        cd = machine.crank_drive
+        n = cd.belt_ratio * cd.gear_ratio
+        w_sync0 = 2.0 * math.pi * (120.0 * cd.supply_hz / cd.motor_poles) / 60.0
+        w_rated = 2.0 * math.pi * cd.motor_rated_speed_rpm / 60.0
+        t_rated = cd.motor_rated_power_kw * 1e3 / w_rated
+        slip = w_sync0 - w_rated
+        inertia = cd.flywheel_inertia_kgm2 * cd.gear_ratio**2 + cd.motor_rotor_inertia_kgm2 * n**2 + cd.crank_inertia_kgm2
+        w_nom = nominal_crank_rad_s if nominal_crank_rad_s is not None else w_rated / n
+        loss = cd.idle_loss_kw * 1e3 / (w_nom * w_nom)
+        return cls(inertia, n, t_rated / slip, cd.drive_efficiency, loss, t_rated, slip, cd.gear_ratio)
+
+    @property
+    def damping_nms(self) -> float:
+        """B: the crank torque lost per rad/s of speed drop (slip slope + losses)."""
+        return self.efficiency * self.ratio**2 * self.slip_gain_nms + self.loss_nms
+
+    @property
+    def time_constant_s(self) -> float:
+        return self.inertia_kgm2 / self.damping_nms
+
+
+class CrankDrive:
+    """The drive's speed state; the crank angle is kept by the caller on the
+    integer pulse grid (plant/press.py), so no angle accumulates here."""
+
+    def __init__(self, params: CrankDriveParams, idle_speed_rad_s: float):
+        if not idle_speed_rad_s > 0.0:
+            raise ValueError(f"idle crank speed must be positive, got {idle_speed_rad_s} rad/s")
+        self.p = params
+        self.B = params.damping_nms
+        self.A = self.B * idle_speed_rad_s                     # idle equilibrium = idle_speed
+        self.sync_speed_motor_rad_s = self.A / (params.efficiency * params.ratio * params.slip_gain_nms)
+        self.tau = params.time_constant_s
+        self.omega = idle_speed_rad_s                          # crank, rad/s
+        self.load_torque_nm = 0.0
+
+    # -- physics ---------------------------------------------------------
+    def equilibrium(self, load_torque_nm: float) -> float:
+        return (self.A - load_torque_nm) / self.B
+
+    def motor_torque_nm(self, omega: float | None = None) -> float:
+        w = self.omega if omega is None else omega
+        return self.p.slip_gain_nms * (self.sync_speed_motor_rad_s - self.p.ratio * w)
+
+    def advance_angle(self, dtheta: float, load_torque_nm: float) -> float:
+        """Advance by ``dtheta`` rad under a constant ``load_torque_nm``;
+        return the time taken (s) and update the speed (steps 3-4)."""
+        w0 = self.omega
+        if not w0 > 0.0:
+            raise CrankStalled(f"crank speed {w0} rad/s")
+        weq = (self.A - load_torque_nm) / self.B
+        tau = self.tau
+        dw = w0 - weq
+        t = dtheta / w0
+        for _ in range(2):
+            e = math.exp(-t / tau)
+            f = weq * t + dw * tau * (1.0 - e) - dtheta
+            t -= f / (weq + dw * e)
+        w = weq + dw * math.exp(-t / tau)
+        if not (t > 0.0 and w > 0.0):
+            raise CrankStalled(f"crank cannot reach the next pulse (w0 {w0:.4g} rad/s, load {load_torque_nm:.4g} N m)")
+        self.omega = w
+        self.load_torque_nm = load_torque_nm
+        return t
+
+    def advance_time(self, dt: float, load_torque_nm: float) -> float:
+        """Advance by ``dt`` s under a constant load; return the angle turned (rad)."""
+        weq = (self.A - load_torque_nm) / self.B
+        dw = self.omega - weq
+        e = math.exp(-dt / self.tau)
+        self.omega = weq + dw * e
+        self.load_torque_nm = load_torque_nm
+        return weq * dt + dw * self.tau * (1.0 - e)

@@ -1,0 +1,495 @@
+"""The press as the controller sees it: ``PressPlant``, a pure simulation object.
+
+No clock is read and nothing is random except the seeded encoder noise: the
+same parameters, seed and command sequence give the same readings, bit for
+bit.  Two time grids, both from integer counters:
+
+* the crank pulse grid: the crank angle lives on the integer pulse index p
+  (pulse p after TDC is exactly 2 pi p / N); one ``step_pulse`` advances p by
+  one, the crank drive's exact solution giving the time the next boundary is
+  reached (plant/crank_drive.py), so the pulse grid cannot drift however many
+  revolutions run;
+* the amplifier's sample grid t_n = n h (h = ``amplifier.sample_us``, 100 us:
+  3 samples per crank pulse at 20 rpm, 300 us); the servo's state lives here.
+
+``step_pulse(target_cu, enable, quick_stop)`` -- the command answering the
+current pulse k (None: none arrived, a missed deadline; the amplifier keeps
+the last target) -- runs, in order:
+  1. Post the command to the amplifier, arriving at t_k + command_latency
+     (the two CAN frames and the controller's ISR; the ideal plant: 0).
+  2. Crank: the load torque at pulse k (forming force and ram weight through
+     dy/dtheta1, plant/frame.py), held over the pulse; advance the crank
+     drive one pulse exactly -> t_(k+1), crank speed.
+  3. Servo samples t_n <= t_(k+1): at each, the rigid punch height from the
+     linkage linearised at pulse k (y_k + dy/dtheta1 w_k (t_n - t_k) +
+     dy/ds (s_n - s_k); over one pulse the second-order terms are below
+     0.1 um), the forming force (plant/forming.py, which flows the blank),
+     the slider force (plant/frame.py), the amplifier's sample
+     (plant/amplifier.py) and one exact step of motor, screw and slider
+     (plant/ballscrew.py, plant/servo_motor.py).
+  4. The final partial step from the last sample to t_(k+1), evaluated
+     without changing the state (the servo stays on its grid): slider s,
+     motor angle, speed, torque at the pulse.
+  5. Exact kinematics at (theta1_(k+1), s) (plant/mechanism.py: the
+     as-built linkage), the forming force there, the punch y = y_rigid +
+     F / k_f (frame elasticity), and the sensor reading (plant/sensors.py).
+     At TDC a new blank is laid.
+
+Start: the crank on ``simulation.start_crank_pulse`` at its idle speed, the
+slider at rest at ``start_slider_mm`` on the flank its weight presses it to,
+the servo disabled with the brake on.  The first command with Enable = 1
+releases the brake; the amplifier then moves to the target within its speed
+and torque limits, as a real one would (the rig starts the slider where the
+feed-forward begins to avoid the jump).
+
+Timing convention: the target answering pulse k is taken by the amplifier
+at t_k + latency and reached along a ramp of one command period, i.e. about
+one pulse later: the target for pulse k is the slider position wanted at
+pulse k + 1 (plus the latency).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+from .amplifier import DISABLED, ENABLED, QUICK_STOP, Amplifier, AmplifierParams
+from .ballscrew import ScrewParams, ScrewSlider
+from .crank_drive import CrankDrive, CrankDriveParams
+from .forming import Workpiece, WorkpieceParams
+from .frame import FrameParams
+from .mechanism import Mechanism, as_built_mechanism, nominal_mechanism, scalar_kernel
+from .sensors import REV_COUNTER_MODULO, CrankEncoder, LinearEncoder, SensorReading
+
+TWO_PI = 2.0 * math.pi
+INF = math.inf
+_new_tuple = tuple.__new__
+#: Punch heights more than this above the blank cannot touch it within one
+#: crank pulse (plant/press.py skips the force there; it is exactly zero).
+CONTACT_GUARD_MM = 1.0
+
+
+@dataclass(frozen=True)
+class PlantParams:
+    """Everything the plant needs, in SI units and derived from the machine file."""
+
+    mechanism: Mechanism
+    crank: CrankDriveParams
+    amplifier: AmplifierParams
+    screw: ScrewParams
+    frame: FrameParams
+    workpiece: WorkpieceParams
+    pulses_per_rev: int
+    index_offset: int
+    mm_per_count: float
+    zero_position_mm: float
+    noise_rms_mm: float
+    command_latency_s: float
+    idle_rpm: float
+    start_pulse: int
+    start_slider_mm: float
+    seed: int
+    ideal_servo: bool = False
+
+    @classmethod
+    def from_machine(cls, machine, *, rpm: float | None = None, start_pulse: int | None = None,
+                     slider_mm: float | None = None, seed: int | None = None) -> "PlantParams":
+        sim = machine.simulation
+        rpm = sim.crank_speed_rpm if rpm is None else float(rpm)
+        screw = ScrewParams.from_machine(machine)
+        ce, le = machine.crank_encoder, machine.linear_encoder
+        start = sim.start_crank_pulse if start_pulse is None else int(start_pulse)
+        if not 0 <= start < ce.pulses_per_rev:
+            raise ValueError(f"start pulse {start} outside 0 .. {ce.pulses_per_rev - 1}")
+        return cls(
+            mechanism=as_built_mechanism(machine),
+            crank=CrankDriveParams.from_machine(machine, nominal_crank_rad_s=sim.crank_speed_rpm * TWO_PI / 60.0),
+            amplifier=AmplifierParams.from_machine(machine, screw.contact_inertia),
+            screw=screw,
+            frame=FrameParams.from_machine(machine),
+            workpiece=WorkpieceParams.from_machine(machine),
+            pulses_per_rev=ce.pulses_per_rev,
+            index_offset=ce.index_offset_pulses,
+            mm_per_count=le.mm_per_count,
+            zero_position_mm=le.zero_position_mm,
+            noise_rms_mm=le.noise_rms_mm,
+            command_latency_s=machine.amplifier.command_latency_us * 1e-6,
+            idle_rpm=rpm,
+            start_pulse=start,
+            start_slider_mm=sim.start_slider_mm if slider_mm is None else float(slider_mm),
+            seed=sim.noise_seed if seed is None else int(seed),
+        )
+
+    @classmethod
+    def ideal_from_machine(cls, machine, **kw) -> "PlantParams":
+        """The ideal plant: nominal linkage (the planner's), rigid frame, no
+        backlash, an ideal servo (the slider is exactly on the amplifier's
+        interpolated reference), no command latency, no sensor noise."""
+        p = cls.from_machine(machine, **kw)
+        return replace(
+            p,
+            mechanism=nominal_mechanism(machine),
+            screw=replace(p.screw, half_backlash_mm=0.0),
+            frame=replace(p.frame, stiffness_n_per_mm=math.inf),
+            workpiece=WorkpieceParams.from_machine(machine, frame_stiffness_n_per_mm=math.inf),
+            noise_rms_mm=0.0,
+            command_latency_s=0.0,
+            ideal_servo=True,
+        )
+
+
+class PressPlant:
+    """The simulated press: crank drive, linkage, servo, frame, workpiece, sensors."""
+
+    def __init__(self, params: PlantParams):
+        self.params = params
+        P = params
+        self.N = P.pulses_per_rev
+        self.dtheta = TWO_PI / self.N
+        self.h = P.amplifier.sample_s
+        self.crank = CrankDrive(P.crank, P.idle_rpm * TWO_PI / 60.0)
+        self.amp = Amplifier(P.amplifier)
+        self.screw = ScrewSlider(P.screw, P.start_slider_mm, self.h)
+        self.work = Workpiece(P.workpiece)
+        self.crank_enc = CrankEncoder(self.N, P.index_offset, P.start_pulse)
+        self.lin_enc = LinearEncoder(P.mm_per_count, P.zero_position_mm, P.noise_rms_mm, P.seed)
+        self.mech = P.mechanism
+        self._fj = scalar_kernel(P.mechanism)
+        self._index_offset = P.index_offset
+        self._revs_before = self.crank_enc._before
+        #: Above this rigid punch height no contact is possible within one
+        #: pulse (the punch moves < 0.1 mm per pulse): the force is exactly 0
+        #: and is not evaluated.
+        self._contact_above = P.workpiece.y_top_mm + CONTACT_GUARD_MM
+        self.kf = P.frame.stiffness_n_per_mm
+        self.r_mm = P.screw.r_mm
+        self.rad_per_cu = P.amplifier.rad_per_cu
+        # pulse grid
+        self.pulse = P.start_pulse          # pulses after TDC since TDC of revolution 0
+        self.pulses_stepped = 0
+        self.t = 0.0                        # time of the current pulse, s
+        # sample grid
+        self.n = 0
+        self._u: float | None = None        # torque command of sample n, once taken
+        self._fs = 0.0                      # slider force of sample n
+        self._brake = True
+        # the servo at the pulse (step 4) and the punch (step 5)
+        self.x_rad = self.screw.x
+        self.servo_speed_rad_s = 0.0
+        self.servo_torque_nm = 0.0
+        self.slider_mm = self.screw.s
+        self.missed_commands = 0
+        self.last_target_cu: int | None = None
+        #: Inline the common case of step 3 (``_samples_fast``); False runs
+        #: the components' reference methods only (same results, slower).
+        self.fast = True
+        ap, sp, c = self.amp.p, self.screw.p, self.screw.coef
+        self._fast_constants = (
+            self.h, P.workpiece.series_stiffness_n_per_mm, P.workpiece.y_top_mm, P.frame.slider_weight_n,
+            P.frame.ram_weight_n, ap.kp, ap.ff, ap.max_speed, ap.max_torque, self.amp.gain, ap.ti, ap.fe_limit,
+            sp.r_m, sp.r_mm, 1.0 - sp.efficiency, sp.contact_inertia, sp.half_backlash_mm, self.screw._m_rh,
+            c.a, c.b1, c.b2, c.half_dt2, sp.current_lag_s,
+        )
+        self._pulse_state()
+
+    @classmethod
+    def from_machine(cls, machine, *, ideal: bool = False, **kw) -> "PressPlant":
+        mk = PlantParams.ideal_from_machine if ideal else PlantParams.from_machine
+        return cls(mk(machine, **kw))
+
+    # -- the pulse -----------------------------------------------------------
+    def _pulse_state(self) -> None:
+        """Step 5: kinematics, force, punch and reading at the current pulse."""
+        p = self.pulse
+        y_r, jt, js = self._fj((p % self.N) * self.dtheta, self.slider_mm)
+        self.y_rigid, self.dy_dtheta, self.dy_ds = y_r, jt, js
+        f = self.work.force(y_r, commit=False) if y_r < self._contact_above else 0.0
+        self.forming_force_n = f
+        y = self.punch_y = y_r + f / self.kf
+        q = p - self._index_offset
+        revs = q // self.N - self._revs_before
+        self.reading = _new_tuple(SensorReading, (q % self.N, revs % REV_COUNTER_MODULO, 1 if revs > 0 else 0, 0,
+                                                   self.lin_enc.count(y)))
+
+    def step_pulse(self, target_cu: int | None = None, enable: bool = True, quick_stop: bool = False) -> SensorReading:
+        """Answer the current pulse with a command (None: none arrived) and
+        advance to the next crank pulse; return its sensor reading."""
+        P = self.params
+        if target_cu is None:
+            self.missed_commands += 1
+        else:
+            self.last_target_cu = int(target_cu)
+            self.amp.post(self.t + P.command_latency_s, int(target_cu), bool(enable), bool(quick_stop))
+        # 2. crank
+        t0, w0 = self.t, self.crank.omega
+        fp = P.frame
+        tl = -(self.forming_force_n - fp.ram_weight_n) * self.dy_dtheta * 1e-3
+        t1 = t0 + self.crank.advance_angle(self.dtheta, tl)
+        # 3-4. servo samples up to t1, partial step to the pulse
+        if P.ideal_servo:
+            self._ideal_samples(t1, t0, self.y_rigid, self.slider_mm, self.dy_dtheta * w0, self.dy_ds)
+        elif self.fast:
+            self._samples_fast(t1, t0, self.y_rigid, self.slider_mm, self.dy_dtheta * w0, self.dy_ds)
+        else:
+            self._samples(t1, t0, self.y_rigid, self.slider_mm, self.dy_dtheta * w0, self.dy_ds)
+        # 5. the new pulse
+        self.t = t1
+        self.pulse += 1
+        self.pulses_stepped += 1
+        if self.pulse % self.N == 0:
+            self.work.new_blank()
+        self._pulse_state()
+        return self.reading
+
+    def _sample(self, tn: float, t0: float, y0: float, s0: float, jt_w: float, js: float) -> None:
+        """The amplifier's sample at tn: forming force, slider force, torque command."""
+        fp = self.params.frame
+        sc = self.screw
+        f = self.work.force(y0 + jt_w * (tn - t0) + js * (sc.s - s0)) if y0 < self._contact_above else 0.0
+        self._fs = fp.slider_weight_n + (f - fp.ram_weight_n) * js
+        self._u = self.amp.sample(tn, sc.x, sc.w)
+        self._brake = self.amp.mode == DISABLED
+
+    def _peek(self, t1: float) -> None:
+        sc = self.screw
+        dt = t1 - self.n * self.h
+        if dt > 0.0:
+            x, w, T, s = sc.peek(self._u, self._fs, self._brake, dt)
+        else:
+            x, w, T, s = sc.x, sc.w, sc.T, sc.s
+        self.x_rad, self.servo_speed_rad_s, self.servo_torque_nm, self.slider_mm = x, w, T, s
+
+    def _samples(self, t1, t0, y0, s0, jt_w, js) -> None:
+        """Step 3 with the components' own methods (the reference path)."""
+        h = self.h
+        while True:
+            if self._u is None:
+                self._sample(self.n * h, t0, y0, s0, jt_w, js)
+            if (self.n + 1) * h > t1:
+                break
+            self.screw.step(self._u, self._fs, self._brake)
+            self.n += 1
+            self._u = None
+        self._peek(t1)
+
+    def _samples_fast(self, t1, t0, y0, s0, jt_w, js) -> None:
+        """Step 3 with the common case inlined on local variables: amplifier
+        enabled, slider on a flank, brake off.  The same arithmetic, in the
+        same order, as ``Amplifier.sample`` (ENABLED branch),
+        ``Workpiece.force``, ``ScrewSlider.step`` and ``ScrewSlider.peek``
+        (contact): tests prove the trace equal to ``_samples`` bit for bit.
+        Anything else (quick stop, brake, flight, following error, the
+        watchdog) stores the state back and takes the reference path."""
+        amp, sc, wk = self.amp, self.screw, self.work
+        (h, ks, y_top, w_slider, w_ram, kp, ff, max_w, tmax, gain, ti, fe_lim,
+         r_m, r_mm, eta1, J, hb, m_rh, a, b1, b2, hdt2, tau) = self._fast_constants
+        near = y0 < self._contact_above
+        pending = amp.pending
+        next_due = pending[0][0] if pending else INF
+        n, u, fs, brake = self.n, self._u, self._fs, self._brake
+        x, w, T, s, side = sc.x, sc.w, sc.T, sc.s, sc.side
+        integ, ref_from, ref_to, ref_t0, ref_T = amp.integral, amp.ref_from, amp.ref_to, amp.ref_t0, amp.ref_T
+        deadline = amp.deadline
+        fast = amp.mode == ENABLED and side != 0
+        q, yld = wk.plastic_mm, wk.yield_n
+        while True:
+            tn = n * h
+            if u is None:
+                if tn >= next_due:
+                    amp.integral = integ
+                    while pending and pending[0][0] <= tn:
+                        amp._activate(*pending.popleft(), x)
+                    next_due = pending[0][0] if pending else INF
+                    integ, ref_from, ref_to, ref_t0, ref_T = amp.integral, amp.ref_from, amp.ref_to, amp.ref_t0, amp.ref_T
+                    deadline = amp.deadline
+                    fast = amp.mode == ENABLED and side != 0
+                slow = not fast or tn > deadline
+                if not slow:
+                    # Amplifier.sample, ENABLED
+                    dt = tn - ref_t0
+                    if dt < ref_T:
+                        slope = (ref_to - ref_from) / ref_T
+                        xr = ref_from + slope * dt
+                    else:
+                        slope = 0.0
+                        xr = ref_to
+                    e = xr - x
+                    if e > fe_lim or e < -fe_lim:
+                        slow = True
+                    else:
+                        # Workpiece.force
+                        if near:
+                            y_r = y0 + jt_w * (tn - t0) + js * (s - s0)
+                            f = ks * (y_top - y_r - q)
+                            if f <= 0.0:
+                                f = 0.0
+                            elif f > yld:
+                                f = wk.force(y_r)
+                                q, yld = wk.plastic_mm, wk.yield_n
+                        else:
+                            f = 0.0
+                        fs = w_slider + (f - w_ram) * js
+                        amp.x_ref = xr
+                        wr = kp * e + ff * slope
+                        if wr > max_w:
+                            wr = max_w
+                        elif wr < -max_w:
+                            wr = -max_w
+                        ew = wr - w
+                        u = gain * (ew + integ / ti)
+                        if u > tmax:
+                            u = tmax
+                            if ew < 0.0:
+                                integ += ew * h
+                        elif u < -tmax:
+                            u = -tmax
+                            if ew > 0.0:
+                                integ += ew * h
+                        else:
+                            integ += ew * h
+                        amp.w_ref = wr
+                        brake = False
+                if slow:
+                    amp.integral = integ
+                    sc.x, sc.w, sc.T, sc.s = x, w, T, s
+                    self._sample(tn, t0, y0, s0, jt_w, js)
+                    u, fs, brake = self._u, self._fs, self._brake
+                    integ, ref_from, ref_to, ref_t0, ref_T = amp.integral, amp.ref_from, amp.ref_to, amp.ref_t0, amp.ref_T
+                    deadline = amp.deadline
+                    q, yld = wk.plastic_mm, wk.yield_n
+                    fast = amp.mode == ENABLED and side != 0
+            if (n + 1) * h > t1:
+                break
+            if side and not brake:
+                # ScrewSlider.step, contact
+                fr = fs * r_m
+                sat = w  # / W_EPS = 1 rad/s
+                if sat > 1.0:
+                    sat = 1.0
+                elif sat < -1.0:
+                    sat = -1.0
+                load = -fr + eta1 * abs(fr) * sat
+                d = T - u
+                w1 = w + (u * h + d * b1 - load * h) / J
+                x = x + w * h + (u * hdt2 + d * b2 - load * hdt2) / J
+                T = u + d * a
+                s = x * r_mm + side * hb
+                if hb > 0.0:
+                    nn = m_rh * (w1 - w) - fs
+                    if (side > 0 and nn > 0.0) or (side < 0 and nn < 0.0):
+                        side = sc.side = 0
+                        sc.vs = w1 * r_mm
+                        fast = False
+                w = w1
+                sc.locked = False
+            else:
+                sc.x, sc.w, sc.T, sc.s = x, w, T, s
+                sc.step(u, fs, brake)
+                x, w, T, s, side = sc.x, sc.w, sc.T, sc.s, sc.side
+                fast = amp.mode == ENABLED and side != 0
+            n += 1
+            u = None
+        amp.integral = integ
+        sc.x, sc.w, sc.T, sc.s = x, w, T, s
+        self.n, self._u, self._fs, self._brake = n, u, fs, brake
+        # ScrewSlider.peek, contact
+        dt = t1 - tn
+        if side and not brake and dt > 0.0:
+            e = math.exp(-dt / tau)
+            b1p = tau * (1.0 - e)
+            hd2 = 0.5 * dt * dt
+            fr = fs * r_m
+            sat = w
+            if sat > 1.0:
+                sat = 1.0
+            elif sat < -1.0:
+                sat = -1.0
+            load = -fr + eta1 * abs(fr) * sat
+            d = T - u
+            w1 = w + (u * dt + d * b1p - load * dt) / J
+            x1 = x + w * dt + (u * hd2 + d * (tau * (dt - b1p)) - load * hd2) / J
+            self.x_rad, self.servo_speed_rad_s, self.servo_torque_nm = x1, w1, u + d * e
+            self.slider_mm = x1 * r_mm + side * hb
+        else:
+            self._peek(t1)
+
+    # -- ideal servo -----------------------------------------------------------
+    def _ideal_samples(self, t1, t0, y0, s0, jt_w, js) -> None:
+        """Step 3 for the ideal servo: the slider is on the amplifier's
+        interpolated reference at every instant (no dynamics, no play)."""
+        h = self.h
+        amp, sc = self.amp, self.screw
+        while True:
+            if self._u is None:
+                tn = self.n * h
+                if y0 < self._contact_above:
+                    self.work.force(y0 + jt_w * (tn - t0) + js * (sc.s - s0))
+                amp.sample(tn, sc.x, sc.w)
+                self._u = 0.0
+                sc.x = self._ideal_ref(tn)
+                sc.w = self._ideal_speed(tn)
+                sc.s = sc.x * self.r_mm
+            if (self.n + 1) * h > t1:
+                break
+            self.n += 1
+            self._u = None
+        x = self._ideal_ref(t1)
+        self.x_rad, self.servo_speed_rad_s, self.servo_torque_nm = x, self._ideal_speed(t1), 0.0
+        self.slider_mm = x * self.r_mm
+
+    def _ideal_ref(self, t: float) -> float:
+        a = self.amp
+        if a.mode != ENABLED:
+            return self.screw.x
+        dt = t - a.ref_t0
+        if dt >= a.ref_T:
+            return a.ref_to
+        return a.ref_from + (a.ref_to - a.ref_from) * dt / a.ref_T
+
+    def _ideal_speed(self, t: float) -> float:
+        a = self.amp
+        if a.mode == ENABLED and t - a.ref_t0 < a.ref_T:
+            return (a.ref_to - a.ref_from) / a.ref_T
+        return 0.0
+
+    # -- truth accessors ---------------------------------------------------------
+    @property
+    def crank_count(self) -> int:
+        return self.reading.crank_count
+
+    @property
+    def crank_angle_deg(self) -> float:
+        return (self.pulse % self.N) * 360.0 / self.N
+
+    @property
+    def crank_speed_rad_s(self) -> float:
+        return self.crank.omega
+
+    @property
+    def crank_speed_rpm(self) -> float:
+        return self.crank.omega * 60.0 / TWO_PI
+
+    @property
+    def flywheel_speed_rpm(self) -> float:
+        return self.crank_speed_rpm * self.params.crank.flywheel_ratio
+
+    @property
+    def servo_speed_rpm(self) -> float:
+        return self.servo_speed_rad_s * 60.0 / TWO_PI
+
+    @property
+    def servo_position_cu(self) -> int:
+        """The motor encoder's position in servo command units (ServoPosition.ActualPosition)."""
+        return math.floor(self.x_rad / self.rad_per_cu + 0.5)
+
+    @property
+    def position_error_cu(self) -> int:
+        """The amplifier's droop at its last sample, servo command units."""
+        a = self.amp
+        if a.mode != ENABLED:
+            return 0
+        return math.floor((a.x_ref - self.screw.x) / self.rad_per_cu + 0.5)
+
+    @property
+    def time_s(self) -> float:
+        return self.t
