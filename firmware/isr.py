@@ -120,10 +120,14 @@ def window_table(image, n: int, always: bool) -> bytes:
 class Isr:
     """The controller's interrupt: state, tables and the per-pulse routine."""
 
+    #: configuration constants that are int64 in C (the rounding addend of
+    #: the 64-bit correction product); everything else is int32
+    INT64_CONSTANTS = ("half",)
+
     __slots__ = (
         # configuration and tables (flash)
-        "params", "n", "ref", "uc", "gain", "win", "seg", "tables", "kp", "ki", "kd", "eps",
-        "smin", "smax", "rate", "shift", "jump", "ferr_limit", "ferr_time_us",
+        "params", "n", "ref", "uc", "gain", "win", "seg", "tab", "tables", "gains",
+        "smin", "smax", "rate", "shift", "half", "jump", "ferr_limit", "ferr_time_us",
         "e2e_mask", "e2e_max", "armed_hold", "quick_stop", "ports",
         "check", "unpack", "pack", "protect", "ok", "some_lost", "tx",
         # collaborators
@@ -156,9 +160,15 @@ class Isr:
             self.smin, self.smax = INT32_MIN, INT32_MAX
             self.win = bytes(1)
         self.seg = segment_table(params, n)
+        # one flash record per crank count: r, u_c, g, and 0 outside the
+        # window / 1 + piecewise segment inside (C: struct of 3 int32 + uint8)
+        self.tab = tuple(zip(self.ref, self.uc, self.gain,
+                             (self.seg[k] + 1 if self.win[k] else 0 for k in range(n)))) if image is not None \
+            else ((0, 0, 0, 0),)
         self.tables = {m: gain_tables(params, m) for m in MODES.values()}
         self.rate = params.slider_rate_cu
         self.shift = 32 + params.output_shift
+        self.half = 1 << (self.shift - 1)
         self.jump = params.jump_counts
         self.ferr_limit = params.ferr_limit
         self.ferr_time_us = params.ferr_time_us
@@ -187,7 +197,8 @@ class Isr:
     def set_mode(self, mode: int) -> None:
         """Switch the closed-loop mode (call only while the loop is open)."""
         self.mode = mode
-        self.kp, self.ki, self.kd, self.eps = self.tables[mode]
+        kp, ki, kd, eps = self.tables[mode]
+        self.gains = tuple(zip(kp, ki, kd, eps))
 
     def on_servo_position(self, actual_cu: int) -> None:
         """ServoPosition (0x282) ActualPosition: where INIT holds the target."""
@@ -248,22 +259,21 @@ class Isr:
         # 2.-3. table look-up, error, PID, correction
         r = uc = g = e = corr = seg = 0
         if used and self.image_ok:
-            r = self.ref[k]
-            uc = self.uc[k]
-            g = self.gain[k]
+            r, uc, g, w = self.tab[k]
             e = r - y
             if e > INT32_MAX:
                 e = INT32_MAX
             elif e < INT32_MIN:
                 e = INT32_MIN
             self.last_e = e
-            if state == RUNNING and self.mode != MODE_OPEN and self.win[k]:
+            if w and state == RUNNING and self.mode != MODE_OPEN:
                 if self.mode == MODE_PIECEWISE:
-                    seg = self.seg[k]
+                    seg = w - 1
                 if not self.loop_was_on:
                     pid.start(e)
                     self.loop_was_on = True
-                u = pid.step(e, self.kp[seg], self.ki[seg], self.kd[seg], self.eps[seg], self.ext_sat)
+                kp, ki, kd, eps = self.gains[seg]
+                u = pid.step(e, kp, ki, kd, eps, self.ext_sat)
                 flags |= pid.flags | F_LOOP
             else:
                 self.loop_was_on = False
@@ -274,8 +284,7 @@ class Isr:
             if u:
                 # corr = u * g / 2**(32+S), rounded half away from zero, saturated
                 c = u * g
-                sh = self.shift
-                c = (c + (1 << (sh - 1))) >> sh if c >= 0 else -(((1 << (sh - 1)) - c) >> sh)
+                c = (c + self.half) >> self.shift if c >= 0 else -((self.half - c) >> self.shift)
                 if c > INT32_MAX:
                     c = INT32_MAX
                 elif c < INT32_MIN:

@@ -86,8 +86,12 @@ def test_tick_path_builds_no_container(cls, name):
 
 
 def _int_state(obj):
+    wide = getattr(type(obj), "INT64_CONSTANTS", ())
     for name in type(obj).__slots__:
         v = getattr(obj, name)
+        if name in wide:
+            assert isinstance(v, int) and -(1 << 62) <= v < (1 << 62), name
+            continue
         if isinstance(v, int):       # bools are ints too
             yield name, v
         elif isinstance(v, list) and all(isinstance(x, int) for x in v):
