@@ -164,6 +164,7 @@ class PressPlant:
         self.kf = P.frame.stiffness_n_per_mm
         self.r_mm = P.screw.r_mm
         self.rad_per_cu = P.amplifier.rad_per_cu
+        self._latency = P.command_latency_s
         # pulse grid
         self.pulse = P.start_pulse          # pulses after TDC since TDC of revolution 0
         self.pulses_stepped = 0
@@ -212,14 +213,28 @@ class PressPlant:
                                                    self.lin_enc.count(y)))
 
     def step_pulse(self, target_cu: int | None = None, enable: bool = True, quick_stop: bool = False) -> SensorReading:
-        """Answer the current pulse with a command (None: none arrived) and
-        advance to the next crank pulse; return its sensor reading."""
-        P = self.params
+        """Answer the current pulse with a command (None: none arrived, a
+        missed deadline: the amplifier keeps the last target) and advance to
+        the next crank pulse; return its sensor reading."""
         if target_cu is None:
             self.missed_commands += 1
         else:
-            self.last_target_cu = int(target_cu)
-            self.amp.post(self.t + P.command_latency_s, int(target_cu), bool(enable), bool(quick_stop))
+            self.last_target_cu = target_cu
+            self.amp.pending.append((self.t + self._latency, target_cu, enable, quick_stop))
+        return self.advance()
+
+    def command(self, target_cu: int, enable: bool, quick_stop: bool, arrival_s: float | None = None) -> None:
+        """Post a command that reaches the amplifier at ``arrival_s``
+        (simulated time, not before the current pulse; default: the current
+        pulse plus the command latency).  Real-time mode posts each command
+        at the simulated time it arrived; lockstep uses ``step_pulse``."""
+        t_a = self.t + self._latency if arrival_s is None else max(float(arrival_s), self.t)
+        self.last_target_cu = int(target_cu)
+        self.amp.pending.append((t_a, int(target_cu), bool(enable), bool(quick_stop)))
+
+    def advance(self) -> SensorReading:
+        """Advance to the next crank pulse with the commands posted so far."""
+        P = self.params
         # 2. crank
         t0, w0 = self.t, self.crank.omega
         fp = P.frame

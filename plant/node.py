@@ -1,0 +1,427 @@
+"""The plant's CAN node (`press plant`): the simulated press and its servo amplifier on a bus.
+
+Two CAN nodes live in this process (config/press.dbc): the Plant (node 3:
+SensorFrame 0x010, PlantHeartbeat 0x703) and the Amplifier (node 2:
+consumes ServoCommand 0x020; sends ServoStatus 0x182 and ServoPosition 0x282
+every 10 ms, AmplifierHeartbeat 0x702 every 100 ms).  The physics is
+``plant.press.PressPlant``; this module only moves frames and keeps time.
+
+Per received frame (``handle(msg, now)``): a ServoCommand is E2E checked
+(bus.e2e ``Checker``: CRC, alive counter); any status worse than
+OK_SOME_LOST rejects it (counted by status).  Then:
+
+* lockstep (default): the command must answer the sensor frame just
+  published (CrankCountEcho = its CrankCount); one that does not is stale
+  and rejected.  The answer advances the plant exactly one crank pulse
+  (``PressPlant.step_pulse``) and the next SensorFrame goes out.  If no
+  answer arrives within ``deadline_s`` of wall time (``poll``), the pulse is
+  a missed deadline: the plant advances with the last command (as a real
+  amplifier keeps its last target), and the count goes into the summary.
+* real time: the plant is paced by the wall clock at the simulated crank
+  speed (pulse k goes out when the wall clock reaches its simulated time);
+  a command is handed to the amplifier at the simulated time it arrived,
+  whatever pulse it answers; one answering an earlier pulse than the last
+  published is late (counted, still used); a pulse that got no command at
+  all before the next is counted as missed.
+
+Timers run on simulated time in both modes (in lockstep therefore every
+frame, timer and trace row is a function of the seed and the commands only:
+bit for bit reproducible).  The amplifier's own command watchdog is part of
+the physics (plant/amplifier.py: quick stop after ``command_timeout_ms``).
+
+``poll(now)`` is non-blocking (one process can drive this node and the
+firmware node on a python-can ``virtual`` bus in one thread); ``run()``
+blocks, handles SIGINT/SIGTERM and always ends in ``close()``: NMT Stopped
+heartbeats of both nodes, then ``trace.npz`` (plant/trace.py) and
+``summary.json`` in ``out_dir``.  ``close`` also runs from ``__exit__`` and
+is idempotent, so every exit path leaves the trace behind.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+import time
+from pathlib import Path
+from typing import Any
+
+import can
+import numpy as np
+
+from bus import e2e
+from bus.codec import Codec
+
+from .amplifier import ENABLED, QUICK_STOP
+from .press import PressPlant
+from .trace import CMD_LATE, CMD_NONE, CMD_TAKEN, TruthTrace
+
+NMT_BOOTUP, NMT_STOPPED, NMT_OPERATIONAL = 0, 4, 5
+STATUS_PERIOD_S = 0.010         # ServoStatus / ServoPosition (GenMsgCycleTime 10 ms)
+HEARTBEAT_PERIOD_S = 0.100      # AmplifierHeartbeat / PlantHeartbeat (100 ms)
+DEFAULT_DEADLINE_S = 0.2        # lockstep: wall time to wait for the answer to a pulse
+LOCKSTEP, REALTIME = "lockstep", "realtime"
+_RPM = 60.0 / (2.0 * math.pi)
+
+
+def _sat(v: int, lo: int, hi: int) -> int:
+    return lo if v < lo else hi if v > hi else v
+
+
+def _wrap32(v: int) -> int:
+    return ((v + (1 << 31)) & 0xFFFFFFFF) - (1 << 31)
+
+
+class PlantNode:
+    """The Plant and Amplifier nodes around a PressPlant (see the module docstring)."""
+
+    def __init__(self, bus: can.BusABC, plant: PressPlant, db, *, mode: str = LOCKSTEP,
+                 cycles: float | None = None, deadline_s: float = DEFAULT_DEADLINE_S,
+                 out_dir: str | Path | None = None, meta: dict | None = None, clock=time.monotonic) -> None:
+        if mode not in (LOCKSTEP, REALTIME):
+            raise ValueError(f"mode {mode!r} (allowed: {LOCKSTEP}, {REALTIME})")
+        self.bus, self.plant, self.db, self.mode = bus, plant, db, mode
+        self.lockstep = mode == LOCKSTEP
+        self.deadline_s = deadline_s
+        self.max_pulses = None if cycles is None else int(round(cycles * plant.N))
+        self.out_dir = Path(out_dir) if out_dir else None
+        self.meta = dict(meta or {})
+        self.clock = clock
+        c = self.codec = Codec(db)
+        self._sensor = c.packer("SensorFrame")
+        self._cmd = c.packer("ServoCommand")
+        self._status = c.packer("ServoStatus")
+        self._pos = c.packer("ServoPosition")
+        self._plant_hb = c.packer("PlantHeartbeat")
+        self._amp_hb = c.packer("AmplifierHeartbeat")
+        self._sensor_prot = e2e.protector_for(db, "SensorFrame")
+        self._status_prot = e2e.protector_for(db, "ServoStatus")
+        self._cmd_check = e2e.checker_for(db, "ServoCommand")
+        self._sensor_msg = can.Message(arbitration_id=self._sensor.frame_id, is_extended_id=False, dlc=8,
+                                       data=bytearray(8))
+        self._ok = int(e2e.E2EStatus.OK_SOME_LOST)
+        self.trace = TruthTrace()
+        # state of the exchange
+        self.started = False
+        self.done = False
+        self.closed = False
+        self.stop_requested = False
+        self._answered = False          # the published pulse got its command
+        self._row_cmd = CMD_NONE
+        self._wait_since = 0.0
+        self._t0_wall: float | None = None
+        self._next_status = 0.0
+        self._next_hb = 0.0
+        self._hb_sent = 0
+        # counters
+        self.taken = 0
+        self.late = 0
+        self.missed = 0
+        self.stale = 0
+        self.rejected = {s.name: 0 for s in e2e.E2EStatus if s > e2e.E2EStatus.OK_SOME_LOST}
+        self.rx: dict[str, int] = {}
+        self.tx: dict[str, int] = {}
+        self.ignored = 0
+        self.wall_start = None
+        self.wall_end = None
+        # flywheel statistics over the run
+        self.idle_rpm = plant.crank_speed_rpm
+        self.min_crank_rpm = self.max_crank_rpm = self.idle_rpm
+        self.peak_torque = 0.0
+        self.peak_speed = 0.0
+        self.peak_force = 0.0
+
+    # -- counters ---------------------------------------------------------------
+    @property
+    def rejected_total(self) -> int:
+        return sum(self.rejected.values()) + self.stale
+
+    def _count(self, table: dict, name: str) -> None:
+        table[name] = table.get(name, 0) + 1
+
+    # -- sending ----------------------------------------------------------------
+    def _publish(self) -> None:
+        rd = self.plant.reading
+        raw = self._sensor.pack(0, 0, rd.index_seen, rd.encoder_fault, rd.crank_count, rd.rev_counter,
+                                rd.linear_count)
+        m = self._sensor_msg
+        m.data = self._sensor_prot.protect(bytearray(raw))
+        self.bus.send(m)
+        self._answered = False
+        self._row_cmd = CMD_NONE
+        self._wait_since = self.clock()
+        self._count(self.tx, "SensorFrame")
+
+    def _send(self, packer, data: bytes) -> None:
+        self.bus.send(can.Message(arbitration_id=packer.frame_id, is_extended_id=False, data=data))
+        self._count(self.tx, packer.name)
+
+    def _send_status(self) -> None:
+        p, a = self.plant, self.plant.amp
+        rated = a.p.rated_torque
+        raw = self._status.pack(
+            0, 0, 1 if a.fault == 0 else 0, 1 if a.mode == ENABLED else 0, 1 if a.mode == QUICK_STOP else 0,
+            1 if a.fault else 0, a.fault,
+            _sat(round(p.servo_speed_rad_s * _RPM * 10.0), -32768, 32767),
+            _sat(round(p.servo_torque_nm / rated * 1000.0), -32768, 32767),
+            _sat(self.rejected_total, 0, 255),
+        )
+        self._send(self._status, self._status_prot.seal(raw))
+        self._send(self._pos, self._pos.pack(_wrap32(p.servo_position_cu), _wrap32(p.position_error_cu)))
+
+    def _send_heartbeats(self, nmt: int | None = None) -> None:
+        if nmt is None:
+            nmt = NMT_BOOTUP if self._hb_sent == 0 else NMT_OPERATIONAL
+        self._hb_sent += 1
+        self._send(self._amp_hb, self._amp_hb.pack(nmt))
+        self._send(self._plant_hb, self._plant_hb.pack(nmt))
+
+    def _timers(self) -> None:
+        t = self.plant.t
+        if t >= self._next_status:
+            self._send_status()
+            self._next_status += STATUS_PERIOD_S
+            if self._next_status <= t:
+                self._next_status = t + STATUS_PERIOD_S
+        if t >= self._next_hb:
+            self._send_heartbeats()
+            self._next_hb += HEARTBEAT_PERIOD_S
+            if self._next_hb <= t:
+                self._next_hb = t + HEARTBEAT_PERIOD_S
+
+    # -- the pulse ----------------------------------------------------------------
+    def start(self) -> None:
+        """Boot-up heartbeats, the first status and the first sensor frame."""
+        if self.started:
+            return
+        self.started = True
+        self.wall_start = self.clock()
+        self._t0_wall = self.wall_start
+        self._timers()
+        self._publish()
+
+    def _finish_pulse(self) -> None:
+        """Record the pulse just answered (or missed) and the flywheel statistics."""
+        p = self.plant
+        self.trace.record(p, p.last_target_cu if p.last_target_cu is not None else 0, self._row_cmd)
+        if self._row_cmd == CMD_NONE:
+            self.missed += 1
+
+    def _after_advance(self) -> None:
+        p = self.plant
+        rpm = p.crank.omega * _RPM
+        if rpm < self.min_crank_rpm:
+            self.min_crank_rpm = rpm
+        elif rpm > self.max_crank_rpm:
+            self.max_crank_rpm = rpm
+        tq = abs(p.servo_torque_nm)
+        if tq > self.peak_torque:
+            self.peak_torque = tq
+        sp = abs(p.servo_speed_rad_s)
+        if sp > self.peak_speed:
+            self.peak_speed = sp
+        if p.forming_force_n > self.peak_force:
+            self.peak_force = p.forming_force_n
+        if self.max_pulses is not None and p.pulses_stepped >= self.max_pulses:
+            self.done = True
+            return
+        self._timers()
+        self._publish()
+
+    def _lockstep_step(self, target: int | None, enable, quick_stop) -> None:
+        self._finish_pulse()
+        self.plant.step_pulse(target, enable, quick_stop)
+        self._after_advance()
+
+    # -- receiving --------------------------------------------------------------
+    def handle(self, msg: can.Message, now: float | None = None) -> None:
+        """Dispatch one received frame (``now``: wall time, real-time mode)."""
+        if msg.arbitration_id != self._cmd.frame_id or msg.is_extended_id or msg.is_remote_frame \
+                or msg.is_error_frame:
+            self.ignored += 1
+            return
+        if not msg.is_rx:          # our own frame, echoed by receive_own_messages
+            return
+        self._on_command(msg, now)
+
+    def _on_command(self, msg: can.Message, now: float | None) -> None:
+        self._count(self.rx, "ServoCommand")
+        data = msg.data
+        status = self._cmd_check.check(data)
+        if status > self._ok:
+            self.rejected[e2e.E2EStatus(status).name] += 1
+            return
+        _, _, enable, quick_stop, echo, target = self._cmd.unpack(data)
+        if self.done or not self.started:
+            return
+        k = self.plant.reading.crank_count
+        if self.lockstep:
+            if echo != k or self._answered:
+                self.stale += 1
+                return
+            self._answered = True
+            self._row_cmd = CMD_TAKEN
+            self.taken += 1
+            self._lockstep_step(target, enable, quick_stop)
+            return
+        # real time: hand it to the amplifier at the simulated time it arrived
+        now = self.clock() if now is None else now
+        self.plant.command(target, enable, quick_stop, arrival_s=now - self._t0_wall)
+        self.taken += 1
+        if echo != k:
+            self.late += 1
+            if self._row_cmd == CMD_NONE:
+                self._row_cmd = CMD_LATE
+        elif self._row_cmd == CMD_NONE:
+            self._row_cmd = CMD_TAKEN
+        self._answered = True
+
+    # -- driving ------------------------------------------------------------------
+    def poll(self, now: float | None = None) -> int:
+        """Handle every frame already received (non-blocking), then the
+        deadline (lockstep) or the pacing (real time).  Returns the number of
+        frames handled."""
+        if not self.started:
+            self.start()
+        n = 0
+        recv = self.bus.recv
+        while not self.done:
+            msg = recv(0)
+            if msg is None:
+                break
+            self.handle(msg, now)
+            n += 1
+        if self.done:
+            return n
+        now = self.clock() if now is None else now
+        if self.lockstep:
+            if not self._answered and now - self._wait_since > self.deadline_s:
+                self._lockstep_step(None, True, False)
+        else:
+            self._pace(now)
+        return n
+
+    def _next_pulse_due(self) -> float:
+        """Wall time at which the next pulse is due (real time): the current
+        pulse's simulated time plus the period at the current crank speed."""
+        p = self.plant
+        return self._t0_wall + p.t + p.dtheta / p.crank.omega
+
+    def _pace(self, now: float) -> None:
+        p = self.plant
+        while not self.done and now >= self._next_pulse_due():
+            self._finish_pulse()
+            p.advance()
+            self._after_advance()
+
+    def run(self, duration_s: float | None = None) -> int:
+        """Blocking loop until SIGINT/SIGTERM, ``duration_s`` (wall) or the
+        configured cycles; always closes.  Returns 0, or 1 when the amplifier
+        ended in a fault."""
+        old = {}
+
+        def stop(signum, frame):  # noqa: ARG001
+            self.stop_requested = True
+            self.meta["stopped_by"] = signal.Signals(signum).name
+
+        for s in (signal.SIGINT, signal.SIGTERM):
+            try:
+                old[s] = signal.signal(s, stop)
+            except ValueError:      # not the main thread: the caller handles signals
+                pass
+        try:
+            self.start()
+            end = None if duration_s is None else self.wall_start + duration_s
+            recv = self.bus.recv
+            while not (self.done or self.stop_requested):
+                now = self.clock()
+                if end is not None and now >= end:
+                    self.meta.setdefault("stopped_by", "duration")
+                    break
+                if self.lockstep:
+                    wait = self._wait_since + self.deadline_s - now
+                else:
+                    wait = self._next_pulse_due() - now
+                msg = recv(timeout=min(max(wait, 0.0), 0.05))
+                if msg is not None:
+                    self.handle(msg)
+                self.poll()
+            if self.done:
+                self.meta.setdefault("stopped_by", "cycles")
+        except BaseException as exc:
+            self.meta["stopped_by"] = f"exception: {type(exc).__name__}: {exc}"
+            raise
+        finally:
+            for s, h in old.items():
+                signal.signal(s, h)
+            self.close()
+        return 1 if self.plant.amp.fault else 0
+
+    # -- the end ----------------------------------------------------------------
+    def summary(self) -> dict[str, Any]:
+        p = self.plant
+        P = p.params
+        wall = (self.wall_end or self.clock()) - (self.wall_start or self.clock())
+        drop = (self.idle_rpm - self.min_crank_rpm) / self.idle_rpm * 100.0
+        rise = (self.max_crank_rpm - self.idle_rpm) / self.idle_rpm * 100.0
+        return {
+            "mode": self.mode,
+            "seed": P.seed,
+            "idle_crank_rpm": P.idle_rpm,
+            "pulses": p.pulses_stepped,
+            "cycles": p.pulses_stepped / p.N,
+            "simulated_s": p.t,
+            "wall_s": wall,
+            "real_time_factor": (p.t / wall) if wall > 0 else None,
+            "commands": {"taken": self.taken, "late": self.late, "rejected_e2e": dict(self.rejected),
+                         "rejected_stale": self.stale, "rejected_total": self.rejected_total},
+            "missed_deadlines": self.missed,
+            "amplifier": {"mode": ["disabled", "enabled", "quick_stop"][p.amp.mode], "fault_code": p.amp.fault,
+                          "commands_taken": p.amp.commands_taken},
+            "crank": {"idle_rpm": self.idle_rpm, "min_rpm": self.min_crank_rpm, "max_rpm": self.max_crank_rpm,
+                      "flywheel_drop_percent": drop, "flywheel_rise_percent": rise},
+            "servo": {"peak_torque_nm": self.peak_torque,
+                      "peak_torque_percent_rated": self.peak_torque / P.amplifier.rated_torque * 100.0,
+                      "peak_speed_rpm": self.peak_speed * _RPM},
+            "forming": {"peak_force_kn": self.peak_force / 1e3},
+            "rx": self.rx, "tx": self.tx, "ignored": self.ignored,
+            "trace_rows": len(self.trace),
+            "meta": self.meta,
+        }
+
+    def close(self) -> dict[str, Any] | None:
+        """NMT Stopped heartbeats, trace.npz and summary.json (idempotent)."""
+        if self.closed:
+            return None
+        self.closed = True
+        self.wall_end = self.clock()
+        try:
+            if self.started:
+                self._send_heartbeats(NMT_STOPPED)
+        except Exception as exc:  # the bus may be gone; the trace must still be written
+            self.meta["final_heartbeat_error"] = f"{type(exc).__name__}: {exc}"
+        summary = self.summary()
+        if self.out_dir:
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+            self.trace.write(self.out_dir / "trace.npz", meta={k: v for k, v in summary.items()
+                                                               if k not in ("rx", "tx")})
+            tmp = self.out_dir / "summary.json.tmp"
+            tmp.write_text(json.dumps(summary, indent=2, default=_json_default))
+            tmp.replace(self.out_dir / "summary.json")
+        return summary
+
+    def __enter__(self) -> "PlantNode":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if exc[0] is not None and "stopped_by" not in self.meta:
+            self.meta["stopped_by"] = f"exception: {exc[0].__name__}: {exc[1]}"
+        self.close()
+
+
+def _json_default(o):
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, (np.floating,)):
+        return float(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
