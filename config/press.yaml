@@ -46,6 +46,10 @@ ballscrew:
   # without preload has 5..15 um; the slider rests on one flank under its
   # weight and crosses to the other when the forming load reverses the force.
   backlash_mm: 0.008
+  # Coulomb friction of the slider's gibs in its guide (the link pushes it
+  # sideways): it holds a free slider still inside the play (the dead band
+  # on reversal) and loads the screw while moving.
+  guide_friction_n: 200.0
 
 crank_drive:                     # constant-speed motor, belt, flywheel, gearing
   motor_rated_power_kw: 4.0

@@ -9,18 +9,24 @@ the share of the punch force the linkage puts on it (plant/frame.py).
 Steps of one sample (``ScrewSlider.step``):
   1. Contact (the slider rests on a flank, g = +-b/2): slider and screw move
      together, inertia J = J_rotor + J_screw + m r^2.  The load torque is
-     T_L = -F r + (1 - eta) |F| r sat(w / w_eps): the force back-drives or
-     loads the screw, and the thread friction (efficiency eta) opposes the
-     motion, regularised below w_eps = 1 rad/s so standstill is smooth.
+     T_L = -F r + ((1 - eta) |F| r + F_g r) sat(w / w_eps): the force
+     back-drives or loads the screw; the thread friction (efficiency eta)
+     and the guide's Coulomb friction F_g oppose the motion, regularised
+     below w_eps = 1 rad/s so standstill is smooth.
      Integrated exactly with the current lag (plant/servo_motor.py).
   2. The flank can only push: the contact force from the screw on the slider
-     is N = m a - F (a the common acceleration of the step).  On the +b/2
+     is N = m a - F + F_g sat(w / w_eps) (a the common acceleration of the
+     step).  On the +b/2
      flank (slider low, e.g. hanging on the screw under its weight) N <= 0;
      on the -b/2 flank N >= 0.  The wrong sign means the slider lifts off:
      flight.
-  3. Flight: the slider moves freely under F (s'' = F / m, exact), the motor
-     without it; when g reaches the other flank, the two meet in a plastic
-     impact (common speed from the momentum of both).
+  3. Flight: the slider moves under F and the guide friction, the motor
+     without it: at rest it stays while |F| <= F_g (the dead band: a free
+     slider waits in the play for the other flank), moving it decelerates
+     by F_g / m against its motion (exact for constant forces, stopping
+     within the step if the friction stops it); when g reaches the other
+     flank, the two meet in a plastic impact (common speed from the
+     momentum of both).
   4. Brake (servo disabled): a holding torque of up to ``brake_torque_nm``
      keeps the shaft at rest; a larger torque slips it against that torque.
 With b = 0 the slider never leaves the screw.
@@ -50,6 +56,7 @@ class ScrewParams:
     half_backlash_mm: float
     brake_torque: float
     current_lag_s: float
+    guide_friction_n: float
 
     @classmethod
     def from_machine(cls, machine) -> "ScrewParams":
@@ -66,6 +73,7 @@ class ScrewParams:
             half_backlash_mm=0.5 * bs.backlash_mm,
             brake_torque=machine.amplifier.brake_torque_nm,
             current_lag_s=machine.amplifier.current_lag_ms * 1e-3,
+            guide_friction_n=bs.guide_friction_n,
         )
 
 
@@ -93,7 +101,7 @@ class ScrewSlider:
             sat = 1.0
         elif sat < -1.0:
             sat = -1.0
-        return -fr + (1.0 - p.efficiency) * abs(fr) * sat
+        return -fr + ((1.0 - p.efficiency) * abs(fr) + p.guide_friction_n * p.r_m) * sat
 
     def _motor(self, u, f_ext, brake, c, commit):
         """Motor/screw part of a step; returns (x, w, T, inertia) and, when
@@ -141,16 +149,16 @@ class ScrewSlider:
         side = self.side
         if side:
             if hb > 0.0:
-                n = self._m_rh * (w1 - w0) - f_ext
+                sat = w0 / W_EPS
+                sat = 1.0 if sat > 1.0 else (-1.0 if sat < -1.0 else sat)
+                n = self._m_rh * (w1 - w0) - f_ext + p.guide_friction_n * sat
                 if (side > 0 and n > 0.0) or (side < 0 and n < 0.0):
                     self.side = 0
                     self.vs = w1 * p.r_mm
             self.s = x1 * p.r_mm + side * hb
             return
         # flight
-        a = f_ext / p.slider_mass * 1e3              # mm/s^2
-        s1 = self.s + self.vs * c.dt + a * c.half_dt2
-        vs1 = self.vs + a * c.dt
+        s1, vs1 = self._fly(f_ext, c.dt, c.half_dt2)
         g = s1 - x1 * p.r_mm
         if g >= hb or g <= -hb:
             side = 1 if g > 0.0 else -1
@@ -163,6 +171,22 @@ class ScrewSlider:
         else:
             self.s, self.vs = s1, vs1
 
+    def _fly(self, f_ext: float, dt: float, half_dt2: float) -> tuple[float, float]:
+        """(s, v) of the free slider after dt under f_ext and the guide friction (step 3)."""
+        p = self.p
+        v, s, fg = self.vs, self.s, p.guide_friction_n
+        if v == 0.0:
+            if -fg <= f_ext <= fg:
+                return s, 0.0
+            a = (f_ext - math.copysign(fg, f_ext)) / p.slider_mass * 1e3      # mm/s^2
+            return s + a * half_dt2, a * dt
+        a = (f_ext - math.copysign(fg, v)) / p.slider_mass * 1e3
+        v1 = v + a * dt
+        if v1 * v < 0.0 and -fg <= f_ext <= fg:        # the friction stops it within the step
+            ts = -v / a
+            return s + v * ts + 0.5 * a * ts * ts, 0.0
+        return s + v * dt + a * half_dt2, v1
+
     def peek(self, u: float, f_ext: float, brake: bool, dt: float) -> tuple[float, float, float, float]:
         """(x, w, T, s) ``dt`` (< one sample) ahead, without changing the
         state: the final partial step to a crank pulse."""
@@ -172,8 +196,7 @@ class ScrewSlider:
         hb = p.half_backlash_mm
         if self.side:
             return x1, w1, T1, x1 * p.r_mm + self.side * hb
-        a = f_ext / p.slider_mass * 1e3
-        s1 = self.s + self.vs * dt + a * c.half_dt2
+        s1, _ = self._fly(f_ext, dt, c.half_dt2)
         g = min(max(s1 - x1 * p.r_mm, -hb), hb)
         return x1, w1, T1, x1 * p.r_mm + g
 

@@ -189,7 +189,8 @@ class PressPlant:
             self.h, P.workpiece.series_stiffness_n_per_mm, P.workpiece.y_top_mm, P.frame.slider_weight_n,
             P.frame.ram_weight_n, ap.kp, ap.ff, ap.max_speed, ap.max_torque, self.amp.gain, ap.ti, ap.fe_limit,
             sp.r_m, sp.r_mm, 1.0 - sp.efficiency, sp.contact_inertia, sp.half_backlash_mm, self.screw._m_rh,
-            c.a, c.b1, c.b2, c.half_dt2, sp.current_lag_s,
+            c.a, c.b1, c.b2, c.half_dt2, sp.current_lag_s, sp.guide_friction_n * sp.r_m,
+            sp.guide_friction_n,
         )
         self._pulse_state()
 
@@ -297,7 +298,7 @@ class PressPlant:
         watchdog) stores the state back and takes the reference path."""
         amp, sc, wk = self.amp, self.screw, self.work
         (h, ks, y_top, w_slider, w_ram, kp, ff, max_w, tmax, gain, ti, fe_lim,
-         r_m, r_mm, eta1, J, hb, m_rh, a, b1, b2, hdt2, tau) = self._fast_constants
+         r_m, r_mm, eta1, J, hb, m_rh, a, b1, b2, hdt2, tau, fgr, fg) = self._fast_constants
         near = y0 < self._contact_above
         pending = amp.pending
         next_due = pending[0][0] if pending else INF
@@ -383,14 +384,14 @@ class PressPlant:
                     sat = 1.0
                 elif sat < -1.0:
                     sat = -1.0
-                load = -fr + eta1 * abs(fr) * sat
+                load = -fr + (eta1 * abs(fr) + fgr) * sat
                 d = T - u
                 w1 = w + (u * h + d * b1 - load * h) / J
                 x = x + w * h + (u * hdt2 + d * b2 - load * hdt2) / J
                 T = u + d * a
                 s = x * r_mm + side * hb
                 if hb > 0.0:
-                    nn = m_rh * (w1 - w) - fs
+                    nn = m_rh * (w1 - w) - fs + fg * sat
                     if (side > 0 and nn > 0.0) or (side < 0 and nn < 0.0):
                         side = sc.side = 0
                         sc.vs = w1 * r_mm
@@ -419,7 +420,7 @@ class PressPlant:
                 sat = 1.0
             elif sat < -1.0:
                 sat = -1.0
-            load = -fr + eta1 * abs(fr) * sat
+            load = -fr + (eta1 * abs(fr) + fgr) * sat
             d = T - u
             w1 = w + (u * dt + d * b1p - load * dt) / J
             x1 = x + w * dt + (u * hd2 + d * (tau * (dt - b1p)) - load * hd2) / J

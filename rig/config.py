@@ -165,6 +165,7 @@ MACHINE_SCHEMA = Map(
                 "screw_inertia_kgm2": Num(lo=0.0, hi=1.0, unit="kg*m^2"),
                 "slider_mass_kg": Num(lo=0.1, hi=5000.0, unit="kg"),
                 "backlash_mm": Num(lo=0.0, hi=0.5, unit="mm"),
+                "guide_friction_n": Num(lo=0.0, hi=1e5, unit="N"),
             }
         ),
         "crank_drive": Check(
