@@ -31,7 +31,9 @@ returns the ServoCommand payload that answers it.  Steps, in code order:
 Output per state: INIT Enable 0 (target: the servo's reported position, so
 the first enable is bumpless); ARMED Enable, feed-forward or hold; RUNNING
 Enable, closed loop; FAULT Enable (+ QuickStop if configured) at the last
-safe target.
+safe target.  A pending Start becomes RUNNING at the end of the first ARMED
+tick whose target is the unclamped feed-forward and whose |e| is within the
+following-error limit (supervisor.py, start interlock).
 
 Integer arithmetic only, and no object is created in this path beyond
 Python's own ints and the returned payload (the codec's and the E2E
@@ -304,7 +306,7 @@ class Isr:
         enable = 1
         qs = 0
         ext = 0
-        if state == RUNNING or (state == ARMED and not self.armed_hold):
+        if state == RUNNING or (state == ARMED and (not self.armed_hold or sup.start_pending)):
             if used:
                 target = uc + corr
                 if target > INT32_MAX:
@@ -351,6 +353,10 @@ class Isr:
                 target = uc
             else:
                 target = up_prev
+        # start interlock: the slider command is on the plan and |e| in limit
+        if (state == ARMED and sup.start_pending and used and self.image_ok and not flags & F_SLIDER_RATE
+                and -self.ferr_limit <= e <= self.ferr_limit):
+            sup.go_running()
         # anti-windup feedback in PID direction: g < 0 flips it
         self.ext_sat = -ext if g < 0 else ext
         self.up_prev = target

@@ -22,7 +22,14 @@ States (DBC ControllerState):
   or the same target with QuickStop.  Only FaultReset leaves it (clearing the
   sticky flags; a cause still present latches again).
 
-Operator commands (DBC OperatorCmd): Start ARMED→RUNNING; Stop RUNNING→ARMED
+Start is interlocked: it arms a pending start, and the ISR closes the loop
+(ARMED→RUNNING, ``go_running``) at the first tick where the slider command
+is on the plan (u_p = u_c, no rate clamp: the slider has reached the cam
+after arming from wherever it stood) and |e| is within the following-error
+limit -- a press does not start out of position.
+
+Operator commands (DBC OperatorCmd): Start ARMED→(interlock)→RUNNING; Stop
+RUNNING→ARMED
 at once (the correction fades out at the PID rate limit), and Stop while
 ARMED latches OperatorStop (the operator wants the slider to stop: safe
 state); FaultReset FAULT→ARMED (or INIT when the arming conditions are not
@@ -30,8 +37,8 @@ met) and clears flags in INIT; SetMode asks the ISR for a mode, applied at
 the next tick where the loop is open; Arm INIT→ARMED.  Commands not valid in
 the current state are counted in ``rejected`` and change nothing.
 
-``auto_start`` arms and starts once after power-up, as soon as arming is
-possible (a rig without an operator station).
+``auto_start`` arms and starts (through the interlock) once after power-up,
+as soon as arming is possible (a rig without an operator station).
 
 Timed faults are checked in ``poll(now_us)`` (the node calls it between
 frames, with time passed in; nothing here reads a clock): sensor timeout and
@@ -61,7 +68,7 @@ class Supervisor:
     """State machine and timed supervision (a C struct plus functions)."""
 
     __slots__ = (
-        "state", "faults", "image_ok", "auto_pending", "mode_request",
+        "state", "faults", "image_ok", "auto_pending", "start_pending", "mode_request",
         "hb_seen", "hb_last_us", "hb_nmt", "hb_timeout_us",
         "servo_fault_code", "servo_ready",
         "timeout_pulses", "timeout_max_us",
@@ -74,6 +81,7 @@ class Supervisor:
         self.faults = registry
         self.image_ok = image_ok
         self.auto_pending = bool(params.auto_start)
+        self.start_pending = False
         self.mode_request = -1            # SetMode value waiting for the ISR, -1 none
         self.hb_seen = False
         self.hb_last_us = 0
@@ -98,6 +106,7 @@ class Supervisor:
         self.faults.latch(bit, k, now_us)
         if self.state == ARMED or self.state == RUNNING:
             self.state = FAULT
+            self.start_pending = False
             self.transitions += 1
 
     def can_arm(self, now_us: int) -> bool:
@@ -127,9 +136,13 @@ class Supervisor:
         was accepted."""
         st = self.state
         if cmd == CMD_START and st == ARMED:
-            self.state = RUNNING
+            self.start_pending = True
+            return True
         elif cmd == CMD_STOP and st == RUNNING:
             self.state = ARMED
+        elif cmd == CMD_STOP and st == ARMED and self.start_pending:
+            self.start_pending = False          # cancel a start still waiting
+            return True
         elif cmd == CMD_STOP and st == ARMED:
             self.latch(F.OPERATOR_STOP, self.last_k, now_us)
             return True
@@ -154,6 +167,13 @@ class Supervisor:
             return False
         self.transitions += 1
         return True
+
+    def go_running(self) -> None:
+        """The start interlock is met (the ISR decides): close the loop."""
+        if self.state == ARMED and self.start_pending:
+            self.state = RUNNING
+            self.start_pending = False
+            self.transitions += 1
 
     def _arm(self, now_us: int) -> None:
         """Enter ARMED; the sensor timeout runs from here even if no sensor
@@ -188,6 +208,5 @@ class Supervisor:
                 self._arm(now_us)
                 self.transitions += 1
             if self.state == ARMED:
-                self.state = RUNNING
-                self.transitions += 1
+                self.start_pending = True
                 self.auto_pending = False

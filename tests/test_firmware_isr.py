@@ -76,6 +76,7 @@ class Driver:
             assert sup.on_operator(CMD_ARM, 0, self.t)
         if state >= RUNNING:
             assert sup.on_operator(CMD_START, 0, self.t)
+            sup.go_running()        # the interlock itself: test_start_waits_for_the_slider_on_plan
 
 
 def last_record(isr):
@@ -265,6 +266,46 @@ def test_fault_reset_rearms_and_ramps_back():
     c = d.tick(y=IMAGE.ref[d.k] + 300)     # y consistent with the last frame: no new jump
     assert abs(c["TargetPosition"] - held) <= 1600
     assert isr.sup.on_operator(CMD_STOP, 0, d.t) and isr.faults.active(F.OPERATOR_STOP)
+
+
+def test_start_waits_for_the_slider_on_plan_and_the_error_in_limit():
+    isr, check = controller()
+    d = Driver(isr, check, 100)
+    isr.on_servo_position(IMAGE.uc[100] - 8000)          # slider 8000 cu off the cam
+    d.tick()
+    d.run_state(ARMED)
+    assert isr.sup.on_operator(CMD_START, 0, d.t) and isr.sup.state == ARMED
+    states = []
+    for _ in range(10):
+        d.heartbeat()
+        d.tick()
+        states.append(isr.sup.state)
+    # 8000 cu at 1600 cu/tick, the cam falling ~28 cu/tick: four clamped ticks,
+    # the fifth is on the plan and closes the loop at its end
+    assert states[:4] == [ARMED] * 4 and states[4:] == [RUNNING] * 6
+    # out of position (|e| > 50 counts): the start waits; Stop cancels it
+    isr2, check2 = controller()
+    d2 = Driver(isr2, check2, 100)
+    d2.tick(offset=80)
+    d2.run_state(ARMED)
+    isr2.sup.on_operator(CMD_START, 0, d2.t)
+    for _ in range(5):
+        d2.tick(offset=80)
+    assert isr2.sup.state == ARMED and isr2.sup.start_pending
+    assert isr2.sup.on_operator(CMD_STOP, 0, d2.t) and not isr2.sup.start_pending and isr2.sup.state == ARMED
+
+
+def test_armed_hold_holds_until_start_then_ramps_to_the_cam():
+    isr, check = controller(armed_hold=True)
+    d = Driver(isr, check, 100)
+    isr.on_servo_position(IMAGE.uc[100] - 3000)
+    d.tick()
+    d.run_state(ARMED)
+    held = [d.tick()["TargetPosition"] for _ in range(3)]
+    assert held == [IMAGE.uc[100] - 3000] * 3
+    isr.sup.on_operator(CMD_START, 0, d.t)
+    c = d.tick()
+    assert c["TargetPosition"] == IMAGE.uc[100] - 3000 + 1600
 
 
 def test_bad_image_stays_in_init():

@@ -126,7 +126,7 @@ def test_run_through_every_state_stays_int32_and_allocates_nothing():
     d.run_state(ARMED)
     run(50, 0)
     isr_obj.sup.on_operator(CMD_START, 0, d.t)
-    run(3000, -8)                       # through the window, both segments
+    run(3000, -8)                       # the interlock closes the loop on the first tick                       # through the window, both segments
     d.tick(offset=400)                  # encoder jump -> FAULT
     run(20, 400)
     isr_obj.sup.on_operator(CMD_RESET, 0, d.t)

@@ -33,7 +33,9 @@ def test_start_stop_reset_and_rejections():
     s.on_servo_heartbeat(5, 0)
     assert not s.on_operator(CMD_START, 0, 0) and s.rejected == 1        # not armed
     s.on_operator(CMD_ARM, 0, 0)
-    assert s.on_operator(CMD_START, 0, 0) and s.state == RUNNING
+    assert s.on_operator(CMD_START, 0, 0) and s.state == ARMED and s.start_pending
+    s.go_running()                        # the ISR's interlock met
+    assert s.state == RUNNING and not s.start_pending
     assert s.on_operator(CMD_STOP, 0, 0) and s.state == ARMED
     assert s.on_operator(CMD_STOP, 0, 5) and s.state == FAULT and s.faults.active(F.OPERATOR_STOP)
     assert s.faults.first_us[F.OPERATOR_STOP] == 5
@@ -105,6 +107,8 @@ def test_auto_start_once():
     assert s.state == INIT               # no heartbeat yet
     s.on_servo_heartbeat(5, 100)
     s.poll(200)
+    assert s.state == ARMED and s.start_pending
+    s.go_running()
     assert s.state == RUNNING
     s.on_operator(CMD_STOP, 0, 300)
     s.poll(400)
