@@ -52,7 +52,17 @@ to Ki 0.5 halves λ (ζ up by √2) for the second half of the dwell, Kp 3 keeps
 the P share.  The output shift is configuration, because τ belongs to the
 amplifier: a stiffer servo allows a smaller S.  tests/test_firmware_loop.py
 closes the loop around a lagging servo model and shows S = 5 settling and
-S = 0 oscillating.
+S = 0 oscillating.  On the project's plant (plant/, MR-J2S-class position
+loop 70 rad/s with 50 % speed feed-forward) and the planner's image, three
+revolutions in lockstep give through the dwell of the last one
+(tests/test_firmware_closed_loop.py):
+
+    open loop           e in -15 .. -11 counts (the punch leaves BDC)
+    P, PD (S = 5)       -15 .. -11 (the weak P changes nothing)
+    piecewise S = 5     -1 .. 0    (the paper's ±1 count)
+    piecewise S = 6     -1 .. 0    (slower, twice the gain margin)
+    piecewise S = 4     -38 .. 17  (oscillating: S = 5 has ~6 dB margin)
+    piecewise S = 0     -47 .. -41
 
 The saturations are fixed.sat32 written out in line (a call per clamp would
 double the cost of a step in Python); tests check them against fixed.py.
