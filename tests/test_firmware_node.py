@@ -158,3 +158,30 @@ def test_press_firmware_process_writes_summary_on_sigterm(tmp_path):
     assert summ["state"] == "INIT" and "bad_image" in summ["faults"]["active"]
     assert summ["meta"]["stopped_by"] == "SIGTERM"
     assert "table image rejected" in err
+
+
+def test_real_time_mode_measures_isr_time_latency_and_late_ticks(tmp_path):
+    ch = f"fw-{uuid.uuid4()}"
+    fw_bus = can.Bus(interface="virtual", channel=ch)
+    plant = MiniPlant(ch)
+    params = dataclasses.replace(load_params(), auto_start=True)
+    node = FirmwareNode(fw_bus, IMAGE, params, DB, lockstep=False, out_dir=tmp_path / "rt")
+    plant.heartbeat()
+    for _ in range(300):
+        plant.send_sensor()
+        node.poll()
+        plant.collect()
+    summ = node.close()
+    fw_bus.shutdown()
+    plant.bus.shutdown()
+    recs = np.load(tmp_path / "rt" / "telemetry.npz")["records"]
+    assert len(recs) == 300 and (recs["isr_ns"] > 0).all()
+    assert (recs["latency_ns"] >= recs["isr_ns"]).all()
+    assert summ["isr_time"]["n"] == 300 and summ["latency"]["median_us"] >= summ["isr_time"]["median_us"]
+    period = summ["measured_period_us"]
+    assert period > 0
+    # a late tick: latency above deadline_pulses (1) measured periods (nominal before one is measured)
+    per = np.where(recs["period_us"] > 0, recs["period_us"], 300).astype(np.int64)
+    assert summ["deadline_misses"] == int((recs["latency_ns"] > per * 1000).sum())
+    timing = plant.of(0x281)
+    assert timing and CODEC.packer("ControllerTiming").unpack(timing[-1].data)[1] > 0   # IsrTimeWorst
