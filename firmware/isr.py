@@ -263,10 +263,8 @@ class Isr:
         if used and self.image_ok:
             r, uc, g, w = self.tab[k]
             e = r - y
-            if e > INT32_MAX:
-                e = INT32_MAX
-            elif e < INT32_MIN:
-                e = INT32_MIN
+            if not INT32_MIN <= e <= INT32_MAX:
+                e = INT32_MAX if e > 0 else INT32_MIN
             self.last_e = e
             if w and state == RUNNING and self.mode != MODE_OPEN:
                 if self.mode == MODE_PIECEWISE:
@@ -287,10 +285,8 @@ class Isr:
                 # corr = u * g / 2**(32+S), rounded half away from zero, saturated
                 c = u * g
                 c = (c + self.half) >> self.shift if c >= 0 else -((self.half - c) >> self.shift)
-                if c > INT32_MAX:
-                    c = INT32_MAX
-                elif c < INT32_MIN:
-                    c = INT32_MIN
+                if not INT32_MIN <= c <= INT32_MAX:
+                    c = INT32_MAX if c > 0 else INT32_MIN
                 corr = c
             # following error (RUNNING only)
             if state == RUNNING and (e > self.ferr_limit or -e > self.ferr_limit):
@@ -309,10 +305,8 @@ class Isr:
         if state == RUNNING or (state == ARMED and (not self.armed_hold or sup.start_pending)):
             if used:
                 target = uc + corr
-                if target > INT32_MAX:
-                    target = INT32_MAX
-                elif target < INT32_MIN:
-                    target = INT32_MIN
+                if not INT32_MIN <= target <= INT32_MAX:
+                    target = INT32_MAX if target > 0 else INT32_MIN
             else:
                 target = up_prev
             lim = self.rate * dk

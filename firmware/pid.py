@@ -134,67 +134,54 @@ class Pid:
         ±u_limit."""
         # 1. differences (saturating subtracts)
         de = e - self.e1
-        if de > INT32_MAX:
-            de = INT32_MAX
-        elif de < INT32_MIN:
-            de = INT32_MIN
+        if not INT32_MIN <= de <= INT32_MAX:
+            de = INT32_MAX if de > 0 else INT32_MIN
         dde = de - self.de1
-        if dde > INT32_MAX:
-            dde = INT32_MAX
-        elif dde < INT32_MIN:
-            dde = INT32_MIN
+        if not INT32_MIN <= dde <= INT32_MAX:
+            dde = INT32_MAX if dde > 0 else INT32_MIN
         # 2. P and D: Q16 x Q0 -> Q16, exact, saturated
         p = kp * de
-        if p > INT32_MAX:
-            p = INT32_MAX
-        elif p < INT32_MIN:
-            p = INT32_MIN
+        if not INT32_MIN <= p <= INT32_MAX:
+            p = INT32_MAX if p > 0 else INT32_MIN
         d = kd * dde
-        if d > INT32_MAX:
-            d = INT32_MAX
-        elif d < INT32_MIN:
-            d = INT32_MIN
-        flags = 0
+        if not INT32_MIN <= d <= INT32_MAX:
+            d = INT32_MAX if d > 0 else INT32_MIN
         # 3. integral separation
         if -eps <= e <= eps:
             i = ki * e
-            if i > INT32_MAX:
-                i = INT32_MAX
-            elif i < INT32_MIN:
-                i = INT32_MIN
+            if not INT32_MIN <= i <= INT32_MAX:
+                i = INT32_MAX if i > 0 else INT32_MIN
             flags = F_INTEGRAL
         else:
             i = 0
+            flags = 0
         # 4. anti-windup: no integral push into an active saturation
         u = self.u
         lim = self.u_limit
-        if i > 0 and (u >= lim or ext_sat > 0):
-            i = 0
-            flags |= F_I_HELD
-        elif i < 0 and (u <= -lim or ext_sat < 0):
-            i = 0
-            flags |= F_I_HELD
-        # 5. increment, saturated, then rate limited
+        if i > 0:
+            if u >= lim or ext_sat > 0:
+                i = 0
+                flags |= F_I_HELD
+        elif i < 0:
+            if u <= -lim or ext_sat < 0:
+                i = 0
+                flags |= F_I_HELD
+        # 5. increment in 64 bits, clamped to the rate limit (which is inside
+        #    int32, so this is also the int32 saturation)
         du = p + i + d
-        if du > INT32_MAX:
-            du = INT32_MAX
-        elif du < INT32_MIN:
-            du = INT32_MIN
         rl = self.du_limit
-        if du > rl:
-            du = rl
-            flags |= F_RATE
-        elif du < -rl:
-            du = -rl
+        if not -rl <= du <= rl:
+            du = rl if du > 0 else -rl
             flags |= F_RATE
         # 6. accumulate in 64 bits (C: int64_t), clamp to ±lim (inside int32)
         u += du
-        if u > lim:
-            u = lim
-            flags |= F_SAT_HI
-        elif u < -lim:
-            u = -lim
-            flags |= F_SAT_LO
+        if not -lim <= u <= lim:
+            if u > 0:
+                u = lim
+                flags |= F_SAT_HI
+            else:
+                u = -lim
+                flags |= F_SAT_LO
         self.e1 = e
         self.de1 = de
         self.u = u
