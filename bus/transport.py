@@ -1,0 +1,136 @@
+"""Opening a python-can bus from configuration (every ``press`` command that touches a bus).
+
+``open_bus(interface, channel, bitrate, **kwargs)`` resolves the bus
+configuration exactly as python-can does (``can.util.load_config``): the
+given arguments win, then ``can.rc``, the ``CAN_INTERFACE`` /
+``CAN_CHANNEL`` / ``CAN_BITRATE`` / ``CAN_CONFIG`` (JSON) environment
+variables, then the ``[default]`` section of the config files (on Linux
+``~/can.conf``, ``/etc/can.conf``, ``~/.can``, ``~/.canrc``; later ones
+win) or of ``config_file``; an argument given as ``None`` is simply not
+given.
+Then, for the ``socketcand`` interface only, the defaults of our loopback hub
+are filled in where nothing configured them: host 127.0.0.1, port 29536,
+channel ``can0``, ``tcp_tune=True`` (TCP_NODELAY; without it Nagle's
+algorithm and delayed ACKs add up to ~40 ms to small frames).
+
+Supported and tested: ``virtual`` (in-process), ``socketcand`` (``press hub``
+or a real socketcand daemon), ``socketcan`` (vcan0/can0 where the kernel has
+AF_CAN; this project's CI machine has not, so those tests skip with the
+reason).  Any other python-can interface works by construction: its options
+pass through ``**kwargs`` / ``--bus-kwargs``.
+
+``add_bus_arguments(parser)`` adds python-can's own CLI options
+(``-i/--interface``, ``-c/--channel``, ``-b/--bitrate``, ``--fd``,
+``--data-bitrate``, ``--timing``, ``--bus-kwargs KEY=VALUE ...``; the same
+as ``python -m can.logger``), and ``bus_from_args(args)`` opens the bus
+from the parsed namespace.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import socket
+from typing import Any
+
+import can
+import can.cli
+import can.util
+
+from rig.schema import ConfigError
+
+DEFAULT_SOCKETCAND_HOST = "127.0.0.1"
+DEFAULT_SOCKETCAND_PORT = 29536
+DEFAULT_SOCKETCAND_CHANNEL = "can0"
+
+_ORIGIN = "python-can bus configuration"
+_NAMESPACE_KEYS = ("interface", "channel", "bitrate", "fd", "data_bitrate", "timing", "can_filters")
+
+
+def resolve_bus_config(interface: str | None = None, channel: Any = None, bitrate: int | None = None, *,
+                       context: str | None = None, config_file: str | None = None, **kwargs: Any) -> dict:
+    """The keyword arguments ``can.Bus`` will get (see the module docstring)."""
+    given: dict[str, Any] = {k: v for k, v in kwargs.items() if v is not None}
+    for key, value in (("interface", interface), ("channel", channel), ("bitrate", bitrate)):
+        if value is not None:
+            given[key] = value
+    try:
+        cfg = dict(can.util.load_config(path=config_file, config=given, context=context))
+    except can.CanInterfaceNotImplementedError as exc:
+        if given.get("interface") is None and "None" in str(exc):
+            raise ConfigError(
+                _ORIGIN, "interface",
+                "no CAN interface given: pass -i/--interface (e.g. -i socketcand for `press hub`, -i virtual), "
+                "set CAN_INTERFACE, or add an `interface =` line to the [default] section of ~/.canrc") from None
+        raise ConfigError(_ORIGIN, "interface",
+                          f"{exc} (allowed: {', '.join(sorted(can.VALID_INTERFACES))})") from None
+    except (ValueError, TypeError) as exc:
+        raise ConfigError(_ORIGIN, "", str(exc)) from None
+    if cfg.get("interface") == "socketcand":
+        cfg.setdefault("host", DEFAULT_SOCKETCAND_HOST)
+        cfg.setdefault("port", DEFAULT_SOCKETCAND_PORT)
+        cfg.setdefault("tcp_tune", True)
+        if cfg.get("channel") is None:
+            cfg["channel"] = DEFAULT_SOCKETCAND_CHANNEL
+    return cfg
+
+
+def open_bus(interface: str | None = None, channel: Any = None, bitrate: int | None = None, **kwargs: Any
+             ) -> can.BusABC:
+    """Open a python-can Bus; ``None`` arguments fall back to python-can's configuration.
+
+    Extra keyword arguments go to the interface (``host``/``port`` for
+    socketcand, ``receive_own_messages`` for virtual ...); ``context`` and
+    ``config_file`` select a section / file of python-can's configuration.
+    """
+    cfg = resolve_bus_config(interface, channel, bitrate, **kwargs)
+    cfg.pop("context", None)
+    cfg.pop("config_file", None)
+    if cfg.get("interface") == "socketcand":
+        _quiet_socketcand_client()
+    try:
+        return can.Bus(**cfg)
+    except (can.CanInterfaceNotImplementedError, ImportError) as exc:
+        raise ConfigError(_ORIGIN, "interface", f"{cfg.get('interface')}: {exc}") from None
+    except TimeoutError as exc:  # socketcand: nobody listening (python-can retries for 10 s)
+        where = f"{cfg.get('host')}:{cfg.get('port')}"
+        raise ConnectionError(f"cannot reach a socketcand server at {where} (is `press hub` running?): {exc}"
+                              ) from None
+
+
+def _quiet_socketcand_client() -> None:
+    """python-can's socketcand client logs a WARNING for every TCP read that
+    ends inside a frame ("Got incomplete message"), which is normal stream
+    behaviour and would flood stderr at thousands of frames/s.  Raise that
+    logger to ERROR unless the user configured its level."""
+    lg = logging.getLogger("can.interfaces.socketcand.socketcand")
+    if lg.level == logging.NOTSET:
+        lg.setLevel(logging.ERROR)
+
+
+def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add python-can's bus options (-i/-c/-b, --fd, --timing, --bus-kwargs ...)."""
+    can.cli.add_bus_arguments(parser)
+
+
+def bus_from_args(args: argparse.Namespace, **overrides: Any) -> can.BusABC:
+    """Open the bus described by ``add_bus_arguments``' options (absent ones fall back)."""
+    kw: dict[str, Any] = {}
+    for key in _NAMESPACE_KEYS:
+        if getattr(args, key, None) is not None:
+            kw[key] = getattr(args, key)
+    kw.update(getattr(args, "bus_kwargs", None) or {})
+    kw.update(overrides)
+    return open_bus(**kw)
+
+
+def af_can_available() -> tuple[bool, str]:
+    """Whether this kernel offers SocketCAN (AF_CAN raw sockets), and why not."""
+    if not hasattr(socket, "AF_CAN"):
+        return False, "this Python has no socket.AF_CAN (not Linux?)"
+    try:
+        s = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
+    except OSError as exc:
+        return False, f"the kernel refuses AF_CAN sockets ({exc.strerror}); load the can/can_raw/vcan modules"
+    s.close()
+    return True, ""
