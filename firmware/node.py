@@ -374,8 +374,15 @@ class FirmwareNode:
             return {"median_us": float(np.median(a)) / 1000, "p99_us": float(np.percentile(a, 99)) / 1000,
                     "max_us": float(a.max()) / 1000, "n": int(len(a))}
 
+        if len(recs) > 1:   # inter-arrival of the sensor frames (wrapped µs stamps)
+            dt = ((np.diff(recs["t_us"].astype(np.int64)) + (1 << 31)) % (1 << 32)) - (1 << 31)
+            inter = {"median_us": float(np.median(dt)), "p99_us": float(np.percentile(dt, 99)),
+                     "max_us": float(dt.max()), "min_us": float(dt.min())}
+        else:
+            inter = None
         return {
             "state": STATE_NAMES[self.sup.state],
+            "inter_arrival": inter,
             "mode": MODE_NAMES[self.isr.mode],
             "faults": self.isr.faults.snapshot(),
             "servo_fault_codes": sorted(self.servo_fault_codes),
