@@ -6,37 +6,13 @@ import argparse
 import sys
 from pathlib import Path
 
+from bus.transport import add_bus_arguments, bus_from_args
 from rig.config import REPO_ROOT
 from rig.schema import ConfigError
 
 from .config import DEFAULT_CONTROLLER, build_params, check_against_image, load_controller
 
 DEFAULT_IMAGE = "out/plan/sheet_forging.img"
-
-
-def _add_bus_arguments(p: argparse.ArgumentParser) -> None:
-    try:
-        from bus.transport import add_bus_arguments
-    except ModuleNotFoundError as exc:
-        if exc.name != "bus.transport":
-            raise
-        # bus/transport.py not there yet: python-can's own three options
-        p.add_argument("-i", "--interface", default="virtual", help="python-can interface (default: %(default)s)")
-        p.add_argument("-c", "--channel", default="press", help="python-can channel (default: %(default)s)")
-        p.add_argument("-b", "--bitrate", type=int, default=1_000_000, help="bit rate (default: %(default)s)")
-        return
-    add_bus_arguments(p)
-
-
-def _open_bus(args):
-    try:
-        from bus.transport import bus_from_args
-    except ModuleNotFoundError as exc:
-        if exc.name != "bus.transport":
-            raise
-        import can
-        return can.Bus(interface=args.interface, channel=args.channel, bitrate=args.bitrate)
-    return bus_from_args(args)
 
 
 def register(sub) -> None:
@@ -54,7 +30,7 @@ def register(sub) -> None:
     p.add_argument("--auto-start", action="store_true", help="arm and start without an operator station")
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     p.add_argument("--max-ticks", type=int, default=None, help="stop after this many sensor frames")
-    _add_bus_arguments(p)
+    add_bus_arguments(p)
     p.set_defaults(func=cmd_firmware)
 
     v = sub.add_parser("firmware-vectors", help="export fixed-point test vectors (CSV) for a C port")
@@ -94,7 +70,7 @@ def cmd_firmware(args) -> int:
     else:
         check_against_image(params, image.n)
     db = load_database(args.dbc or DEFAULT_DBC)
-    bus = _open_bus(args)
+    bus = bus_from_args(args)
     try:
         node = FirmwareNode(bus, image, params, db, lockstep=args.lockstep,
                             measure=True if args.measure else None, out_dir=args.out, image_error=err,
