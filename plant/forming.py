@@ -90,7 +90,3 @@ class Workpiece:
             self.plastic_mm = q
             self.yield_n = fp * (q / pf) ** n
         return f
-
-    def deflection_mm(self, force_n: float) -> float:
-        """How far the frame lets the punch stand above the rigid linkage."""
-        return force_n / self.p.frame_stiffness_n_per_mm

@@ -8,7 +8,8 @@ virtual work gives the generalised forces on the two inputs:
     crank:  Q_theta = F_y dy/dtheta1   (N m; dy/dtheta1 in m/rad)
     slider: Q_s     = F_y dy/ds        (N, in +s; dy/ds about -0.30 through the dwell)
 
-The crank drive sees the load torque T_L = -Q_theta; the slider sees
+The frame's stiffness k_f lives with the blank it is in series with
+(plant/forming.py).  The crank drive sees the load torque T_L = -Q_theta; the slider sees
 F_s = m_s g + Q_s (its own weight acts along the vertical guide, +s).  The
 Jacobian is the rigid linkage's: the frame's deflection (F / k_f at the
 punch, tenths of a millimetre against link lengths of 175..690 mm) does not
@@ -26,14 +27,12 @@ G = 9.80665
 
 @dataclass(frozen=True)
 class FrameParams:
-    stiffness_n_per_mm: float
     ram_weight_n: float
     slider_weight_n: float
 
     @classmethod
     def from_machine(cls, machine) -> "FrameParams":
-        return cls(machine.frame.stiffness_kn_per_mm * 1e3, machine.frame.ram_mass_kg * G,
-                   machine.ballscrew.slider_mass_kg * G)
+        return cls(machine.frame.ram_mass_kg * G, machine.ballscrew.slider_mass_kg * G)
 
 
 def crank_load_torque(params: FrameParams, forming_n: float, dy_dtheta_mm: float) -> float:

@@ -57,7 +57,7 @@ from .amplifier import DISABLED, ENABLED, QUICK_STOP, Amplifier, AmplifierParams
 from .ballscrew import ScrewParams, ScrewSlider
 from .crank_drive import CrankDrive, CrankDriveParams
 from .forming import Workpiece, WorkpieceParams
-from .frame import FrameParams
+from .frame import FrameParams, crank_load_torque, slider_force
 from .mechanism import Mechanism, as_built_mechanism, nominal_mechanism, scalar_kernel
 from .sensors import REV_COUNTER_MODULO, CrankEncoder, LinearEncoder, SensorReading
 
@@ -130,7 +130,6 @@ class PlantParams:
             p,
             mechanism=nominal_mechanism(machine),
             screw=replace(p.screw, half_backlash_mm=0.0),
-            frame=replace(p.frame, stiffness_n_per_mm=math.inf),
             workpiece=WorkpieceParams.from_machine(machine, frame_stiffness_n_per_mm=math.inf),
             noise_rms_mm=0.0,
             command_latency_s=0.0,
@@ -161,7 +160,7 @@ class PressPlant:
         #: pulse (the punch moves < 0.1 mm per pulse): the force is exactly 0
         #: and is not evaluated.
         self._contact_above = P.workpiece.y_top_mm + CONTACT_GUARD_MM
-        self.kf = P.frame.stiffness_n_per_mm
+        self.kf = P.workpiece.frame_stiffness_n_per_mm
         self.r_mm = P.screw.r_mm
         self.rad_per_cu = P.amplifier.rad_per_cu
         self._latency = P.command_latency_s
@@ -239,7 +238,7 @@ class PressPlant:
         # 2. crank
         t0, w0 = self.t, self.crank.omega
         fp = P.frame
-        tl = -(self.forming_force_n - fp.ram_weight_n) * self.dy_dtheta * 1e-3
+        tl = crank_load_torque(fp, self.forming_force_n, self.dy_dtheta)
         t1 = t0 + self.crank.advance_angle(self.dtheta, tl)
         # 3-4. servo samples up to t1, partial step to the pulse
         if P.ideal_servo:
@@ -262,7 +261,7 @@ class PressPlant:
         fp = self.params.frame
         sc = self.screw
         f = self.work.force(y0 + jt_w * (tn - t0) + js * (sc.s - s0)) if y0 < self._contact_above else 0.0
-        self._fs = fp.slider_weight_n + (f - fp.ram_weight_n) * js
+        self._fs = slider_force(fp, f, js)
         self._u = self.amp.sample(tn, sc.x, sc.w)
         self._brake = self.amp.mode == DISABLED
 
@@ -291,7 +290,7 @@ class PressPlant:
     def _samples_fast(self, t1, t0, y0, s0, jt_w, js) -> None:
         """Step 3 with the common case inlined on local variables: amplifier
         enabled, slider on a flank, brake off.  The same arithmetic, in the
-        same order, as ``Amplifier.sample`` (ENABLED branch),
+        same order, as ``Amplifier.sample`` (ENABLED branch), ``frame.slider_force``,
         ``Workpiece.force``, ``ScrewSlider.step`` and ``ScrewSlider.peek``
         (contact): tests prove the trace equal to ``_samples`` bit for bit.
         Anything else (quick stop, brake, flight, following error, the
