@@ -250,11 +250,12 @@ class Isr:
             if used:
                 self.k_prev = k
                 self.y_prev = y
-                self.have_prev = True
                 self.last_arrival = now_us
-                sup.sensor_seen = True
                 sup.sensor_last_us = now_us
                 sup.last_k = k
+                if not self.have_prev:
+                    self.have_prev = True
+                    sup.sensor_seen = True
                 flags = F_USED
         state = sup.state                       # a latch above may have moved it to FAULT
         up_prev = self.up_prev
@@ -296,7 +297,7 @@ class Isr:
                 elif ((now_us - self.ferr_t0) & 0xFFFFFFFF) > self.ferr_time_us:
                     sup.latch(F_FERR, k, now_us)
                     state = sup.state
-            else:
+            elif self.ferr_on:
                 self.ferr_on = False
         # 4. the slider target
         enable = 1
