@@ -68,9 +68,9 @@ FAULTS: tuple[FaultInfo, ...] = (
               "a valid ServoStatus (0x182) with Fault = 1 (its FaultCode goes to the summary)",
               "-"),
     FaultInfo(BAD_IMAGE, "bad_image", "FaultBadImage",
-              "the table image failed to load or verify (CRC-32, version, size, Q formats, "
-              "crank pulses per revolution); the controller stays in INIT and refuses to arm",
-              "node.image"),
+              "the table image failed to load or verify (table_image.py: CRC-32, magic, version, size, "
+              "Q formats, index offset, soft limits); the controller stays in INIT and refuses to arm",
+              "press firmware --image"),
     FaultInfo(COMMAND_SPOOF, "command_spoof", "FaultCommandSpoof",
               "a ServoCommand (0x020) arrived that this node did not send: a second "
               "controller or a babbling node is commanding the servo",
