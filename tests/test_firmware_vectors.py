@@ -75,3 +75,11 @@ def test_export_is_deterministic(tmp_path):
     a = [p.read_bytes() for p in export(tmp_path / "a", seed=9, count=50)]
     b = [p.read_bytes() for p in export(tmp_path / "b", seed=9, count=50)]
     assert a == b
+
+
+def test_press_commands(tmp_path, capsys):
+    from rig.cli import main
+    assert main(["firmware-vectors", "--out", str(tmp_path), "--count", "20"]) == 0
+    assert (tmp_path / "fixed_ops.csv").is_file() and (tmp_path / "pid_steps.csv").is_file()
+    assert main(["firmware-golden"]) == 0
+    assert "matches" in capsys.readouterr().out
