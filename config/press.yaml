@@ -89,6 +89,12 @@ servo_command:
   # Slider soft limits enforced by the controller (slider coordinate s).
   slider_min_mm: -5.0
   slider_max_mm: 62.0
+  # The command sent at crank pulse k takes effect over the next pulse period
+  # (two CAN frames and the ISR, then the amplifier's ramp over one command
+  # period): its feed-forward is the slider position planned for pulse
+  # k + lead_pulses.  Without it the slider trails the plan by one pulse
+  # (10.5 um at the punch through the dwell on the ideal plant).
+  lead_pulses: 1
 
 # ---------------------------------------------------------------------------
 # Plant dynamics (plant/): what the simulator needs beyond the drives' data.

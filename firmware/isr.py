@@ -135,7 +135,7 @@ class Isr:
         # collaborators
         "sup", "faults", "pid", "ring", "rec",
         # state
-        "mode", "seq", "k_prev", "y_prev", "have_prev", "up_prev", "loop_was_on",
+        "mode", "seq", "k_prev", "y_prev", "have_prev", "up_prev", "up_valid", "loop_was_on",
         "ext_sat", "e2e_hist", "ferr_on", "ferr_t0", "servo_actual", "servo_actual_valid",
         "last_e", "last_arrival", "image_ok",
     )
@@ -185,6 +185,7 @@ class Isr:
         self.y_prev = 0
         self.have_prev = False
         self.up_prev = 0
+        self.up_valid = False
         self.loop_was_on = False
         self.ext_sat = 0
         self.e2e_hist = 0
@@ -300,6 +301,10 @@ class Isr:
             elif self.ferr_on:
                 self.ferr_on = False
         # 4. the slider target
+        if not self.up_valid:
+            # Nothing sent yet (armed before the first tick): the rate limit
+            # starts where the servo is, else on the plan -- never at 0.
+            up_prev = self.servo_actual if self.servo_actual_valid else uc
         enable = 1
         qs = 0
         ext = 0
@@ -355,6 +360,7 @@ class Isr:
         # anti-windup feedback in PID direction: g < 0 flips it
         self.ext_sat = -ext if g < 0 else ext
         self.up_prev = target
+        self.up_valid = True
         if enable:
             flags |= F_ENABLE
         if qs:

@@ -34,7 +34,10 @@ verifies it and refuses to arm on a bad one.  Layout, all little endian:
     end-4   4     CRC-32 (zlib/IEEE 802.3) of every preceding byte
 
 Entry k belongs to crank count k (counted from the index pulse), i.e. crank
-pulse p = (k + index_offset_pulses) mod n after TDC.  The CRC, the version
+pulse p = (k + index_offset_pulses) mod n after TDC.  r(k) is the reference
+for the reading of pulse k; u_c(k) and g(k) are planned for the pulse the
+command sent at k takes effect at (k + the machine's servo_command.lead_pulses,
+one pulse by default), since the command acts over the next pulse period.  The CRC, the version
 and the size are checked on load; any mismatch raises ImageError.
 """
 

@@ -85,14 +85,19 @@ class Plan:
         return (np.asarray(p) - ce.index_offset_pulses) % ce.pulses_per_rev
 
     def table_arrays(self):
-        """(r(k) counts, u_c(k) servo command units, g(k) Q16.16) by crank count."""
+        """(r(k) counts, u_c(k) servo command units, g(k) Q16.16) by crank count.
+
+        r(k) is the punch reference at pulse k (compared with the reading of
+        pulse k); u_c(k) and g(k) belong to the pulse the command takes effect
+        at, k + servo_command.lead_pulses."""
         m = self.machine
         le = m.linear_encoder
+        lead = m.servo_command.lead_pulses
         units_per_mm = m.servo_command.units_per_motor_rev / m.ballscrew.lead_mm
         r = counts_from_mm(self.y_ref_pulse, le.zero_position_mm, le.mm_per_count)
-        uc = np.round(self.s_pulse * units_per_mm).astype(np.int64)
-        g = np.round((1.0 / self.dy_ds_pulse) * le.mm_per_count * units_per_mm * 65536.0).astype(np.int64)
-        return self._by_count(r), self._by_count(uc), self._by_count(g)
+        uc = np.round(np.roll(self.s_pulse, -lead) * units_per_mm).astype(np.int64)
+        g = np.round(np.roll(1.0 / self.dy_ds_pulse, -lead) * le.mm_per_count * units_per_mm * 65536.0)
+        return self._by_count(r), self._by_count(uc), self._by_count(g.astype(np.int64))
 
     def image(self, profile_path, machine_path) -> TableImage:
         m = self.machine

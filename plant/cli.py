@@ -37,6 +37,9 @@ def register(sub) -> None:
                         "deadline (default: %(default)s)")
     p.add_argument("--ideal", action="store_true",
                    help="the ideal plant: nominal linkage, rigid frame, no backlash, ideal servo, no noise")
+    p.add_argument("--linger", action="store_true",
+                   help="after the last cycle write the trace, print 'cycles done' and stay on the bus until "
+                        "SIGINT/SIGTERM before announcing NMT Stopped (the rig stops the controller first)")
     p.add_argument("--out", default=DEFAULT_OUT, help="trace.npz and summary.json directory (default: %(default)s)")
     try:
         from bus.transport import add_bus_arguments
@@ -87,7 +90,7 @@ def cmd_plant(args: argparse.Namespace) -> int:
     try:
         node = PlantNode(bus, plant, db, mode=args.mode, cycles=args.cycles, deadline_s=args.deadline_ms / 1e3,
                          out_dir=args.out, meta=meta)
-        rc = node.run(duration_s=args.duration)
+        rc = node.run(duration_s=args.duration, linger=args.linger)
     finally:
         bus.shutdown()
     s = node.summary()

@@ -42,6 +42,7 @@ from __future__ import annotations
 import json
 import math
 import signal
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -314,10 +315,16 @@ class PlantNode:
             p.advance()
             self._after_advance()
 
-    def run(self, duration_s: float | None = None) -> int:
+    def run(self, duration_s: float | None = None, linger: bool = False) -> int:
         """Blocking loop until SIGINT/SIGTERM, ``duration_s`` (wall) or the
         configured cycles; always closes.  Returns 0, or 1 when the amplifier
-        ended in a fault."""
+        ended in a fault.
+
+        ``linger``: after the last cycle, write the trace and summary, print
+        ``press plant: cycles done`` and stay on the bus, silent, until
+        SIGINT/SIGTERM; only then announce NMT Stopped.  The rig uses it to
+        stop the controller before the press, as an operator would, so the
+        controller does not see its amplifier stop under it."""
         old = {}
 
         def stop(signum, frame):  # noqa: ARG001
@@ -348,6 +355,11 @@ class PlantNode:
                 self.poll()
             if self.done:
                 self.meta.setdefault("stopped_by", "cycles")
+                if linger:
+                    self._write_outputs(self.summary())
+                    print("press plant: cycles done", file=sys.stderr, flush=True)
+                    while not self.stop_requested:
+                        self.bus.recv(timeout=0.05)  # drain; the press is stopped
         except BaseException as exc:
             self.meta["stopped_by"] = f"exception: {type(exc).__name__}: {exc}"
             raise
@@ -401,6 +413,10 @@ class PlantNode:
         except Exception as exc:  # the bus may be gone; the trace must still be written
             self.meta["final_heartbeat_error"] = f"{type(exc).__name__}: {exc}"
         summary = self.summary()
+        self._write_outputs(summary)
+        return summary
+
+    def _write_outputs(self, summary: dict[str, Any]) -> None:
         if self.out_dir:
             self.out_dir.mkdir(parents=True, exist_ok=True)
             self.trace.write(self.out_dir / "trace.npz", meta={k: v for k, v in summary.items()
@@ -408,7 +424,6 @@ class PlantNode:
             tmp = self.out_dir / "summary.json.tmp"
             tmp.write_text(json.dumps(summary, indent=2, default=_json_default))
             tmp.replace(self.out_dir / "summary.json")
-        return summary
 
     def __enter__(self) -> "PlantNode":
         return self

@@ -205,6 +205,7 @@ MACHINE_SCHEMA = Map(
                     "units_per_motor_rev": Int(lo=1, hi=1 << 24, unit="units/rev"),
                     "slider_min_mm": Num(lo=-500.0, hi=500.0, unit="mm"),
                     "slider_max_mm": Num(lo=-500.0, hi=500.0, unit="mm"),
+                    "lead_pulses": Int(lo=0, hi=100, unit="pulses"),
                 }
             ),
             rule=_command_rule,

@@ -249,7 +249,7 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
         plant_argv = press_argv(
             "plant", "--machine", str(spec.machine), "--mode", spec.mode, "--cycles", f"{spec.cycles:g}",
             "--seed", str(seed), "--slider-mm", f"{start_slider:.6f}", "--out", str(run_dir / "plant"),
-            "--deadline-ms", f"{spec.deadline_ms:g}",
+            "--deadline-ms", f"{spec.deadline_ms:g}", "--linger",
             *(["--rpm", f"{spec.rpm:g}"] if spec.rpm else []), *bus_args,
         )
         plant = nodes.start("plant", plant_argv)
@@ -262,19 +262,20 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
             bar = tqdm(total=total, unit="pulse", desc="press run", file=sys.stderr, leave=False,
                        mininterval=0.25, dynamic_ncols=True)
         shown = 0
-        while plant.alive():
-            dead = [n for n in nodes.dead(ignore=("plant",))]
+        # The plant lingers after its last cycle: stop the controller first
+        # (as an operator would), then the press.
+        while "cycles done" not in plant.tail(3):
+            dead = nodes.dead()
             if dead:
                 n = dead[0]
                 raise RunFailed(f"{n.name} died (status {n.returncode}) during the run:\n{n.tail()}")
             if bar is not None and watcher.sensor_frames > shown:
                 bar.update(min(watcher.sensor_frames, total) - shown)
                 shown = min(watcher.sensor_frames, total)
-            time.sleep(0.1)
+            time.sleep(0.01)
         if bar is not None:
+            bar.update(total - shown)
             bar.close()
-        if plant.returncode != 0:
-            raise RunFailed(f"plant exited with status {plant.returncode}:\n{plant.tail()}")
         status = {"status": "completed", "reason": None}
     except KeyboardInterrupt:
         interrupted = True
@@ -289,7 +290,7 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
     finally:
         # 5. stop everything (plant first if still running, then firmware, then the hub)
         exit_codes = {}
-        for name in ("plant", "firmware"):
+        for name in ("firmware", "plant"):
             for n in nodes.nodes:
                 if n.name == name:
                     exit_codes[name] = nodes.stop(n, grace_s=10.0)

@@ -156,6 +156,8 @@ def test_image_round_trip_and_refusals(the_plan, tmp_path):
     le = the_plan.machine.linear_encoder
     assert back.ref[k] == counts_from_mm(the_plan.y_ref_pulse[p], le.zero_position_mm, le.mm_per_count)
     assert p * 0.036 == pytest.approx(180.0)
+    lead = the_plan.machine.servo_command.lead_pulses
+    assert back.uc[k] == round(the_plan.s_pulse[(p + lead) % img.n] * 131072 / 10.0)
     # Refusals: CRC, version, size, truncation.
     bad = bytearray(blob)
     bad[200] ^= 0x01
@@ -180,7 +182,8 @@ def test_gain_table_is_ds_dy_in_command_units(the_plan):
     img = the_plan.image(DEFAULT_PROFILE, DEFAULT_MACHINE)
     p = (np.arange(img.n) + img.index_offset_pulses) % img.n
     g = np.array(img.gain) / 65536.0
-    expect = (1.0 / the_plan.dy_ds_pulse[p]) * 0.02 * (131072 / 10.0)
+    lead = the_plan.machine.servo_command.lead_pulses
+    expect = (1.0 / the_plan.dy_ds_pulse[(p + lead) % img.n]) * 0.02 * (131072 / 10.0)
     assert np.abs(g - expect).max() <= 1.0 / 65536
     assert np.all(g < 0)   # slider down -> punch up everywhere
 

@@ -119,16 +119,18 @@ def test_ideal_plant_keeps_the_punch_on_the_reference(machine, tables):
     plan_, r, uc = tables
     params = PlantParams.ideal_from_machine(machine, slider_mm=start_slider(machine, uc))
     # The command answering pulse k is reached about one pulse later (the
-    # amplifier's one-period interpolation): with u_c(k) the ideal servo is
-    # one pulse behind, with u_c(k+1) it is on the plan.
-    for look, tol_um in ((1, 0.1), (0, 15.0)):
+    # amplifier's one-period interpolation).  The image's u_c(k) already
+    # leads by servo_command.lead_pulses (1): sent as is, the ideal servo is
+    # on the plan; one pulse late (look -1, no lead), it is one pulse behind.
+    assert machine.servo_command.lead_pulses == 1
+    for look, tol_um in ((0, 0.1), (-1, 15.0)):
         a = run_open_loop(params, uc, cycles=2, look_ahead=look)
         y_ref = plan_.y_ref_pulse[a[:, 0].astype(int)]
         err_um = (a[:, 2] - y_ref) * 1e3
         assert np.abs(err_um).max() < tol_um
         counts = a[:, 3].astype(int) - np.array(r)[a[:, 1].astype(int)]
         assert np.abs(counts).max() <= 1              # within quantisation
-        if look == 1:
+        if look == 0:
             # on the reference's count except where the reference itself sits
             # within 0.1 um of a count boundary
             le = machine.linear_encoder
