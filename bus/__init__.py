@@ -1,0 +1,15 @@
+"""The CAN layer: message database, codec, end-to-end protection, transports, hub, bus load, logging.
+
+Modules (each states its own contracts):
+
+* ``bus.dbc``        where config/press.dbc lives, ``load_database()``, attribute accessors
+* ``bus.codec``      hot-path pack/unpack generated from the DBC (raw ints), checked encode/decode
+* ``bus.e2e``        CRC8 SAE-J1850 + alive counter: ``Protector``, ``Checker``, state machine
+* ``bus.transport``  ``open_bus()`` / ``add_bus_arguments()`` / ``bus_from_args()`` (python-can config)
+* ``bus.hub``        the loopback socketcand hub (``press hub``)
+* ``bus.busload``    bus load and worst-case response times (``press busload``)
+* ``bus.recorder``   logging with python-can writers (``press record``) and log -> CSV (``press decode``)
+* ``bus.peer``       verifying exchange and echo nodes (acceptance test, benchmarks, link checks)
+* ``bus.config``     config/bus.yaml schema
+* ``bus.cli``        the ``press`` subcommands above
+"""

@@ -217,8 +217,9 @@ class _SignalCheck:
         scale = s.conversion.scale
         self.tol = abs(scale) * 1e-6
         self.choices = s.conversion.choices or {}
-        # The DBC range in raw units, for error messages (cantools checks the
-        # scaled value; this is the same set of integers).
+        # The DBC range in raw units (cantools checks the scaled value with a
+        # tolerance of |scale|*1e-6, i.e. 1e-6 raw units: the same set of
+        # integers; tests/test_bus_codec.py checks both sides of every bound).
         lo, hi = self.bit_lo, self.bit_hi
         if scale:
             bounds = []
@@ -232,6 +233,9 @@ class _SignalCheck:
         self.lo_raw, self.hi_raw = lo, hi
 
     def to_raw(self, value: Any, scaling: bool, strict: bool) -> int:
+        if not scaling and type(value) is int:  # fast path: integer bounds equal cantools' scaled rule
+            if (self.lo_raw <= value <= self.hi_raw) if strict else (self.bit_lo <= value <= self.bit_hi):
+                return value
         if isinstance(value, str) or (not isinstance(value, (int, float)) and hasattr(value, "value")):
             try:
                 raw = self.conv.choice_to_number(str(value))
