@@ -184,6 +184,7 @@ def _cmd_decode(args: argparse.Namespace) -> int:
 
     cfg = _cfg(args)
     db = load_database(args.dbc or cfg.dbc)
+    e2e = cfg.e2e.to_dict()
     src = Path(args.log)
     if not src.is_file():
         raise ConfigError(src, "", "log file not found")
@@ -191,9 +192,9 @@ def _cmd_decode(args: argparse.Namespace) -> int:
         if args.output:
             Path(args.output).parent.mkdir(parents=True, exist_ok=True)
             with open(args.output, "w", newline="", encoding="utf-8") as out:
-                s = decode_log(src, db, out, scaling=not args.raw, decode_choices=args.choices)
+                s = decode_log(src, db, out, scaling=not args.raw, decode_choices=args.choices, e2e_options=e2e)
         else:
-            s = decode_log(src, db, sys.stdout, scaling=not args.raw, decode_choices=args.choices)
+            s = decode_log(src, db, sys.stdout, scaling=not args.raw, decode_choices=args.choices, e2e_options=e2e)
     except ValueError as exc:  # python-can: unknown suffix / unreadable format
         raise ConfigError(src, "", f"cannot read log: {exc}") from None
     print(f"press decode: {src}: {s}" + (f" -> {args.output}" if args.output else ""), file=sys.stderr)

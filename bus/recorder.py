@@ -20,9 +20,12 @@ Recording (``BusLog``, ``record``):
 
 Decoding (``decode_log``): any format ``can.LogReader`` reads, decoded
 with cantools against the DBC into one CSV row per frame:
-``timestamp, channel, arbitration_id, extended, message, dlc, data, error``
+``timestamp, channel, arbitration_id, extended, message, dlc, data, e2e, error``
 followed by one column per ``Message.Signal`` of the DBC (empty where the
-frame is another message).  Frames the DBC does not know keep their raw
+frame is another message).  ``e2e`` is the receiver-side E2E status
+(bus.e2e ``Checker``, one per protected message, fed in log order) of
+frames whose message has an ``E2EDataID``: OK, REPEATED, OK_SOME_LOST,
+WRONG_SEQUENCE or CRC_ERROR.  Frames the DBC does not know keep their raw
 data with an empty message column; error and remote frames are counted and
 skipped.
 """
@@ -238,7 +241,7 @@ class DecodeSummary:
                 f"{self.errors} decode errors, {self.skipped} error/remote frames skipped")
 
 
-BASE_COLUMNS = ["timestamp", "channel", "arbitration_id", "extended", "message", "dlc", "data", "error"]
+BASE_COLUMNS = ["timestamp", "channel", "arbitration_id", "extended", "message", "dlc", "data", "e2e", "error"]
 
 
 def signal_columns(db: Database) -> list[str]:
@@ -246,8 +249,17 @@ def signal_columns(db: Database) -> list[str]:
 
 
 def decode_log(log_path: str | Path, db: Database, out: IO[str], *, scaling: bool = True,
-               decode_choices: bool = False) -> DecodeSummary:
-    """Write the CSV described in the module docstring; returns the counts."""
+               decode_choices: bool = False, e2e_options: dict | None = None) -> DecodeSummary:
+    """Write the CSV described in the module docstring; returns the counts.
+
+    ``e2e_options``: keyword arguments of the E2E checkers (max_delta_counter,
+    n_valid, m_errors, window), e.g. config/bus.yaml's ``e2e`` section.
+    """
+    from .dbc import e2e_data_id
+    from .e2e import checker_for
+
+    checkers = {(m.frame_id, bool(m.is_extended_frame)): checker_for(m, **(e2e_options or {}))
+                for m in db.messages if e2e_data_id(m) is not None}
     cols = BASE_COLUMNS + signal_columns(db)
     w = csv.writer(out, lineterminator="\n")
     w.writerow(cols)
@@ -267,9 +279,14 @@ def decode_log(log_path: str | Path, db: Database, out: IO[str], *, scaling: boo
             "message": "",
             "dlc": msg.dlc,
             "data": data.hex().upper(),
+            "e2e": "",
             "error": "",
         }
-        m = by_id.get((msg.arbitration_id, bool(msg.is_extended_id)))
+        key = (msg.arbitration_id, bool(msg.is_extended_id))
+        m = by_id.get(key)
+        chk = checkers.get(key)
+        if chk is not None:
+            row["e2e"] = chk.check(data).name
         if m is None:
             summary.unknown += 1
         else:

@@ -86,6 +86,7 @@ def test_log_round_trip_through_logreader_and_cantools(tmp_path, suffix):
     for (name, raw, m), row in zip(frames, rows):
         assert row["arbitration_id"] == f"0x{m.arbitration_id:03X}" and row["data"] == bytes(m.data).hex().upper()
         assert row["message"] == name
+        assert row["e2e"] == ("OK" if name in ("SensorFrame", "ServoCommand") else "")
         if name:
             phys = DB.decode_message(m.arbitration_id, bytes(m.data), decode_choices=False)
             for sig, v in phys.items():
@@ -103,6 +104,21 @@ def test_log_is_on_disk_while_recording(tmp_path):
     finally:
         log.close()
     log.close()  # idempotent
+
+
+def test_decode_flags_corrupted_and_lost_frames(tmp_path):
+    frames = traffic(6)
+    sensors = [m for name, _, m in frames if name == "SensorFrame"]
+    bad = bytearray(sensors[2].data)
+    bad[5] ^= 0x10
+    seq = [sensors[0], sensors[1], can.Message(arbitration_id=0x010, data=bytes(bad), is_extended_id=False),
+           sensors[3], sensors[3]]  # 1 -> 3: one lost (the corrupted one)
+    path = tmp_path / "e2e.log"
+    record_virtual(path, [("", {}, m) for m in seq])
+    buf = io.StringIO()
+    decode_log(path, DB, buf)
+    assert [r["e2e"] for r in csv.DictReader(io.StringIO(buf.getvalue()))] == [
+        "OK", "OK", "CRC_ERROR", "OK_SOME_LOST", "REPEATED"]
 
 
 def test_cantools_decode_reads_our_candump_log(tmp_path):

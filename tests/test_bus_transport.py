@@ -126,3 +126,24 @@ def test_socketcan_vcan0():
 def test_af_can_probe_gives_a_reason():
     ok, why = af_can_available()
     assert ok or why
+
+
+def test_cantools_monitor_style_bus_options_reach_the_hub(clean_env):
+    """`cantools monitor DBC -i socketcand -c can0 --bus-kwargs host=... port=...` builds its
+    bus with python-can's can.cli helpers; the same namespace talks to our hub."""
+    import can.cli
+
+    with Hub(port=0, settle_s=0.05) as hub:
+        ap = argparse.ArgumentParser()
+        can.cli.add_bus_arguments(ap, filter_arg=True)
+        ns = ap.parse_args(["-i", "socketcand", "-c", "can0", "--bus-kwargs", "host=127.0.0.1",
+                            f"port={hub.port}"])
+        mon = can.cli.create_bus_from_namespace(ns)
+        tx = open_bus("socketcand", port=hub.port)
+        try:
+            time.sleep(0.1)
+            tx.send(can.Message(arbitration_id=0x181, data=bytes(8), is_extended_id=False))
+            assert mon.recv(2.0).arbitration_id == 0x181
+        finally:
+            mon.shutdown()
+            tx.shutdown()
