@@ -157,3 +157,17 @@ def test_divider_table_and_formatting():
 def test_duplicate_identifiers_are_refused():
     with pytest.raises(BusloadError, match="share an identifier"):
         analyse([spec("A", 1, 8, MS), spec("B", 1, 8, MS)], 500_000)
+
+
+def test_press_busload_cli_refuses_n1_and_accepts_n2(capsys):
+    from rig.cli import main
+
+    assert main(["busload", "--pulses-per-rev", "10000"]) == 2
+    out, err = capsys.readouterr()
+    assert "ServoCommand" in out and "Control divider table" in out
+    assert "cannot meet their deadline" in err and "N=2" in err and "utilisation 94.9 %" in err
+    assert main(["busload", "-N", "2", "--dividers", "1-3", "--pulses-per-rev", "10000"]) == 0
+    out, err = capsys.readouterr()
+    assert "ok <" in out and "error" not in err
+    assert main(["busload", "--rpm", "0", "--pulses-per-rev", "10000"]) == 2
+    assert "crank speed" in capsys.readouterr().err
