@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml
 	@touch $(STAMP)
 
 run: $(STAMP)
-	$(BIN)/press plan config/profiles/sheet_forging.yaml --out out/plan
+	$(BIN)/press run
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

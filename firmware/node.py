@@ -340,11 +340,17 @@ class FirmwareNode:
         end = None if duration_s is None else time.monotonic() + duration_s
         try:
             self.timers(self.now_us())
+            lockstep = self.lockstep
             while not self.stop_requested:
                 msg = self.bus.recv(timeout=0.001)
                 if msg is not None:
                     self.handle(msg)
                     while True:
+                        if lockstep:
+                            # Timers after every frame, so what a frame sees
+                            # never depends on how the transport batched the
+                            # frames before it (bit-for-bit lockstep).
+                            self.timers(self.now_us())
                         msg = self.bus.recv(0)
                         if msg is None:
                             break

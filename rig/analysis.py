@@ -123,8 +123,13 @@ def analyse(run_dir: Path, plan) -> dict:
         out["following_error_max_counts"] = int(np.abs(rec["e"][running]).max()) if running.any() else None
 
     if trace is not None and len(trace.get("pulse", [])):
-        out["servo_peak_speed_rpm"] = float(np.abs(trace["servo_rpm"]).max())
-        tq = float(np.abs(trace["servo_torque_nm"]).max())
+        # Peaks after the first 100 ms: at power-up the amplifier enables and
+        # catches the slider (brake release), a transient of the start, not of
+        # the press cycle; it is reported on its own.
+        after = trace["t_s"] >= trace["t_s"][0] + 0.1
+        out["servo_startup_peak_torque_nm"] = float(np.abs(trace["servo_torque_nm"][~after]).max()) if (~after).any() else 0.0
+        out["servo_peak_speed_rpm"] = float(np.abs(trace["servo_rpm"][after]).max())
+        tq = float(np.abs(trace["servo_torque_nm"][after]).max())
         out["servo_peak_torque_nm"] = tq
         out["servo_peak_torque_pct_rated"] = tq / rated * 100.0
         out["crank_rpm_min"] = float(trace["crank_rpm"].min())
