@@ -36,7 +36,6 @@ import atexit
 import contextlib
 import csv
 import signal
-import socket
 import threading
 import time
 from dataclasses import dataclass
@@ -45,6 +44,8 @@ from typing import IO, Any, Iterator
 
 import can
 from cantools.database.can import Database
+
+from .transport import peer_closed
 
 __all__ = ["BusLog", "RecordSummary", "record", "stop_signals", "decode_log", "DecodeSummary", "default_log_path"]
 
@@ -162,23 +163,6 @@ class RecordSummary:
     reason: str
 
 
-def _peer_closed(bus: can.BusABC) -> bool:
-    """True if a TCP-based bus (python-can's socketcand client) hit end of stream.
-
-    python-can's client does not notice EOF (an empty read just yields no
-    frame), so peek at its socket; other interfaces report nothing here.
-    """
-    sock = getattr(bus, "_SocketCanDaemonBus__socket", None)
-    if not isinstance(sock, socket.socket):
-        return False
-    try:
-        return sock.recv(1, socket.MSG_PEEK | socket.MSG_DONTWAIT) == b""
-    except (BlockingIOError, InterruptedError):
-        return False
-    except OSError:
-        return True
-
-
 def record(bus: can.BusABC, path: str | Path, *, duration: float | None = None, max_frames: int | None = None,
            idle_timeout: float | None = None, flush_interval: float = 0.5,
            stop: threading.Event | None = None, **writer_kwargs: Any) -> RecordSummary:
@@ -211,7 +195,7 @@ def record(bus: can.BusABC, path: str | Path, *, duration: float | None = None, 
             msg = bus.recv(timeout=wait)
             if msg is None:
                 log.flush()
-                if _peer_closed(bus):
+                if peer_closed(bus):
                     reason = "bus connection closed by the other side"
                     break
                 continue

@@ -19,6 +19,9 @@ AF_CAN; this project's CI machine has not, so those tests skip with the
 reason).  Any other python-can interface works by construction: its options
 pass through ``**kwargs`` / ``--bus-kwargs``.
 
+``peer_closed(bus)`` tells a quiet socketcand bus from one whose server went
+away (python-can's client does not notice end of stream).
+
 ``add_bus_arguments(parser)`` adds python-can's own CLI options
 (``-i/--interface``, ``-c/--channel``, ``-b/--bitrate``, ``--fd``,
 ``--data-bitrate``, ``--timing``, ``--bus-kwargs KEY=VALUE ...``; the same
@@ -134,3 +137,23 @@ def af_can_available() -> tuple[bool, str]:
         return False, f"the kernel refuses AF_CAN sockets ({exc.strerror}); load the can/can_raw/vcan modules"
     s.close()
     return True, ""
+
+
+def peer_closed(bus: can.BusABC) -> bool:
+    """True if a TCP-based bus (python-can's socketcand client) reached end of stream.
+
+    python-can 4.6.1's socketcand client does not notice that the server went
+    away: an empty read just yields no frame, so ``recv(timeout)`` spins
+    until the timeout and returns None, forever.  Call this after a ``None``
+    to tell "quiet bus" from "hub gone" (it peeks at the client's socket;
+    other interfaces always answer False).
+    """
+    sock = getattr(bus, "_SocketCanDaemonBus__socket", None)
+    if not isinstance(sock, socket.socket):
+        return False
+    try:
+        return sock.recv(1, socket.MSG_PEEK | socket.MSG_DONTWAIT) == b""
+    except (BlockingIOError, InterruptedError):
+        return False
+    except OSError:
+        return True

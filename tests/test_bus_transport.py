@@ -147,3 +147,21 @@ def test_cantools_monitor_style_bus_options_reach_the_hub(clean_env):
         finally:
             mon.shutdown()
             tx.shutdown()
+
+
+def test_peer_closed_tells_quiet_from_gone(clean_env):
+    from bus.transport import peer_closed
+
+    hub = Hub(port=0, settle_s=0.0)
+    hub.start()
+    bus = open_bus("socketcand", port=hub.port)
+    try:
+        assert bus.recv(0.05) is None and not peer_closed(bus)
+        hub.stop()
+        time.sleep(0.1)
+        assert bus.recv(0.05) is None and peer_closed(bus)
+    finally:
+        bus.shutdown()
+    v = open_bus("virtual", "t-peer")
+    assert not peer_closed(v)
+    v.shutdown()
