@@ -48,6 +48,13 @@ Detection: exhaustive tests (tests/test_bus_e2e.py) show every 1- and 2-bit
 flip of any protected frame is a CRC_ERROR.  The code's Hamming distance over
 an 8-byte frame is 3, not 4: of the 41,664 3-bit patterns of a 64-bit frame,
 198 pass the CRC (measured once; CAN's own CRC-15 sits underneath).
+
+``LeanChecker`` is the receiver for a consumer that keeps its own error
+window (the firmware's ISR): the same statuses as ``Checker.check`` for the
+same frame sequence (steps 1-5 above, tested side by side), returned as plain
+ints, with the per-status counts but without the state machine; the common
+case (CRC good, counter = last + 1) is one compare against the expected
+counter.
 """
 
 from __future__ import annotations
@@ -61,7 +68,8 @@ from .dbc import e2e_data_id
 
 __all__ = [
     "Crc8", "CRC8_SAE_J1850", "CRC8_H2F", "CRC8_P01", "E2EStatus", "E2EState",
-    "Protector", "Checker", "StateMachine", "frame_crc_function", "protector_for", "checker_for",
+    "Protector", "Checker", "LeanChecker", "StateMachine", "frame_crc_function", "protector_for", "checker_for",
+    "lean_checker_for",
     "OK", "OK_SOME_LOST", "REPEATED", "NO_NEW_DATA", "WRONG_SEQUENCE", "CRC_ERROR",
 ]
 
@@ -322,6 +330,85 @@ class Checker:
         return _STATUSES[status]
 
 
+#: expected next alive counter after counter c (14 wraps to 0)
+_NEXT = tuple((c + 1) % COUNTER_MOD for c in range(COUNTER_MOD))
+
+
+class LeanChecker:
+    """Receiver side without the state machine: CRC and alive-counter status only.
+
+    ``check(frame) -> int`` gives the status ``Checker.check`` would give
+    (as a plain int, bus.e2e order: ``<= OK_SOME_LOST`` is usable data) and
+    keeps ``last``, ``no_new``, ``lost`` and ``counts`` the same way; there is
+    no ``state``.  For a consumer with its own error window (firmware/ports.py):
+    it saves the state machine's update and the enum conversion per frame.
+    """
+
+    __slots__ = ("data_id", "length", "max_delta", "last", "no_new", "lost", "counts", "_crc", "_expect", "name")
+
+    def __init__(self, data_id: int, length: int, *, max_delta_counter: int = DEFAULT_MAX_DELTA_COUNTER,
+                 crc: Crc8 = CRC8_SAE_J1850, name: str = ""):
+        if not 1 <= max_delta_counter <= COUNTER_MAX:
+            raise ValueError(f"max_delta_counter {max_delta_counter} is out of range (allowed 1 .. {COUNTER_MAX})")
+        self.data_id, self.length, self.max_delta, self.name = data_id, length, max_delta_counter, name
+        self._crc = frame_crc_function(data_id, length, crc)
+        self.reset()
+
+    def reset(self) -> None:
+        self.last: int | None = None
+        self.no_new = 0
+        self.lost = 0
+        self.counts = [0] * len(E2EStatus)
+        self._expect = -1             # no frame accepted yet: never equal to a counter
+
+    def check(self, frame: bytes | bytearray | None) -> int:
+        """Status of one reception (``None``: nothing arrived this period)."""
+        if frame is not None and len(frame) == self.length and self._crc(frame) == frame[0]:
+            rx = frame[1] & 0xF
+            if rx == self._expect:    # the common case: the next counter
+                self.last = rx
+                self._expect = _NEXT[rx]
+                self.no_new = 0
+                self.counts[0] += 1
+                return 0
+            return self._sequence(rx)
+        if frame is None:
+            self.no_new += 1
+            status = 3                # NO_NEW_DATA
+        else:
+            status = 5                # CRC_ERROR (or wrong length)
+        self.counts[status] += 1
+        return status
+
+    def _sequence(self, rx: int) -> int:
+        """Steps 3-5 for a valid frame whose counter is not the expected one."""
+        last = self.last
+        if rx > COUNTER_MAX:
+            status = 4                # WRONG_SEQUENCE, state untouched
+        elif last is None:
+            status = 0                # first frame synchronises
+            self.last = rx
+            self._expect = _NEXT[rx]
+            self.no_new = 0
+        else:
+            delta = (rx - last) % COUNTER_MOD
+            if delta == 0:
+                status = 2            # REPEATED
+            else:
+                if delta == 1:        # only reached while _expect is stale (never, kept for safety)
+                    status = 0
+                elif delta <= self.max_delta + self.no_new and delta <= COUNTER_MAX:
+                    status = 1        # OK_SOME_LOST
+                    self.lost += delta - 1
+                else:
+                    status = 4        # WRONG_SEQUENCE: resynchronise on this frame
+                self.last = rx
+                self._expect = _NEXT[rx]
+                self.no_new = 0
+        self.counts[status] += 1
+        return status
+
+
 def _message(db_or_msg: Database | Message, name: str | None) -> Message:
     if isinstance(db_or_msg, Message):
         return db_or_msg
@@ -347,3 +434,13 @@ def checker_for(db_or_msg: Database | Message, name: str | None = None, **kw) ->
         raise ValueError(f"message {msg.name} has no E2EDataID attribute: it is not protected")
     kw.setdefault("name", msg.name)
     return Checker(did, msg.length, **kw)
+
+
+def lean_checker_for(db_or_msg: Database | Message, name: str | None = None, **kw) -> LeanChecker:
+    """A LeanChecker for a DBC message (data id and length from the database)."""
+    msg = _message(db_or_msg, name)
+    did = e2e_data_id(msg)
+    if did is None:
+        raise ValueError(f"message {msg.name} has no E2EDataID attribute: it is not protected")
+    kw.setdefault("name", msg.name)
+    return LeanChecker(did, msg.length, **kw)

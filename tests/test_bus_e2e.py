@@ -256,3 +256,42 @@ def test_crc_repr_and_custom_crc():
     c = Crc8(0x07, 0x00, 0x00, "CRC-8/SMBUS")
     assert c(b"123456789") == 0xF4  # catalogued check value of CRC-8/SMBUS
     assert "SMBUS" in repr(c)
+
+
+def _frame_stream(ops):
+    """Frames from (kind, arg) ops: a good frame with counter arg, a corrupted
+    one, a wrong-length one, or a missed reception (None)."""
+    prot = protector_for(DB, "SensorFrame")
+    out = []
+    for kind, arg in ops:
+        if kind == "none":
+            out.append(None)
+            continue
+        b = bytearray(8)
+        b[1] = arg & 0xF
+        b[2:] = bytes([arg * 7 & 0xFF] * 6)
+        b[0] = prot._crc(b)
+        if kind == "crc":
+            b[4] ^= 0x10
+        elif kind == "short":
+            b = b[:7]
+        out.append(bytes(b))
+    return out
+
+
+@settings(max_examples=300, deadline=None)
+@given(ops=st.lists(st.tuples(st.sampled_from(["good", "good", "good", "crc", "short", "none"]),
+                              st.integers(0, 15)), max_size=60),
+       run=st.lists(st.integers(0, 15), max_size=30), max_delta=st.integers(1, 14))
+def test_lean_checker_gives_the_checkers_statuses(ops, run, max_delta):
+    # mostly in-sequence counters (the lean fast path) mixed with arbitrary ones
+    seq = [("good", c % 15) for c in range(run[0] if run else 0, (run[0] if run else 0) + len(run))]
+    frames = _frame_stream(seq + ops + seq)
+    full = checker_for(DB, "SensorFrame", max_delta_counter=max_delta)
+    lean = e2e.lean_checker_for(DB, "SensorFrame", max_delta_counter=max_delta)
+    for f in frames:
+        want, got = full.check(f), lean.check(f)
+        assert type(got) is int and got == int(want)
+        assert (lean.last, lean.no_new, lean.lost) == (full.last, full.no_new, full.lost)
+    assert lean.counts == full.counts
+    assert not hasattr(lean, "state")
