@@ -61,7 +61,7 @@ def _cmd_hub(args: argparse.Namespace) -> int:
     _log_to_stderr("bus.hub", logging.WARNING if args.quiet else logging.INFO)
     try:
         hub = Hub(host, port, queue_frames=_pick(args.queue_frames, cfg.queue_frames),
-                  settle_s=_pick(args.settle, cfg.settle_s))
+                  settle_s=_pick(args.settle, cfg.settle_s), bitrate=args.bitrate)
     except ValueError as exc:
         print(f"press hub: error: {exc}", file=sys.stderr)
         return 2
@@ -82,8 +82,9 @@ def _cmd_hub(args: argparse.Namespace) -> int:
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         hub.start()
+        wire = f"; emulating a {args.bitrate:,} bit/s wire" if args.bitrate else ""
         print(f"press hub: listening on {host}:{bound} (socketcand protocol; connect with "
-              f"-i socketcand -c can0 --bus-kwargs host={host} port={bound})", flush=True)
+              f"-i socketcand -c can0 --bus-kwargs host={host} port={bound}){wire}", flush=True)
         while not done.wait(interval if interval > 0 else None):
             if hub.error is not None:
                 break
@@ -96,6 +97,12 @@ def _cmd_hub(args: argparse.Namespace) -> int:
             signal.signal(s, h)
     st = hub.stats()
     print(f"press hub: stopped; {st.summary()}", file=sys.stderr, flush=True)
+    if args.stats_json:
+        import json
+
+        doc = {"frames_in": st.frames_in, "frames_out": st.frames_out, "dropped": st.dropped,
+               "clients_total": st.clients_total, "bitrate": args.bitrate, "wire": hub.wire_stats()}
+        Path(args.stats_json).write_text(json.dumps(doc, indent=2) + "\n")
     for c in st.closed:
         if c.dropped:
             print(f"press hub: client {c.cid} ({c.peer}) lost {c.dropped} frames on a full queue", file=sys.stderr)
@@ -217,6 +224,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--stats-interval", type=float, default=None, metavar="S",
                    help="print counters every S seconds (0: only at exit)")
     p.add_argument("-q", "--quiet", action="store_true", help="log only warnings (drops, rejected clients)")
+    p.add_argument("--bitrate", type=int, default=None, metavar="BIT/S",
+                   help="emulate a classic CAN wire at this bit rate: frames delivered after their worst-case "
+                        "stuffed transmission time, pending frames arbitrated by identifier (default: off)")
+    p.add_argument("--stats-json", default=None, metavar="FILE",
+                   help="at exit write the counters and the wire's response times per identifier to FILE")
     p.set_defaults(func=_cmd_hub)
 
     p = subparsers.add_parser("busload", parents=[common], help="bus load and worst-case response times",

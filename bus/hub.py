@@ -46,11 +46,36 @@ Loop (one thread, ``selectors``/epoll, non-blocking sockets, TCP_NODELAY):
 4. after all reads, write each client's pending lines with one ``send``;
    what the kernel does not take stays queued (write interest on).
 
-Step 3 is the only place that decides WHEN a frame reaches the others, so a
-later "wire emulation" mode (deliver each frame after its transmission
-time at a bitrate, pending frames arbitrated by identifier) replaces
-``_deliver`` with a scheduler keyed by (due time, identifier) and lets step
-1's timeout wake it; parsing keeps the identifier and length for that.
+Step 3 is the only place that decides WHEN a frame reaches the others.
+
+Wire emulation (``Hub(bitrate=...)``, ``press hub --bitrate 1000000``)
+replaces step 3 with one emulated classic CAN bus per channel, so that a
+timing run sees the latency a real bus would add:
+
+a. a received frame is *pending* on its channel's wire from the moment the
+   hub read it (its release);
+b. whenever the wire is idle, the pending frame with the highest priority
+   wins arbitration: the lowest identifier, a standard frame before an
+   extended one with the same 11-bit base (``bus.busload`` ordering), equal
+   identifiers in arrival order.  Only frames pending at the moment the wire
+   went idle compete; a frame arriving at an idle wire starts at once;
+c. the winner occupies the wire for its transmission time, the worst-case
+   stuffed length of ``bus.busload.frame_bits`` (incl. the 3-bit
+   interframe space) divided by the bitrate -- the same lengths the
+   response-time analysis uses, so measured and analysed response times
+   compare like with like (exact stuffing of the actual bits would be
+   shorter by up to ~20 %);
+d. at the end of its transmission the frame is fanned out (as in step 3)
+   with that moment as its timestamp, and the wire goes idle (b again).
+
+The wire keeps its own timeline (release, start, end in ``time.monotonic``
+seconds): the loop wakes for the next end of transmission (``select`` with
+microsecond timeouts, timer slack 1 ns in the hub thread), and when it wakes
+late it still schedules the frames at their exact virtual times; how late
+the frames actually left (wake-up lag) is measured separately.
+``wire_stats()`` gives per identifier the response times (release to end of
+transmission), the wire's busy time and the lag.  The default path
+(``bitrate=None``) is untouched.
 
 Use in-process (``with Hub(port=0) as hub: hub.port``) or as a process
 (``press hub``).  The listening socket uses SO_REUSEADDR and is closed on
@@ -59,6 +84,7 @@ Use in-process (``with Hub(port=0) as hub: hub.port``) or as a process
 
 from __future__ import annotations
 
+import ctypes
 import errno
 import logging
 import selectors
@@ -69,7 +95,7 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Callable
 
-__all__ = ["Hub", "HubStats", "ClientStats", "DEFAULT_HOST", "DEFAULT_PORT", "MAX_LINE"]
+__all__ = ["Hub", "HubStats", "ClientStats", "DEFAULT_HOST", "DEFAULT_PORT", "MAX_LINE", "arbitration_key"]
 
 log = logging.getLogger("bus.hub")
 
@@ -167,16 +193,65 @@ class _Client:
                            self.dropped, len(self.out), time.monotonic() - self.t0, self.reason)
 
 
+def arbitration_key(can_id: int, ext: bool) -> tuple[int, int, int]:
+    """CAN arbitration order (smaller wins): base id, standard before extended, full id."""
+    return (can_id >> 18, 1, can_id) if ext else (can_id, 0, 0)
+
+
+class _Wire:
+    """One emulated bus (a channel): pending frames, the frame on the wire, statistics."""
+
+    __slots__ = ("pending", "current", "free_at", "seq", "busy_s", "first_s", "last_s", "response",
+                 "lag", "frames", "dropped")
+
+    def __init__(self) -> None:
+        # pending item: (arbitration key, seq, release, src, can_id, ext, hexdata, tx_s)
+        self.pending: list[tuple] = []
+        self.current: tuple | None = None     # (end, item) of the frame on the wire
+        self.free_at = 0.0                    # when the wire went / goes idle (virtual time)
+        self.seq = 0
+        self.busy_s = 0.0
+        self.first_s: float | None = None
+        self.last_s = 0.0
+        self.response: dict[tuple[int, bool], list[float]] = {}   # release -> end, s
+        self.lag: list[float] = []            # actual fan-out time - virtual end, s
+        self.frames = 0
+        self.dropped = 0
+
+
+def _set_thread_timer_slack(ns: int) -> bool:
+    """prctl(PR_SET_TIMERSLACK) for the calling thread (Linux); False where unavailable."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        return libc.prctl(29, ctypes.c_ulong(ns), 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        return False
+
+
+def _pct(sorted_v: list[float], q: float) -> float:
+    return sorted_v[min(len(sorted_v) - 1, int(q * len(sorted_v)))]
+
+
 class Hub:
     """The socketcand-protocol fan-out hub (see the module docstring)."""
 
     def __init__(self, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, *, queue_frames: int = 65536,
                  settle_s: float = 0.1, max_line: int = MAX_LINE, clock: Callable[[], float] = time.time,
-                 keep_closed: int = 100):
+                 keep_closed: int = 100, bitrate: int | None = None):
         if not 0 <= port <= 65535:
             raise ValueError(f"hub port {port} is out of range (allowed 0 .. 65535)")
         if queue_frames < 1:
             raise ValueError(f"queue_frames {queue_frames} must be >= 1")
+        if bitrate is not None and not (isinstance(bitrate, int) and 1_000 <= bitrate <= 1_000_000):
+            raise ValueError(f"wire emulation bitrate {bitrate!r} is out of range (allowed 1000 .. 1000000 "
+                             f"bit/s, classic CAN)")
+        self.bitrate = bitrate
+        self._wires: dict[str, _Wire] = {}
+        if bitrate is not None:
+            from .busload import frame_bits
+
+            self._tx_s = {(n, ext): frame_bits(n, ext) / bitrate for n in range(9) for ext in (False, True)}
+            self._deliver = self._wire_enqueue      # step 3 becomes the emulated wire
         self.host = host
         self._port = port
         self.queue_frames = queue_frames
@@ -224,7 +299,8 @@ class Hub:
         ls.setblocking(False)
         self._listener = ls
         self._port = ls.getsockname()[1]
-        self._sel = selectors.DefaultSelector()
+        # the wire needs sub-millisecond timeouts (epoll's are whole milliseconds)
+        self._sel = selectors.SelectSelector() if self.bitrate else selectors.DefaultSelector()
         self._wake_r, self._wake_w = socket.socketpair()
         self._wake_r.setblocking(False)
         self._wake_w.setblocking(False)
@@ -299,10 +375,18 @@ class Hub:
     def _loop(self) -> None:
         sel = self._sel
         assert sel is not None
+        wires = self._wires
+        if self.bitrate:
+            _set_thread_timer_slack(1)
         while not self._stopping:
             timeout = None
             if self._settling:
                 timeout = max(0.0, min(c.ready_at for c in self._settling) - time.monotonic())
+            if wires:
+                ends = [w.current[0] for w in wires.values() if w.current is not None]
+                if ends:
+                    t = max(0.0, min(ends) - time.monotonic())
+                    timeout = t if timeout is None else min(timeout, t)
             for key, mask in sel.select(timeout):
                 obj = key.data
                 if obj == "listener":
@@ -324,6 +408,11 @@ class Hub:
                     c.ready_at = 0.0
                     if c.out or c.partial:
                         self._dirty.add(c)
+            if wires:
+                now = time.monotonic()
+                for ch, w in wires.items():
+                    if w.current is not None or w.pending:
+                        self._wire_run(ch, w, now)
             if self._dirty:
                 dirty, self._dirty = self._dirty, set()
                 for c in dirty:
@@ -469,6 +558,93 @@ class Hub:
         ts = b"%.6f" % self.clock()
         lines = [(b"< frame %08X %s %s >" if ext else b"< frame %03X %s %s >") % (can_id, ts, hexdata)
                  for can_id, ext, hexdata in frames]
+        self._fan_out(src, receivers, lines)
+
+    # -- wire emulation (module docstring, a-d) ---------------------------------
+    def _wire_enqueue(self, src: _Client, frames: list[tuple[int, bool, bytes]]) -> None:
+        """Step a: the batch becomes pending on its channel's wire."""
+        self.frames_in += len(frames)
+        ch = src.channel or ""
+        w = self._wires.get(ch)
+        if w is None:
+            w = self._wires[ch] = _Wire()
+        now = time.monotonic()
+        if w.first_s is None:
+            w.first_s = now
+        tx = self._tx_s
+        for can_id, ext, hexdata in frames:
+            if len(w.pending) >= self.queue_frames:   # offered load above the bus capacity for too long
+                w.dropped += 1
+                self.dropped += 1
+                if w.dropped == 1 or w.dropped % 10000 == 0:
+                    log.warning("wire %s: %d frames pending, dropped %d so far", ch, len(w.pending), w.dropped)
+                continue
+            w.seq += 1
+            w.pending.append((arbitration_key(can_id, ext), w.seq, now, src, can_id, ext, hexdata,
+                              tx[len(hexdata) >> 1, ext]))
+        self._wire_run(ch, w, now)
+
+    def _wire_run(self, ch: str, w: _Wire, now: float) -> None:
+        """Steps b-d up to ``now`` on the wire's own timeline."""
+        while True:
+            cur = w.current
+            if cur is not None:
+                end, item = cur
+                if end > now:
+                    return
+                w.current = None
+                self._wire_done(ch, w, item, end, now)
+                t_idle = end
+            else:
+                t_idle = w.free_at
+            pend = w.pending
+            if not pend:
+                return
+            first = min(x[2] for x in pend)
+            start = t_idle if t_idle >= first else first       # an idle wire starts the first arrival
+            win = min(x for x in pend if x[2] <= start)        # (key, seq): arbitration, then arrival
+            pend.remove(win)
+            end = start + win[7]
+            w.current = (end, win)
+            w.free_at = end
+            w.busy_s += win[7]
+
+    def _wire_done(self, ch: str, w: _Wire, item: tuple, end: float, now: float) -> None:
+        """Step d: the frame has left the wire; fan it out stamped with its end."""
+        _key, _seq, release, src, can_id, ext, hexdata, _tx = item
+        w.frames += 1
+        w.last_s = end
+        w.response.setdefault((can_id, ext), []).append(end - release)
+        w.lag.append(now - end)
+        receivers = self._channels.get(ch, ())
+        if not receivers or (len(receivers) == 1 and receivers[0] is src):
+            return
+        ts = b"%.6f" % (self.clock() - (time.monotonic() - end))   # the end, on the receive clock
+        line = (b"< frame %08X %s %s >" if ext else b"< frame %03X %s %s >") % (can_id, ts, hexdata)
+        self._fan_out(src, receivers, [line])
+
+    def wire_stats(self) -> dict:
+        """Per channel: frames, busy share, response times per identifier and wake-up lag (µs).
+        Call after ``stop()`` (or accept a racy snapshot)."""
+        out = {}
+        for ch, w in list(self._wires.items()):
+            span = (w.last_s - w.first_s) if w.first_s is not None else 0.0
+
+            def summ(v: list[float]) -> dict:
+                v = sorted(v)
+                return {"n": len(v), "median_us": _pct(v, 0.5) * 1e6, "p99_us": _pct(v, 0.99) * 1e6,
+                        "p999_us": _pct(v, 0.999) * 1e6, "max_us": v[-1] * 1e6} if v else {"n": 0}
+
+            out[ch] = {
+                "bitrate": self.bitrate, "frames": w.frames, "dropped": w.dropped, "span_s": span,
+                "busy_s": w.busy_s, "utilisation": (w.busy_s / span) if span > 0 else None,
+                "response": {(f"0x{i:08X}" if e else f"0x{i:03X}"): summ(v)
+                             for (i, e), v in sorted(w.response.items(), key=lambda kv: arbitration_key(*kv[0]))},
+                "lag": summ(w.lag),
+            }
+        return out
+
+    def _fan_out(self, src: _Client, receivers, lines: list[bytes]) -> None:
         k = len(lines)
         limit = self.queue_frames
         dirty = self._dirty
