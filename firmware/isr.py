@@ -28,6 +28,12 @@ returns the ServoCommand payload that answers it.  Steps, in code order:
    waits for the echo), TargetPosition = u_p(k).
 6. One telemetry record (telemetry.py) with one ``pack_into``.
 
+Parameter changes (firmware/parameters.py): the node stages a ``Shadow``
+(gain tables and flash records built outside the interrupt) with
+``stage``; step 3 swaps it in at the first tick whose loop is open, before
+a pending mode change, by reference assignments only, and counts the swap
+in ``param_swaps``.
+
 Output per state: INIT Enable 0 (target: the servo's reported position, so
 the first enable is bumpless); ARMED Enable, feed-forward or hold; RUNNING
 Enable, closed loop; FAULT Enable (+ QuickStop if configured) at the last
@@ -48,6 +54,7 @@ from . import faults as F
 from . import telemetry as T
 from .config import ControllerParams, MODES
 from .fixed import INT32_MAX, INT32_MIN
+from .parameters import Shadow
 from .pid import Pid
 from .supervisor import ARMED, FAULT, INIT, RUNNING, Supervisor
 
@@ -138,6 +145,8 @@ class Isr:
         "mode", "seq", "k_prev", "y_prev", "have_prev", "up_prev", "up_valid", "loop_was_on",
         "ext_sat", "e2e_hist", "ferr_on", "ferr_t0", "servo_actual", "servo_actual_valid",
         "last_e", "last_arrival", "image_ok",
+        # parameter changes (firmware/parameters.py): staged shadow, swaps done
+        "shadow", "param_swaps",
     )
 
     def __init__(self, image, params: ControllerParams, sup: Supervisor, ring: T.Ring, ports: Ports) -> None:
@@ -195,6 +204,8 @@ class Isr:
         self.servo_actual_valid = False
         self.last_e = 0
         self.last_arrival = 0
+        self.shadow = None
+        self.param_swaps = 0
 
     # -- outside the interrupt ---------------------------------------------------
     def set_mode(self, mode: int) -> None:
@@ -202,6 +213,25 @@ class Isr:
         self.mode = mode
         kp, ki, kd, eps = self.tables[mode]
         self.gains = tuple(zip(kp, ki, kd, eps))
+
+    def build_shadow(self, params: ControllerParams):
+        """Everything a parameter change swaps in, built now (outside the
+        interrupt) for ``params``: gain tables of every mode, segment table
+        and flash records.  Pass the result to ``stage``."""
+        seg = segment_table(params, self.n)
+        tab = self.tab
+        if seg != self.seg and self.image_ok:
+            win = self.win
+            tab = tuple((r, uc, g, (seg[k] + 1 if win[k] else 0))
+                        for k, (r, uc, g, _w) in enumerate(self.tab))
+        tables = {m: gain_tables(params, m) for m in MODES.values()}
+        gains = {m: tuple(zip(*t)) for m, t in tables.items()}
+        return Shadow(params=params, tables=tables, gains=gains, seg=seg, tab=tab)
+
+    def stage(self, shadow) -> None:
+        """Hand a shadow to the interrupt; it swaps it in when the loop is
+        open (a later stage before that replaces it)."""
+        self.shadow = shadow
 
     def on_servo_position(self, actual_cu: int) -> None:
         """ServoPosition (0x282) ActualPosition: where INIT holds the target."""
@@ -280,6 +310,16 @@ class Isr:
             else:
                 self.loop_was_on = False
                 u = pid.fade()
+                sh = self.shadow
+                if sh is not None:
+                    # parameter change: swap the shadow in (loop open: bumpless)
+                    self.params = sh.params
+                    self.tables = sh.tables
+                    self.seg = sh.seg
+                    self.tab = sh.tab
+                    self.gains = sh.gains[self.mode]
+                    self.shadow = None
+                    self.param_swaps = (self.param_swaps + 1) & INT32_MAX
                 if sup.mode_request >= 0:
                     self.set_mode(sup.mode_request)
                     sup.mode_request = -1

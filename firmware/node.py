@@ -11,6 +11,10 @@ Per received frame (``handle(msg, now_us)``):
   crank-pulse periods.
 * ServoStatus 0x182 (E2E checked), ServoPosition 0x282, AmplifierHeartbeat
   0x702, OperatorCommand 0x030 (E2E checked) -> the supervisor / ISR.
+* ControllerParameter 0x040 (E2E checked) -> firmware/parameters.py: validated
+  and staged at once, answered by ControllerParameterAck 0x041 (Accepted or
+  the rejection); when the ISR has swapped the change in (loop open), a
+  second ack says Applied.
 * a ServoCommand 0x020 that this node did not send -> CommandSpoof fault.
 
 Timers (``timers(now_us)``, driven by the time passed in): ControllerStatus
@@ -35,6 +39,7 @@ telemetry (streamed to ``telemetry.bin`` while running) into
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import signal
 import time
@@ -51,6 +56,7 @@ from . import faults as F
 from . import telemetry as T
 from .config import MODE_NAMES, ControllerParams
 from .fixed import sat16, satu, wrap32
+from . import parameters as PR
 from .isr import Isr, make_controller
 from .ports import sensor_ports
 from .supervisor import ARMED, FAULT, INIT, RUNNING, STATE_NAMES
@@ -116,12 +122,20 @@ class FirmwareNode:
         self._status_prot = e2e.protector_for(db, "ControllerStatus")
         self._servo_check = e2e.checker_for(db, "ServoStatus")
         self._op_check = e2e.checker_for(db, "OperatorCommand")
+        self._param = c.packer("ControllerParameter")
+        self._param_ack = c.packer("ControllerParameterAck")
+        self._param_check = e2e.checker_for(db, "ControllerParameter")
+        self._param_ack_prot = e2e.protector_for(db, "ControllerParameterAck")
+        self.parameters = PR.ParameterStore(params, self.isr.n)
+        self._swaps_seen = 0
+        self.param_rejected_e2e = 0
         self._dispatch = {
             self._sensor_id: self._on_sensor,
             self._servo_status.frame_id: self._on_servo_status,
             self._servo_pos.frame_id: self._on_servo_position,
             self._amp_hb.frame_id: self._on_amp_heartbeat,
             self._operator.frame_id: self._on_operator,
+            self._param.frame_id: self._on_parameter,
             self._cmd_id: self._on_foreign_command,
             self._plant_hb_id: self._on_plant_heartbeat,
         }
@@ -246,6 +260,36 @@ class FirmwareNode:
         ix = self._operator.index
         self.sup.on_operator(v[ix["Command"]], v[ix["Mode"]], now_us)
 
+    def _on_parameter(self, msg, now_us):
+        self._count(self.rx, "ControllerParameter")
+        if self._param_check.check(msg.data) > e2e.OK_SOME_LOST:
+            self.param_rejected_e2e += 1
+            return
+        self._sync_parameters()
+        v = self._param.unpack(msg.data)
+        ix = self._param.index
+        req = PR.Request(gain_set=v[ix["GainSet"]], segment=v[ix["Segment"]], parameter=v[ix["Parameter"]],
+                         value=v[ix["ParamValue"]], tag=v[ix["ParamTag"]])
+        res = self.parameters.request(req)
+        if res == PR.ACCEPTED:
+            self.isr.stage(self.isr.build_shadow(self.parameters.take_staged()))
+        self._send_param_ack(req, res)
+
+    def _sync_parameters(self) -> None:
+        """Acknowledge (Applied) the changes the ISR has swapped in."""
+        if self.isr.param_swaps != self._swaps_seen:
+            self._swaps_seen = self.isr.param_swaps
+            for req in self.parameters.swapped():
+                self._send_param_ack(req, PR.APPLIED)
+            self.params = dataclasses.replace(self.params, fixed=self.parameters.current.fixed,
+                                              segments=self.parameters.current.segments)
+
+    def _send_param_ack(self, req, result: int) -> None:
+        st = self.parameters
+        raw = self._param_ack.pack(0, 0, result, req.parameter & 0xF, req.gain_set & 1, req.segment & 0x1F,
+                                   req.tag & 0xFF, satu(st.rejected, 65535), st.applied & 0xFF)
+        self._send(self._param_ack, self._param_ack_prot.seal(raw))
+
     def _on_foreign_command(self, msg, now_us):
         # our own frame echoed back (receive_own_messages) is not a spoof
         if not msg.is_rx or bytes(msg.data) == self._last_cmd:
@@ -262,6 +306,8 @@ class FirmwareNode:
     def timers(self, now_us: int) -> None:
         """Supervisor timeouts and the cyclic frames due at now_us."""
         self.sup.poll(now_us)
+        if self.isr.param_swaps != self._swaps_seen:
+            self._sync_parameters()
         p = self.params
         if self._due(now_us, self._next_status):
             self._send_status()
@@ -404,6 +450,7 @@ class FirmwareNode:
             "operator_commands_rejected": self.sup.rejected,
             "operator_e2e_rejected": self.operator_rejected_e2e,
             "servo_status_e2e_rejected": self.servo_status_rejected_e2e,
+            "parameters": {**self.parameters.summary(), "e2e_rejected": self.param_rejected_e2e},
             "sensor_e2e_counts": dict(zip([s.name for s in e2e.E2EStatus], self._sensor_counts())),
             "telemetry": {"records": int(len(recs)), "dropped": self.isr.ring.dropped,
                           "fields": list(T.NAMES)},

@@ -98,7 +98,8 @@ def test_press_dbc_at_20_rpm_by_hand():
     SensorFrame: B = 135, R = 135 + 135 = 270 us.
     ServoCommand: B = 135; busy t = 135 + 270 ceil(t/300) -> 1485 us, Q = 5;
     w(0) = 135 + 135 = 270, R(0) = 405; R(1..4) = 375, 345, 315, 285 -> 405 us > 300 us.
-    U = 2*135/300 + 95/20000 + 3*135/10000 + 135/100000 + 3*65/100000 = 0.94855.
+    U = 2*135/300 + 95/20000 + 3*135/10000 + 135/100000 + 3*65/100000
+        + 135/100000 + 135/50000 (ControllerParameter, 100 ms; its Ack, 50 ms) = 0.9526.
     Chain (ISR 0): command queued at 270 us, next sensor at 300 us, w = 135 + 135,
     ends at 270 + 270 + 135 = 675 us; at N = 2 the next sensor is at 600 us: 270 + 135 + 135 = 540 us.
     """
@@ -108,17 +109,17 @@ def test_press_dbc_at_20_rpm_by_hand():
     assert f["SensorFrame"].response_s == 270 * US
     assert f["ServoCommand"].response_s == 405 * US and f["ServoCommand"].instances == 5
     assert f["OperatorCommand"].spec.period_s == 20 * MS  # GenMsgDelayTime
-    assert a.utilisation == pytest.approx(0.94855, abs=1e-12)
+    assert a.utilisation == pytest.approx(0.9526, abs=1e-12)
     assert [x.spec.name for x in a.loop_misses] == ["ServoCommand"]
     assert a.loop_chain_s == 675 * US
-    assert any("utilisation 94.9 %" in w for w in a.warnings)
+    assert any("utilisation 95.3 %" in w for w in a.warnings)
     with pytest.raises(DeadlineError, match=r"ServoCommand worst-case response 405.0 us > deadline 300.0 us"):
         check_loop_deadlines(a)
 
     a2 = analyse_database(DB, bitrate=1_000_000, crank_speed_rpm=20, pulses_per_rev=10_000, divider=2)
     assert a2.loop_ok and a2.loop_chain_s == 540 * US
     check_loop_deadlines(a2)
-    assert a2.utilisation == pytest.approx(0.94855 - 0.45, abs=1e-12)
+    assert a2.utilisation == pytest.approx(0.9526 - 0.45, abs=1e-12)
     a3 = analyse_database(DB, bitrate=1_000_000, crank_speed_rpm=20, pulses_per_rev=10_000, divider=2, isr_us=70)
     assert a3.loop_chain_s == 610 * US and any("loop chain" in w for w in a3.warnings)
 
@@ -151,7 +152,7 @@ def test_divider_table_and_formatting():
     text = format_divider_table(rows, selected=1)
     assert "MISS: loop deadline <" in text and text.count("\n") == 5
     out = format_analysis(rows[0])
-    assert "SensorFrame" in out and "405.0" in out and "total utilisation 94.86 %" in out
+    assert "SensorFrame" in out and "405.0" in out and "total utilisation 95.26 %" in out
 
 
 def test_duplicate_identifiers_are_refused():
@@ -165,7 +166,7 @@ def test_press_busload_cli_refuses_n1_and_accepts_n2(capsys):
     assert main(["busload", "--pulses-per-rev", "10000"]) == 2
     out, err = capsys.readouterr()
     assert "ServoCommand" in out and "Control divider table" in out
-    assert "cannot meet their deadline" in err and "N=2" in err and "utilisation 94.9 %" in err
+    assert "cannot meet their deadline" in err and "N=2" in err and "utilisation 95.3 %" in err
     assert main(["busload", "-N", "2", "--dividers", "1-3", "--pulses-per-rev", "10000"]) == 0
     out, err = capsys.readouterr()
     assert "ok <" in out and "error" not in err

@@ -34,7 +34,8 @@ def bitwise_crc8(data: bytes, poly: int, init: int, xorout: int) -> int:
 
 def test_protected_message_set_is_the_documented_one():
     assert sorted(PROTECTED) == sorted(
-        ["SensorFrame", "ServoCommand", "OperatorCommand", "ControllerStatus", "ServoStatus"])
+        ["SensorFrame", "ServoCommand", "OperatorCommand", "ControllerStatus", "ServoStatus",
+         "ControllerParameter", "ControllerParameterAck"])
     ids = [e2e_data_id(DB.get_message_by_name(n)) for n in PROTECTED]
     assert len(set(ids)) == len(ids), "E2E data ids must be unique"
 
