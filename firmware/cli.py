@@ -31,6 +31,8 @@ def register(sub) -> None:
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     p.add_argument("--max-ticks", type=int, default=None, help="stop after this many sensor frames")
     add_bus_arguments(p)
+    from rig import rtsetup
+    rtsetup.add_arguments(p)
     p.set_defaults(func=cmd_firmware)
 
     v = sub.add_parser("firmware-vectors", help="export fixed-point test vectors (CSV) for a C port")
@@ -78,6 +80,8 @@ def cmd_firmware(args) -> int:
         print(f"press firmware: {'lockstep' if args.lockstep else 'real-time'} on "
               f"{getattr(args, 'interface', '?')}:{getattr(args, 'channel', '?')}, "
               f"out {args.out}", file=sys.stderr)
+        from rig import rtsetup
+        node.meta["timing_setup"] = rtsetup.apply_from_args(args)
         rc = node.run(duration_s=args.duration, max_ticks=args.max_ticks)
     finally:
         bus.shutdown()

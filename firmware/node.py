@@ -8,7 +8,15 @@ Per received frame (``handle(msg, now_us)``):
   execution time and the latency from the frame's arrival at the node to
   the command's send, stamps both into the tick's telemetry record, and
   counts a late tick when the latency exceeds ``deadline_pulses`` measured
-  crank-pulse periods.
+  crank-pulse periods.  The arrival is the transport's receive stamp
+  (``msg.timestamp``: the kernel's on SocketCAN, the hub's, or the end of the
+  frame on the hub's emulated wire), so time the frame waited in a socket
+  while the node was stalled counts as latency; a stamp that is not a
+  recent wall-clock time (a replayed log) falls back to the moment the node
+  picked the frame up.  Per tick the node keeps the receive stamp, the
+  pick-up and send times (wall clock, s) and the ISR time in
+  ``timing.npz`` (``rx_s``, ``pick_s``, ``tx_s``, ``isr_ns``) for
+  ``press timing``.
 * ServoStatus 0x182 (E2E checked), ServoPosition 0x282, AmplifierHeartbeat
   0x702, OperatorCommand 0x030 (E2E checked) -> the supervisor / ISR.
 * ControllerParameter 0x040 (E2E checked) -> firmware/parameters.py: validated
@@ -43,6 +51,7 @@ import dataclasses
 import json
 import signal
 import time
+from array import array
 from pathlib import Path
 from typing import Any
 
@@ -63,6 +72,8 @@ from .supervisor import ARMED, FAULT, INIT, RUNNING, STATE_NAMES
 
 NMT_BOOTUP, NMT_OPERATIONAL, NMT_PREOP = 0, 5, 127
 DRAIN_EVERY = 4096          # records between telemetry drains to disk
+STAMP_HORIZON_S = 10.0      # a receive stamp older than this (or in the future) is not an arrival time
+TIMING_LIMIT = 4_000_000    # ticks kept in timing.npz (32 bytes each)
 
 
 def nominal_period_us(image) -> int:
@@ -152,6 +163,8 @@ class FirmwareNode:
         self.isr_ns = _Stats()
         self.latency_ns = _Stats()
         self.deadline_misses = 0
+        self.stamp_fallbacks = 0    # ticks whose latency was measured from the pick-up (no usable stamp)
+        self._tm = (array("d"), array("d"), array("d"), array("q")) if self.measure else None
         self.rx: dict[str, int] = {}
         self.tx: dict[str, int] = {}
         self.ignored = 0
@@ -209,8 +222,20 @@ class FirmwareNode:
         self._count(self.tx, "ServoCommand")
         self._count(self.rx, "SensorFrame")
         if self.measure:
+            t_tx = time.time()
             isr_ns = t1 - t0
-            lat = t2 - t_arr
+            rx = msg.timestamp
+            if 0.0 <= t_tx - rx < STAMP_HORIZON_S:
+                lat = int((t_tx - rx) * 1e9)
+            else:
+                lat = t2 - t_arr
+                self.stamp_fallbacks += 1
+            tm = self._tm
+            if len(tm[3]) < TIMING_LIMIT:
+                tm[0].append(rx)
+                tm[1].append(t_tx - (t2 - t_arr) * 1e-9)
+                tm[2].append(t_tx)
+                tm[3].append(isr_ns)
             self.isr_ns.add(isr_ns)
             self.latency_ns.add(lat)
             period = self.sup.period_us or self.period_us
@@ -443,6 +468,7 @@ class FirmwareNode:
             "isr_time": stats(isr_ns),
             "latency": stats(lat),
             "deadline_misses": self.deadline_misses,
+            "latency_stamp_fallbacks": self.stamp_fallbacks,
             "deadline_pulses": self.params.deadline_pulses,
             "measured_period_us": self.sup.period_us,
             "nominal_period_us": self.period_us,
@@ -479,6 +505,11 @@ class FirmwareNode:
         recs = self._telemetry_array()
         self._bin.close()
         np.savez(self.out_dir / "telemetry.npz", records=recs, fields=np.array(T.NAMES))
+        if self._tm is not None:
+            rx, pick, tx, isr_ns = (np.frombuffer(a, dtype=a.typecode) if len(a) else np.zeros(0, a.typecode)
+                                    for a in self._tm)
+            np.savez(self.out_dir / "timing.npz", rx_s=rx, pick_s=pick, tx_s=tx, isr_ns=isr_ns,
+                     stamp_fallbacks=np.array(self.stamp_fallbacks))
         summ = self.summary()
         (self.out_dir / "summary.json").write_text(json.dumps(summ, indent=2, default=str) + "\n")
         return summ

@@ -50,6 +50,8 @@ def register(sub) -> None:
         p.add_argument("-i", "--interface", default="virtual")
         p.add_argument("-c", "--channel", default="press")
         p.add_argument("-b", "--bitrate", type=int, default=1_000_000)
+    from rig import rtsetup
+    rtsetup.add_arguments(p)
     p.set_defaults(func=cmd_plant)
 
 
@@ -90,6 +92,8 @@ def cmd_plant(args: argparse.Namespace) -> int:
     try:
         node = PlantNode(bus, plant, db, mode=args.mode, cycles=args.cycles, deadline_s=args.deadline_ms / 1e3,
                          out_dir=args.out, meta=meta)
+        from rig import rtsetup
+        node.meta["timing_setup"] = rtsetup.apply_from_args(args)
         rc = node.run(duration_s=args.duration, linger=args.linger)
     finally:
         bus.shutdown()

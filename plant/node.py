@@ -22,7 +22,11 @@ OK_SOME_LOST rejects it (counted by status).  Then:
   a command is handed to the amplifier at the simulated time it arrived,
   whatever pulse it answers; one answering an earlier pulse than the last
   published is late (counted, still used); a pulse that got no command at
-  all before the next is counted as missed.
+  all before the next is counted as missed.  Per published pulse the node
+  keeps (``timing.npz``, for ``press timing``) its CrankCount, when it was
+  due and when it went out, when the first command answering it was
+  handled (``self.clock()`` seconds) and that command's transport receive
+  stamp (wall clock), plus ``wall_minus_clock`` to put both on one clock.
 
 Timers run on simulated time in both modes (in lockstep therefore every
 frame, timer and trace row is a function of the seed and the commands only:
@@ -44,6 +48,7 @@ import math
 import signal
 import sys
 import time
+from array import array
 from pathlib import Path
 from typing import Any
 
@@ -62,6 +67,7 @@ STATUS_PERIOD_S = 0.010         # ServoStatus / ServoPosition (GenMsgCycleTime 1
 HEARTBEAT_PERIOD_S = 0.100      # AmplifierHeartbeat / PlantHeartbeat (100 ms)
 DEFAULT_DEADLINE_S = 0.2        # lockstep: wall time to wait for the answer to a pulse
 LOCKSTEP, REALTIME = "lockstep", "realtime"
+TIMING_LIMIT = 4_000_000        # pulses kept in timing.npz (40 bytes each)
 _RPM = 60.0 / (2.0 * math.pi)
 
 
@@ -102,6 +108,9 @@ class PlantNode:
                                        data=bytearray(8))
         self._ok = int(e2e.E2EStatus.OK_SOME_LOST)
         self.trace = TruthTrace()
+        # per published pulse (real time): k, due, sent, command handled (clock s), command stamp (wall s)
+        self._tm = (array("l"), array("d"), array("d"), array("d"), array("d"))
+        self._wall_minus_clock = time.time() - clock()
         # state of the exchange
         self.started = False
         self.done = False
@@ -151,6 +160,13 @@ class PlantNode:
         self._answered = False
         self._row_cmd = CMD_NONE
         self._wait_since = self.clock()
+        if not self.lockstep and len(self._tm[0]) < TIMING_LIMIT:
+            tm = self._tm
+            tm[0].append(rd.crank_count)
+            tm[1].append(self._t0_wall + self.plant.t)
+            tm[2].append(self._wait_since)
+            tm[3].append(math.nan)
+            tm[4].append(math.nan)
         self._count(self.tx, "SensorFrame")
 
     def _send(self, packer, data: bytes) -> None:
@@ -268,6 +284,13 @@ class PlantNode:
         # real time: hand it to the amplifier at the simulated time it arrived
         now = self.clock() if now is None else now
         self.plant.command(target, enable, quick_stop, arrival_s=now - self._t0_wall)
+        tk, tc = self._tm[0], self._tm[3]
+        for i in range(len(tk) - 1, max(len(tk) - 16, 0) - 1, -1):   # the pulse it answers (newest first)
+            if tk[i] == echo:
+                if tc[i] != tc[i]:          # NaN: the first command for that pulse
+                    tc[i] = now
+                    self._tm[4][i] = msg.timestamp
+                break
         self.taken += 1
         if echo != k:
             self.late += 1
@@ -421,6 +444,10 @@ class PlantNode:
             self.out_dir.mkdir(parents=True, exist_ok=True)
             self.trace.write(self.out_dir / "trace.npz", meta={k: v for k, v in summary.items()
                                                                if k not in ("rx", "tx")})
+            if self._tm[0]:
+                k, due, sent, cmd, stamp = (np.frombuffer(a, dtype=a.typecode) for a in self._tm)
+                np.savez(self.out_dir / "timing.npz", k=k, due_s=due, sent_s=sent, cmd_s=cmd, cmd_stamp_s=stamp,
+                         wall_minus_clock=np.array(self._wall_minus_clock))
             tmp = self.out_dir / "summary.json.tmp"
             tmp.write_text(json.dumps(summary, indent=2, default=_json_default))
             tmp.replace(self.out_dir / "summary.json")

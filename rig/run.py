@@ -66,6 +66,12 @@ class RunSpec:
     progress: bool = True
     image_dir: Path = REPO_ROOT / "out" / "plan"
     deadline_ms: float = 1000.0
+    # timing runs (rig/timing.py): extra arguments per process, and whether the
+    # rig records the bus itself (a recorder is one more receiver of every frame)
+    firmware_args: list[str] = field(default_factory=list)
+    plant_args: list[str] = field(default_factory=list)
+    hub_args: list[str] = field(default_factory=list)
+    record: bool = True
 
 
 class RunFailed(RuntimeError):
@@ -158,8 +164,9 @@ class _Watcher:
             self.bus.shutdown()
 
 
-def _free_port_hub(nodes: NodeSet, run_dir: Path, timeout_s: float = 15.0) -> int:
-    hub = nodes.start("hub", press_argv("hub", "--port", "0", "-q"))
+def _free_port_hub(nodes: NodeSet, run_dir: Path, timeout_s: float = 15.0, extra: list[str] = ()) -> int:
+    hub = nodes.start("hub", press_argv("hub", "--port", "0", "-q", "--stats-json", str(run_dir / "hub.json"),
+                                        *extra))
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         m = re.search(r"listening on [\d.]+:(\d+)", hub.tail(50))
@@ -228,19 +235,22 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
             bus_args = list(spec.bus_args)
             hub_port = None
         else:
-            hub_port = _free_port_hub(nodes, run_dir)
+            hub_port = _free_port_hub(nodes, run_dir, extra=spec.hub_args)
             bus_args = _hub_bus_args(hub_port)
-        watcher = _Watcher(_open_watch_bus(bus_args), run_dir / "bus.log")
+        if spec.record:
+            watcher = _Watcher(_open_watch_bus(bus_args), run_dir / "bus.log")
 
         # 4. firmware, then plant
         fw_argv = press_argv(
             "firmware", "--config", str(controller_file), "--image", str(run_dir / image.name),
             "--out", str(run_dir / "firmware"), "--auto-start",
-            *(["--lockstep"] if spec.mode == "lockstep" else []), *bus_args,
+            *(["--lockstep"] if spec.mode == "lockstep" else []), *bus_args, *spec.firmware_args,
         )
         fw = nodes.start("firmware", fw_argv)
         deadline = time.monotonic() + 30.0
-        while 0x701 not in watcher.first_heartbeat:
+        # without the recorder: the node prints its start line just before its loop sends the first heartbeat
+        while (0x701 not in watcher.first_heartbeat) if watcher is not None else ("real-time on" not in fw.tail(5)
+                                                                                and "lockstep on" not in fw.tail(5)):
             if not fw.alive():
                 raise RunFailed(f"firmware exited at start-up (status {fw.returncode}):\n{fw.tail()}")
             if time.monotonic() > deadline:
@@ -250,7 +260,7 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
             "plant", "--machine", str(spec.machine), "--mode", spec.mode, "--cycles", f"{spec.cycles:g}",
             "--seed", str(seed), "--slider-mm", f"{start_slider:.6f}", "--out", str(run_dir / "plant"),
             "--deadline-ms", f"{spec.deadline_ms:g}", "--linger",
-            *(["--rpm", f"{spec.rpm:g}"] if spec.rpm else []), *bus_args,
+            *(["--rpm", f"{spec.rpm:g}"] if spec.rpm else []), *bus_args, *spec.plant_args,
         )
         plant = nodes.start("plant", plant_argv)
 
@@ -269,7 +279,7 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
             if dead:
                 n = dead[0]
                 raise RunFailed(f"{n.name} died (status {n.returncode}) during the run:\n{n.tail()}")
-            if bar is not None and watcher.sensor_frames > shown:
+            if bar is not None and watcher is not None and watcher.sensor_frames > shown:
                 bar.update(min(watcher.sensor_frames, total) - shown)
                 shown = min(watcher.sensor_frames, total)
             time.sleep(0.01)
