@@ -105,11 +105,14 @@ def analyse(run_dir: Path, plan) -> dict:
             if m.sum() < (img.dwell_end_k - img.dwell_start_k + 1):
                 continue  # dwell not complete in this cycle
             e = rec["e"][m]
+            half = len(e) // 2
             per_cycle.append({
                 "cycle": int(c) + 1,
                 "max_abs_error_counts": int(np.abs(e).max()),
                 "mean_error_counts": float(e.mean()),
-                "rear_half_max_abs_error_counts": int(np.abs(e[len(e) // 2:]).max()),
+                "front_half_mean_error_counts": float(e[:half].mean()),
+                "rear_half_mean_error_counts": float(e[half:].mean()),
+                "rear_half_max_abs_error_counts": int(np.abs(e[half:]).max()),
                 "running": bool(running[m].all()),
             })
         out["dwell"] = per_cycle

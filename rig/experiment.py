@@ -42,10 +42,11 @@ def register(sub) -> None:
     p.set_defaults(func=cmd_experiment)
 
 
-def _dwell_rows(summary: dict) -> tuple[list[int], list[int], list[float]]:
+def _dwell_rows(summary: dict):
     d = summary.get("dwell", [])
     return ([x["max_abs_error_counts"] for x in d], [x["rear_half_max_abs_error_counts"] for x in d],
-            [x["mean_error_counts"] for x in d])
+            [x["mean_error_counts"] for x in d], [x["front_half_mean_error_counts"] for x in d],
+            [x["rear_half_mean_error_counts"] for x in d])
 
 
 def run_experiment(base: RunSpec, log=print) -> tuple[Path, list[dict]]:
@@ -57,10 +58,11 @@ def run_experiment(base: RunSpec, log=print) -> tuple[Path, list[dict]]:
                           "fixed_gains": gains, "plots": False})
         log(f"--- {label}")
         run_dir, s = execute(spec, log=log)
-        worst, rear, mean = _dwell_rows(s)
+        worst, rear, mean, front_mean, rear_mean = _dwell_rows(s)
         rows.append({
             "controller": label, "mode": mode, "gains": gains, "run_dir": str(run_dir), "status": s.get("status"),
             "dwell_max_abs_counts": worst, "dwell_rear_half_max_abs_counts": rear, "dwell_mean_counts": mean,
+            "dwell_front_half_mean_counts": front_mean, "dwell_rear_half_mean_counts": rear_mean,
             "after_first_cycle_max_abs_counts": max(worst[1:]) if len(worst) > 1 else None,
             "servo_peak_torque_pct_rated": s.get("servo_peak_torque_pct_rated"),
             "servo_peak_speed_rpm": s.get("servo_peak_speed_rpm"),
@@ -78,14 +80,16 @@ def run_experiment(base: RunSpec, log=print) -> tuple[Path, list[dict]]:
 
 
 def format_table(rows: list[dict]) -> str:
-    head = ("controller", "dwell max |r-y| per cycle (counts)", "rear half", "after cycle 1", "within +-1?",
-            "peak torque %", "faults")
+    head = ("controller", "dwell max |r-y| per cycle (counts)", "mean r-y front/rear half (last cycle)",
+            "after cycle 1", "within +-1?", "peak torque %", "faults")
     lines = []
     for r in rows:
         after = r["after_first_cycle_max_abs_counts"]
         lines.append((
             r["controller"], " ".join(str(x) for x in r["dwell_max_abs_counts"]),
-            " ".join(str(x) for x in r["dwell_rear_half_max_abs_counts"]), "-" if after is None else str(after),
+            (f"{r['dwell_front_half_mean_counts'][-1]:+.1f} / {r['dwell_rear_half_mean_counts'][-1]:+.1f}"
+             if r["dwell_front_half_mean_counts"] else "-"),
+            "-" if after is None else str(after),
             "-" if after is None else ("yes" if after <= 1 else "no"),
             "-" if r["servo_peak_torque_pct_rated"] is None else f"{r['servo_peak_torque_pct_rated']:.0f}",
             ",".join(r["faults"] or []) or "none",
