@@ -12,8 +12,16 @@ auto_start: false
 # correction: the slider follows the planned cam, open loop) or `hold` (Enable,
 # hold the last slider target).
 armed_output: feedforward
-# The FAULT safe state: `hold` the last safe slider target, or `quick_stop`.
-safe_state: hold
+# The FAULT safe state.  `retract`: move the slider at its rate limit to the
+# image's die-safe position (the planned slider position that holds the punch
+# highest) and keep the amplifier commanded there, also when sensor frames
+# stop (firmware/node.py).  The crank keeps turning in a fault (nothing here
+# stops it), so a slider merely held low crashes the punch into the next
+# blank below the die-protection floor one revolution later (press faults,
+# scenario "hold after the dwell").  `hold` the last safe slider target, or
+# `quick_stop` (hold with the amplifier's QuickStop): safe only where the
+# crank is stopped by other means.
+safe_state: retract
 
 pid:
   # One PID output unit is 2**-output_shift linear-encoder counts of punch

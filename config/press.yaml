@@ -96,6 +96,16 @@ servo_command:
   # (10.5 um at the punch through the dwell on the ideal plant).
   lead_pulses: 1
 
+safety:
+  # Die protection: the punch must never go below this height (y up, the
+  # crank-axis frame).  1.0 mm under the planned dwell at -784.0 (the blank's
+  # full depth, workpiece.full_depth_mm): deeper, the blank's flow curve asks
+  # for about 120 kN, three times the planned 40 kN and more than the servo
+  # can hold at the punch (~94 kN, press-model.md).  `press faults` checks the
+  # true punch against it in every scenario, and the stroke the punch would
+  # make from where the slider comes to rest.
+  die_floor_mm: -785.0
+
 # ---------------------------------------------------------------------------
 # Plant dynamics (plant/): what the simulator needs beyond the drives' data.
 # ---------------------------------------------------------------------------

@@ -59,7 +59,7 @@ CONTROLLER_SCHEMA = Map(fields={
     "mode": Str(choices=tuple(MODES)),
     "auto_start": Bool(),
     "armed_output": Str(choices=("feedforward", "hold")),
-    "safe_state": Str(choices=("hold", "quick_stop")),
+    "safe_state": Str(choices=("retract", "hold", "quick_stop")),
     "pid": Check(inner=Map(fields={
         "output_shift": Int(lo=0, hi=12, doc="one PID unit = 2**-output_shift counts of punch correction"),
         "active": Str(choices=("window", "always")),
@@ -162,6 +162,7 @@ class ControllerParams:
     deadline_pulses: int
     ring_records: int
     source: str = ""
+    safe_retract: bool = False  # safe_state == retract
 
 
 def _gains(g: Any, frm: int, file: str, key: str) -> Gains:
@@ -184,6 +185,7 @@ def build_params(cfg: Section, *, source: str | None = None) -> ControllerParams
         auto_start=cfg.auto_start,
         armed_hold=cfg.armed_output == "hold",
         safe_quick_stop=cfg.safe_state == "quick_stop",
+        safe_retract=cfg.safe_state == "retract",
         output_shift=shift,
         pid_always=pid.active == "always",
         fixed=_gains(pid.fixed, 0, file, "pid.fixed"),

@@ -37,7 +37,12 @@ in ``param_swaps``.
 Output per state: INIT Enable 0 (target: the servo's reported position, so
 the first enable is bumpless); ARMED Enable, feed-forward or hold; RUNNING
 Enable, closed loop; FAULT Enable (+ QuickStop if configured) at the last
-safe target.  A pending Start becomes RUNNING at the end of the first ARMED
+safe target, or (``safe_state: retract``) moving from it at the slider rate
+limit, one step per tick, to ``retract_cu``: the image's u_c extreme on the
+side that raises the punch (min u_c where g = ds/dy < 0), a slider position
+the plan visits, from which the punch's stroke clears the die whatever the
+crank does.  ``safe_command`` is the same step without a sensor frame (the
+node calls it when frames stop in FAULT).  A pending Start becomes RUNNING at the end of the first ARMED
 tick whose target is the unclamped feed-forward and whose |e| is within the
 following-error limit (supervisor.py, start interlock).
 
@@ -137,7 +142,7 @@ class Isr:
         # configuration and tables (flash)
         "params", "n", "ref", "uc", "gain", "win", "seg", "tab", "tables", "gains",
         "smin", "smax", "rate", "shift", "half", "jump", "ferr_limit", "ferr_time_us",
-        "e2e_mask", "e2e_max", "armed_hold", "quick_stop", "ports",
+        "e2e_mask", "e2e_max", "armed_hold", "quick_stop", "retract", "retract_cu", "ports",
         "check", "unpack", "pack", "protect", "ok", "some_lost", "tx",
         # collaborators
         "sup", "faults", "pid", "ring", "rec",
@@ -187,6 +192,8 @@ class Isr:
         self.e2e_max = params.e2e_max_errors
         self.armed_hold = params.armed_hold
         self.quick_stop = 1 if params.safe_quick_stop else 0
+        self.retract = 1 if params.safe_retract and image is not None else 0
+        self.retract_cu = retract_target(image) if image is not None else 0
         self.pid = Pid(params.u_limit, params.du_limit)
         self.set_mode(params.mode)
         self.seq = 0
@@ -232,6 +239,30 @@ class Isr:
         """Hand a shadow to the interrupt; it swaps it in when the loop is
         open (a later stage before that replaces it)."""
         self.shadow = shadow
+
+    def safe_command(self, steps: int):
+        """The FAULT safe state without a sensor frame (the node's timer when
+        frames stop): the target moves ``steps`` slider-rate steps towards
+        ``retract_cu`` (retract) or holds, with the configured QuickStop,
+        echoing the last crank count used.  Returns the ServoCommand payload
+        (the mailbox, as on_sensor_frame); no telemetry record (no tick)."""
+        up = self.up_prev if self.up_valid else (self.servo_actual if self.servo_actual_valid else self.retract_cu)
+        target = up
+        if self.retract:
+            goal = self.retract_cu
+            lim = self.rate * steps
+            if goal - up > lim:
+                target = up + lim
+            elif up - goal > lim:
+                target = up - lim
+            else:
+                target = goal
+        self.up_prev = target
+        self.up_valid = True
+        out = self.tx
+        out[:] = self.pack(0, 0, 1, self.quick_stop, self.k_prev, target)
+        self.protect(out)
+        return out
 
     def on_servo_position(self, actual_cu: int) -> None:
         """ServoPosition (0x282) ActualPosition: where INIT holds the target."""
@@ -385,6 +416,15 @@ class Isr:
             target = up_prev
             if state == FAULT:
                 qs = self.quick_stop
+                if self.retract:                # towards retract_cu, inside the soft limits
+                    goal = self.retract_cu
+                    lim = self.rate
+                    if goal - up_prev > lim:
+                        target = up_prev + lim
+                    elif up_prev - goal > lim:
+                        target = up_prev - lim
+                    else:
+                        target = goal
         else:                                   # INIT: disabled, target where the servo is
             enable = 0
             if self.servo_actual_valid:
@@ -421,6 +461,16 @@ class Isr:
         ring.written = (ring.written + 1) & 0x7FFFFFFF
         self.seq = seq + 1 if seq < INT32_MAX else 0
         return out
+
+
+def retract_target(image) -> int:
+    """The die-safe slider target of an image (configuration time): the u_c
+    extreme that raises the punch -- min u_c when the slider-per-punch gain
+    g(k) = ds/dy is negative (the linkage of press-model.md: larger s, lower
+    punch, everywhere), max u_c when it is positive -- inside the soft limits."""
+    neg = sum(1 for v in image.gain if v < 0)
+    t = min(image.uc) if 2 * neg >= len(image.gain) else max(image.uc)
+    return max(image.slider_min_cu, min(image.slider_max_cu, t))
 
 
 def make_controller(image, params: ControllerParams, ports: Ports, *, ring_records: int | None = None) -> Isr:

@@ -25,10 +25,21 @@ Per received frame (``handle(msg, now_us)``):
   second ack says Applied.
 * a ServoCommand 0x020 that this node did not send -> CommandSpoof fault.
 
+A frame of a known message whose length is not the DBC's is rejected and
+counted (``rejected_dlc`` per message) before any decoding; unknown,
+extended, remote and error frames are counted as ``ignored``.  Neither ever
+raises.
+
 Timers (``timers(now_us)``, driven by the time passed in): ControllerStatus
 0x181 every ``status_period_ms``, ControllerTiming 0x281 every
 ``timing_period_ms``, ControllerHeartbeat 0x701 every
-``heartbeat_period_ms``; the supervisor's timeouts and auto start.
+``heartbeat_period_ms``; the supervisor's timeouts and auto start.  In FAULT
+with ``safe_state: retract``, when no sensor frame has been answered for two
+nominal pulse periods (the frames stopped: the crank encoder is lost), the
+timer sends ``Isr.safe_command`` ServoCommands, one per call, so the slider
+still reaches its die-safe position and the amplifier's own command watchdog
+does not freeze it where it was (``safe_commands`` in the summary).  In
+lockstep time stands still without sensor frames, so there it never fires.
 
 Time: in real-time mode ``now_us`` is the node's monotonic clock (wrapped
 int32 µs since start).  In lockstep mode it is the number of sensor frames
@@ -152,6 +163,15 @@ class FirmwareNode:
         }
         self._cmd_msg = can.Message(arbitration_id=self._cmd_id, is_extended_id=False, dlc=8, data=bytes(8))
         self._last_cmd = b""
+        # DBC length of every message handled (a ServoCommand of any length
+        # from elsewhere is still a spoof: not checked here)
+        self._lengths = {fid: (c.packer_for_id(fid).name, c.packer_for_id(fid).length)
+                         for fid in self._dispatch if fid != self._cmd_id}
+        self.rejected_dlc: dict[str, int] = {}
+        self._last_cmd_us = 0
+        self.safe_commands = 0
+        self.target_min_cu: int | None = None   # TargetPosition extremes sent
+        self.target_max_cu: int | None = None
         # clocks and timers (µs, wrapped int32)
         self._t0_ns = time.perf_counter_ns()
         self._ticks = 0
@@ -195,6 +215,10 @@ class FirmwareNode:
         if fn is None or msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
             self.ignored += 1
             return
+        want = self._lengths.get(msg.arbitration_id)
+        if want is not None and len(msg.data) != want[1]:
+            self._count(self.rejected_dlc, want[0])
+            return
         fn(msg, now_us)
 
     def _count(self, table: dict, name: str) -> None:
@@ -219,6 +243,8 @@ class FirmwareNode:
         self.bus.send(m)
         t2 = time.perf_counter_ns()
         self._last_cmd = bytes(out)
+        self._last_cmd_us = now_us
+        self._note_target(isr.up_prev)
         self._count(self.tx, "ServoCommand")
         self._count(self.rx, "SensorFrame")
         if self.measure:
@@ -328,9 +354,35 @@ class FirmwareNode:
     def _due(now: int, at: int) -> bool:
         return wrap32(now - at) >= 0
 
+    def _note_target(self, t: int) -> None:
+        if self.target_min_cu is None or t < self.target_min_cu:
+            self.target_min_cu = t
+        if self.target_max_cu is None or t > self.target_max_cu:
+            self.target_max_cu = t
+
+    def _safe_command(self, now_us: int) -> None:
+        """FAULT without sensor frames (see the module docstring)."""
+        isr = self.isr
+        if not (isr.retract and self.sup.state == FAULT and isr.up_valid):
+            return
+        el = wrap32(now_us - self._last_cmd_us)
+        if el < 2 * self.period_us:
+            return
+        out = isr.safe_command(min(el // self.period_us, 1000))
+        m = self._cmd_msg
+        m.data = bytearray(out)
+        m.timestamp = 0.0
+        self.bus.send(m)
+        self._last_cmd = bytes(out)
+        self._last_cmd_us = now_us
+        self._note_target(isr.up_prev)
+        self.safe_commands += 1
+        self._count(self.tx, "ServoCommand")
+
     def timers(self, now_us: int) -> None:
         """Supervisor timeouts and the cyclic frames due at now_us."""
         self.sup.poll(now_us)
+        self._safe_command(now_us)
         if self.isr.param_swaps != self._swaps_seen:
             self._sync_parameters()
         p = self.params
@@ -472,7 +524,11 @@ class FirmwareNode:
             "deadline_pulses": self.params.deadline_pulses,
             "measured_period_us": self.sup.period_us,
             "nominal_period_us": self.period_us,
-            "rx": self.rx, "tx": self.tx, "ignored": self.ignored,
+            "rx": self.rx, "tx": self.tx, "ignored": self.ignored, "rejected_dlc": self.rejected_dlc,
+            "safe_commands": self.safe_commands,
+            "command_target_cu": {"min": self.target_min_cu, "max": self.target_max_cu,
+                                  "soft_limits": [self.isr.smin, self.isr.smax] if self.image is not None else None,
+                                  "retract": self.isr.retract_cu if self.isr.retract else None},
             "operator_commands_rejected": self.sup.rejected,
             "operator_e2e_rejected": self.operator_rejected_e2e,
             "servo_status_e2e_rejected": self.servo_status_rejected_e2e,

@@ -18,8 +18,9 @@ States (DBC ControllerState):
   plan and nothing jumps.  The sensor and servo are supervised; the
   following error is not (the loop is open).
 * RUNNING: the loop is closed (mode, window: isr.py).
-* FAULT: the safe state of ``safe_state``: hold the last safe slider target,
-  or the same target with QuickStop.  Only FaultReset leaves it (clearing the
+* FAULT: the safe state of ``safe_state``: retract the slider to the image's
+  die-safe position at its rate limit (isr.py), hold the last safe slider
+  target, or hold it with QuickStop.  Only FaultReset leaves it (clearing the
   sticky flags; a cause still present latches again).
 
 Start is interlocked: it arms a pending start, and the ISR closes the loop

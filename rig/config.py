@@ -210,6 +210,11 @@ MACHINE_SCHEMA = Map(
             ),
             rule=_command_rule,
         ),
+        "safety": Map(
+            fields={
+                "die_floor_mm": Num(lo=-3000.0, hi=3000.0, unit="mm"),
+            }
+        ),
         # Plant dynamics (plant/): amplifier loops, frame, workpiece, start state.
         "amplifier": Map(
             fields={
@@ -262,6 +267,12 @@ def _machine_rule(m: dict) -> tuple[str, str] | None:
         return (
             "crank_encoder.index_offset_pulses",
             f"{ce['index_offset_pulses']} is out of range (allowed integer 0 .. {ce['pulses_per_rev'] - 1} pulses)",
+        )
+    floor, depth = m["safety"]["die_floor_mm"], m["workpiece"]["full_depth_mm"]
+    if not floor < depth:
+        return (
+            "safety.die_floor_mm",
+            f"{floor} mm must be below workpiece.full_depth_mm {depth} mm (the planned forming depth; y is up)",
         )
     start = m["simulation"]["start_crank_pulse"]
     if start >= ce["pulses_per_rev"]:

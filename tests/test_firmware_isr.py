@@ -148,7 +148,7 @@ def test_e2e_failures_hold_then_fault_beyond_the_window():
 
 
 def test_encoder_jump_goes_to_safe_state_holding_last_target():
-    isr, check = controller()
+    isr, check = controller(safe_retract=False)      # safe_state: hold (retract: tests/test_faults_safe_state.py)
     d = Driver(isr, check, 10)
     d.tick()
     d.run_state(RUNNING)
@@ -187,7 +187,7 @@ def test_soft_limit_clamps_and_faults():
     k0 = 3000                  # u_c rises here
     assert IMAGE.uc[k0 + 50] > IMAGE.uc[k0] + 200
     img = dataclasses.replace(IMAGE, slider_max_cu=IMAGE.uc[k0] + 100)
-    params = load_params()
+    params = dataclasses.replace(load_params(), safe_retract=False)     # safe_state: hold
     ports = Ports(ScriptedCheck(), SENSOR.unpack, COMMAND.pack, lambda d: None, int(OK), int(SOME_LOST))
     isr = make_controller(img, params, ports, ring_records=64)
     isr.on_servo_position(img.uc[k0])
