@@ -6,7 +6,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: run test bench setup clean
+.PHONY: run test bench timing setup clean
 
 setup: $(STAMP)
 
@@ -24,6 +24,10 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python -m benchmarks
+
+# real-time timing sweep (10..60 r/min, 10 cycles each, ~3 min): runs/timing-*/timing.txt
+timing: $(STAMP)
+	$(BIN)/press timing
 
 clean:
 	rm -rf $(VENV) out runs .pytest_cache .hypothesis

@@ -74,6 +74,10 @@ def _cmd_hub(args: argparse.Namespace) -> int:
         else:
             print(f"press hub: error: cannot listen on {host}:{port}: {exc.strerror or exc}", file=sys.stderr)
         return 2
+    from rig import rtsetup
+    setup = rtsetup.apply_from_args(args)   # before the loop thread starts: it inherits affinity and policy
+    if setup:
+        print(f"press hub: timing set-up {setup}", file=sys.stderr, flush=True)
     done = threading.Event()
 
     def on_signal(signum, frame):
@@ -229,6 +233,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "stuffed transmission time, pending frames arbitrated by identifier (default: off)")
     p.add_argument("--stats-json", default=None, metavar="FILE",
                    help="at exit write the counters and the wire's response times per identifier to FILE")
+    from rig import rtsetup
+    rtsetup.add_arguments(p)
     p.set_defaults(func=_cmd_hub)
 
     p = subparsers.add_parser("busload", parents=[common], help="bus load and worst-case response times",

@@ -1,4 +1,4 @@
-"""The rig's subcommands: `press run` and `press experiment`."""
+"""The rig's subcommands: `press run`, `press experiment` and `press timing`."""
 
 from __future__ import annotations
 
@@ -25,3 +25,12 @@ def register(sub) -> None:
             raise
     else:
         register_experiment(sub)
+
+    from .timing import register as register_timing
+    register_timing(sub)
+
+    from .rehearse import register as register_rehearse
+    from .replay import register as register_replay
+
+    register_rehearse(sub)
+    register_replay(sub)

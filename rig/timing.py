@@ -1,0 +1,544 @@
+"""`press timing` (`make timing`): real-time timing of the loop over a sweep of crank speeds.
+
+Steps, in the order ``run_timing`` runs them:
+
+1. Conditions: CPUs, load average, kernel, Python, the bus (loopback hub,
+   the hub emulating a wire at ``--wire-bitrate``, or ``-i/-c``), and the
+   process set-up asked of the nodes (rig/rtsetup.py: garbage collector
+   frozen and disabled in the loop, timer slack, CPU affinity, optionally
+   SCHED_FIFO); each node records what it actually got.
+2. Per crank speed (default 10, 20, 30, 40, 60 r/min; the interrupt period
+   is ``60 / (rpm * 10,000)`` s, 300 µs at 20 r/min): one ``press run
+   --mode realtime`` of ``--cycles`` revolutions, the firmware and the plant
+   as separate processes (rig/run.py), without the rig's own bus recorder
+   unless ``--record`` (it would be one more receiver of every frame).
+3. Per tick, from the nodes' ``timing.npz`` and telemetry:
+   * firmware latency: the sensor frame's receive stamp (the transport's:
+     the hub's, or the end of the frame on the emulated wire) to the
+     command's send;
+   * ISR execution time;
+   * sensor inter-arrival jitter: |difference of consecutive receive stamps
+     - the nominal period| (includes the flywheel's speed variation, <= 1 %);
+   * the plant's command lateness: when the command answering a pulse was
+     handled, relative to the next pulse's due time (> 0 is a deadline
+     miss; a pulse never answered counts as a miss);
+   * frame response times as the analysis defines them: SensorFrame from
+     the pulse's due time to its receive stamp at the firmware; ServoCommand
+     from its send to its receive stamp at the plant; the loop chain from the
+     pulse to the command's receive stamp;
+   * misses as counts and rates: the plant's missed pulses (its own counter)
+     and the firmware's late ticks (its deadline monitor);
+   * bus load: frames per second on the hub x worst-case frame length
+     against the bit rate (and, with wire emulation, the wire's busy share),
+     beside the analysis' utilisation;
+   * dwell accuracy per cycle (rig/analysis.py).
+4. Beside the measured response times: ``press busload``'s analysis
+   (bus/busload.py) at the same speed and bit rate, with the measured worst
+   ISR time as the loop chain's ISR time.
+5. Write ``runs/<name>/timing.json`` (everything, for tooling),
+   ``timing.txt`` (a table per speed: median, p99, p99.9, max; misses as a
+   count and a rate; the response-time comparison; the highest speed with
+   zero misses) and histograms ``hist_*.png``.
+
+No timed assertion anywhere: this is a measurement, and the report says
+under which load it was taken.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import platform
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .config import DEFAULT_MACHINE, DEFAULT_PROFILE, load_machine
+from .run import DEFAULT_CONTROLLER, RunSpec, execute
+from .schema import ConfigError
+
+DEFAULT_RPMS = (10.0, 20.0, 30.0, 40.0, 60.0)
+FIGURES = (
+    ("latency", "firmware latency, sensor rx -> command sent", "us"),
+    ("isr", "firmware ISR execution time", "us"),
+    ("jitter", "sensor inter-arrival |jitter|", "us"),
+    ("lateness", "plant command lateness vs next pulse (>0 miss)", "us"),
+    ("round_trip", "plant pulse sent -> command handled", "us"),
+)
+
+
+@dataclass
+class TimingSpec:
+    name: str | None = None
+    runs_dir: Path = Path("runs")
+    rpms: tuple[float, ...] = DEFAULT_RPMS
+    cycles: float = 10.0
+    wire_bitrate: int | None = None       # hub emulates the wire at this bit rate
+    bus_args: list[str] = field(default_factory=list)   # -i/-c/... instead of a hub
+    gc: str = "freeze"
+    timer_slack_ns: int | None = 1
+    affinity: str = "none"                # none | auto | "firmware=1,plant=0,hub=0"
+    fifo: int | None = None
+    record: bool = False
+    plots: bool = True
+    profile: Path = DEFAULT_PROFILE
+    machine: Path = DEFAULT_MACHINE
+    controller: Path = DEFAULT_CONTROLLER
+    seed: int | None = None
+    analysis_bitrate: int = 1_000_000
+
+
+# -- step 1: conditions ----------------------------------------------------------
+
+def affinity_plan(spec: str, ncpu: int) -> dict[str, str]:
+    """CPU lists per process ('firmware', 'plant', 'hub') for an affinity spec."""
+    if spec == "none" or ncpu < 2:
+        return {}
+    if spec == "auto":
+        if ncpu >= 3:
+            return {"plant": "0", "firmware": "1", "hub": "2"}
+        return {"plant": "0", "firmware": "1"}          # the hub floats
+    plan = {}
+    for part in spec.split(","):
+        name, _, cpus = part.partition("=")
+        if name not in ("firmware", "plant", "hub") or not cpus:
+            raise ConfigError("--affinity", "", f"{part!r}: expected none, auto or e.g. firmware=1,plant=0,hub=0")
+        plan[name] = cpus.replace("+", ",")
+    return plan
+
+
+def _node_args(spec: TimingSpec, who: str, plan: dict[str, str]) -> list[str]:
+    a = ["--rt-gc", spec.gc]
+    if spec.timer_slack_ns is not None:
+        a += ["--rt-timer-slack-ns", str(spec.timer_slack_ns)]
+    if who in plan:
+        a += ["--rt-cpus", plan[who]]
+    if spec.fifo is not None:
+        a += ["--rt-fifo", str(spec.fifo)]
+    return a
+
+
+def conditions() -> dict:
+    try:
+        la = os.getloadavg()
+    except OSError:
+        la = None
+    return {"time": time.strftime("%Y-%m-%d %H:%M:%S"), "loadavg": la, "cpus": os.cpu_count(),
+            "affinity_available": sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
+            "kernel": platform.release(), "python": platform.python_version()}
+
+
+# -- step 3: per-tick figures ----------------------------------------------------
+
+def stats(a: np.ndarray) -> dict | None:
+    a = np.asarray(a, dtype=float)
+    a = a[np.isfinite(a)]
+    if len(a) == 0:
+        return None
+    p = np.percentile(a, [50, 99, 99.9])
+    return {"n": int(len(a)), "median": float(p[0]), "p99": float(p[1]), "p999": float(p[2]), "max": float(a.max())}
+
+
+def _load(p: Path) -> dict | None:
+    if not p.exists():
+        return None
+    with np.load(p) as z:
+        return {k: z[k] for k in z.files}
+
+
+def tick_figures(run_dir: Path, period_us: float) -> tuple[dict[str, np.ndarray], dict]:
+    """Per-tick arrays (µs) and joined facts of one run (step 3)."""
+    fw = _load(run_dir / "firmware" / "timing.npz")
+    pl = _load(run_dir / "plant" / "timing.npz")
+    out: dict[str, np.ndarray] = {}
+    facts: dict = {}
+    if fw is not None and len(fw["rx_s"]):
+        out["latency"] = (fw["tx_s"] - fw["rx_s"]) * 1e6
+        out["isr"] = fw["isr_ns"] / 1e3
+        out["jitter"] = np.abs(np.diff(fw["rx_s"]) * 1e6 - period_us)
+        facts["firmware_ticks"] = int(len(fw["rx_s"]))
+        facts["stamp_fallbacks"] = int(fw["stamp_fallbacks"])
+    if pl is not None and len(pl["k"]):
+        nxt = np.append(pl["due_s"][1:], np.nan)
+        late = (pl["cmd_s"] - nxt) * 1e6
+        late = late[:-1]                                   # the last pulse has no next one
+        answered = np.isfinite(late)
+        out["lateness"] = late[answered]
+        out["round_trip"] = ((pl["cmd_s"] - pl["sent_s"]) * 1e6)[np.isfinite(pl["cmd_s"])]
+        facts["plant_pulses"] = int(len(late))
+        facts["plant_unanswered"] = int((~answered).sum())
+        facts["plant_late_by_timing"] = int((late[answered] > 0).sum()) + int((~answered).sum())
+        facts["plant_send_lag"] = stats((pl["sent_s"] - pl["due_s"]) * 1e6)
+        off = float(pl["wall_minus_clock"])
+        # response times on the wall clock (same machine: the stamps are comparable)
+        cmd_r = (pl["cmd_stamp_s"] - (pl["due_s"] + off)) * 1e6
+        facts["_chain"] = cmd_r[np.isfinite(cmd_r)]
+        if fw is not None and len(fw["rx_s"]):
+            n = min(len(fw["rx_s"]), len(pl["k"]))
+            rec = _telemetry_k(run_dir)
+            aligned = rec is not None and len(rec) >= n and np.array_equal(rec[:n], pl["k"][:n])
+            facts["joined_ticks"] = n if aligned else 0
+            if aligned:
+                facts["_sensor_r"] = (fw["rx_s"][:n] - (pl["due_s"][:n] + off)) * 1e6
+                # the command of tick i, sent at fw tx_s[i], received at the plant (its stamp)
+                cr = (pl["cmd_stamp_s"][:n] - fw["tx_s"][:n]) * 1e6
+                facts["_command_r"] = cr[np.isfinite(cr)]
+    return out, facts
+
+
+def _telemetry_k(run_dir: Path) -> np.ndarray | None:
+    from .analysis import load_telemetry
+
+    rec = load_telemetry(run_dir / "firmware")
+    return None if rec is None else rec["k"].astype(np.int64)
+
+
+# -- step 4: the analysis beside the measurement ------------------------------------
+
+def analysis_rows(rpm: float, bitrate: int, ppr: int, isr_us: float) -> dict:
+    from bus.busload import BusloadError, analyse_database
+    from bus.dbc import load_database
+
+    try:
+        a = analyse_database(load_database(), bitrate=bitrate, crank_speed_rpm=rpm, pulses_per_rev=ppr,
+                             isr_us=min(max(isr_us, 0.0), 1e6))
+    except BusloadError as exc:
+        return {"error": str(exc)}
+    us = (lambda x: None if x is None else float(x) * 1e6)
+    loop = {f.spec.name: {"R_us": us(f.response_s), "deadline_us": us(f.spec.deadline_s), "C_us": us(f.c_s)}
+            for f in a.loop_frames}
+    return {"bitrate": bitrate, "utilisation": a.utilisation, "loop_ok": a.loop_ok, "frames": loop,
+            "chain_us": us(a.loop_chain_s), "isr_us": isr_us}
+
+
+def measured_bus_load(run_dir: Path, bitrate: int, span_s: float) -> dict | None:
+    from bus.busload import frame_bits
+
+    hub = _read_json(run_dir / "hub.json")
+    if not hub or not span_s:
+        return None
+    # every loop and status frame of the DBC is 8 bytes or less; take the worst case of 8 (standard ids)
+    fps = hub["frames_in"] / span_s
+    out = {"frames_per_s": fps, "utilisation_worst_case": fps * frame_bits(8) / bitrate}
+    wires = (hub.get("wire") or {}).values()
+    for w in wires:
+        out["wire_utilisation"] = w.get("utilisation")
+        out["wire_response"] = w.get("response")
+        out["wire_lag"] = w.get("lag")
+    return out
+
+
+def _read_json(p: Path) -> dict | None:
+    try:
+        return json.loads(p.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+# -- the sweep ------------------------------------------------------------------
+
+def run_timing(spec: TimingSpec, log=print) -> tuple[Path, dict]:
+    root = spec.runs_dir / (spec.name or time.strftime("timing-%Y%m%d-%H%M%S"))
+    if root.exists() and any(root.iterdir()):
+        raise ConfigError("--name", "", f"timing directory {root} already exists and is not empty")
+    root.mkdir(parents=True, exist_ok=True)
+    machine = load_machine(spec.machine)
+    ppr = machine.crank_encoder.pulses_per_rev
+    ncpu = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    plan = affinity_plan(spec.affinity, ncpu)
+    hub_args = _node_args(spec, "hub", plan)             # press hub takes the same set-up options
+    if spec.wire_bitrate:
+        hub_args += ["--bitrate", str(spec.wire_bitrate)]
+    bus = ("hub" if not spec.bus_args else " ".join(spec.bus_args)) + (
+        f", wire emulation {spec.wire_bitrate:,} bit/s" if spec.wire_bitrate else "")
+    settings = {"bus": bus, "cycles": spec.cycles, "rpms": list(spec.rpms), "gc": spec.gc,
+                "timer_slack_ns": spec.timer_slack_ns, "affinity": spec.affinity, "affinity_plan": plan,
+                "fifo": spec.fifo, "recorder": spec.record, "analysis_bitrate": spec.analysis_bitrate,
+                "latency_from": "the transport's receive stamp of the sensor frame",
+                "logging": "no per-frame logging in the nodes; python-can's socketcand logger at ERROR"}
+    doc = {"settings": settings, "conditions_start": conditions(), "speeds": []}
+    log(f"press timing: {root} ({bus}; {spec.cycles:g} cycles per speed; gc {spec.gc}, timer slack "
+        f"{spec.timer_slack_ns} ns, affinity {plan or 'none'}, load {doc['conditions_start']['loadavg']})")
+    arrays: dict[float, dict[str, np.ndarray]] = {}
+    for rpm in spec.rpms:
+        period_us = 60e6 / (rpm * ppr)
+        cond = conditions()
+        rs = RunSpec(name=f"rpm{rpm:g}", runs_dir=root, profile=spec.profile, machine=spec.machine,
+                     controller=spec.controller, mode="realtime", cycles=spec.cycles, rpm=rpm, seed=spec.seed,
+                     bus_args=list(spec.bus_args), plots=False, progress=False,
+                     firmware_args=_node_args(spec, "firmware", plan), plant_args=_node_args(spec, "plant", plan),
+                     hub_args=hub_args, record=spec.record)
+        log(f"--- {rpm:g} r/min (period {period_us:.1f} us), load {cond['loadavg']}")
+        run_dir, summ = execute(rs, log=lambda s: None)
+        arr, facts = tick_figures(run_dir, period_us)
+        arrays[rpm] = arr
+        entry = _speed_entry(rpm, period_us, run_dir, summ, arr, facts, spec, ppr, cond)
+        doc["speeds"].append(entry)
+        log(format_speed(entry))
+    clean = [e["rpm"] for e in doc["speeds"] if e["clean"]]
+    doc["highest_clean_rpm"] = max(clean) if clean else None
+    doc["conditions_end"] = conditions()
+    (root / "timing.json").write_text(json.dumps(doc, indent=2, default=_jd) + "\n")
+    text = format_report(doc)
+    (root / "timing.txt").write_text(text + "\n")
+    if spec.plots:
+        try:
+            doc["plots"] = [str(p) for p in write_histograms(root, arrays)]
+        except Exception as exc:  # plots must never cost the report
+            doc["plot_error"] = f"{type(exc).__name__}: {exc}"
+        (root / "timing.json").write_text(json.dumps(doc, indent=2, default=_jd) + "\n")
+    log("")
+    log(format_summary(doc))
+    return root, doc
+
+
+def _jd(o):
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, (np.floating,)):
+        return float(o)
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(type(o).__name__)
+
+
+def _speed_entry(rpm, period_us, run_dir, summ, arr, facts, spec, ppr, cond) -> dict:
+    fw = summ.get("firmware") or {}
+    pl = summ.get("plant") or {}
+    ticks = fw.get("ticks") or facts.get("firmware_ticks") or 0
+    pulses = pl.get("pulses") or facts.get("plant_pulses") or 0
+    fw_late = fw.get("deadline_misses")
+    pl_missed = pl.get("missed_deadlines")
+    figs = {k: stats(v) for k, v in arr.items()}
+    isr_max = (figs.get("isr") or {}).get("max", 0.0)
+    analysis = analysis_rows(rpm, spec.analysis_bitrate, ppr, isr_max)
+    span = pulses * period_us / 1e6
+    response = {"SensorFrame": stats(facts.get("_sensor_r", [])), "ServoCommand": stats(facts.get("_command_r", [])),
+                "loop chain": stats(facts.get("_chain", []))}
+    dwell = [d["max_abs_error_counts"] for d in summ.get("dwell", [])]
+    truth = [d["max_abs_error_counts"] for d in summ.get("dwell_truth", [])]
+    setups = {}
+    for who in ("firmware", "plant"):
+        s = _read_json(run_dir / who / "summary.json") or {}
+        setups[who] = (s.get("meta") or {}).get("timing_setup")
+    clean = (summ.get("status") == "completed" and fw_late == 0 and pl_missed == 0 and pulses > 0)
+    return {
+        "rpm": rpm, "period_us": period_us, "run_dir": str(run_dir), "status": summ.get("status"),
+        "reason": summ.get("reason"), "conditions": cond, "ticks": ticks, "pulses": pulses,
+        "figures": figs,
+        "misses": {"plant_missed": pl_missed, "plant_missed_rate": (pl_missed / pulses) if pulses and pl_missed
+                   is not None else None, "firmware_late": fw_late,
+                   "firmware_late_rate": (fw_late / ticks) if ticks and fw_late is not None else None,
+                   "plant_late_by_timing": facts.get("plant_late_by_timing"),
+                   "plant_commands_late": (pl.get("commands") or {}).get("late")},
+        "plant_send_lag": facts.get("plant_send_lag"), "joined_ticks": facts.get("joined_ticks"),
+        "stamp_fallbacks": facts.get("stamp_fallbacks"),
+        "faults": (fw.get("faults") or {}).get("active") if isinstance(fw.get("faults"), dict) else fw.get("faults"),
+        "state": fw.get("state"),
+        "response_measured": response, "analysis": analysis,
+        "bus_load": measured_bus_load(run_dir, spec.wire_bitrate or spec.analysis_bitrate, span),
+        "dwell_max_abs_error_counts": dwell, "dwell_truth_max_abs_error_counts": truth,
+        "timing_setup": setups, "clean": clean,
+    }
+
+
+# -- step 5: the report ---------------------------------------------------------------
+
+def _f(x, nd=1) -> str:
+    if x is None:
+        return "-"
+    if isinstance(x, float) and not math.isfinite(x):
+        return "inf"
+    return f"{x:,.{nd}f}"
+
+
+def _rate(r) -> str:
+    return "-" if r is None else f"{100 * r:.3f} %"
+
+
+def format_speed(e: dict) -> str:
+    lines = [f"{e['rpm']:g} r/min, period {e['period_us']:.1f} us: {e['pulses']} pulses, {e['ticks']} ticks, "
+             f"status {e['status']}, state {e['state']}, faults {e['faults'] or 'none'}; "
+             f"load {tuple(round(x, 2) for x in (e['conditions']['loadavg'] or ()))}"]
+    hdr = f"  {'figure':<48} {'median':>9} {'p99':>9} {'p99.9':>9} {'max':>10} {'n':>7}"
+    lines += [hdr, "  " + "-" * (len(hdr) - 2)]
+    for key, label, unit in FIGURES:
+        s = e["figures"].get(key)
+        if s:
+            lines.append(f"  {label + ' (' + unit + ')':<48} {_f(s['median']):>9} {_f(s['p99']):>9} "
+                         f"{_f(s['p999']):>9} {_f(s['max']):>10} {s['n']:>7}")
+    m = e["misses"]
+    lines.append(f"  misses: plant missed pulses {m['plant_missed']} ({_rate(m['plant_missed_rate'])}), firmware "
+                 f"late ticks {m['firmware_late']} ({_rate(m['firmware_late_rate'])}); plant commands late "
+                 f"{m['plant_commands_late']}")
+    bl, an = e.get("bus_load") or {}, e.get("analysis") or {}
+    load = f"  bus load: {_f(bl.get('frames_per_s'), 0)} frames/s = {_f(100 * bl['utilisation_worst_case'])} % " \
+           f"of {an.get('bitrate', 0):,} bit/s at worst-case length" if bl else "  bus load: -"
+    if bl.get("wire_utilisation") is not None:
+        load += f"; emulated wire busy {_f(100 * bl['wire_utilisation'])} %"
+    if "utilisation" in an:
+        load += f"; analysis {_f(100 * an['utilisation'])} %"
+    lines.append(load)
+    d, t = e["dwell_max_abs_error_counts"], e["dwell_truth_max_abs_error_counts"]
+    lines.append(f"  dwell accuracy (max |r - y| per cycle, counts of 0.02 mm): controller "
+                 f"{d if len(d) <= 10 else str(d[:10])[:-1] + ', ...]'}; true punch max "
+                 f"{_f(max(t), 2) if t else '-'}")
+    lines.append(f"  response times (us)           {'measured median':>15} {'p99.9':>9} {'max':>10}   "
+                 f"{'analysis R':>10} {'deadline':>9}")
+    frames = an.get("frames") or {}
+    wresp = (bl.get("wire_response") or {})
+    ids = {"SensorFrame": "0x010", "ServoCommand": "0x020"}
+    for name in ("SensorFrame", "ServoCommand", "loop chain"):
+        s = e["response_measured"].get(name)
+        if name == "loop chain":
+            r, dl = an.get("chain_us"), e["period_us"]
+        else:
+            r, dl = (frames.get(name) or {}).get("R_us"), (frames.get(name) or {}).get("deadline_us")
+        lines.append(f"    {name:<27} {_f((s or {}).get('median')):>15} {_f((s or {}).get('p999')):>9} "
+                     f"{_f((s or {}).get('max')):>10}   {_f(r):>10} {_f(dl):>9}")
+        w = wresp.get(ids.get(name, ""))
+        if w and w.get("n"):
+            lines.append(f"      on the emulated wire      {_f(w['median_us']):>15} {_f(w['p999_us']):>9} "
+                         f"{_f(w['max_us']):>10}   (release at the hub -> end of transmission)")
+    lag = bl.get("wire_lag")
+    if lag and lag.get("n"):
+        lines.append(f"    wire wake-up lag (hub)      {_f(lag['median_us']):>15} {_f(lag['p999_us']):>9} "
+                     f"{_f(lag['max_us']):>10}")
+    if an.get("chain_us") is not None:
+        lines.append(f"    (analysis: {an.get('bitrate', 0):,} bit/s, worst-case stuffing, ISR {an['isr_us']:.1f} us "
+                     f"= the measured max; measured: pulse due -> firmware rx stamp, firmware send -> plant rx "
+                     f"stamp, pulse due -> plant rx stamp)")
+    return "\n".join(lines)
+
+
+def format_summary(doc: dict) -> str:
+    s = doc["settings"]
+    rows = [f"bus {s['bus']}; {s['cycles']:g} cycles per speed; gc {s['gc']}, timer slack {s['timer_slack_ns']} ns, "
+            f"affinity {s['affinity_plan'] or 'none'}, SCHED_FIFO {s['fifo'] or 'off'}, recorder "
+            f"{'on' if s['recorder'] else 'off'}",
+            f"load average at start {doc['conditions_start']['loadavg']}, at end {doc['conditions_end']['loadavg']} "
+            f"({doc['conditions_start']['cpus']} CPUs)",
+            f"{'r/min':>6} {'period us':>9} {'plant missed':>13} {'rate':>9} {'fw late':>8} {'latency p99.9':>13} "
+            f"{'ISR median':>10} {'dwell max':>9}  status"]
+    for e in doc["speeds"]:
+        m = e["misses"]
+        lat = (e["figures"].get("latency") or {}).get("p999")
+        isr = (e["figures"].get("isr") or {}).get("median")
+        d = e["dwell_max_abs_error_counts"]
+        rows.append(f"{e['rpm']:>6g} {e['period_us']:>9.1f} {_f(m['plant_missed'], 0):>13} "
+                    f"{_rate(m['plant_missed_rate']):>9} {_f(m['firmware_late'], 0):>8} {_f(lat):>13} {_f(isr):>10} "
+                    f"{max(d) if d else '-':>9}  {e['status']}{' clean' if e['clean'] else ''}")
+    hc = doc.get("highest_clean_rpm")
+    rows.append(f"highest speed with zero misses: {f'{hc:g} r/min' if hc is not None else 'none of the speeds run'}")
+    return "\n".join(rows)
+
+
+def format_report(doc: dict) -> str:
+    parts = ["press timing: real-time loop, firmware and plant as separate processes", "",
+             format_summary(doc), ""]
+    parts += [format_speed(e) + "\n" for e in doc["speeds"]]
+    return "\n".join(parts)
+
+
+def write_histograms(root: Path, arrays: dict[float, dict[str, np.ndarray]]) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    paths = []
+    for key, label, unit in FIGURES:
+        data = {rpm: a[key] for rpm, a in arrays.items() if key in a and len(a[key])}
+        if not data:
+            continue
+        fig, ax = plt.subplots(figsize=(9, 4.5))
+        lo = min(float(np.min(v)) for v in data.values())
+        hi = max(float(np.percentile(v, 99.99)) for v in data.values())
+        bins = np.linspace(lo, hi if hi > lo else lo + 1, 120)
+        for rpm, v in data.items():
+            ax.hist(np.clip(v, lo, hi), bins=bins, histtype="step", lw=1.2, label=f"{rpm:g} r/min")
+        ax.set_yscale("log")
+        ax.set_xlabel(f"{label} ({unit}); values above p99.99 in the last bin")
+        ax.set_ylabel("ticks")
+        ax.set_title(label)
+        if key == "lateness":
+            ax.axvline(0, color="k", lw=0.8, ls="--")
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        p = root / f"hist_{key}.png"
+        fig.savefig(p, dpi=100)
+        plt.close(fig)
+        paths.append(p)
+    return paths
+
+
+# -- command line -------------------------------------------------------------------
+
+def _rpm_list(text: str) -> tuple[float, ...]:
+    try:
+        out = tuple(float(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise ConfigError("--rpms", "", f"{text!r}: expected a list like 10,20,30") from None
+    for r in out:
+        if not 1.0 <= r <= 120.0:
+            raise ConfigError("--rpms", "", f"{r:g} is out of range (allowed 1 .. 120 r/min)")
+    return out
+
+
+def register(sub) -> None:
+    p = sub.add_parser("timing", help="real-time timing over a sweep of crank speeds (tables, histograms, JSON)",
+                       description=__doc__.splitlines()[0])
+    p.add_argument("--rpms", default=",".join(f"{r:g}" for r in DEFAULT_RPMS),
+                   help="crank speeds, r/min (default: %(default)s)")
+    p.add_argument("--cycles", type=float, default=10.0, help="press cycles per speed (default 10)")
+    p.add_argument("--wire-bitrate", type=int, default=None, metavar="BIT/S",
+                   help="the hub emulates a CAN wire at this bit rate (press hub --bitrate)")
+    p.add_argument("--gc", choices=("freeze", "off", "on"), default="freeze",
+                   help="garbage collector in the nodes' loops (default: freeze = collect, freeze, disable)")
+    p.add_argument("--timer-slack-ns", type=int, default=1, help="nodes' timer slack (default 1 ns; Linux: 50000)")
+    p.add_argument("--affinity", default="none",
+                   help="none, auto (plant and firmware on CPUs of their own where there are enough) or e.g. "
+                        "firmware=1,plant=0,hub=0 (default: none)")
+    p.add_argument("--fifo", type=int, default=None, metavar="PRIO", help="run the nodes SCHED_FIFO at PRIO")
+    p.add_argument("--record", action="store_true", help="also record the bus (bus.log) from the rig")
+    p.add_argument("--name", default=None, help="directory under --runs-dir (default: timing-<timestamp>)")
+    p.add_argument("--runs-dir", default="runs")
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--no-plots", action="store_true")
+    p.add_argument("-i", "--interface", default=None, help="python-can interface instead of the loopback hub")
+    p.add_argument("-c", "--channel", default=None)
+    p.add_argument("--bus-kwargs", nargs="+", default=None, metavar="KEY=VALUE")
+    p.set_defaults(func=cmd_timing)
+
+
+def cmd_timing(args) -> int:
+    bus_args: list[str] = []
+    if args.interface:
+        bus_args += ["-i", args.interface]
+        if args.interface == "socketcan":
+            from bus.transport import af_can_available
+
+            ok, why = af_can_available()
+            if not ok:
+                raise ConfigError("-i socketcan", "", f"SocketCAN is not available here: {why}")
+    if args.channel:
+        bus_args += ["-c", args.channel]
+    if args.bus_kwargs:
+        bus_args += ["--bus-kwargs", *args.bus_kwargs]
+    if args.wire_bitrate and bus_args:
+        raise ConfigError("--wire-bitrate", "", "wire emulation is the hub's: do not combine it with -i/-c")
+    if not 0 < args.cycles <= 1000:
+        raise ConfigError("--cycles", "", f"{args.cycles} is out of range (allowed 0 .. 1000)")
+    spec = TimingSpec(name=args.name, runs_dir=Path(args.runs_dir), rpms=_rpm_list(args.rpms), cycles=args.cycles,
+                      wire_bitrate=args.wire_bitrate, bus_args=bus_args, gc=args.gc,
+                      timer_slack_ns=args.timer_slack_ns, affinity=args.affinity, fifo=args.fifo,
+                      record=args.record, plots=not args.no_plots, seed=args.seed)
+    affinity_plan(spec.affinity, 2)   # validate early
+    root, doc = run_timing(spec, log=lambda s: print(s, file=sys.stderr, flush=True))
+    print(f"press timing: wrote {root / 'timing.txt'}, {root / 'timing.json'}", file=sys.stderr)
+    return 0 if all(e["status"] == "completed" for e in doc["speeds"]) else 1
