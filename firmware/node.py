@@ -342,8 +342,10 @@ class FirmwareNode:
         self._send(self._param_ack, self._param_ack_prot.seal(raw))
 
     def _on_foreign_command(self, msg, now_us):
-        # our own frame echoed back (receive_own_messages) is not a spoof
-        if not msg.is_rx or bytes(msg.data) == self._last_cmd:
+        # Our own frame echoed back (receive_own_messages) is not a spoof.  Not
+        # by is_rx: python-can's socketcan marks every frame made on this host
+        # is_rx=False (MSG_DONTROUTE), so on vcan0 a spoof would pass as ours.
+        if bytes(msg.data) == self._last_cmd:
             return
         now_us = self.now_us() if now_us is None else now_us
         self._count(self.rx, "ServoCommand(foreign)")

@@ -257,8 +257,9 @@ class PlantNode:
                 or msg.is_error_frame:
             self.ignored += 1
             return
-        if not msg.is_rx:          # our own frame, echoed by receive_own_messages
-            return
+        # No is_rx test: this node never sends a ServoCommand, and python-can's
+        # socketcan marks every frame made on this host is_rx=False (the
+        # kernel's MSG_DONTROUTE), i.e. every frame on vcan0.
         self._on_command(msg, now)
 
     def _on_command(self, msg: can.Message, now: float | None) -> None:
