@@ -116,6 +116,7 @@ class PlantNode:
         self.done = False
         self.closed = False
         self.stop_requested = False
+        self.finish_requested = False   # SIGUSR1 (run): end the cycles now
         self._answered = False          # the published pulse got its command
         self._row_cmd = CMD_NONE
         self._wait_since = 0.0
@@ -348,16 +349,23 @@ class PlantNode:
         ``press plant: cycles done`` and stay on the bus, silent, until
         SIGINT/SIGTERM; only then announce NMT Stopped.  The rig uses it to
         stop the controller before the press, as an operator would, so the
-        controller does not see its amplifier stop under it."""
+        controller does not see its amplifier stop under it.
+
+        SIGUSR1 ends the cycles now, at the pulse being published, as if the
+        last one were done (``press rehearse`` ends a rehearsal this way: the
+        plant runs without ``--cycles`` until the scenario's last step)."""
         old = {}
 
         def stop(signum, frame):  # noqa: ARG001
             self.stop_requested = True
             self.meta["stopped_by"] = signal.Signals(signum).name
 
-        for s in (signal.SIGINT, signal.SIGTERM):
+        def finish(signum, frame):  # noqa: ARG001
+            self.finish_requested = True
+
+        for s, h in ((signal.SIGINT, stop), (signal.SIGTERM, stop), (signal.SIGUSR1, finish)):
             try:
-                old[s] = signal.signal(s, stop)
+                old[s] = signal.signal(s, h)
             except ValueError:      # not the main thread: the caller handles signals
                 pass
         try:
@@ -365,6 +373,10 @@ class PlantNode:
             end = None if duration_s is None else self.wall_start + duration_s
             recv = self.bus.recv
             while not (self.done or self.stop_requested):
+                if self.finish_requested:
+                    self.done = True
+                    self.meta.setdefault("stopped_by", "finish (SIGUSR1)")
+                    break
                 now = self.clock()
                 if end is not None and now >= end:
                     self.meta.setdefault("stopped_by", "duration")

@@ -28,3 +28,9 @@ def register(sub) -> None:
 
     from .timing import register as register_timing
     register_timing(sub)
+
+    from .rehearse import register as register_rehearse
+    from .replay import register as register_replay
+
+    register_rehearse(sub)
+    register_replay(sub)

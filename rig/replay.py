@@ -1,0 +1,252 @@
+"""`press replay LOG`: a recorded bus through the firmware again, commands compared frame by frame.
+
+A regression check for a changed controller: the recorded run's inputs go
+through today's firmware (or another controller file / image), and every
+ServoCommand it answers with is compared with the one in the log.
+
+Steps, in the order ``replay`` runs them:
+  1. Configuration: the controller file and table image of the recording's
+     run directory (``<run>/config/controller.yaml``, ``<run>/*.img``) when
+     the log lies in one, else ``--config`` / ``--image`` (which also
+     override them: that is how a changed controller is checked).
+  2. The controller's own frames are every message whose DBC sender is
+     ``Controller`` (ServoCommand, ControllerStatus, ControllerTiming,
+     ControllerHeartbeat, ControllerParameterAck); they are the expected
+     outputs.  Every other frame of the log -- SensorFrames, the amplifier's
+     status, position and heartbeat, the operator station's commands and
+     parameter changes -- is an input.
+  3. A ``FirmwareNode`` in lockstep on a capturing bus gets the inputs in
+     log order, with its timers after every frame exactly as ``press
+     firmware --lockstep`` runs them (and once before the first), so a
+     lockstep recording replays bit for bit: the firmware's time is its
+     sensor-frame count, and the log's order is the order the firmware
+     received its frames in (the hub fans out one order to every client).
+  4. Compare the n-th ServoCommand produced with the n-th in the log (and
+     the ControllerStatus frames likewise, as a second opinion): the first
+     difference with the signals that differ, the sensor frame it answered
+     (crank count, revolution) and the tick; a summary with the counts and
+     the largest TargetPosition difference.
+Exit status 0 when every command is identical (and the counts agree), 1
+when anything differs, 2 for bad input.
+
+A real-time recording replays approximately: its firmware's clock was the
+wall clock, the replay's is the tick count, so timeouts and cyclic frames
+may fall on other ticks.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import can
+
+from .schema import ConfigError
+
+
+class _CaptureBus:
+    """Stands in for the firmware's bus: keeps what it sends."""
+
+    def __init__(self) -> None:
+        self.sent: list[tuple[int, bytes]] = []
+
+    def send(self, msg: can.Message, timeout=None) -> None:
+        self.sent.append((msg.arbitration_id, bytes(msg.data)))
+
+    def recv(self, timeout=None):
+        return None
+
+    def shutdown(self) -> None:
+        pass
+
+
+@dataclass
+class Difference:
+    index: int                # n-th ServoCommand (0-based)
+    log_frame: int            # its position in the log
+    crank_count: int | None
+    revolution: int | None
+    fields: dict              # signal -> (logged, replayed)
+
+    def text(self) -> str:
+        what = ", ".join(f"{k} logged {a} replayed {b}" for k, (a, b) in self.fields.items())
+        where = f"ServoCommand #{self.index + 1} (log frame {self.log_frame}"
+        if self.crank_count is not None:
+            where += f", answering SensorFrame CrankCount {self.crank_count}, revolution {self.revolution}"
+        return where + f"): {what}"
+
+
+@dataclass
+class ReplayResult:
+    log: str
+    config: str
+    image: str
+    inputs: int = 0
+    commands_logged: int = 0
+    commands_replayed: int = 0
+    commands_identical: int = 0
+    commands_differing: int = 0
+    max_target_diff_cu: int = 0
+    status_logged: int = 0
+    status_replayed: int = 0
+    status_differing: int = 0
+    first: Difference | None = None
+    first_status: str | None = None
+    differences: list[Difference] = field(default_factory=list)
+
+    @property
+    def identical(self) -> bool:
+        return (self.commands_differing == 0 and self.commands_logged == self.commands_replayed
+                and self.commands_logged > 0)
+
+    def as_dict(self) -> dict:
+        d = {k: v for k, v in self.__dict__.items() if k not in ("first", "differences")}
+        d["identical"] = self.identical
+        d["first_difference"] = self.first.text() if self.first else None
+        d["differences"] = [x.text() for x in self.differences]
+        return d
+
+    def report(self) -> str:
+        lines = [f"replay {self.log}", f"  controller {self.config}", f"  image      {self.image}",
+                 f"  inputs fed {self.inputs} frames",
+                 f"  ServoCommand: logged {self.commands_logged}, replayed {self.commands_replayed}, "
+                 f"identical {self.commands_identical}, differing {self.commands_differing}, "
+                 f"largest TargetPosition difference {self.max_target_diff_cu} cu",
+                 f"  ControllerStatus: logged {self.status_logged}, replayed {self.status_replayed}, "
+                 f"differing {self.status_differing}"]
+        if self.first is not None:
+            lines.append(f"  first difference: {self.first.text()}")
+        elif self.commands_logged != self.commands_replayed:
+            lines.append(f"  the command counts differ ({self.commands_logged} logged, "
+                         f"{self.commands_replayed} replayed)")
+        if self.first_status:
+            lines.append(f"  first ControllerStatus difference: {self.first_status}")
+        lines.append("  result: " + ("identical" if self.identical else "DIFFERENT"))
+        return "\n".join(lines)
+
+
+def _defaults(log: Path, config: str | None, image: str | None) -> tuple[Path, Path]:
+    from firmware.config import DEFAULT_CONTROLLER
+
+    run_dir = log.parent
+    if config is None:
+        c = run_dir / "config" / "controller.yaml"
+        config = c if c.is_file() else DEFAULT_CONTROLLER
+    if image is None:
+        imgs = sorted(run_dir.glob("*.img"))
+        if imgs:
+            image = imgs[0]
+        else:
+            from firmware.cli import DEFAULT_IMAGE
+            from .config import REPO_ROOT
+            image = REPO_ROOT / DEFAULT_IMAGE
+    return Path(config), Path(image)
+
+
+def replay(log: str | Path, *, config: str | Path | None = None, image: str | Path | None = None,
+           max_differences: int = 10) -> ReplayResult:
+    from bus.codec import Codec
+    from bus.dbc import load_database
+    from firmware.cli import load_image
+    from firmware.config import build_params, check_against_image, load_controller
+    from firmware.node import FirmwareNode
+
+    log = Path(log)
+    if not log.is_file():
+        raise ConfigError(log, "", "log file not found")
+    cfg_path, img_path = _defaults(log, None if config is None else str(config), None if image is None else str(image))
+    params = build_params(load_controller(cfg_path), source=str(cfg_path))
+    img, err = load_image(str(img_path))
+    if err:
+        raise ConfigError(img_path, "", f"table image rejected: {err}")
+    check_against_image(params, img.n)
+    db = load_database()
+    codec = Codec(db)
+    own = {m.frame_id for m in db.messages if "Controller" in (m.senders or [])}
+    cmd = codec.packer("ServoCommand")
+    status = codec.packer("ControllerStatus")
+    sensor = codec.packer("SensorFrame")
+    cap = _CaptureBus()
+    node = FirmwareNode(cap, img, params, db, lockstep=True, out_dir=None)
+    node.timers(node.now_us())
+    res = ReplayResult(log=str(log), config=str(cfg_path), image=str(img_path))
+    logged_cmds: list[tuple[int, bytes]] = []
+    logged_status: list[bytes] = []
+    last_sensor: dict[int, tuple[int, int]] = {}     # crank count -> (rev counter) of the latest frame
+    try:
+        reader = can.LogReader(str(log))
+    except Exception as exc:
+        raise ConfigError(log, "", f"cannot read the log: {exc}") from None
+    for i, msg in enumerate(reader):
+        aid = msg.arbitration_id
+        if msg.is_error_frame or msg.is_remote_frame:
+            continue
+        if aid in own:
+            if aid == cmd.frame_id:
+                logged_cmds.append((i, bytes(msg.data)))
+            elif aid == status.frame_id:
+                logged_status.append(bytes(msg.data))
+            continue
+        if aid == sensor.frame_id and len(msg.data) == 8:
+            v = sensor.unpack(bytes(msg.data))
+            last_sensor[v[sensor.index["CrankCount"]]] = v[sensor.index["RevCounter"]]
+        node.handle(msg)
+        node.timers(node.now_us())
+        res.inputs += 1
+    node.close()
+    replayed = [d for fid, d in cap.sent if fid == cmd.frame_id]
+    replayed_status = [d for fid, d in cap.sent if fid == status.frame_id]
+    res.commands_logged, res.commands_replayed = len(logged_cmds), len(replayed)
+    res.status_logged, res.status_replayed = len(logged_status), len(replayed_status)
+    ti = cmd.index["TargetPosition"]
+    for n, ((pos, a), b) in enumerate(zip(logged_cmds, replayed)):
+        if a == b:
+            res.commands_identical += 1
+            continue
+        res.commands_differing += 1
+        va, vb = cmd.unpack(a), cmd.unpack(b)
+        res.max_target_diff_cu = max(res.max_target_diff_cu, abs(va[ti] - vb[ti]))
+        if len(res.differences) < max_differences:
+            fields = {s: (x, y) for s, x, y in zip(cmd.signals, va, vb) if x != y}
+            k = va[cmd.index["CrankCountEcho"]]
+            res.differences.append(Difference(n, pos, k, last_sensor.get(k), fields))
+    res.first = res.differences[0] if res.differences else None
+    for n, (a, b) in enumerate(zip(logged_status, replayed_status)):
+        if a != b:
+            res.status_differing += 1
+            if res.first_status is None:
+                va, vb = status.unpack(a), status.unpack(b)
+                diff = ", ".join(f"{s} logged {x} replayed {y}" for s, x, y in zip(status.signals, va, vb)
+                                 if x != y)
+                res.first_status = f"#{n + 1}: {diff}"
+    return res
+
+
+def register(sub) -> None:
+    p = sub.add_parser("replay", help="feed a recorded log's inputs to the firmware, compare its commands",
+                       description=__doc__.splitlines()[0])
+    p.add_argument("log", help="candump log (or any python-can log), e.g. runs/<name>/bus.log")
+    p.add_argument("--config", default=None,
+                   help="controller file (default: the run directory's config/controller.yaml)")
+    p.add_argument("--image", default=None, help="table image (default: the run directory's *.img)")
+    p.add_argument("--max-differences", type=int, default=10, help="differences listed (default: %(default)s)")
+    p.add_argument("--json", default=None, help="also write the result as JSON to this file")
+    p.set_defaults(func=cmd_replay)
+
+
+def cmd_replay(args) -> int:
+    if not 1 <= args.max_differences <= 100000:
+        raise ConfigError("--max-differences", "", f"{args.max_differences} is out of range (allowed 1 .. 100000)")
+    res = replay(args.log, config=args.config, image=args.image, max_differences=args.max_differences)
+    print(res.report())
+    if len(res.differences) > 1:
+        print("  differences:")
+        for d in res.differences:
+            print(f"    {d.text()}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(res.as_dict(), indent=2))
+    return 0 if res.identical else 1
+
+
+__all__ = ["replay", "ReplayResult", "register", "cmd_replay"]
