@@ -8,7 +8,10 @@ Rows:
     as the baseline of the inlined fast path;
   * lockstep in one process: the plant node and the firmware node on a
     python-can ``virtual`` bus, one thread, codec and E2E included, against
-    real time.
+    real time;
+  * the same node code on ``bus.inproc.InProcBus`` (no deep copy, no queue
+    locks): what the nodes themselves cost per pulse, i.e. what bounds the
+    virtual-bus figure beyond python-can's transport.
 """
 
 from __future__ import annotations
@@ -43,7 +46,7 @@ def _plant_rate(machine, uc, pulses: int, fast: bool) -> float:
     return pulses / (time.perf_counter() - t0)
 
 
-def _lockstep_rate(machine, plan_, pulses: int) -> tuple[float, dict]:
+def _lockstep_rate(machine, plan_, pulses: int, transport: str = "virtual") -> tuple[float, dict]:
     import dataclasses
 
     import can
@@ -60,7 +63,11 @@ def _lockstep_rate(machine, plan_, pulses: int) -> tuple[float, dict]:
                                  auto_start=True)
     db = load_database()
     ch = f"bench-plant-{uuid.uuid4().hex}"
-    b1, b2 = can.Bus(interface="virtual", channel=ch), can.Bus(interface="virtual", channel=ch)
+    if transport == "inproc":
+        from bus.inproc import InProcBus
+        b1, b2 = InProcBus(ch), InProcBus(ch)
+    else:
+        b1, b2 = can.Bus(interface="virtual", channel=ch), can.Bus(interface="virtual", channel=ch)
     k0 = (machine.simulation.start_crank_pulse - machine.crank_encoder.index_offset_pulses) % 10000
     plant = PressPlant.from_machine(machine, slider_mm=img.uc[k0] * 10 / 131072)
     try:
@@ -104,4 +111,12 @@ def run(quick: bool = False) -> list[dict]:
                      "baseline_value": REAL_TIME_PULSES_S, "ratio": rate / REAL_TIME_PULSES_S,
                      "note": f"missed deadlines {s['missed_deadlines']}, rejected {s['commands']['rejected_total']}; "
                              "includes codec, E2E and python-can's virtual bus (a deepcopy per frame)"})
+        rate2, s2 = _lockstep_rate(machine, plan_, 3000 if quick else 20000, transport="inproc")
+        per_pulse = 1e6 / rate2
+        rows.append({"benchmark": "plant + firmware lockstep", "figure": "crank pulses/s, one process, bus.inproc",
+                     "value": rate2, "unit": "pulses/s", "baseline": "real time at 20 r/min",
+                     "baseline_value": REAL_TIME_PULSES_S, "ratio": rate2 / REAL_TIME_PULSES_S,
+                     "note": f"the same node code without python-can's deepcopy/queue: {per_pulse:.0f} us per pulse, "
+                             f"of which the plant's physics is {1e6 / fast:.0f} us (step_pulse row); virtual bus "
+                             f"costs {1e6 / rate - per_pulse:.0f} us per pulse more; missed {s2['missed_deadlines']}"})
     return rows
