@@ -92,10 +92,16 @@ class InProcBus(can.BusABC):
         return (rx.popleft(), False) if rx else (None, False)
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
-        """``BusABC.recv`` with a fast path: a queued frame and no filters."""
+        """``BusABC.recv`` with a fast path for queued frames: every queued
+        frame that the filters reject is skipped, whatever the timeout
+        (``BusABC.recv(0)`` would give up after the first rejected one)."""
         rx = self._rx
-        if rx and not self._filters:
-            return rx.popleft()
+        while rx:
+            msg = rx.popleft()
+            if not self._filters or self._matches_filters(msg):
+                return msg
+        if timeout == 0:
+            return None
         return super().recv(timeout)
 
     def shutdown(self) -> None:
