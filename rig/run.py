@@ -66,6 +66,7 @@ class RunSpec:
     progress: bool = True
     image_dir: Path = REPO_ROOT / "out" / "plan"
     deadline_ms: float = 1000.0
+    mirror: dict | None = None           # forward the bus to a second python-can bus (bus/mirror.py)
     # timing runs (rig/timing.py): extra arguments per process, and whether the
     # rig records the bus itself (a recorder is one more receiver of every frame)
     firmware_args: list[str] = field(default_factory=list)
@@ -133,9 +134,10 @@ def _write_controller(spec: RunSpec, dest: Path) -> Path:
 
 
 class _Watcher:
-    """The rig's own bus client: records every frame and counts sensor frames."""
+    """The rig's own bus client: records every frame and counts sensor frames
+    (and forwards every frame to a mirror bus, when given)."""
 
-    def __init__(self, bus, log_path: Path):
+    def __init__(self, bus, log_path: Path, mirror=None):
         import can
 
         from bus.recorder import BusLog
@@ -145,7 +147,8 @@ class _Watcher:
         self.sensor_frames = 0
         self.first_heartbeat: dict[int, float] = {}
         self.plant_stopped = threading.Event()
-        self._notifier = can.Notifier(bus, [self.log, self._count], timeout=0.05)
+        self.mirror = mirror
+        self._notifier = can.Notifier(bus, [self.log, self._count] + ([mirror] if mirror else []), timeout=0.05)
 
     def _count(self, msg) -> None:
         aid = msg.arbitration_id
@@ -162,6 +165,8 @@ class _Watcher:
         finally:
             self.log.close()
             self.bus.shutdown()
+            if self.mirror is not None:
+                self.mirror.stop()
 
 
 def _free_port_hub(nodes: NodeSet, run_dir: Path, timeout_s: float = 15.0, extra: list[str] = ()) -> int:
@@ -238,7 +243,8 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
             hub_port = _free_port_hub(nodes, run_dir, extra=spec.hub_args)
             bus_args = _hub_bus_args(hub_port)
         if spec.record:
-            watcher = _Watcher(_open_watch_bus(bus_args), run_dir / "bus.log")
+            from bus.mirror import open_mirror
+            watcher = _Watcher(_open_watch_bus(bus_args), run_dir / "bus.log", mirror=open_mirror(spec.mirror))
 
         # 4. firmware, then plant
         fw_argv = press_argv(
@@ -322,6 +328,8 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
             "wall_time_s": time.time() - t_start,
             "image": str(image),
         }
+        if watcher is not None and watcher.mirror is not None:
+            summary["mirror"] = watcher.mirror.stats()
         try:
             summary.update(analyse(run_dir, the_plan))
         except Exception as exc:  # analysis must never cost the run its summary
@@ -360,6 +368,8 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("-c", "--channel", default=None, help="python-can channel")
     p.add_argument("-b", "--bitrate", type=int, default=None, help="bit rate")
     p.add_argument("--bus-kwargs", nargs="+", default=None, metavar="KEY=VALUE", help="extra bus arguments")
+    from bus.mirror import add_mirror_arguments
+    add_mirror_arguments(p)
 
 
 def spec_from_args(args) -> RunSpec:
@@ -381,7 +391,13 @@ def spec_from_args(args) -> RunSpec:
         controller=Path(args.controller_config), mode=args.mode,
         controller_mode=getattr(args, "controller", None), cycles=args.cycles, rpm=args.rpm, seed=args.seed,
         bus_args=bus_args, plots=not args.no_plots, progress=not args.no_progress and sys.stderr.isatty(),
+        mirror=_mirror_from_args(args),
     )
+
+
+def _mirror_from_args(args) -> dict | None:
+    from bus.mirror import bus_args_from
+    return bus_args_from(args)
 
 
 def cmd_run(args) -> int:
