@@ -22,7 +22,9 @@ OK_SOME_LOST rejects it (counted by status).  Then:
   a command is handed to the amplifier at the simulated time it arrived,
   whatever pulse it answers; one answering an earlier pulse than the last
   published is late (counted, still used); a pulse that got no command at
-  all before the next is counted as missed.  Per published pulse the node
+  all before the next is counted as missed (``missed_while_catching_up``: those
+  whose successor the press, itself behind, sent less than half a period
+  later).  Per published pulse the node
   keeps (``timing.npz``, for ``press timing``) its CrankCount, when it was
   due and when it went out, when the first command answering it was
   handled (``self.clock()`` seconds) and that command's transport receive
@@ -128,6 +130,7 @@ class PlantNode:
         self.taken = 0
         self.late = 0
         self.missed = 0
+        self.missed_catch_up = 0        # of those: pulses the press itself sent late (real time)
         self.stale = 0
         self.rejected = {s.name: 0 for s in e2e.E2EStatus if s > e2e.E2EStatus.OK_SOME_LOST}
         self.rx: dict[str, int] = {}
@@ -224,6 +227,11 @@ class PlantNode:
         self.trace.record(p, p.last_target_cu if p.last_target_cu is not None else 0, self._row_cmd)
         if self._row_cmd == CMD_NONE:
             self.missed += 1
+            # real time: the press itself is behind and sends this pulse's
+            # successor less than half a period after it (catching up), so no
+            # controller could have answered in time
+            if not self.lockstep and self.clock() - self._wait_since < 0.5 * p.dtheta / p.crank.omega:
+                self.missed_catch_up += 1
 
     def _after_advance(self) -> None:
         p = self.plant
@@ -424,6 +432,7 @@ class PlantNode:
             "commands": {"taken": self.taken, "late": self.late, "rejected_e2e": dict(self.rejected),
                          "rejected_stale": self.stale, "rejected_total": self.rejected_total},
             "missed_deadlines": self.missed,
+            "missed_while_catching_up": self.missed_catch_up,
             "amplifier": {"mode": ["disabled", "enabled", "quick_stop"][p.amp.mode], "fault_code": p.amp.fault,
                           "commands_taken": p.amp.commands_taken},
             "crank": {"idle_rpm": self.idle_rpm, "min_rpm": self.min_crank_rpm, "max_rpm": self.max_crank_rpm,

@@ -6,10 +6,11 @@ Real-time mode, both nodes in one process on a python-can ``virtual`` bus
 stall goes unanswered (the plant counts it missed); afterwards the
 controller answers the backlog, and every frame that waited longer than its
 deadline is a late tick (its latency runs from the frame's receive stamp).
-The two counts may differ at the edges of the stall, and where the press
-itself was preempted (it then publishes the pulses it owes back to back, and
-counts them missed, while the controller sees each frame fresh): a few
-pulses.  No timing figure is asserted: the counts are compared with each
+The two counts may differ at the edges of the stall by a few pulses, and by
+the pulses the press missed while it was itself behind (preempted, or busy
+with the controller in this one thread, it then sends the pulses it owes
+back to back: ``missed_while_catching_up``), which the controller may see
+fresh.  No timing figure is asserted: the counts are compared with each
 other.
 """
 
@@ -68,7 +69,9 @@ def test_firmware_late_ticks_equal_plant_missed_pulses_on_a_stall():
         b2.shutdown()
     assert stalled
     missed, late = s_pl["missed_deadlines"], s_fw["deadline_misses"]
+    catch_up = s_pl["missed_while_catching_up"]
     expected = STALL_S / (60.0 / (RPM * 10000))
     assert missed >= 0.8 * expected, (missed, late, expected)
-    assert abs(missed - late) <= max(5, 0.08 * missed), (missed, late)
+    # pulses the press missed while catching up may count on one side only
+    assert abs(missed - late) <= max(5, 0.05 * missed) + catch_up, (missed, late, catch_up)
     assert s_fw["latency_stamp_fallbacks"] == 0
