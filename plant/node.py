@@ -235,6 +235,10 @@ class PlantNode:
 
     def _after_advance(self) -> None:
         p = self.plant
+        last = self.max_pulses is not None and p.pulses_stepped >= self.max_pulses
+        early = not (self.lockstep or last)
+        if early:       # real time: the pulse's frame first, statistics and status frames after it
+            self._publish()
         rpm = p.crank.omega * _RPM
         if rpm < self.min_crank_rpm:
             self.min_crank_rpm = rpm
@@ -248,11 +252,12 @@ class PlantNode:
             self.peak_speed = sp
         if p.forming_force_n > self.peak_force:
             self.peak_force = p.forming_force_n
-        if self.max_pulses is not None and p.pulses_stepped >= self.max_pulses:
+        if last:
             self.done = True
             return
         self._timers()
-        self._publish()
+        if not early:
+            self._publish()
 
     def _lockstep_step(self, target: int | None, enable, quick_stop) -> None:
         self._finish_pulse()
