@@ -48,18 +48,19 @@ class _Hub:
         self.proc.communicate(timeout=20)
 
 
-def _role(role: str, port: int, n: int) -> subprocess.Popen:
+def _role(role: str, port: int, n: int, interface: str) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "benchmarks.bench_loop", role, "--port", str(port), "--count",
-                             str(n)], cwd=REPO, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+                             str(n), "--interface", interface], cwd=REPO, stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, text=True)
 
 
-def floor_rate(n: int) -> float:
+def floor_rate(n: int, interface: str = "socketcand") -> float:
     """Round trips per second of a bare python-can ping-pong over a fresh hub."""
     hub = _Hub()
     try:
-        pong = _role("pong", hub.port, n)
+        pong = _role("pong", hub.port, n, interface)
         assert json.loads(pong.stdout.readline()) == {"ready": True}
-        ping = _role("ping", hub.port, n)
+        ping = _role("ping", hub.port, n, interface)
         assert json.loads(ping.stdout.readline()) == {"ready": True}
         time.sleep(0.3)                      # past the hub's settle delay
         ping.stdin.write("go\n")
@@ -121,8 +122,9 @@ def _main(argv=None) -> int:
     ap.add_argument("role", choices=("ping", "pong"))
     ap.add_argument("--port", type=int, required=True)
     ap.add_argument("--count", type=int, default=10000)
+    ap.add_argument("--interface", default="socketcand")
     args = ap.parse_args(argv)
-    bus = open_bus("socketcand", port=args.port)
+    bus = open_bus(args.interface, port=args.port)
     try:
         print(json.dumps({"ready": True}), flush=True)
         if args.role == "pong":

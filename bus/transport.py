@@ -8,8 +8,9 @@ variables, then the ``[default]`` section of the config files (on Linux
 ``~/can.conf``, ``/etc/can.conf``, ``~/.can``, ``~/.canrc``; later ones
 win) or of ``config_file``; an argument given as ``None`` is simply not
 given.
-Then, for the ``socketcand`` interface only, the defaults of our loopback hub
-are filled in where nothing configured them: host 127.0.0.1, port 29536,
+Then, for the ``socketcand`` interface and our lean client of the same
+protocol, ``press_socketcand`` (bus/socketcand.py), the defaults of our
+loopback hub are filled in where nothing configured them: host 127.0.0.1, port 29536,
 channel ``can0``, ``tcp_tune=True`` (TCP_NODELAY; without it Nagle's
 algorithm and delayed ACKs add up to ~40 ms to small frames).
 
@@ -46,6 +47,9 @@ DEFAULT_SOCKETCAND_HOST = "127.0.0.1"
 DEFAULT_SOCKETCAND_PORT = 29536
 DEFAULT_SOCKETCAND_CHANNEL = "can0"
 
+#: python-can's socketcand client and ours (bus/socketcand.py): the same protocol and defaults
+SOCKETCAND_INTERFACES = ("socketcand", "press_socketcand")
+
 _ORIGIN = "python-can bus configuration"
 _NAMESPACE_KEYS = ("interface", "channel", "bitrate", "fd", "data_bitrate", "timing", "can_filters")
 
@@ -69,7 +73,7 @@ def resolve_bus_config(interface: str | None = None, channel: Any = None, bitrat
                           f"{exc} (allowed: {', '.join(sorted(can.VALID_INTERFACES))})") from None
     except (ValueError, TypeError) as exc:
         raise ConfigError(_ORIGIN, "", str(exc)) from None
-    if cfg.get("interface") == "socketcand":
+    if cfg.get("interface") in SOCKETCAND_INTERFACES:
         cfg.setdefault("host", DEFAULT_SOCKETCAND_HOST)
         cfg.setdefault("port", DEFAULT_SOCKETCAND_PORT)
         cfg.setdefault("tcp_tune", True)
@@ -148,6 +152,9 @@ def peer_closed(bus: can.BusABC) -> bool:
     to tell "quiet bus" from "hub gone" (it peeks at the client's socket;
     other interfaces always answer False).
     """
+    own = getattr(bus, "peer_closed", None)
+    if callable(own):                       # bus.socketcand.PressSocketcandBus knows
+        return own()
     sock = getattr(bus, "_SocketCanDaemonBus__socket", None)
     if not isinstance(sock, socket.socket):
         return False
