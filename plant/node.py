@@ -24,7 +24,9 @@ OK_SOME_LOST rejects it (counted by status).  Then:
   published is late (counted, still used); a pulse that got no command at
   all before the next is counted as missed (``missed_while_catching_up``: those
   whose successor the press, itself behind, sent less than half a period
-  later).  Per published pulse the node
+  later).  The first pulse goes out once the bus has delivered a first frame
+  to the node (the controller is there and the path back is open; at most
+  ``START_WAIT_S``).  Per published pulse the node
   keeps (``timing.npz``, for ``press timing``) its CrankCount, when it was
   due and when it went out, when the first command answering it was
   handled (``self.clock()`` seconds) and that command's transport receive
@@ -70,6 +72,7 @@ HEARTBEAT_PERIOD_S = 0.100      # AmplifierHeartbeat / PlantHeartbeat (100 ms)
 DEFAULT_DEADLINE_S = 0.2        # lockstep: wall time to wait for the answer to a pulse
 LOCKSTEP, REALTIME = "lockstep", "realtime"
 TIMING_LIMIT = 4_000_000        # pulses kept in timing.npz (40 bytes each)
+START_WAIT_S = 2.0              # real time: wait this long at most for a first frame before pulse 0
 _RPM = 60.0 / (2.0 * math.pi)
 
 
@@ -340,6 +343,20 @@ class PlantNode:
             self._pace(now)
         return n
 
+    def _await_bus(self, limit_s: float = START_WAIT_S) -> None:
+        """Real time: before the first pulse, wait (at most ``limit_s``) until the
+        bus has delivered a first frame to this node -- the controller is there
+        and the path back is open (a hub may hold a new client's frames for a
+        settle delay, ``press hub --settle``); pulses paced before that would be
+        counted missed for the transport's start-up, not the controller's."""
+        end = self.clock() + limit_s
+        while not self.stop_requested and self.clock() < end:
+            msg = self.bus.recv(timeout=0.01)
+            if msg is not None:
+                self.meta["start_waited_s"] = round(limit_s - (end - self.clock()), 4)
+                return
+        self.meta["start_waited_s"] = None
+
     def _next_pulse_due(self) -> float:
         """Wall time at which the next pulse is due (real time): the current
         pulse's simulated time plus the period at the current crank speed."""
@@ -382,6 +399,8 @@ class PlantNode:
             except ValueError:      # not the main thread: the caller handles signals
                 pass
         try:
+            if not self.lockstep:
+                self._await_bus()
             self.start()
             end = None if duration_s is None else self.wall_start + duration_s
             recv = self.bus.recv

@@ -73,6 +73,7 @@ class RunSpec:
     plant_args: list[str] = field(default_factory=list)
     hub_args: list[str] = field(default_factory=list)
     record: bool = True
+    hub_client: str = "socketcand"        # python-can interface the nodes use on the hub (or press_socketcand)
 
 
 class RunFailed(RuntimeError):
@@ -183,8 +184,8 @@ def _free_port_hub(nodes: NodeSet, run_dir: Path, timeout_s: float = 15.0, extra
     raise RunFailed("the hub did not report its port within 15 s")
 
 
-def _hub_bus_args(port: int) -> list[str]:
-    return ["-i", "socketcand", "-c", "can0", "--bus-kwargs", "host=127.0.0.1", f"port={port}"]
+def _hub_bus_args(port: int, interface: str = "socketcand") -> list[str]:
+    return ["-i", interface, "-c", "can0", "--bus-kwargs", "host=127.0.0.1", f"port={port}"]
 
 
 def _open_watch_bus(bus_args: list[str]):
@@ -241,7 +242,7 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
             hub_port = None
         else:
             hub_port = _free_port_hub(nodes, run_dir, extra=spec.hub_args)
-            bus_args = _hub_bus_args(hub_port)
+            bus_args = _hub_bus_args(hub_port, spec.hub_client)
         if spec.record:
             from bus.mirror import open_mirror
             watcher = _Watcher(_open_watch_bus(bus_args), run_dir / "bus.log", mirror=open_mirror(spec.mirror))

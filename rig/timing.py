@@ -84,6 +84,7 @@ class TimingSpec:
     affinity: str = "none"                # none | auto | "firmware=1,plant=0,hub=0"
     fifo: int | None = None
     record: bool = False
+    client: str = "socketcand"            # the nodes' python-can interface on the hub (or press_socketcand)
     plots: bool = True
     profile: Path = DEFAULT_PROFILE
     machine: Path = DEFAULT_MACHINE
@@ -253,7 +254,7 @@ def run_timing(spec: TimingSpec, log=print) -> tuple[Path, dict]:
     hub_args = _node_args(spec, "hub", plan)             # press hub takes the same set-up options
     if spec.wire_bitrate:
         hub_args += ["--bitrate", str(spec.wire_bitrate)]
-    bus = ("hub" if not spec.bus_args else " ".join(spec.bus_args)) + (
+    bus = (f"hub (clients: {spec.client})" if not spec.bus_args else " ".join(spec.bus_args)) + (
         f", wire emulation {spec.wire_bitrate:,} bit/s" if spec.wire_bitrate else "")
     settings = {"bus": bus, "cycles": spec.cycles, "rpms": list(spec.rpms), "gc": spec.gc,
                 "timer_slack_ns": spec.timer_slack_ns, "affinity": spec.affinity, "affinity_plan": plan,
@@ -271,7 +272,7 @@ def run_timing(spec: TimingSpec, log=print) -> tuple[Path, dict]:
                      controller=spec.controller, mode="realtime", cycles=spec.cycles, rpm=rpm, seed=spec.seed,
                      bus_args=list(spec.bus_args), plots=False, progress=False,
                      firmware_args=_node_args(spec, "firmware", plan), plant_args=_node_args(spec, "plant", plan),
-                     hub_args=hub_args, record=spec.record)
+                     hub_args=hub_args, record=spec.record, hub_client=spec.client)
         log(f"--- {rpm:g} r/min (period {period_us:.1f} us), load {cond['loadavg']}")
         run_dir, summ = execute(rs, log=lambda s: None)
         arr, facts = tick_figures(run_dir, period_us)
@@ -316,6 +317,10 @@ def _speed_entry(rpm, period_us, run_dir, summ, arr, facts, spec, ppr, cond) -> 
     figs = {k: stats(v) for k, v in arr.items()}
     isr_max = (figs.get("isr") or {}).get("max", 0.0)
     analysis = analysis_rows(rpm, spec.analysis_bitrate, ppr, isr_max)
+    lat_med = (figs.get("latency") or {}).get("median")
+    if lat_med is not None and "chain_us" in analysis:   # the chain with the typical controller time instead
+        analysis["chain_typical_us"] = analysis_rows(rpm, spec.analysis_bitrate, ppr, lat_med).get("chain_us")
+        analysis["typical_controller_us"] = lat_med
     span = pulses * period_us / 1e6
     response = {"SensorFrame": stats(facts.get("_sensor_r", [])), "ServoCommand": stats(facts.get("_command_r", [])),
                 "loop chain": stats(facts.get("_chain", []))}
@@ -325,6 +330,7 @@ def _speed_entry(rpm, period_us, run_dir, summ, arr, facts, spec, ppr, cond) -> 
     for who in ("firmware", "plant"):
         s = _read_json(run_dir / who / "summary.json") or {}
         setups[who] = (s.get("meta") or {}).get("timing_setup")
+    pl_sum = _read_json(run_dir / "plant" / "summary.json") or {}
     clean = (summ.get("status") == "completed" and fw_late == 0 and pl_missed == 0 and pulses > 0)
     return {
         "rpm": rpm, "period_us": period_us, "run_dir": str(run_dir), "status": summ.get("status"),
@@ -334,6 +340,7 @@ def _speed_entry(rpm, period_us, run_dir, summ, arr, facts, spec, ppr, cond) -> 
                    is not None else None, "firmware_late": fw_late,
                    "firmware_late_rate": (fw_late / ticks) if ticks and fw_late is not None else None,
                    "plant_late_by_timing": facts.get("plant_late_by_timing"),
+                   "plant_missed_while_catching_up": pl_sum.get("missed_while_catching_up"),
                    "plant_commands_late": (pl.get("commands") or {}).get("late")},
         "plant_send_lag": facts.get("plant_send_lag"), "joined_ticks": facts.get("joined_ticks"),
         "stamp_fallbacks": facts.get("stamp_fallbacks"),
@@ -373,8 +380,13 @@ def format_speed(e: dict) -> str:
                          f"{_f(s['p999']):>9} {_f(s['max']):>10} {s['n']:>7}")
     m = e["misses"]
     lines.append(f"  misses: plant missed pulses {m['plant_missed']} ({_rate(m['plant_missed_rate'])}), firmware "
-                 f"late ticks {m['firmware_late']} ({_rate(m['firmware_late_rate'])}); plant commands late "
+                 f"late ticks {m['firmware_late']} ({_rate(m['firmware_late_rate'])}); of the plant's, sent late by "
+                 f"the press itself (catching up) {m['plant_missed_while_catching_up']}; commands late "
                  f"{m['plant_commands_late']}")
+    lag = e.get("plant_send_lag")
+    if lag:
+        lines.append(f"  plant: pulse due -> SensorFrame sent (us): median {_f(lag['median'])}, p99 {_f(lag['p99'])}, "
+                     f"max {_f(lag['max'])}")
     bl, an = e.get("bus_load") or {}, e.get("analysis") or {}
     load = f"  bus load: {_f(bl.get('frames_per_s'), 0)} frames/s = {_f(100 * bl['utilisation_worst_case'])} % " \
            f"of {an.get('bitrate', 0):,} bit/s at worst-case length" if bl else "  bus load: -"
@@ -408,6 +420,9 @@ def format_speed(e: dict) -> str:
     if lag and lag.get("n"):
         lines.append(f"    wire wake-up lag (hub)      {_f(lag['median_us']):>15} {_f(lag['p999_us']):>9} "
                      f"{_f(lag['max_us']):>10}")
+    if an.get("chain_typical_us") is not None:
+        lines.append(f"    loop chain, analysis with the median controller latency ({_f(an['typical_controller_us'])} us) "
+                     f"as the ISR time: {_f(an['chain_typical_us'])} us")
     if an.get("chain_us") is not None:
         lines.append(f"    (analysis: {an.get('bitrate', 0):,} bit/s, worst-case stuffing, ISR {an['isr_us']:.1f} us "
                      f"= the measured max; measured: pulse due -> firmware rx stamp, firmware send -> plant rx "
@@ -506,6 +521,8 @@ def register(sub) -> None:
                         "firmware=1,plant=0,hub=0 (default: none)")
     p.add_argument("--fifo", type=int, default=None, metavar="PRIO", help="run the nodes SCHED_FIFO at PRIO")
     p.add_argument("--record", action="store_true", help="also record the bus (bus.log) from the rig")
+    p.add_argument("--client", choices=("socketcand", "press_socketcand"), default="socketcand",
+                   help="the nodes' socketcand client on the hub: python-can's (default) or bus/socketcand.py's")
     p.add_argument("--name", default=None, help="directory under --runs-dir (default: timing-<timestamp>)")
     p.add_argument("--runs-dir", default="runs")
     p.add_argument("--seed", type=int, default=None)
@@ -537,7 +554,7 @@ def cmd_timing(args) -> int:
     spec = TimingSpec(name=args.name, runs_dir=Path(args.runs_dir), rpms=_rpm_list(args.rpms), cycles=args.cycles,
                       wire_bitrate=args.wire_bitrate, bus_args=bus_args, gc=args.gc,
                       timer_slack_ns=args.timer_slack_ns, affinity=args.affinity, fifo=args.fifo,
-                      record=args.record, plots=not args.no_plots, seed=args.seed)
+                      record=args.record, plots=not args.no_plots, seed=args.seed, client=args.client)
     affinity_plan(spec.affinity, 2)   # validate early
     root, doc = run_timing(spec, log=lambda s: print(s, file=sys.stderr, flush=True))
     print(f"press timing: wrote {root / 'timing.txt'}, {root / 'timing.json'}", file=sys.stderr)
