@@ -8,10 +8,12 @@ Rows:
     (``--measure``);
   * baseline, the transport floor: a bare python-can ping-pong over the same
     hub (``python -m benchmarks.bench_loop ping|pong``, two processes with
-    python-can's stock socketcand client): one 8-byte frame out, one back,
+    the same python-can client as the loop): one 8-byte frame out, one back,
     nothing else -- the most lockstep round trips per second this transport
     allows.  The ratio says how close the loop comes to it (target: within
     1.5x, ratio >= 0.67);
+  * both once with python-can's stock ``socketcand`` client and once with
+    ``press_socketcand`` (bus/socketcand.py);
   * the loop's time per pulse beyond the floor (the nodes' own work: ISR,
     physics, codec, E2E, status frames) as a note.
 
@@ -74,13 +76,13 @@ def floor_rate(n: int, interface: str = "socketcand") -> float:
     return res["rate"]
 
 
-def lockstep_rate(cycles: float) -> tuple[float, dict]:
+def lockstep_rate(cycles: float, interface: str = "socketcand") -> tuple[float, dict]:
     """Pulses per second of the cross-process lockstep loop (steady part)."""
     from rig.run import RunSpec, execute
 
     with tempfile.TemporaryDirectory(prefix="bench-loop-") as tmp:
         spec = RunSpec(name="loop", runs_dir=Path(tmp), mode="lockstep", cycles=cycles, plots=False, progress=False,
-                       record=False, firmware_args=["--measure"])
+                       record=False, firmware_args=["--measure"], hub_client=interface)
         run_dir, s = execute(spec, log=lambda *a: None)
         if s.get("status") != "completed":
             raise RuntimeError(f"lockstep run {s.get('status')}: {s.get('reason')}")
@@ -91,24 +93,32 @@ def lockstep_rate(cycles: float) -> tuple[float, dict]:
         return rate, {"missed": (s.get("plant") or {}).get("missed_deadlines"), "ticks": len(rx)}
 
 
+CLIENTS = (("socketcand", "python-can's socketcand client"), ("press_socketcand", "bus/socketcand.py client"))
+
+
 def run(quick: bool = False) -> list[dict]:
-    n_floor, cycles, reps = (3000, 0.3, 1) if quick else (20000, 2.0, 2)
-    best_loop, best_floor, info = 0.0, 0.0, {}
+    n_floor, cycles, reps = (3000, 0.3, 1) if quick else (10000, 1.0, 2)
+    best = {c: {"loop": 0.0, "floor": 0.0, "info": {}} for c, _ in CLIENTS}
     for _ in range(reps):
-        f = floor_rate(n_floor)
-        best_floor = max(best_floor, f)
-        r, info = lockstep_rate(cycles)
-        best_loop = max(best_loop, r)
-    extra_us = 1e6 / best_loop - 1e6 / best_floor
-    return [
-        {"benchmark": "cross-process lockstep", "figure": "crank pulses/s, 3 processes over the hub",
-         "value": best_loop, "unit": "pulses/s", "baseline": "python-can ping-pong over the hub (floor)",
-         "baseline_value": best_floor, "ratio": best_loop / best_floor,
-         "note": f"{1e6 / best_loop:.0f} us per pulse vs {1e6 / best_floor:.0f} us per bare round trip: the nodes' "
-                 f"own work adds {extra_us:.0f} us (target: within 1.5x of the floor, ratio >= 0.67); "
-                 f"{REAL_TIME_PULSES_S / best_loop:.2f}x slower than real time at 20 r/min; plant missed "
-                 f"{info.get('missed')}"},
-    ]
+        for c, _ in CLIENTS:             # alternate: the machine's load hits all alike
+            b = best[c]
+            b["floor"] = max(b["floor"], floor_rate(n_floor, c))
+            r, info = lockstep_rate(cycles, c)
+            if r > b["loop"]:
+                b["loop"], b["info"] = r, info
+    rows = []
+    for c, label in CLIENTS:
+        b = best[c]
+        loop, floor = b["loop"], b["floor"]
+        extra_us = 1e6 / loop - 1e6 / floor
+        rows.append(
+            {"benchmark": "cross-process lockstep", "figure": f"pulses/s over the hub, {c}",
+             "value": loop, "unit": "pulses/s", "baseline": f"bare ping-pong, same hub and client (floor)",
+             "baseline_value": floor, "ratio": loop / floor,
+             "note": f"{label}: {1e6 / loop:.0f} us per pulse vs {1e6 / floor:.0f} us per bare round trip, the nodes' "
+                     f"own work adds {extra_us:.0f} us (target: ratio >= 0.67, within 1.5x of the floor); "
+                     f"{loop / REAL_TIME_PULSES_S:.2f}x real time at 20 r/min; plant missed {b['info'].get('missed')}"})
+    return rows
 
 
 # -- the two ends of the ping-pong (run as processes) ------------------------------
