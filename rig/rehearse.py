@@ -55,7 +55,7 @@ from .config import DEFAULT_MACHINE, DEFAULT_PROFILE, REPO_ROOT, load_machine
 from .operator import HB_AMPLIFIER, HB_CONTROLLER, HB_PLANT, STATE_NAMES, OperatorStation
 from .procs import NodeSet, press_argv
 from .run import DEFAULT_CONTROLLER, RunFailed, _free_port_hub, _hub_bus_args, _run_name, ensure_image
-from .scenario import Expectation, Scenario, Step, load_scenario
+from .scenario import Expectation, Scenario, ScenarioError, Step, load_scenario
 from .schema import ConfigError
 
 INIT, ARMED, RUNNING, FAULT = range(4)
@@ -264,37 +264,47 @@ class Rehearsal:
 
     # -- steps ----------------------------------------------------------------
     def step_bring_up(self, st: Step, o: dict) -> str:
-        sc, run_dir = self.sc, self.run_dir
+        """The emulated firmware first (the plant's first frame needs an
+        answer), then the plant.  An external firmware is waited for after
+        the plant has started: a lockstep controller's clock only runs with
+        the sensor frames, so its periodic heartbeat needs the press turning."""
         bus_desc = " ".join(self.bus_args)
         if "firmware" in self.emulates:
-            argv = press_argv("firmware", "--config", str(self.controller_file), "--image",
-                              str(self.image_path), "--out", str(run_dir / "firmware"),
-                              *(["--lockstep"] if self.mode == "lockstep" else []), *self.bus_args,
-                              *self._inject_args("firmware"))
-            self.nodes.start("firmware", argv)
+            self._start_firmware()
             self._wait(lambda s: HB_CONTROLLER in s.heartbeat_first, o["timeout_s"],
                        "the emulated firmware's heartbeat (ControllerHeartbeat 0x701)")
-        else:
-            self._external_heartbeat({HB_CONTROLLER: "ControllerHeartbeat 0x701"}, "firmware", bus_desc)
         if "plant" in self.emulates:
-            machine = self.plan.machine
-            start_pulse = int(machine.simulation.start_crank_pulse)
-            slider = float(self.plan.s_pulse[start_pulse % len(self.plan.s_pulse)])
-            argv = press_argv("plant", "--machine", str(sc.machine or DEFAULT_MACHINE), "--mode", self.mode,
-                              "--seed", str(self.seed), "--slider-mm", f"{slider:.6f}", "--out", str(run_dir / "plant"),
-                              "--deadline-ms", f"{self.opts.deadline_ms:g}", "--linger",
-                              *(["--rpm", f"{sc.rpm:g}"] if sc.rpm else []), *self.bus_args,
-                              *self._inject_args("plant"))
-            self.nodes.start("plant", argv)
+            self._start_plant()
             self._wait(lambda s: HB_AMPLIFIER in s.heartbeat_first and HB_PLANT in s.heartbeat_first,
                        o["timeout_s"], "the emulated plant's heartbeats (0x702, 0x703)")
         else:
             self._external_heartbeat({HB_AMPLIFIER: "AmplifierHeartbeat 0x702", HB_PLANT: "PlantHeartbeat 0x703"},
                                      "plant", bus_desc)
+        if "firmware" not in self.emulates:
+            self._external_heartbeat({HB_CONTROLLER: "ControllerHeartbeat 0x701"}, "firmware", bus_desc)
         self._wait(lambda s: s.sensor_frames > 0 and s.status_frames > 0, o["timeout_s"],
                    "the first SensorFrame and ControllerStatus")
         return (f"controller {self.station.state_name()}, crank count {self.station.k}; "
                 f"emulated: {', '.join(sorted(self.emulates)) or 'none'}")
+
+    def _start_firmware(self) -> None:
+        argv = press_argv("firmware", "--config", str(self.controller_file), "--image", str(self.image_path),
+                          "--out", str(self.run_dir / "firmware"),
+                          *(["--lockstep"] if self.mode == "lockstep" else []), *self.bus_args,
+                          *self._inject_args("firmware"))
+        self.nodes.start("firmware", argv)
+
+    def _start_plant(self) -> None:
+        sc = self.sc
+        machine = self.plan.machine
+        start_pulse = int(machine.simulation.start_crank_pulse)
+        slider = float(self.plan.s_pulse[start_pulse % len(self.plan.s_pulse)])
+        argv = press_argv("plant", "--machine", str(sc.machine or DEFAULT_MACHINE), "--mode", self.mode,
+                          "--seed", str(self.seed), "--slider-mm", f"{slider:.6f}", "--out",
+                          str(self.run_dir / "plant"), "--deadline-ms", f"{self.opts.deadline_ms:g}", "--linger",
+                          *(["--rpm", f"{sc.rpm:g}"] if sc.rpm else []), *self.bus_args,
+                          *self._inject_args("plant"))
+        self.nodes.start("plant", argv)
 
     def _external_heartbeat(self, ids: dict[int, str], role: str, bus_desc: str) -> None:
         t = self.opts.external_timeout_s
@@ -384,11 +394,41 @@ class Rehearsal:
         return self._inject(st, o)
 
     # -- fault injection (bus/inject.py) ------------------------------------------
+    def _inject_steps(self, node: str) -> list[Step]:
+        return [s for s in self.sc.steps if s.kind == "inject" and s.options["node"] == node]
+
     def _inject_args(self, node: str) -> list[str]:
-        return []
+        """The node's injection plan: the rules of every inject step for it,
+        each dormant until its step's trigger (``after_trigger`` n: the n-th
+        SIGUSR2 the rig sends the node)."""
+        steps = self._inject_steps(node)
+        if not steps:
+            return []
+        rules, seed = [], None
+        for n, st in enumerate(steps, start=1):
+            raw = yaml.safe_load(Path(st.options["plan"]).read_text())
+            if isinstance(raw, dict):
+                seed = raw.get("seed", seed)
+                raw = raw.get("rules") or []
+            for r in raw:
+                rules.append({**r, "after_trigger": n})
+        out = self.run_dir / "config" / f"inject-{node}.yaml"
+        out.write_text(f"# Written by press rehearse: the plans of the inject steps for the {node}, "
+                       "each armed by its step (after_trigger)\n"
+                       + yaml.safe_dump({"seed": seed if seed is not None else self.seed, "rules": rules},
+                                        sort_keys=False))
+        return ["--inject", str(out)]
 
     def _inject(self, st: Step, o: dict) -> str:
-        raise StepFailed("fault injection is not available in this build (bus/inject.py has not landed)")
+        node = o["node"]
+        proc = next((n for n in self.nodes.nodes if n.name == node), None)
+        if proc is None or not proc.alive():
+            raise StepFailed(f"the {node} is not running here (external, or not brought up): cannot inject")
+        n = [s.index for s in self._inject_steps(node)].index(st.index) + 1
+        os.kill(proc.proc.pid, signal.SIGUSR2)
+        self.injections.append({"step": st.name, "node": node, "trigger": n, "plan": str(o["plan"]),
+                                "log_frame": self.station.position(), "crank_count": self.station.k})
+        return f"{Path(o['plan']).name} armed in the {node} (trigger {n}) at crank count {self.station.k}"
 
     # -- driving -----------------------------------------------------------------
     def run_steps(self) -> None:
@@ -597,6 +637,10 @@ def rehearse(scenario: Scenario | str | Path, opts: Options, log=print) -> tuple
     from .analysis import analyse, load_trace, write_plots
 
     sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+    for st in sc.steps:
+        if st.kind == "inject" and st.options["node"] == opts.external:
+            raise ScenarioError(sc.path, st.line, st.label, f"injects into the {opts.external}, which is external "
+                                f"(--external {opts.external}): only an emulated node's bus can be wrapped")
     if opts.external and not opts.bus_args:
         log("note: no -i/-c given: the external side must join the loopback hub started here")
     name = _run_name(SimpleNamespace(name=opts.name)) if opts.name else \
@@ -643,9 +687,9 @@ def rehearse(scenario: Scenario | str | Path, opts: Options, log=print) -> tuple
             else:
                 port = _free_port_hub(rh.nodes, run_dir)
                 rh.bus_args = _hub_bus_args(port)
-                if opts.external:
-                    log(f"hub listening on 127.0.0.1:{port}: connect the external {opts.external} there "
-                        f"(-i socketcand -c can0 --bus-kwargs host=127.0.0.1 port={port})")
+                who = f"the external {opts.external}" if opts.external else "a monitor (cantools monitor, can.viewer)"
+                log(f"bus: loopback hub on 127.0.0.1:{port}; connect {who} with "
+                    f"-i socketcand -c can0 --bus-kwargs host=127.0.0.1 port={port}")
             ap = argparse.ArgumentParser()
             add_bus_arguments(ap)
             mirror = open_mirror(opts.mirror)
@@ -653,7 +697,7 @@ def rehearse(scenario: Scenario | str | Path, opts: Options, log=print) -> tuple
             rx = bus_from_args(ns)
             # socketcand (hub or daemon): send on a second connection so the
             # station's frames are recorded in the order the nodes get them
-            tx = bus_from_args(ns) if ns.interface == "socketcand" else None
+            tx = bus_from_args(ns) if ns.interface in ("socketcand", "press_socketcand") else None
             rh.station = OperatorStation(rx, db, run_dir / "bus.log", mirror=mirror, tx_bus=tx)
             rh.run_steps()
             rh.end_pos = rh.station.position()
@@ -711,6 +755,7 @@ def rehearse(scenario: Scenario | str | Path, opts: Options, log=print) -> tuple
         "passed": passed, "steps": [r.as_dict() for r in rh.results],
         "expectations": [{"name": c.name, "status": c.status, "message": c.message} for c in exp_cases],
         "end_of_scenario_log_frame": rh.end_pos, "mirror": mirror.stats() if mirror else None,
+        "injections": rh.injections,
     }
     suite = junit.Suite(name=f"rehearse {sc.name}", cases=step_cases + exp_cases,
                         properties={"scenario": sc.path, "run_dir": run_dir, "mode": rh.mode, "seed": seed,

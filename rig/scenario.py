@@ -311,6 +311,11 @@ def load_scenario(path: str | Path) -> Scenario:
             if not plan.is_file():
                 fail(("steps", st.index - 1, "inject", "plan"), f"{st.label}: plan",
                      f"{st.options['plan']!r}: file not found (relative to {base})")
+            try:
+                from bus.inject import load_plan
+            except ModuleNotFoundError:
+                fail(("steps", st.index - 1, "inject"), st.label, "fault injection (bus/inject.py) is not installed")
+            load_plan(plan)          # a bad plan fails here too, naming its own file and key
             st.options["plan"] = plan
     _check_feasible(sc, lines, fail)
     return sc
