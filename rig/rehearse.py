@@ -251,15 +251,9 @@ class Rehearsal:
         return ", ".join(decode(self.station.fault_flags)) or "none"
 
     def _expect_state(self, want: int, timeout_s: float, what: str) -> None:
-        def pred(s):
-            return s.state == want
-        st = self.station
-        if want != FAULT:
-            # a fault on the way is a failure at once, not a timeout
-            def pred(s):  # noqa: F811
-                return s.state == want or (s.state == FAULT and want != FAULT)
-        self._wait(pred, timeout_s, what)
-        if st.state != want:
+        """Wait for a state; on the way to another state a FAULT fails at once."""
+        self._wait(lambda s: s.state == want or s.state == FAULT, timeout_s, what)
+        if self.station.state != want:
             raise StepFailed(f"{what}: the controller went to FAULT ({self._faults()})")
 
     # -- steps ----------------------------------------------------------------

@@ -223,3 +223,59 @@ def test_external_side_missing_times_out_with_a_clear_message(tmp_path):
     suite = ET.parse(run_dir / "report.xml").getroot().find("testsuite")
     assert int(suite.get("skipped")) == len(steps) - 1
     assert took < 30
+
+
+REJECTED = f"""\
+profile: {PROFILE}
+steps:
+  - bring_up
+  - set_gains: {{segment: 5, kp: 2.5}}
+  - arm
+"""
+
+
+def test_a_gain_the_controller_rejects_fails_the_step(tmp_path):
+    """Segment 5 does not exist in the controller: the ControllerParameterAck
+    says so, the step fails with the controller's reason, the rest is skipped."""
+    f = tmp_path / "rej.yaml"
+    f.write_text(REJECTED)
+    run_dir, s = rehearse(f, Options(runs_dir=tmp_path, name="rej", plots=False), log=lambda x: None)
+    steps = s["rehearsal"]["steps"]
+    assert steps[1]["status"] == "failed"
+    assert steps[1]["message"] == "kp = 2.5 rejected by the controller: rejected_segment"
+    assert steps[2]["status"] == "skipped" and not s["rehearsal"]["passed"]
+    fw = json.loads((run_dir / "firmware" / "summary.json").read_text())
+    assert fw["parameters"]["rejected"] == 1 and fw["parameters"]["by_result"]["rejected_segment"] == 1
+
+
+def test_station_protects_and_paces_its_frames():
+    """Operator frames pass the controller's E2E check and keep the DBC's
+    minimum interval (GenMsgDelayTime: 100 ms for ControllerParameter)."""
+    import uuid
+
+    import can
+
+    from bus import e2e
+    from bus.dbc import load_database
+    from rig.operator import OperatorStation
+
+    db = load_database()
+    ch = f"op-{uuid.uuid4()}"
+    peer = can.Bus(interface="virtual", channel=ch)
+    st = OperatorStation(can.Bus(interface="virtual", channel=ch), db, None)
+    try:
+        t0 = time.monotonic()
+        for v in (1, 2, 3):
+            st.parameter(0, 1, 0, v << 16)
+        st.command("arm")
+        took = time.monotonic() - t0
+        got = []
+        while (m := peer.recv(0.5)) is not None:
+            got.append(m)
+    finally:
+        st.close()
+        peer.shutdown()
+    assert [m.arbitration_id for m in got] == [0x040, 0x040, 0x040, 0x030]
+    pc, oc = e2e.checker_for(db, "ControllerParameter"), e2e.checker_for(db, "OperatorCommand")
+    assert [pc.check(m.data) for m in got[:3]] == [e2e.OK] * 3 and oc.check(got[3].data) == e2e.OK
+    assert took >= 0.2 and got[2].timestamp - got[0].timestamp >= 0.19
