@@ -81,7 +81,7 @@ class TimingSpec:
     bus_args: list[str] = field(default_factory=list)   # -i/-c/... instead of a hub
     gc: str = "freeze"
     timer_slack_ns: int | None = 1
-    affinity: str = "none"                # none | auto | "firmware=1,plant=0,hub=0"
+    affinity: str = "auto"                # none | auto | "firmware=1,plant=0,hub=0"
     fifo: int | None = None
     record: bool = False
     client: str = "socketcand"            # the nodes' python-can interface on the hub (or press_socketcand)
@@ -516,9 +516,9 @@ def register(sub) -> None:
     p.add_argument("--gc", choices=("freeze", "off", "on"), default="freeze",
                    help="garbage collector in the nodes' loops (default: freeze = collect, freeze, disable)")
     p.add_argument("--timer-slack-ns", type=int, default=1, help="nodes' timer slack (default 1 ns; Linux: 50000)")
-    p.add_argument("--affinity", default="none",
+    p.add_argument("--affinity", default="auto",
                    help="none, auto (plant and firmware on CPUs of their own where there are enough) or e.g. "
-                        "firmware=1,plant=0,hub=0 (default: none)")
+                        "firmware=1,plant=0,hub=0 (default: auto)")
     p.add_argument("--fifo", type=int, default=None, metavar="PRIO", help="run the nodes SCHED_FIFO at PRIO")
     p.add_argument("--record", action="store_true", help="also record the bus (bus.log) from the rig")
     p.add_argument("--client", choices=("socketcand", "press_socketcand"), default="socketcand",
