@@ -62,11 +62,11 @@ def _libc():
 
 
 def timer_slack_ns() -> int | None:
-    """The calling thread's timer slack (ns), None where unknown."""
+    """The process's timer slack (ns, its main thread's), None where unknown."""
     try:
-        with open("/proc/thread-self/timerslack_ns") as fh:
+        with open(f"/proc/{os.getpid()}/timerslack_ns") as fh:
             return int(fh.read())
-    except OSError:
+    except (OSError, ValueError):
         return None
 
 
