@@ -9,6 +9,8 @@ Modules (each states its own contracts):
 * ``bus.hub``        the loopback socketcand hub (``press hub``)
 * ``bus.busload``    bus load and worst-case response times (``press busload``)
 * ``bus.recorder``   logging with python-can writers (``press record``) and log -> CSV (``press decode``)
+* ``bus.inject``     fault injection: ``FaultyBus`` around any bus (drop, duplicate, delay, reorder,
+                     corrupt, DLC, foreign frames, spoofing, silence), plans from YAML or the command line
 * ``bus.peer``       verifying exchange and echo nodes (acceptance test, benchmarks, link checks)
 * ``bus.config``     config/bus.yaml schema
 * ``bus.cli``        the ``press`` subcommands above
