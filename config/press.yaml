@@ -147,6 +147,12 @@ amplifier:                       # MR-J2S-class amplifier of the slider servo (p
   # Holding brake (vertical axis), engaged while the servo is disabled; of
   # the order of 2.5 x the rated torque for this motor size.
   brake_torque_nm: 43.0
+  # Command conflicts (plant/node.py): a ServoCommand repeating the alive
+  # counter of the last one taken with other data (a second sender on the
+  # identifier), or out of sequence, is refused; more than `max` of the last
+  # `window` commands refused so: quick stop, fault CommandRejected.
+  command_conflict_window: 16
+  command_conflict_max: 3
 
 frame:                           # plant/frame.py
   # Press frame, linkage and pins at the punch, lumped: the punch rises by

@@ -16,14 +16,28 @@ Steps of one sample at time t_n (``Amplifier.sample``), in the order run:
   3. Position loop: x_ref(t_n) on the ramp, droop e = x_ref - x;
      |e| > following_error_limit -> quick stop, fault FollowingError;
         w_ref = Kp e + FF dx_ref/dt,  clamped to +-max speed.
-     Quick stop: w_ref ramps to 0 at the quick-stop deceleration, then the
-     position where it stopped is held (w_ref = Kp (x_hold - x)).
+     Quick stop: w_ref ramps to 0 at the quick-stop deceleration from the
+     motor's actual speed (not from the speed reference, which a far target
+     saturates at the maximum speed: ramping down from there would first
+     accelerate the motor), then the position where it stopped is held
+     (w_ref = Kp (x_hold - x)).
   4. Speed PI: T* = J Kv (e_w + integral(e_w) / Ti), e_w = w_ref - w, clamped
      to +-max torque; the integral stops while the output saturates in the
      direction of the error (conditional integration, no windup).
   5. The torque command goes to the current loop, a first-order lag of
      ``current_lag_ms`` integrated with the mechanics (plant/servo_motor.py).
   Disabled: no torque, the holding brake is engaged (plant/servo_motor.py).
+
+Command conflicts (``command_fault``, decided by plant/node.py): quick stop
+with FaultCode CommandRejected, as for the watchdog.
+
+Software stroke limits (``accepts``): a target outside the slider's soft
+limits (``servo_command.slider_min_mm .. slider_max_mm``, in servo command
+units as the planner rounds them for the image: ceil / floor) is refused
+before it reaches the loops; the node counts it (ServoStatus
+RejectedCommands) and the amplifier keeps its last target.  The targets
+taken are tracked (``target_min_cu`` / ``target_max_cu``) for the fault
+scenarios' invariant.
 
 State machine (CiA 402 flavoured): DISABLED --Enable--> ENABLED;
 ENABLED --QuickStop, timeout or following error--> QUICK_STOP;
@@ -50,6 +64,11 @@ FAULT_FOLLOWING_ERROR = 5
 MAX_RAMP_S = 0.010
 
 
+def _units_per_mm(machine) -> float:
+    """Servo command units per mm of slider (planner/plan.py's conversion)."""
+    return machine.servo_command.units_per_motor_rev / machine.ballscrew.lead_mm
+
+
 @dataclass(frozen=True)
 class AmplifierParams:
     sample_s: float
@@ -65,6 +84,10 @@ class AmplifierParams:
     quick_stop_decel: float    # rad/s^2
     fe_limit: float            # rad
     rad_per_cu: float
+    min_cu: int = -(1 << 31)   # software stroke limits, servo command units
+    max_cu: int = (1 << 31) - 1
+    conflict_window: int = 16  # command conflicts (plant/node.py)
+    conflict_max: int = 3
 
     @classmethod
     def from_machine(cls, machine, inertia_kgm2: float) -> "AmplifierParams":
@@ -84,6 +107,10 @@ class AmplifierParams:
             quick_stop_decel=rated_w / (a.quick_stop_ms * 1e-3),
             fe_limit=a.following_error_limit_rev * 2.0 * math.pi,
             rad_per_cu=2.0 * math.pi / machine.servo_command.units_per_motor_rev,
+            min_cu=math.ceil(machine.servo_command.slider_min_mm * _units_per_mm(machine)),
+            max_cu=math.floor(machine.servo_command.slider_max_mm * _units_per_mm(machine)),
+            conflict_window=a.command_conflict_window,
+            conflict_max=a.command_conflict_max,
         )
 
 
@@ -109,20 +136,40 @@ class Amplifier:
         self.target_cu = None          # last target taken (servo command units)
         self.pending: deque = deque()
         self.commands_taken = 0
+        self.target_min_cu: int | None = None
+        self.target_max_cu: int | None = None
         self.gain = params.inertia * params.kv   # N m per rad/s of speed error
 
     # -- commands --------------------------------------------------------
+    def accepts(self, target_cu: int) -> bool:
+        """Whether a target lies inside the software stroke limits."""
+        return self.p.min_cu <= target_cu <= self.p.max_cu
+
+    def command_fault(self, code: int, w: float) -> None:
+        """A fault the command interface found (plant/node.py: conflicting
+        commands): quick stop from the motor speed ``w`` (rad/s) with that
+        FaultCode; disabled, only the code."""
+        if self.mode == ENABLED:
+            self._enter_quick_stop(code, w)
+        elif self.fault == FAULT_NONE:
+            self.fault = code
+
     def post(self, arrival_s: float, target_cu: int, enable: bool, quick_stop: bool) -> None:
         """A valid (E2E-checked) command that reaches the amplifier at ``arrival_s``."""
         self.pending.append((arrival_s, target_cu, enable, quick_stop))
 
-    def _activate(self, t_a: float, target_cu: int, enable: bool, quick_stop: bool, x: float) -> None:
+    def _activate(self, t_a: float, target_cu: int, enable: bool, quick_stop: bool, x: float,
+                  w: float | None = None) -> None:
         p = self.p
         period = t_a - self.last_arrival
         self.last_arrival = t_a
         self.deadline = t_a + p.timeout_s
         self.commands_taken += 1
         self.target_cu = target_cu
+        if self.target_min_cu is None or target_cu < self.target_min_cu:
+            self.target_min_cu = target_cu
+        if self.target_max_cu is None or target_cu > self.target_max_cu:
+            self.target_max_cu = target_cu
         mode = self.mode
         if mode == QUICK_STOP:
             if not enable and not quick_stop:
@@ -139,7 +186,7 @@ class Amplifier:
             self.ref_T = p.sample_s
             period = p.sample_s
         elif quick_stop:
-            self._enter_quick_stop(FAULT_NONE, None)
+            self._enter_quick_stop(FAULT_NONE, w)
             return
         elif not enable:
             self.mode = DISABLED
@@ -165,7 +212,7 @@ class Amplifier:
         p = self.p
         pending = self.pending
         while pending and pending[0][0] <= t:
-            self._activate(*pending.popleft(), x)
+            self._activate(*pending.popleft(), x, w)
         mode = self.mode
         if mode == ENABLED and t > self.deadline:
             self._enter_quick_stop(FAULT_COMMAND_TIMEOUT, w)

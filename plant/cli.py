@@ -50,6 +50,8 @@ def register(sub) -> None:
         p.add_argument("-i", "--interface", default="virtual")
         p.add_argument("-c", "--channel", default="press")
         p.add_argument("-b", "--bitrate", type=int, default=1_000_000)
+    from bus.inject import add_inject_arguments
+    add_inject_arguments(p)
     from rig import rtsetup
     rtsetup.add_arguments(p)
     p.set_defaults(func=cmd_plant)
@@ -88,7 +90,14 @@ def cmd_plant(args: argparse.Namespace) -> int:
     print(f"press plant: {args.mode}, {P.idle_rpm:g} r/min, seed {P.seed}, start pulse {P.start_pulse}, "
           f"slider {P.start_slider_mm:g} mm, sample {P.amplifier.sample_s * 1e6:g} us, out {args.out}",
           file=sys.stderr, flush=True)
+    from bus.inject import FaultyBus, install_trigger_signal, plan_from_args
+    plan = plan_from_args(args, db)
     bus = bus_from_args(args)
+    if plan is not None:      # injector events on the simulated clock
+        bus = FaultyBus(bus, plan, plan.seed, db=db, clock=lambda: plant.t)
+        install_trigger_signal(bus)           # SIGUSR2 arms the after_trigger rules
+        meta["inject"] = {"seed": bus.seed, "plan": plan.source, "rules": plan.describe()}
+        print(f"press plant: injecting faults ({plan.describe()}), seed {bus.seed}", file=sys.stderr, flush=True)
     try:
         node = PlantNode(bus, plant, db, mode=args.mode, cycles=args.cycles, deadline_s=args.deadline_ms / 1e3,
                          out_dir=args.out, meta=meta)
@@ -97,6 +106,9 @@ def cmd_plant(args: argparse.Namespace) -> int:
         rc = node.run(duration_s=args.duration, linger=args.linger)
     finally:
         bus.shutdown()
+        if plan is not None:
+            from pathlib import Path
+            bus.write_stats(Path(args.out) / "inject.json")
     s = node.summary()
     print(f"press plant: {s['pulses']} pulses ({s['cycles']:.2f} rev), missed {s['missed_deadlines']}, "
           f"rejected {s['commands']['rejected_total']}, late {s['commands']['late']}, flywheel drop "

@@ -8,7 +8,15 @@ every 10 ms, AmplifierHeartbeat 0x702 every 100 ms).  The physics is
 
 Per received frame (``handle(msg, now)``): a ServoCommand is E2E checked
 (bus.e2e ``Checker``: CRC, alive counter); any status worse than
-OK_SOME_LOST rejects it (counted by status).  Then:
+OK_SOME_LOST rejects it (counted by status), and so does a target outside
+the amplifier's software stroke limits (``Amplifier.accepts``, counted as
+``rejected_range``; a refused command does not advance the alive-counter
+sequence, so the real controller's next one is still in order).  A command
+repeating the counter of the last one taken with other data (REPEATED from a
+second sender: a true duplicate has the same bytes) or out of sequence
+(WRONG_SEQUENCE) is a conflict; more than ``command_conflict_max`` of the last
+``command_conflict_window`` commands in conflict stop the amplifier (quick
+stop, FaultCode CommandRejected; ``conflicts`` in the summary).  Then:
 
 * lockstep (default): the command must answer the sensor frame just
   published (CrankCountEcho = its CrankCount); one that does not is stale
@@ -62,7 +70,7 @@ import numpy as np
 from bus import e2e
 from bus.codec import Codec
 
-from .amplifier import ENABLED, QUICK_STOP
+from .amplifier import ENABLED, FAULT_COMMAND_REJECTED, QUICK_STOP
 from .press import PressPlant
 from .trace import CMD_LATE, CMD_NONE, CMD_TAKEN, TruthTrace
 
@@ -135,6 +143,11 @@ class PlantNode:
         self.missed = 0
         self.missed_catch_up = 0        # of those: pulses the press itself sent late (real time)
         self.stale = 0
+        self.rejected_range = 0         # targets outside the amplifier's stroke limits
+        self.conflicts = 0              # commands in conflict (a second sender, out of sequence)
+        self._conflict_hist = 0         # bit i: the command i receptions ago was a conflict
+        self._conflict_mask = (1 << plant.amp.p.conflict_window) - 1
+        self._last_taken = b""          # bytes of the last command that passed E2E
         self.rejected = {s.name: 0 for s in e2e.E2EStatus if s > e2e.E2EStatus.OK_SOME_LOST}
         self.rx: dict[str, int] = {}
         self.tx: dict[str, int] = {}
@@ -151,7 +164,7 @@ class PlantNode:
     # -- counters ---------------------------------------------------------------
     @property
     def rejected_total(self) -> int:
-        return sum(self.rejected.values()) + self.stale
+        return sum(self.rejected.values()) + self.stale + self.rejected_range
 
     def _count(self, table: dict, name: str) -> None:
         table[name] = table.get(name, 0) + 1
@@ -282,11 +295,26 @@ class PlantNode:
     def _on_command(self, msg: can.Message, now: float | None) -> None:
         self._count(self.rx, "ServoCommand")
         data = msg.data
-        status = self._cmd_check.check(data)
+        chk = self._cmd_check
+        last, no_new = chk.last, chk.no_new
+        status = chk.check(data)
+        conflict = status == e2e.WRONG_SEQUENCE or (status == e2e.REPEATED and bytes(data) != self._last_taken)
+        h = ((self._conflict_hist << 1) | conflict) & self._conflict_mask
+        self._conflict_hist = h
+        if conflict:
+            self.conflicts += 1
+            amp = self.plant.amp
+            if h.bit_count() > amp.p.conflict_max and amp.fault == 0:
+                amp.command_fault(FAULT_COMMAND_REJECTED, self.plant.servo_speed_rad_s)
         if status > self._ok:
             self.rejected[e2e.E2EStatus(status).name] += 1
             return
         _, _, enable, quick_stop, echo, target = self._cmd.unpack(data)
+        if not self.plant.amp.accepts(target):
+            self.rejected_range += 1
+            chk.last, chk.no_new = last, no_new     # refused: the sequence stays where it was
+            return
+        self._last_taken = bytes(data)
         if self.done or not self.started:
             return
         k = self.plant.reading.crank_count
@@ -454,11 +482,15 @@ class PlantNode:
             "wall_s": wall,
             "real_time_factor": (p.t / wall) if wall > 0 else None,
             "commands": {"taken": self.taken, "late": self.late, "rejected_e2e": dict(self.rejected),
-                         "rejected_stale": self.stale, "rejected_total": self.rejected_total},
+                         "rejected_stale": self.stale, "rejected_range": self.rejected_range,
+                         "conflicts": self.conflicts,
+                         "rejected_total": self.rejected_total},
             "missed_deadlines": self.missed,
             "missed_while_catching_up": self.missed_catch_up,
             "amplifier": {"mode": ["disabled", "enabled", "quick_stop"][p.amp.mode], "fault_code": p.amp.fault,
-                          "commands_taken": p.amp.commands_taken},
+                          "commands_taken": p.amp.commands_taken, "target_min_cu": p.amp.target_min_cu,
+                          "target_max_cu": p.amp.target_max_cu,
+                          "stroke_cu": [p.amp.p.min_cu, p.amp.p.max_cu]},
             "crank": {"idle_rpm": self.idle_rpm, "min_rpm": self.min_crank_rpm, "max_rpm": self.max_crank_rpm,
                       "flywheel_drop_percent": drop, "flywheel_rise_percent": rise},
             "servo": {"peak_torque_nm": self.peak_torque,

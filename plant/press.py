@@ -313,7 +313,7 @@ class PressPlant:
                 if tn >= next_due:
                     amp.integral = integ
                     while pending and pending[0][0] <= tn:
-                        amp._activate(*pending.popleft(), x)
+                        amp._activate(*pending.popleft(), x, w)
                     next_due = pending[0][0] if pending else INF
                     integ, ref_from, ref_to, ref_t0, ref_T = amp.integral, amp.ref_from, amp.ref_to, amp.ref_t0, amp.ref_T
                     deadline = amp.deadline

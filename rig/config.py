@@ -229,6 +229,8 @@ MACHINE_SCHEMA = Map(
                 "quick_stop_ms": Num(lo=1.0, hi=10000.0, unit="ms"),
                 "following_error_limit_rev": Num(lo=0.01, hi=1000.0, unit="rev"),
                 "brake_torque_nm": Num(lo=0.0, hi=3000.0, unit="N*m"),
+                "command_conflict_window": Int(lo=1, hi=31, unit="commands"),
+                "command_conflict_max": Int(lo=0, hi=30, unit="commands"),
             }
         ),
         "frame": Map(
