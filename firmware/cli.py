@@ -22,6 +22,8 @@ def register(sub) -> None:
                                    "summary.json on exit (also on Ctrl-C / SIGTERM).")
     p.add_argument("--config", default=str(DEFAULT_CONTROLLER), help="controller YAML (default: %(default)s)")
     p.add_argument("--image", default=DEFAULT_IMAGE, help="table image from `press plan` (default: %(default)s)")
+    p.add_argument("--machine", default=None,
+                   help="machine file the image must fit (encoder, lead, soft limits); a mismatch is a bad image")
     p.add_argument("--dbc", default=None, help="DBC file (default: config/press.dbc)")
     p.add_argument("--out", default="runs/firmware", help="telemetry and summary directory (default: %(default)s)")
     p.add_argument("--lockstep", action="store_true",
@@ -31,6 +33,8 @@ def register(sub) -> None:
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     p.add_argument("--max-ticks", type=int, default=None, help="stop after this many sensor frames")
     add_bus_arguments(p)
+    from bus.inject import add_inject_arguments
+    add_inject_arguments(p)
     from rig import rtsetup
     rtsetup.add_arguments(p)
     p.set_defaults(func=cmd_firmware)
@@ -46,14 +50,20 @@ def register(sub) -> None:
     g.set_defaults(func=cmd_golden)
 
 
-def load_image(path: str):
+def load_image(path: str, machine=None):
     """(image, error message): a bad image is not fatal -- the node runs in
-    INIT with BadImage and refuses to arm."""
+    INIT with BadImage and refuses to arm.  With a machine (a loaded
+    machine file) an image planned for another machine is bad too."""
     from .table_image import ImageError, TableImage
     try:
-        return TableImage.load(path), None
+        img = TableImage.load(path)
     except ImageError as exc:
         return None, str(exc)
+    if machine is not None:
+        bad = img.machine_mismatches(machine)
+        if bad:
+            return None, f"{path}: planned for another machine: " + "; ".join(bad)
+    return img, None
 
 
 def cmd_firmware(args) -> int:
@@ -66,17 +76,30 @@ def cmd_firmware(args) -> int:
     if args.auto_start:
         import dataclasses
         params = dataclasses.replace(params, auto_start=True)
-    image, err = load_image(args.image)
+    machine = None
+    if args.machine:
+        from rig.config import load_machine
+        machine = load_machine(args.machine)
+    image, err = load_image(args.image, machine)
     if err:
         print(f"press firmware: table image rejected, staying in INIT: {err}", file=sys.stderr)
     else:
         check_against_image(params, image.n)
     db = load_database(args.dbc or DEFAULT_DBC)
+    from bus.inject import FaultyBus, install_trigger_signal, plan_from_args
+    plan = plan_from_args(args, db)
     bus = bus_from_args(args)
+    if plan is not None:
+        bus = FaultyBus(bus, plan, plan.seed, db=db)
+        install_trigger_signal(bus)           # SIGUSR2 arms the after_trigger rules
     try:
         node = FirmwareNode(bus, image, params, db, lockstep=args.lockstep,
                             measure=True if args.measure else None, out_dir=args.out, image_error=err,
                             meta={"config": args.config, "image": args.image, "argv": sys.argv[1:]})
+        if plan is not None:
+            bus.clock = lambda: node.now_us() * 1e-6      # injector events in the node's time base
+            node.meta["inject"] = {"seed": bus.seed, "plan": plan.source, "rules": plan.describe()}
+            print(f"press firmware: injecting faults ({plan.describe()}), seed {bus.seed}", file=sys.stderr)
         print(f"press firmware: {'lockstep' if args.lockstep else 'real-time'} on "
               f"{getattr(args, 'interface', '?')}:{getattr(args, 'channel', '?')}, "
               f"out {args.out}", file=sys.stderr)
@@ -85,6 +108,8 @@ def cmd_firmware(args) -> int:
         rc = node.run(duration_s=args.duration, max_ticks=args.max_ticks)
     finally:
         bus.shutdown()
+        if plan is not None:
+            bus.write_stats(Path(args.out) / "inject.json")
     s = node.summary()
     isr = s["isr_time"]
     timing = f", ISR median {isr['median_us']:.1f} us p99 {isr['p99_us']:.1f} us" if isr else ""

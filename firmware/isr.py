@@ -8,7 +8,9 @@ returns the ServoCommand payload that answers it.  Steps, in code order:
    signals, CrankCount k and LinearCount y(k).  An E2E failure counts in the
    E2E window; the frame's data is not used (the command holds).
    Plausibility: EncoderFault, k within 0..n-1, k advanced by 1 (OK) or by
-   2..15 (frames lost), |Δy| within the physical bound times Δk.
+   2..15 (frames lost), |Δy| within the physical bound times Δk (a jump:
+   the frame is not used and y(k-1) stays the reference, the crank count is
+   followed on).
 2. Table look-up (firmware/table_image.py, loaded and CRC-verified once;
    BadImage keeps the controller in INIT): r(k), u_c(k), g(k).
 3. e(k) = r(k) − y(k) (saturating).  The PID (pid.py, eq. 14 with
@@ -289,7 +291,9 @@ class Isr:
         dk = 1
         flags = 0
         if used:
-            if enc_fault or k >= self.n:
+            if not self.image_ok:
+                used = False                    # no tables (BadImage, INIT): nothing to check the frame against
+            elif enc_fault or k >= self.n:
                 sup.latch(F_PLAUS, k, now_us)
                 used = False
             elif self.have_prev:
@@ -302,7 +306,14 @@ class Isr:
                 else:
                     dy = y - self.y_prev
                     if dy > self.jump * dk or -dy > self.jump * dk:
+                        # a reading the punch cannot have produced: not used, and
+                        # not the reference for the next one (a step offset keeps
+                        # latching, also after a FaultReset); the crank count was
+                        # fine, so the crank is still followed
                         sup.latch(F_JUMP, k, now_us)
+                        used = False
+                        self.k_prev = k
+                        self.last_arrival = now_us
                     elif dk == 1:
                         dt = (now_us - self.last_arrival) & 0xFFFFFFFF
                         if 0 < dt <= INT32_MAX:

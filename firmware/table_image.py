@@ -39,6 +39,14 @@ for the reading of pulse k; u_c(k) and g(k) are planned for the pulse the
 command sent at k takes effect at (k + the machine's servo_command.lead_pulses,
 one pulse by default), since the command acts over the next pulse period.  The CRC, the version
 and the size are checked on load; any mismatch raises ImageError.
+
+``machine_mismatches(image, machine)`` checks an image that loaded against
+the machine it is to run on (``press firmware --machine``): pulses per
+revolution, index offset, linear-encoder resolution, servo units per
+revolution, ballscrew lead and the slider soft limits of the header must be
+the machine file's.  An image planned for another machine has a valid CRC
+but would command the slider by the wrong map; the firmware refuses it like
+a corrupt one (BadImage, stays in INIT).
 """
 
 from __future__ import annotations
@@ -154,6 +162,27 @@ class TableImage:
         return cls.from_bytes(blob, source=str(p))
 
     # -- helpers ---------------------------------------------------------
+    def machine_mismatches(self, machine) -> list[str]:
+        """Header fields that disagree with a machine file (empty: it fits)."""
+        import math
+        sc = machine.servo_command
+        units_per_mm = sc.units_per_motor_rev / machine.ballscrew.lead_mm
+        want = {
+            "n (crank_encoder.pulses_per_rev)": (self.n, machine.crank_encoder.pulses_per_rev),
+            "index_offset_pulses (crank_encoder.index_offset_pulses)":
+                (self.index_offset_pulses, machine.crank_encoder.index_offset_pulses),
+            "mm_per_count_nm (linear_encoder.mm_per_count)":
+                (self.mm_per_count_nm, int(round(machine.linear_encoder.mm_per_count * 1e6))),
+            "units_per_motor_rev (servo_command.units_per_motor_rev)":
+                (self.units_per_motor_rev, sc.units_per_motor_rev),
+            "lead_nm (ballscrew.lead_mm)": (self.lead_nm, int(round(machine.ballscrew.lead_mm * 1e6))),
+            "slider_min_cu (servo_command.slider_min_mm)":
+                (self.slider_min_cu, int(math.ceil(sc.slider_min_mm * units_per_mm))),
+            "slider_max_cu (servo_command.slider_max_mm)":
+                (self.slider_max_cu, int(math.floor(sc.slider_max_mm * units_per_mm))),
+        }
+        return [f"{k}: image {a}, machine {b}" for k, (a, b) in want.items() if a != b]
+
     @property
     def units_per_mm(self) -> float:
         return self.units_per_motor_rev / (self.lead_nm * 1e-6)

@@ -263,8 +263,8 @@ def test_fault_reset_rearms_and_ramps_back():
     d.heartbeat()
     assert isr.sup.on_operator(CMD_RESET, 0, d.t) and isr.sup.state == ARMED
     assert isr.faults.flags == 0
-    c = d.tick(y=IMAGE.ref[d.k] + 300)     # y consistent with the last frame: no new jump
-    assert abs(c["TargetPosition"] - held) <= 1600
+    c = d.tick()                            # y back on the track before the jump (a spike): no new jump
+    assert abs(c["TargetPosition"] - held) <= 1600 and isr.sup.state == ARMED
     assert isr.sup.on_operator(CMD_STOP, 0, d.t) and isr.faults.active(F.OPERATOR_STOP)
 
 
