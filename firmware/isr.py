@@ -10,7 +10,8 @@ returns the ServoCommand payload that answers it.  Steps, in code order:
    Plausibility: EncoderFault, k within 0..n-1, k advanced by 1 (OK) or by
    2..15 (frames lost), |Δy| within the physical bound times Δk (a jump:
    the frame is not used and y(k-1) stays the reference, the crank count is
-   followed on).
+   followed on).  After a frame the sensor node flags (EncoderFault) or
+   whose count is out of range, the next valid frame is the new reference.
 2. Table look-up (firmware/table_image.py, loaded and CRC-verified once;
    BadImage keeps the controller in INIT): r(k), u_c(k), g(k).
 3. e(k) = r(k) − y(k) (saturating).  The PID (pid.py, eq. 14 with
@@ -296,6 +297,11 @@ class Isr:
             elif enc_fault or k >= self.n:
                 sup.latch(F_PLAUS, k, now_us)
                 used = False
+                # the sensor node says its readings are not to be trusted: the
+                # next frame it sends without EncoderFault is the new reference
+                # (else every later frame fails the crank-count step from the
+                # stale one, and no FaultReset can recover the sensor path)
+                self.have_prev = False
             elif self.have_prev:
                 dk = k - self.k_prev
                 if dk < 0:

@@ -319,3 +319,29 @@ def test_bad_image_stays_in_init():
     assert not isr.sup.on_operator(CMD_ARM, 0, 300)
     isr.sup.on_operator(CMD_RESET, 0, 300)
     assert isr.faults.active(F.BAD_IMAGE) and isr.sup.state == INIT
+
+
+def test_sensor_path_recovers_after_the_sensor_node_flags_a_loss():
+    """A linear-encoder loss the sensor node reports (EncoderFault for 50
+    frames, the crank still turning): FAULT at once; when the frames are good
+    again the next one is the new reference, so after FaultReset the frames
+    are used and the controller arms -- not a stale reference that rejects
+    every later frame (found by config/scenarios/encoder_loss_drill.yaml)."""
+    isr, check = controller()
+    d = Driver(isr, check, 5000)
+    d.run_state(RUNNING)
+    for _ in range(20):
+        d.tick()
+    for _ in range(50):
+        d.tick(enc_fault=1, offset=7)
+    assert isr.sup.state == FAULT and isr.faults.active(F.SENSOR_PLAUSIBILITY)
+    for _ in range(400):                    # encoder back; the punch has moved meanwhile
+        d.heartbeat()
+        d.tick(offset=5)
+    assert last_record(isr)["flags"] & T.F_USED
+    assert isr.faults.names() == ["sensor_plausibility"]     # nothing latched after the loss
+    d.heartbeat()
+    assert isr.sup.on_operator(CMD_RESET, 0, d.t)
+    for _ in range(5):
+        d.tick(offset=5)
+    assert isr.sup.state == ARMED and isr.faults.flags == 0
