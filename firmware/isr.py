@@ -8,9 +8,9 @@ returns the ServoCommand payload that answers it.  Steps, in code order:
    signals, CrankCount k and LinearCount y(k).  An E2E failure counts in the
    E2E window; the frame's data is not used (the command holds).
    Plausibility: EncoderFault, k within 0..n-1, k advanced by 1 (OK) or by
-   2..15 (frames lost), |Δy| within the physical bound times Δk (a jump:
-   the frame is not used and y(k-1) stays the reference, the crank count is
-   followed on).  After a frame the sensor node flags (EncoderFault) or
+   2..15 (frames lost), |Δy| within the physical bound times the pulses
+   since the last reading used (a jump: the frame is not used and is not the
+   reference for the next; the crank count is followed on).  After a frame the sensor node flags (EncoderFault) or
    whose count is out of range, the next valid frame is the new reference.
 2. Table look-up (firmware/table_image.py, loaded and CRC-verified once;
    BadImage keeps the controller in INIT): r(k), u_c(k), g(k).
@@ -150,7 +150,7 @@ class Isr:
         # collaborators
         "sup", "faults", "pid", "ring", "rec",
         # state
-        "mode", "seq", "k_prev", "y_prev", "have_prev", "up_prev", "up_valid", "loop_was_on",
+        "mode", "seq", "k_prev", "y_prev", "ky_prev", "have_prev", "up_prev", "up_valid", "loop_was_on",
         "ext_sat", "e2e_hist", "ferr_on", "ferr_t0", "servo_actual", "servo_actual_valid",
         "last_e", "last_arrival", "image_ok",
         # parameter changes (firmware/parameters.py): staged shadow, swaps done
@@ -201,6 +201,7 @@ class Isr:
         self.set_mode(params.mode)
         self.seq = 0
         self.k_prev = 0
+        self.ky_prev = 0          # crank count of y_prev (the last reading used)
         self.y_prev = 0
         self.have_prev = False
         self.up_prev = 0
@@ -310,11 +311,15 @@ class Isr:
                     sup.latch(F_PLAUS, k, now_us)
                     used = False
                 else:
+                    # the punch moves at most `jump` counts per crank pulse since
+                    # the last reading used (dky pulses ago)
+                    dky = k - self.ky_prev
+                    if dky <= 0:
+                        dky += self.n
                     dy = y - self.y_prev
-                    if dy > self.jump * dk or -dy > self.jump * dk:
+                    if dy > self.jump * dky or -dy > self.jump * dky:
                         # a reading the punch cannot have produced: not used, and
-                        # not the reference for the next one (a step offset keeps
-                        # latching, also after a FaultReset); the crank count was
+                        # not the reference for the next one; the crank count was
                         # fine, so the crank is still followed
                         sup.latch(F_JUMP, k, now_us)
                         used = False
@@ -328,6 +333,7 @@ class Isr:
                             sup.period_us = dt if p == 0 else p + ((dt - p) >> 3)
             if used:
                 self.k_prev = k
+                self.ky_prev = k
                 self.y_prev = y
                 self.last_arrival = now_us
                 sup.sensor_last_us = now_us

@@ -1,8 +1,10 @@
 """Controller checks the fault scenarios tightened:
 
 * a linear-encoder jump is detected and the jumped reading is never used
-  (it used to become the new reference: a step offset was then taken as
-  the punch's position, and after a FaultReset never detected again);
+  (it used to be marked used and become the reference for the next frame:
+  a step offset was taken as the punch's position at once); later readings
+  are judged against the last good one, with the motion the punch could have
+  made since;
 * without a valid image the controller reports bad_image only (every frame
   used to latch sensor_plausibility too, n being 1);
 * an image planned for another machine is refused when the machine file is
@@ -43,50 +45,69 @@ def _last(isr):
     return T.to_array(bytes(isr.ring.buf[off:off + T.SIZE]))[0]
 
 
-@pytest.mark.parametrize("jump", [25, 1000, -1000])
-def test_jumped_reading_is_never_used(jump):
+def _running(k0=1000, ticks=20):
     isr = _isr()
     sup = isr.sup
     sup.on_servo_heartbeat(5, 0)
-    isr.on_servo_position(IMAGE.uc[1000])
+    isr.on_servo_position(IMAGE.uc[k0])
     assert sup.on_operator(CMD_ARM, 0, 0) and sup.on_operator(CMD_START, 0, 0)
-    t, k = 0, 1000
-    for _ in range(20):
+    t, k = 0, k0
+    for _ in range(ticks):
         t += 300
         isr.on_sensor_frame(SENSOR.pack(0, 0, 0, 0, k, 0, IMAGE.ref[k]), t)
         k += 1
     assert sup.state == RUNNING
-    y_ref = isr.y_prev
+    return isr, t, k
+
+
+@pytest.mark.parametrize("jump", [25, 1000, -1000])
+def test_jumped_reading_is_never_used(jump):
+    isr, t, k = _running()
+    y_ref, thr = isr.y_prev, load_params().jump_counts
     for i in range(30):                                   # a step offset: every later reading is off
         t += 300
         isr.on_sensor_frame(SENSOR.pack(0, 0, 0, 0, k, 0, IMAGE.ref[k] + jump), t)
         k += 1
-        assert not _last(isr)["flags"] & T.F_USED, i
-    assert isr.faults.active(F.ENCODER_JUMP) and sup.state == FAULT
-    assert isr.faults.first_k[F.ENCODER_JUMP] == 1020 and isr.y_prev == y_ref
+        rec = _last(isr)
+        assert not rec["flags"] & T.F_LOOP                  # nothing it reads reaches the slider
+        if thr * (i + 1) < abs(jump) - 3:                   # beyond what the punch can move since the last good one
+            assert not rec["flags"] & T.F_USED and isr.y_prev == y_ref, i
+    assert isr.faults.active(F.ENCODER_JUMP) and isr.sup.state == FAULT
+    assert isr.faults.first_k[F.ENCODER_JUMP] == 1020
 
 
-def test_a_spike_recovers_a_step_latches_again_after_reset():
+def test_a_spike_recovers_a_step_latches_again_after_reset_and_never_starts():
     from firmware.supervisor import ARMED, CMD_RESET
-    for step, expect in ((False, ARMED), (True, FAULT)):
-        isr = _isr()
+    for step in (False, True):
+        isr, t, k = _running()
         sup = isr.sup
-        sup.on_servo_heartbeat(5, 0)
-        assert sup.on_operator(CMD_ARM, 0, 0)
-        t, k = 0, 1000
-        for i in range(40):
+        for i in range(4):
             t += 300
-            off = 400 if (i == 20 or (step and i > 20)) else 0
+            off = 400 if (i == 0 or step) else 0
             isr.on_sensor_frame(SENSOR.pack(0, 0, 0, 0, k, 0, IMAGE.ref[k] + off), t)
             k += 1
         assert isr.faults.active(F.ENCODER_JUMP)
-        used_after = bool(_last(isr)["flags"] & T.F_USED)
-        assert used_after is not step                      # a spike: tracking resumed at once
+        assert bool(_last(isr)["flags"] & T.F_USED) is not step     # a spike: tracking resumed at once
         sup.on_servo_heartbeat(5, t)
         assert sup.on_operator(CMD_RESET, 0, t)
         t += 300
         isr.on_sensor_frame(SENSOR.pack(0, 0, 0, 0, k, 0, IMAGE.ref[k] + (400 if step else 0)), t)
-        assert sup.state == expect                         # the cause still present latches again
+        k += 1
+        assert sup.state == (FAULT if step else ARMED)              # the cause still present latches again
+    # a step seen long enough is motion the punch could have made; the start
+    # interlock (|e| within the following-error limit) still never closes the loop
+    sup.on_servo_heartbeat(5, t)
+    for _ in range(40):
+        t += 300
+        isr.on_sensor_frame(SENSOR.pack(0, 0, 0, 0, k, 0, IMAGE.ref[k] + 400), t)
+        k += 1
+    assert sup.on_operator(CMD_RESET, 0, t) and sup.on_operator(CMD_START, 0, t)
+    for _ in range(200):
+        t += 300
+        isr.on_sensor_frame(SENSOR.pack(0, 0, 0, 0, k, 0, IMAGE.ref[k] + 400), t)
+        k += 1
+        sup.on_servo_heartbeat(5, t)
+        assert sup.state == ARMED and not _last(isr)["flags"] & T.F_LOOP
 
 
 def test_no_image_reports_bad_image_only():
