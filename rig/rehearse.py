@@ -61,6 +61,7 @@ from .schema import ConfigError
 INIT, ARMED, RUNNING, FAULT = range(4)
 MODE_VALUE = {"open_loop": 0, "p": 1, "pd": 2, "pid": 3, "piecewise": 4}
 ALIGN_COUNTS = 500          # a run step starting within this many counts after the index counts that cycle
+AT_COUNT_TIMEOUT_S = 120.0  # a step's at_count: at most one revolution away, in lockstep on a busy machine too
 
 
 @dataclass
@@ -438,8 +439,9 @@ class Rehearsal:
             try:
                 if step.options.get("at_count") is not None:
                     k = step.options["at_count"]
-                    if not st.wait_count(k, step.options.get("timeout_s") or 60.0, self._alive):
-                        raise StepFailed(f"crank count {k} not reached")
+                    if not st.wait_count(k, AT_COUNT_TIMEOUT_S, self._alive):
+                        raise StepFailed(f"crank count {k} not reached within {AT_COUNT_TIMEOUT_S:g} s "
+                                         f"(crank count {st.k}, {st.sensor_frames} sensor frames seen)")
                 res.pos_action = st.position()
                 res.k_action = st.k
                 if res.rev_start is None:

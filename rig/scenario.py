@@ -59,7 +59,7 @@ STATES = ("INIT", "ARMED", "RUNNING", "FAULT")
 _COMMON = {
     "name": Str(optional=True, default=None, doc="name to refer to the step by"),
     "at_count": Int(lo=0, hi=9999, unit="crank counts", optional=True, default=None,
-                    doc="wait for this crank count before acting"),
+                    doc="wait for this crank count before acting (at most 120 s)"),
 }
 
 

@@ -91,8 +91,8 @@ def test_shipped_scenarios_validate(path):
     assert sc.steps[0].kind == "bring_up" and sc.expect
 
 
-def test_scenarios_are_shipped():
-    assert {p.stem for p in SCENARIOS} >= {"sheet_forging_readiness", "gain_change"}
+def test_three_scenarios_are_shipped():
+    assert {p.stem for p in SCENARIOS} >= {"sheet_forging_readiness", "encoder_loss_drill", "gain_change"}
 
 
 # -- the shipped scenarios against the emulated nodes -----------------------------------
@@ -133,6 +133,16 @@ def test_gain_change_reaches_the_controller(shipped):
     assert seg1["kp"] == 4.0 and abs(seg1["ki"] - 0.4) < 1e-4
     assert fw["parameters"]["applied"] == 2 and fw["parameters"]["rejected"] == 0
     assert fw["mode"] == "pid"
+
+
+@pytest.mark.slow
+def test_encoder_loss_drill_injected_in_the_plant(shipped):
+    run_dir, s, _ = shipped["encoder_loss_drill"]
+    inj = json.loads((run_dir / "plant" / "inject.json").read_text())
+    assert [r["applied"] for r in inj["rules"]] == [50]          # 50 SensorFrames with EncoderFault
+    assert s["rehearsal"]["injections"][0]["node"] == "plant"
+    fw = json.loads((run_dir / "firmware" / "summary.json").read_text())
+    assert fw["faults"]["latch_counts"] == {"sensor_plausibility": 1}   # one latch, recovered by FaultReset
 
 
 @pytest.mark.slow
