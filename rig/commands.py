@@ -1,4 +1,4 @@
-"""The rig's subcommands: `press run`, `press experiment` and `press timing`."""
+"""The rig's subcommands: `press run`, `press experiment`, `press timing`, `press rehearse`, `press replay`, `press faults`."""
 
 from __future__ import annotations
 
@@ -34,3 +34,6 @@ def register(sub) -> None:
 
     register_rehearse(sub)
     register_replay(sub)
+
+    from .faults import register as register_faults
+    register_faults(sub)

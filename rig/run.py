@@ -74,6 +74,11 @@ class RunSpec:
     hub_args: list[str] = field(default_factory=list)
     record: bool = True
     hub_client: str = "socketcand"        # python-can interface the nodes use on the hub (or press_socketcand)
+    # fault injection (bus/inject.py): an injection plan per node process (its
+    # bus is wrapped in a FaultyBus) and the injectors' seed (None: the plans')
+    inject_firmware: Path | None = None
+    inject_plant: Path | None = None
+    inject_seed: int | None = None
 
 
 class RunFailed(RuntimeError):
@@ -218,6 +223,15 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
     for src in (spec.profile, spec.machine):
         shutil.copy2(src, cfg_dir / Path(src).name)
     controller_file = _write_controller(spec, cfg_dir)
+    inject_argv = {}
+    for node_name, plan_path in (("firmware", spec.inject_firmware), ("plant", spec.inject_plant)):
+        if plan_path is not None:
+            from bus.inject import load_plan
+            load_plan(plan_path)          # validate first: errors name the user's file
+            dest = cfg_dir / f"inject-{node_name}.yaml"
+            shutil.copy2(plan_path, dest)
+            inject_argv[node_name] = ["--inject", str(dest)] + (
+                ["--inject-seed", str(spec.inject_seed)] if spec.inject_seed is not None else [])
 
     # 2. image
     image, the_plan = ensure_image(Path(spec.profile), Path(spec.machine), spec.image_dir, log)
@@ -250,8 +264,10 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
         # 4. firmware, then plant
         fw_argv = press_argv(
             "firmware", "--config", str(controller_file), "--image", str(run_dir / image.name),
+            "--machine", str(spec.machine),
             "--out", str(run_dir / "firmware"), "--auto-start",
             *(["--lockstep"] if spec.mode == "lockstep" else []), *bus_args, *spec.firmware_args,
+            *inject_argv.get("firmware", []),
         )
         fw = nodes.start("firmware", fw_argv)
         deadline = time.monotonic() + 30.0
@@ -268,6 +284,7 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
             "--seed", str(seed), "--slider-mm", f"{start_slider:.6f}", "--out", str(run_dir / "plant"),
             "--deadline-ms", f"{spec.deadline_ms:g}", "--linger",
             *(["--rpm", f"{spec.rpm:g}"] if spec.rpm else []), *bus_args, *spec.plant_args,
+            *inject_argv.get("plant", []),
         )
         plant = nodes.start("plant", plant_argv)
 
@@ -331,6 +348,8 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
         }
         if watcher is not None and watcher.mirror is not None:
             summary["mirror"] = watcher.mirror.stats()
+        if inject_argv:
+            summary["inject"] = _inject_summary(run_dir, spec)
         try:
             summary.update(analyse(run_dir, the_plan))
         except Exception as exc:  # analysis must never cost the run its summary
@@ -346,6 +365,21 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
     if interrupted:
         raise KeyboardInterrupt
     return run_dir, summary
+
+
+def _inject_summary(run_dir: Path, spec: RunSpec) -> dict:
+    """Plans, seeds and counters of the nodes' injectors (their inject.json)."""
+    out: dict = {"seed": spec.inject_seed}
+    for name, plan in (("firmware", spec.inject_firmware), ("plant", spec.inject_plant)):
+        if plan is None:
+            continue
+        try:
+            st = json.loads((run_dir / name / "inject.json").read_text())
+        except (OSError, ValueError):
+            st = {"error": "no inject.json (the node did not exit cleanly)"}
+        ev = st.pop("events", [])
+        out[name] = {"plan": str(plan), **st, "events": len(ev), "first_events": ev[:20]}
+    return out
 
 
 # -- command line -------------------------------------------------------------------

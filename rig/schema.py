@@ -129,7 +129,8 @@ class Str(Node):
 
     def check(self, value: Any, file: str, path: str) -> Any:
         if not isinstance(value, str):
-            raise ConfigError(file, path, f"expected a string, got {type(value).__name__} {value!r}")
+            allowed = f" (allowed: {', '.join(self.choices)})" if self.choices else ""
+            raise ConfigError(file, path, f"expected a string{allowed}, got {type(value).__name__} {value!r}")
         if self.choices and value not in self.choices:
             raise ConfigError(file, path, f"{value!r} is not allowed (allowed: {', '.join(self.choices)})")
         return value
