@@ -382,7 +382,8 @@ def format_speed(e: dict) -> str:
     lines.append(f"  misses: plant missed pulses {m['plant_missed']} ({_rate(m['plant_missed_rate'])}), firmware "
                  f"late ticks {m['firmware_late']} ({_rate(m['firmware_late_rate'])}); of the plant's, sent late by "
                  f"the press itself (catching up) {m['plant_missed_while_catching_up']}; commands late "
-                 f"{m['plant_commands_late']}")
+                 f"{m['plant_commands_late']}; pulses whose command came after the next pulse's due time (not its "
+                 f"actual send) {m['plant_late_by_timing']}")
     lag = e.get("plant_send_lag")
     if lag:
         lines.append(f"  plant: pulse due -> SensorFrame sent (us): median {_f(lag['median'])}, p99 {_f(lag['p99'])}, "
@@ -471,13 +472,22 @@ def write_histograms(root: Path, arrays: dict[float, dict[str, np.ndarray]]) -> 
         if not data:
             continue
         fig, ax = plt.subplots(figsize=(9, 4.5))
-        lo = min(float(np.min(v)) for v in data.values())
-        hi = max(float(np.percentile(v, 99.99)) for v in data.values())
-        bins = np.linspace(lo, hi if hi > lo else lo + 1, 120)
+        if key == "lateness":          # signed: linear, around the deadline (the rest in the end bins)
+            lo = min(float(np.percentile(v, 0.1)) for v in data.values())
+            hi = float(np.median([np.percentile(v, 99) for v in data.values()]))
+            hi = max(hi, 0.2 * abs(lo), 1.0)
+            bins = np.linspace(lo, hi, 150)
+            where = f"beyond {lo:.0f} .. {hi:.0f} in the end bins"
+        else:                          # positive, long tails: logarithmic
+            lo = max(0.5, min(float(np.percentile(v, 0.01)) for v in data.values()))
+            hi = max(float(np.max(v)) for v in data.values())
+            bins = np.geomspace(lo, hi if hi > lo else lo * 2, 150)
+            ax.set_xscale("log")
+            where = "log scale"
         for rpm, v in data.items():
             ax.hist(np.clip(v, lo, hi), bins=bins, histtype="step", lw=1.2, label=f"{rpm:g} r/min")
         ax.set_yscale("log")
-        ax.set_xlabel(f"{label} ({unit}); values above p99.99 in the last bin")
+        ax.set_xlabel(f"{label} ({unit}); {where}")
         ax.set_ylabel("ticks")
         ax.set_title(label)
         if key == "lateness":
