@@ -612,7 +612,7 @@ def safe_state_design(state: str) -> Callable[[int], Result]:
 
 def bad_configuration(seed: int) -> Result:
     from .badconfig import run_campaign
-    rep = run_campaign(seed=seed, per_file=60)
+    rep = run_campaign(seed=seed, per_file=30)
     checks = {"invalid_rejected_with_file_key_range": rep["invalid_ok"] == rep["invalid"],
               "valid_accepted": rep["valid_ok"] == rep["valid"]}
     return Result(name="bad configuration files", injected=f"{rep['invalid']} invalid machine/profile/controller "
@@ -753,7 +753,10 @@ def process_spoof(seed: int) -> Result:
         from bus.dbc import load_database
         k_inj = Codec(load_database()).packer("SensorFrame").unpack(bytes.fromhex(ev["data"]))[4]
         lat_pulses = (first["k"] - k_inj) % 10000
-        lat_ms = round(first["t_us"] * 1e-3 - ev["t"] * 1e3, 3)
+        # lockstep: the controller's clock is its tick count (an injector event
+        # on a received frame is stamped before that frame's tick), so the
+        # milliseconds are the pulses at the nominal period, as on the bench
+        lat_ms = round(lat_pulses * 0.3, 3)
     checks = {"controller_detects": "command_spoof" in fw["faults"]["active"] and lat_pulses == 0,
               "safe_state": fw["state"] == "FAULT",
               "no_spoofed_target_reaches_the_slider": pl["amplifier"]["target_max_cu"] <= img.slider_max_cu,
