@@ -103,7 +103,8 @@ def _result(name: str, injected: str, o: Outcome, checks: dict, notes: str = "",
     details = {"pulses": o.pulses, "state": o.state, "faults": o.faults, "first_fault": o.first_fault,
                "invariant": {k: v for k, v in inv.items()}, "dwell": o.dwell,
                "injected_at_pulse": o.injected_at[0] if o.injected_at else None, **details}
-    return Result(name=name, injected=injected, mode=o.spec.mode, latency_pulses=o.latency_pulses,
+    mode = "lockstep" if o.spec.mode == LOCKSTEP else "real time (sim. clock)"
+    return Result(name=name, injected=injected, mode=mode, latency_pulses=o.latency_pulses,
                   latency_ms=None if o.latency_ms is None else round(o.latency_ms, 3), outcome=_outcome(o),
                   invariant=o.ok, checks={k: bool(v) for k, v in checks.items()}, notes=notes, details=details,
                   residual=residual, expect_invariant=expect_invariant)
@@ -312,7 +313,9 @@ def flips_sensor(seed: int) -> Result:
               "safe_state": o.state == "FAULT" and "e2e" in o.faults, "invariant": o.ok}
     return _result("1- and 2-bit flips, SensorFrame (exhaustive)",
                    f"all {len(pats)} 1- and 2-bit patterns, one per frame", o, checks,
-                   notes=f"{int(crc.sum())}/{n} CRC_ERROR, none used")
+                   notes=f"{int(crc.sum())}/{n} CRC_ERROR, none used; the amplifier's watchdog trips later "
+                         f"(lockstep only: the answers to frames with a flipped crank count echo it, and the plant "
+                         f"takes only answers to the pulse it published)")
 
 
 def flips_command(seed: int) -> Result:

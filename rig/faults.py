@@ -86,8 +86,15 @@ def format_table(rows: list[Result], markdown: bool = False) -> str:
     return "\n".join(out)
 
 
+LEGEND = ("latency: from the injection instant (the first injected fault, or for random faults the one that "
+          "caused it) to the controller's fault latch or the amplifier's quick stop, whichever comes first; "
+          "milliseconds of simulated time on the bench, of the controller's lockstep clock for the separate "
+          "processes.  invariant: controller and amplifier targets and the slider inside the soft limits, the "
+          "true punch above safety.die_floor_mm, and, in a safe state, the stroke from where the slider rests.")
+
+
 def format_notes(rows: list[Result]) -> str:
-    out = []
+    out = [LEGEND, ""]
     for r in rows:
         line = f"- {r.name}: {r.notes}"
         if r.residual:
