@@ -66,6 +66,7 @@ class RunSpec:
     progress: bool = True
     image_dir: Path = REPO_ROOT / "out" / "plan"
     deadline_ms: float = 1000.0
+    startup_timeout_s: float = 30.0      # wait for the firmware's first heartbeat (an emulated guest needs more)
     mirror: dict | None = None           # forward the bus to a second python-can bus (bus/mirror.py)
     # timing runs (rig/timing.py): extra arguments per process, and whether the
     # rig records the bus itself (a recorder is one more receiver of every frame)
@@ -270,14 +271,14 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
             *inject_argv.get("firmware", []),
         )
         fw = nodes.start("firmware", fw_argv)
-        deadline = time.monotonic() + 30.0
+        deadline = time.monotonic() + spec.startup_timeout_s
         # without the recorder: the node prints its start line just before its loop sends the first heartbeat
         while (0x701 not in watcher.first_heartbeat) if watcher is not None else ("real-time on" not in fw.tail(5)
                                                                                 and "lockstep on" not in fw.tail(5)):
             if not fw.alive():
                 raise RunFailed(f"firmware exited at start-up (status {fw.returncode}):\n{fw.tail()}")
             if time.monotonic() > deadline:
-                raise RunFailed("no controller heartbeat within 30 s of starting the firmware")
+                raise RunFailed(f"no controller heartbeat within {spec.startup_timeout_s:g} s of starting the firmware")
             time.sleep(0.01)
         plant_argv = press_argv(
             "plant", "--machine", str(spec.machine), "--mode", spec.mode, "--cycles", f"{spec.cycles:g}",
