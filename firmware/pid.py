@@ -101,9 +101,15 @@ class Pid:
         self.flags = 0
 
     def start(self, e: int) -> None:
-        """Engage bumplessly at error e: e(k-1) = e and Δe(k-1) = 0, so the
-        first step has no proportional or derivative kick; u is kept."""
-        self.e1 = e
+        """Engage at error e as if the loop had been running on zero error:
+        e(k-1) = 0 and Δe(k-1) = 0, so the proportional term of eq. 14 acts on
+        the whole error already there (the incremental form then equals the
+        positional eq. 12 from the first step; with e(k-1) = e a P or PD
+        controller would never correct the offset it was engaged on).  The
+        output's rate limit keeps the engagement free of a step; u is kept.
+        The derivative's kick Kd*e of the first step is taken back by the
+        second (Kd*Δ²e sums to Kd*Δe)."""
+        self.e1 = 0
         self.de1 = 0
 
     def fade(self) -> int:

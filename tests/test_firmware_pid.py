@@ -18,20 +18,19 @@ def q(v):
 
 
 def test_incremental_equals_positional_form_without_limits():
-    # eq. 12: u(k) = Kp e(k) + Ki sum e(i) + Kd (e(k) - e(k-1)), with the
-    # history starting at e(-1) = e(0) (bumpless start) -- in floats.
+    # eq. 12: u(k) = Kp e(k) + Ki sum e(i) + Kd (e(k) - e(k-1)), the loop
+    # engaged as if it had run on zero error (e(-1) = 0) -- in floats.
     kp, ki, kd = 2.0, 1.0, 0.5
     rng = random.Random(4)
     es = [rng.randint(-15, 15) for _ in range(500)]
     pid = Pid(BIG, BIG)
     pid.start(es[0])
-    u0 = kp * es[0] + kd * 0.0       # positional value at the start point
     acc = 0.0
-    prev = es[0]
+    prev = 0
     for e in es:
         u = pid.step(e, q(kp), q(ki), q(kd), 1000, 0)
         acc += e
-        ref = kp * e + ki * acc + kd * (e - prev) - u0
+        ref = kp * e + ki * acc + kd * (e - prev)
         prev = e
         assert u == q(ref)          # exact: every product is a multiple of 2**-16
 
@@ -105,7 +104,12 @@ def test_start_and_fade():
     pid = Pid(q(100), q(2))
     pid.start(40)
     pid.step(40, q(2), q(1), q(0.5), 20, 0)
-    assert pid.p == 0 and pid.d == 0            # no kick on engaging
+    # Engaged on an existing error: P acts on all of it (positional eq. 12),
+    # and the output rate limit (2 units per tick) keeps it from a step.
+    assert pid.p == q(80) and pid.d == q(20)
+    assert pid.u == q(2) and pid.flags & P.F_RATE
+    pid.step(40, q(2), q(1), q(0.5), 20, 0)
+    assert pid.p == 0 and pid.d == -q(20)       # the D kick is taken back
     pid.u = q(5)
     seq = [pid.fade() for _ in range(4)]
     assert seq == [q(3), q(1), 0, 0]
