@@ -802,21 +802,13 @@ def register(sub) -> None:
 def cmd_rehearse(args) -> int:
     from bus.mirror import bus_args_from
 
+    from .run import node_bus_args
+
     sc = load_scenario(args.scenario)
     if args.check:
         print(f"{args.scenario}: {len(sc.steps)} steps, {len(sc.expect)} expectations: valid")
         return 0
-    bus_args: list[str] = []
-    if args.interface:
-        bus_args += ["-i", args.interface]
-    if args.channel:
-        bus_args += ["-c", str(args.channel)]
-    if args.bitrate:
-        bus_args += ["-b", str(args.bitrate)]
-    if args.bus_kwargs:
-        bus_args += ["--bus-kwargs", *args.bus_kwargs]
-    if bus_args and not args.interface:
-        raise ConfigError("-c/-b", "", "a channel or bitrate needs -i/--interface too")
+    bus_args = node_bus_args(args)
     if not 0.1 <= args.external_timeout <= 3600:
         raise ConfigError("--external-timeout", "", f"{args.external_timeout} is out of range (allowed 0.1 .. 3600 s)")
     opts = Options(runs_dir=Path(args.runs_dir), name=args.name, external=args.external, bus_args=bus_args,

@@ -408,7 +408,9 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     add_mirror_arguments(p)
 
 
-def spec_from_args(args) -> RunSpec:
+def node_bus_args(args) -> list[str]:
+    """The nodes' bus options from the rig's -i/-c/-b/--bus-kwargs (empty:
+    the rig starts a hub)."""
     bus_args: list[str] = []
     if args.interface:
         bus_args += ["-i", args.interface]
@@ -420,6 +422,11 @@ def spec_from_args(args) -> RunSpec:
         bus_args += ["--bus-kwargs", *args.bus_kwargs]
     if bus_args and not args.interface:
         raise ConfigError("-c/-b", "", "a channel or bitrate needs -i/--interface too")
+    return bus_args
+
+
+def spec_from_args(args) -> RunSpec:
+    bus_args = node_bus_args(args)
     if not args.cycles > 0 or args.cycles > 1000:
         raise ConfigError("--cycles", "", f"{args.cycles} is out of range (allowed 0 .. 1000)")
     return RunSpec(
