@@ -466,8 +466,13 @@ class FirmwareNode:
         try:
             self.timers(self.now_us())
             lockstep = self.lockstep
+            # Lockstep time advances with the sensor frames only, so the timers
+            # have nothing to do between frames: block on the bus instead of
+            # waking at 1 kHz (which on a slow or emulated CPU starves the
+            # peer starting beside it).
+            wait = 0.05 if lockstep else 0.001
             while not self.stop_requested:
-                msg = self.bus.recv(timeout=0.001)
+                msg = self.bus.recv(timeout=wait)
                 if msg is not None:
                     self.handle(msg)
                     while True:
