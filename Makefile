@@ -6,7 +6,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: run test bench timing setup clean
+.PHONY: run test bench timing setup clean test-vcan vm-packages
 
 setup: $(STAMP)
 
@@ -28,6 +28,35 @@ bench: $(STAMP)
 # real-time timing sweep (10..60 r/min, 10 cycles each, ~3 min): runs/timing-*/timing.txt
 timing: $(STAMP)
 	$(BIN)/press timing
+
+# The vcan suite (tests/vcan): the nodes on a real SocketCAN vcan0.  This
+# machine has no AF_CAN, so by default it runs in a QEMU guest with the stock
+# Debian kernel (vm/guest.py, ~5 s boot under TCG); VM=0 runs it directly on
+# a host that has vcan0.  Installs the Debian packages it needs when missing.
+VM        ?= 1
+VM_SMP    ?= 1
+VM_PKGS   := qemu-system-x86 linux-image-amd64 busybox-static can-utils
+VCAN_TESTS := $(BIN)/python -m pytest -q tests/vcan
+VCAN_ENV  := VCAN_FIGURES=.cache/vcan-figures.json
+
+test-vcan: $(STAMP)
+ifeq ($(VM),0)
+	@command -v candump >/dev/null && command -v cansend >/dev/null && command -v cangen >/dev/null \
+	  || $(MAKE) --no-print-directory vm-packages VM_PKGS=can-utils
+	$(VCAN_ENV) $(VCAN_TESTS)
+else
+	@$(MAKE) --no-print-directory vm-packages
+	$(VCAN_ENV) $(BIN)/python vm/guest.py run --smp $(VM_SMP) -- $(VCAN_TESTS)
+endif
+
+vm-packages:
+	@missing=$$(for p in $(VM_PKGS); do dpkg -s $$p >/dev/null 2>&1 || echo $$p; done); \
+	if [ -n "$$missing" ]; then \
+	  if [ "$$(id -u)" != 0 ]; then echo "make test-vcan: install (as root):" $$missing; exit 2; fi; \
+	  echo "make test-vcan: installing" $$missing; \
+	  export DEBIAN_FRONTEND=noninteractive; \
+	  apt-get update -q && apt-get install -y -q --no-install-recommends $$missing; \
+	fi
 
 clean:
 	rm -rf $(VENV) out runs .pytest_cache .hypothesis
