@@ -67,6 +67,7 @@ class RunSpec:
     image_dir: Path = REPO_ROOT / "out" / "plan"
     deadline_ms: float = 1000.0
     startup_timeout_s: float = 30.0      # wait for the firmware's first heartbeat (an emulated guest needs more)
+    stop_grace_s: float = 10.0           # SIGTERM to SIGKILL: time a node has to write its telemetry and summary
     mirror: dict | None = None           # forward the bus to a second python-can bus (bus/mirror.py)
     # timing runs (rig/timing.py): extra arguments per process, and whether the
     # rig records the bus itself (a recorder is one more receiver of every frame)
@@ -328,7 +329,7 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
         for name in ("firmware", "plant"):
             for n in nodes.nodes:
                 if n.name == name:
-                    exit_codes[name] = nodes.stop(n, grace_s=10.0)
+                    exit_codes[name] = nodes.stop(n, grace_s=spec.stop_grace_s)
         if watcher is not None:
             time.sleep(0.2)  # let the last frames reach the recorder
             watcher.close()
