@@ -8,10 +8,12 @@ into the host's root to run the command with the host's Python and the
 project's ``.venv``, in the current directory.
 
 Steps of ``run``, in order:
-  1. Find the kernel (newest /boot/vmlinuz-* whose modules have vcan) and
-     build the initramfs for it unless the cache (``.cache/vm/``) already
-     holds one for the same kernel, busybox, modules and init script
-     (``build``).  Modules are resolved with their dependencies by
+  1. Find the kernel (newest /boot/vmlinuz-* whose modules have vcan),
+     unpack it into an ELF vmlinux that QEMU boots directly (PVH entry: no
+     BIOS set-up, no decompression in the guest, ~5 s faster under TCG),
+     and build the initramfs for it unless the cache (``.cache/vm/``)
+     already holds one for the same kernel, busybox, modules and init
+     script (``build``).  Modules are resolved with their dependencies by
      ``modinfo`` and unpacked if compressed; nothing binary is committed.
   2. Write ``cmd.sh`` (cwd, environment, the command) into a fresh run
      directory under ``.cache/vm/runs/`` -- on the host's root, which the
@@ -138,6 +140,68 @@ def _busybox() -> Path:
     raise VmError("no static busybox (install busybox-static)")
 
 
+_COMPRESSED = ((b"\xfd7zXZ\x00", "xz"), (b"\x28\xb5\x2f\xfd", "zstd"), (b"\x1f\x8b\x08", "gzip"))
+XEN_ELFNOTE_PHYS32_ENTRY = 18
+
+
+def _has_pvh_note(elf: bytes) -> bool:
+    """Whether an ELF64 vmlinux has the PVH entry note QEMU needs to boot it directly."""
+    import struct
+    if elf[:4] != b"\x7fELF" or elf[4] != 2:
+        return False
+    phoff, = struct.unpack_from("<Q", elf, 0x20)
+    phentsize, phnum = struct.unpack_from("<HH", elf, 0x36)
+    for i in range(phnum):
+        p_type, _, p_offset, _, _, p_filesz = struct.unpack_from("<IIQQQQ", elf, phoff + i * phentsize)
+        if p_type != 4:                                  # PT_NOTE
+            continue
+        off, end = p_offset, p_offset + p_filesz
+        while off + 12 <= end:
+            namesz, descsz, ntype = struct.unpack_from("<III", elf, off)
+            name = elf[off + 12: off + 12 + namesz].rstrip(b"\0")
+            if name == b"Xen" and ntype == XEN_ELFNOTE_PHYS32_ENTRY:
+                return True
+            off += 12 + (namesz + 3) // 4 * 4 + (descsz + 3) // 4 * 4
+    return False
+
+
+def uncompressed_kernel(vmlinuz: Path, cache: Path, log=print) -> Path:
+    """The kernel as an uncompressed ELF vmlinux with a PVH entry, cached: QEMU
+    boots it directly, without SeaBIOS's real-mode set-up and the in-guest
+    decompression (xz under TCG: some 5 s of the boot).  Falls back to
+    vmlinuz itself when the image cannot be unpacked or has no PVH note."""
+    st = vmlinuz.stat()
+    out = cache / f"vmlinux-{vmlinuz.name[len('vmlinuz-'):]}-{st.st_size}-{st.st_mtime_ns}"
+    if out.exists():
+        return out
+    data = vmlinuz.read_bytes()
+    for magic, kind in _COMPRESSED:
+        at = data.find(magic)
+        if at < 0:
+            continue
+        try:
+            if kind == "xz":
+                elf = lzma.LZMADecompressor(format=lzma.FORMAT_XZ).decompress(data[at:])
+            elif kind == "gzip":
+                import zlib
+                elf = zlib.decompressobj(31).decompress(data[at:])
+            else:
+                elf = subprocess.run(["zstd", "-dcq"], input=data[at:], capture_output=True).stdout
+        except Exception:  # noqa: BLE001 - whatever fails here, boot the compressed image
+            continue
+        if _has_pvh_note(elf):
+            cache.mkdir(parents=True, exist_ok=True)
+            for old in cache.glob(f"vmlinux-{vmlinuz.name[len('vmlinuz-'):]}-*"):
+                old.unlink()
+            tmp = out.with_suffix(".tmp")
+            tmp.write_bytes(elf)
+            tmp.rename(out)
+            log(f"vm: unpacked {vmlinuz} ({kind}) into {out} for a direct PVH boot")
+            return out
+    log(f"vm: {vmlinuz} has no unpackable PVH kernel inside: booting it through the BIOS")
+    return vmlinuz
+
+
 class _Cpio:
     """A newc ("070701") cpio archive, the format the kernel unpacks as initramfs."""
 
@@ -169,6 +233,7 @@ class _Cpio:
 def build(kver: str | None = None, cache: Path = CACHE, log=print) -> tuple[str, Path, Path]:
     """(kernel version, vmlinuz, initramfs path): the cached initramfs, built if missing."""
     kver, vmlinuz = find_kernel(kver)
+    vmlinuz = uncompressed_kernel(vmlinuz, cache, log)
     mods = module_files(kver)
     busybox = _busybox()
     h = hashlib.sha256(BUILD_VERSION.encode() + kver.encode() + INIT.read_bytes() + busybox.read_bytes())
@@ -252,7 +317,7 @@ def run(argv: list[str], *, smp: int = 1, mem_mb: int = 2048, accel: str = "tcg"
     run_dir = _run_dir(CACHE)
     write_command(run_dir, argv, (cwd or Path.cwd()).resolve())
     qargv = qemu_argv(vmlinuz, initrd, run_dir, smp=smp, mem_mb=mem_mb, accel=accel, cpu=cpu, append=append)
-    print(f"vm: booting kernel {kver} ({accel}, {smp} vCPU, {mem_mb} MB); run dir {run_dir}", file=out, flush=True)
+    print(f"vm: booting {vmlinuz.name} ({accel}, {smp} vCPU, {mem_mb} MB); run dir {run_dir}", file=out, flush=True)
     console = open(run_dir / "console.log", "w")
     t_boot = time.monotonic()
     proc = subprocess.Popen(qargv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
