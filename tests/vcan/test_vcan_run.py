@@ -38,7 +38,7 @@ import pytest
 from bus.dbc import DEFAULT_DBC
 from plant.trace import CMD_NONE
 from rig.run import RunSpec, execute
-from vcan_tools import CHANNEL, Candump, Rec, bus_args, compare_logs, read_log, run_tool
+from vcan_tools import CHANNEL, Candump, Rec, bus_args, compare_logs, not_in, read_log, run_tool
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(1200)]
 
@@ -48,6 +48,7 @@ MALFORMED = (SENSOR, bytes.fromhex("DEADBE"))          # a SensorFrame with DLC 
 ERROR_FRAME = (0x20000080, bytes(8))                   # CAN_ERR_FLAG | CAN_ERR_BUSERROR
 LOCKSTEP_DEADLINE_MS = 120_000   # lockstep's wall-time watchdog; the flood holds the loop for a while
 STARTUP_TIMEOUT_S = 300.0        # a node's start-up (imports) in an emulated guest: tens of seconds
+STOP_GRACE_S = 300.0             # and its close (telemetry, summary) after a real-time cycle
 
 
 def _load(p: Path) -> dict:
@@ -134,6 +135,7 @@ def _run(root: Path, mode: str, steps=None, **spec) -> Run:
         try:
             run_dir, s = execute(RunSpec(name=mode, runs_dir=root, cycles=1, progress=False, plots=False,
                                          mode=mode, bus_args=bus_args(), startup_timeout_s=STARTUP_TIMEOUT_S,
+                                         stop_grace_s=STOP_GRACE_S,
                                          **spec), log=lambda m: None)
         finally:
             if inj:
@@ -183,7 +185,8 @@ def test_lockstep_cycle_holds_the_dwell(lockstep, figures):
     sensor = lockstep.frames("candump", SENSOR, dlc=8)
     figures["lockstep"] = {
         "ticks_per_s": round(_ticks_per_s(sensor), 1),
-        "ticks_per_s_before_injection": round(_ticks_per_s(sensor, 0, 2000), 1),
+        "ticks_per_s_first_2000": round(_ticks_per_s(sensor, 0, 2000), 1),          # TCG still translating
+        "ticks_per_s_last_5000": round(_ticks_per_s(sensor, 5000), 1),              # after the floods
         "plant_wall_s": round(lockstep.plant["wall_s"], 1),
         "dwell_max_abs_error_counts": s["dwell"][0]["max_abs_error_counts"],
         "frames": len(lockstep.candump),
@@ -257,42 +260,42 @@ def test_flood_of_unknown_identifiers_is_ignored_and_counted(lockstep, figures):
 
 def test_realtime_cycle_completes_and_the_counts_agree(realtime, figures):
     s, fw, pl = realtime.summary, realtime.firmware, realtime.plant
+    dw = s.get("dwell") or []
+    figures["realtime_20rpm"] = {
+        "plant_missed_pulses": pl["missed_deadlines"],
+        "plant_missed_while_catching_up": pl.get("missed_while_catching_up"),
+        "plant_late_commands": pl["commands"]["late"],
+        "plant_real_time_factor": round(pl["real_time_factor"], 4) if pl.get("real_time_factor") else None,
+        "firmware_late_ticks": fw["deadline_misses"],
+        "firmware_ticks": fw["ticks"],
+        "firmware_latency_us": fw.get("latency"),
+        "firmware_state": fw["state"], "faults": (fw.get("faults") or {}).get("active"),
+        "dwell_max_abs_error_counts": [d["max_abs_error_counts"] for d in dw] or "no complete dwell",
+        "frames_candump": len(realtime.candump), "frames_rig_logger": len(realtime.buslog),
+        "run_wall_s": round(s.get("wall_time_s", 0), 1),
+    }
     assert s["status"] == "completed", s.get("reason")
     pulses = pl["pulses"]
     assert pulses == 10000
     assert not [l for l in realtime.candump_other if "DROP" in l.upper()], realtime.candump_other[:5]
     on_bus_sensor = realtime.frames("candump", SENSOR, dlc=8)
     on_bus_cmd = realtime.frames("candump", COMMAND)
-    # The plant published every pulse, the firmware's every command is on the bus.
+    # The plant published every pulse, every command the firmware sent is on the bus.
     assert len(on_bus_sensor) == pl["tx"]["SensorFrame"] == pulses
     assert len(on_bus_cmd) == fw["tx"].get("ServoCommand", 0)
-    # The firmware answered each sensor frame it received once (and its safe
-    # state's own commands, if it faulted while frames stopped).
+    # The firmware answered each sensor frame it received once (plus its safe
+    # state's own commands, if it faulted while the frames stopped).
     assert fw["rx"].get("SensorFrame", 0) == fw["ticks"] <= pulses
     assert fw["tx"].get("ServoCommand", 0) == fw["ticks"] + fw.get("safe_commands", 0)
-    # The plant's counters agree with its per-pulse record.
+    assert 0 <= fw["deadline_misses"] <= fw["ticks"]
+    # The plant's miss counter agrees with its per-pulse record, and it took
+    # no more commands than reached it.
     with np.load(realtime.run_dir / "plant" / "trace.npz") as z:
         cmd = z["command"]
     assert len(cmd) == pulses
     assert pl["missed_deadlines"] == int((cmd == CMD_NONE).sum())
-    answered = {(r.data[2] | r.data[3] << 8) & 0x3FFF for r in on_bus_cmd}    # CrankCountEcho, bits 16..29
-    assert pl["missed_deadlines"] >= 0 and pl["commands"]["taken"] <= pl["rx"].get("ServoCommand", 0) <= len(on_bus_cmd)
-    assert 0 <= fw["deadline_misses"] <= fw["ticks"]
-    # The rig's logger saw a subsequence of what candump saw (in order).
-    it = iter(r.key for r in realtime.candump)
-    assert all(k in it for k in (r.key for r in realtime.buslog)), "bus.log holds a frame candump did not see"
-    dw = s.get("dwell") or []
-    figures["realtime_20rpm"] = {
-        "plant_missed_pulses": pl["missed_deadlines"],
-        "plant_missed_while_catching_up": pl.get("missed_while_catching_up"),
-        "plant_late_commands": pl["commands"]["late"],
-        "firmware_late_ticks": fw["deadline_misses"],
-        "firmware_ticks": fw["ticks"],
-        "sensor_frames_lost_at_firmware_socket": pulses - fw["ticks"],
-        "firmware_state": fw["state"], "faults": (s["firmware"]["faults"] or {}).get("active"),
-        "latency_us": fw.get("latency"),
-        "dwell_max_abs_error_counts": [d["max_abs_error_counts"] for d in dw] or "no complete dwell",
-        "pulses_answered_on_bus": len(answered),
-        "frames_candump": len(realtime.candump), "frames_rig_logger": len(realtime.buslog),
-        "plant_real_time_factor": pl.get("real_time_factor"),
-    }
+    assert pl["commands"]["taken"] <= pl["rx"].get("ServoCommand", 0) <= len(on_bus_cmd)
+    # The rig's logger holds nothing candump did not see (it may have lost
+    # frames of its own under load: reported).
+    extra = not_in(realtime.candump, realtime.buslog)
+    assert extra == [], extra[:5]

@@ -165,6 +165,20 @@ def compare_logs(a: list[Rec], b: list[Rec], tolerance_us: int = 1) -> list[str]
     return problems
 
 
+def not_in(a: list[Rec], b: list[Rec]) -> list[Rec]:
+    """The frames of b that a does not hold (as a multiset of frame contents)."""
+    left: dict[tuple, int] = {}
+    for r in a:
+        left[r.key] = left.get(r.key, 0) + 1
+    out = []
+    for r in b:
+        if left.get(r.key, 0) > 0:
+            left[r.key] -= 1
+        else:
+            out.append(r)
+    return out
+
+
 def run_tool(*argv: str, timeout: float = 60.0) -> None:
     r = subprocess.run(list(argv), capture_output=True, text=True, timeout=timeout)
     if r.returncode != 0:
