@@ -31,12 +31,13 @@ timing: $(STAMP)
 
 # The vcan suite (tests/vcan): the nodes on a real SocketCAN vcan0.  This
 # machine has no AF_CAN, so by default it runs in a QEMU guest with the stock
-# Debian kernel (vm/guest.py, ~5 s boot under TCG); VM=0 runs it directly on
+# Debian kernel (vm/guest.py; TCG, ~5 s to boot, 2 vCPUs: lockstep ~1.6x and
+# the real-time cycle ~2.5x faster than 1); VM=0 runs it directly on
 # a host that has vcan0.  Installs the Debian packages it needs when missing.
 VM        ?= 1
-VM_SMP    ?= 1
+VM_SMP    ?= 2
 VM_PKGS   := qemu-system-x86 linux-image-amd64 busybox-static can-utils
-VCAN_TESTS := $(BIN)/python -m pytest -q tests/vcan
+VCAN_TESTS := $(BIN)/python -m pytest -q --durations=5 tests/vcan
 VCAN_ENV  := VCAN_FIGURES=.cache/vcan-figures.json
 
 test-vcan: $(STAMP)
