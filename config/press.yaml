@@ -67,6 +67,21 @@ crank_drive:                     # constant-speed motor, belt, flywheel, gearing
   drive_efficiency: 0.93         # V-belt ~0.96 x two spur stages 0.985^2
   idle_loss_kw: 0.4              # no-load losses at speed (bearings, gears, belt, linkage): ~10 % of the motor rating
 
+clutch_brake:                    # pneumatic combination clutch-brake on the flywheel shaft (plant/clutch_brake.py)
+  # The safety relay drops the valve; after the response time the clutch is
+  # open and the spring-applied brake stops the crank side (the crank,
+  # bull gear and pinion shaft: crank_drive.crank_inertia_kgm2).
+  response_ms: 30.0              # relay + valve exhaust (pneumatic units: 20..50 ms)
+  brake_torque_nm: 1200.0        # dynamic, at the crank: 60 N m on the flywheel shaft x gear_ratio 20
+  # The amplifier's ALM output (a fault or a quick stop; also a dead
+  # amplifier) is wired into the safety chain.  false: only an explicit
+  # request stops the crank (shows the hazard of a frozen slider under a
+  # turning crank).
+  stop_on_amplifier_alarm: true
+  # After the crank stood the plant runs the servo on for this long (the
+  # slider comes to rest), then ends the run.
+  record_after_stop_ms: 300.0
+
 crank_encoder:
   pulses_per_rev: 10000          # paper §4.3
   # The index pulse (count 0) sits this many pulses after TDC.  The paper does

@@ -125,3 +125,62 @@ class CrankDrive:
         self.omega = weq + dw * e
         self.load_torque_nm = load_torque_nm
         return weq * dt + dw * self.tau * (1.0 - e)
+
+    # -- clutch open: the crank side against the brake (plant/clutch_brake.py) --
+    def advance_angle_braked(self, dtheta: float, load_torque_nm: float, inertia_kgm2: float,
+                             brake_torque_nm: float, loss_nms: float) -> tuple[float, float | None]:
+        """Advance the braked crank side by ``dtheta`` rad, or until it stands.
+
+        J_b w' = -T_b - c w - T_L (T_L held over the step), exact:
+            c > 0:  w(t) = w_eq + (w0 - w_eq) e^(-t/tau), w_eq = -(T_b + T_L) / c, tau = J_b / c
+            c = 0:  w(t) = w0 - a t,  a = (T_b + T_L) / J_b
+        Returns ``(t, None)`` when the next pulse edge is reached after t s,
+        or ``(t_stop, fraction)`` when the crank stands after t_stop s having
+        turned ``fraction`` of ``dtheta``; the speed is updated (0 when it
+        stands).  A load torque that overcomes the brake (w_eq >= 0) is
+        outside the brake's sizing: the crank then runs on, and the step is
+        solved the same way."""
+        w0 = self.omega
+        T = brake_torque_nm + load_torque_nm
+        self.load_torque_nm = load_torque_nm
+        if not inertia_kgm2 > 0.0:          # nothing to stop: it stands at once
+            self.omega = 0.0
+            return 0.0, 0.0
+        if loss_nms > 0.0:
+            weq = -T / loss_nms
+            tau = inertia_kgm2 / loss_nms
+            dw = w0 - weq
+
+            def theta(t):
+                return weq * t + dw * tau * (1.0 - math.exp(-t / tau))
+
+            def speed(t):
+                return weq + dw * math.exp(-t / tau)
+
+            t_stop = tau * math.log(dw / -weq) if weq < 0.0 else math.inf
+        else:
+            a = T / inertia_kgm2
+
+            def theta(t):
+                return w0 * t - 0.5 * a * t * t
+
+            def speed(t):
+                return w0 - a * t
+
+            t_stop = w0 / a if a > 0.0 else math.inf
+        if t_stop < math.inf:
+            turned = theta(t_stop)
+            if turned < dtheta:
+                self.omega = 0.0
+                return t_stop, max(0.0, turned / dtheta)
+        # theta(t) is increasing and concave up to t_stop: Newton from the
+        # left (t = dtheta / w0 underestimates) converges monotonically
+        t = dtheta / w0
+        for _ in range(60):
+            f = theta(t) - dtheta
+            step = f / speed(t)
+            t -= step
+            if abs(step) <= 1e-15 * t:
+                break
+        self.omega = speed(t)
+        return t, None

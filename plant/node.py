@@ -1,7 +1,9 @@
 """The plant's CAN node (`press plant`): the simulated press and its servo amplifier on a bus.
 
 Two CAN nodes live in this process (config/press.dbc): the Plant (node 3:
-SensorFrame 0x010, PlantHeartbeat 0x703) and the Amplifier (node 2:
+SensorFrame 0x010, PlantHeartbeat 0x703; consumes ControllerStatus 0x181
+for its CrankStopRequest, the controller's input to the clutch-brake's
+safety relay, plant/clutch_brake.py) and the Amplifier (node 2:
 consumes ServoCommand 0x020; sends ServoStatus 0x182 and ServoPosition 0x282
 every 10 ms, AmplifierHeartbeat 0x702 every 100 ms).  The physics is
 ``plant.press.PressPlant``; this module only moves frames and keeps time.
@@ -117,6 +119,10 @@ class PlantNode:
         self._sensor_prot = e2e.protector_for(db, "SensorFrame")
         self._status_prot = e2e.protector_for(db, "ServoStatus")
         self._cmd_check = e2e.checker_for(db, "ServoCommand")
+        self._ctl_status = c.packer("ControllerStatus")
+        self._ctl_check = e2e.checker_for(db, "ControllerStatus")
+        self._ctl_stop = self._ctl_status.index["CrankStopRequest"]
+        self.controller_status_rejected = 0
         self._sensor_msg = can.Message(arbitration_id=self._sensor.frame_id, is_extended_id=False, dlc=8,
                                        data=bytearray(8))
         self._ok = int(e2e.E2EStatus.OK_SOME_LOST)
@@ -160,6 +166,9 @@ class PlantNode:
         self.peak_torque = 0.0
         self.peak_speed = 0.0
         self.peak_force = 0.0
+        # after the clutch-brake stopped the crank: time steps of the nominal pulse period
+        self._stand_dt = plant.dtheta / (plant.params.idle_rpm * 2.0 * math.pi / 60.0)
+        self._stand_end = math.inf
 
     # -- counters ---------------------------------------------------------------
     @property
@@ -256,7 +265,9 @@ class PlantNode:
         if early:       # real time: the pulse's frame first, statistics and status frames after it
             self._publish()
         rpm = p.crank.omega * _RPM
-        if rpm < self.min_crank_rpm:
+        if not p.clutch.coupled:
+            pass                    # the flywheel runs on uncoupled: not its speed
+        elif rpm < self.min_crank_rpm:
             self.min_crank_rpm = rpm
         elif rpm > self.max_crank_rpm:
             self.max_crank_rpm = rpm
@@ -277,20 +288,76 @@ class PlantNode:
 
     def _lockstep_step(self, target: int | None, enable, quick_stop) -> None:
         self._finish_pulse()
-        self.plant.step_pulse(target, enable, quick_stop)
+        if self.plant.step_pulse(target, enable, quick_stop) is None:
+            self._crank_stood()
+            return
         self._after_advance()
+
+    # -- the crank stopped by the clutch-brake ----------------------------------
+    def _crank_stood(self) -> None:
+        """The clutch-brake stopped the crank: no more edges, so no more
+        SensorFrames.  The servo, the slider and the punch run on in time
+        steps of the nominal pulse period (trace rows with the same pulse,
+        CMD_NONE, not counted as missed), the status and heartbeat timers
+        too, for ``clutch_brake.record_after_stop_ms``; then the run is done.
+        Lockstep runs that time at once (no controller answers anything
+        now); real time paces it (``_pace``)."""
+        p = self.plant
+        self.meta.setdefault("stopped_by", "crank stopped (clutch-brake: " + p.clutch.reason + ")")
+        self._stand_end = p.clutch.stopped_at_s + p.clutch.p.record_after_stop_s
+        self._stand_row()
+        if self.lockstep:
+            while not self.done:
+                self._stand_step()
+
+    def _stand_step(self) -> None:
+        p = self.plant
+        dt = min(self._stand_dt, self._stand_end - p.t)
+        if dt > 1e-12:
+            p.stand(dt)
+            self._stand_row()
+        self._timers()
+        if p.t >= self._stand_end - 1e-12:
+            self.done = True
+
+    def _stand_row(self) -> None:
+        p = self.plant
+        self.trace.record(p, p.last_target_cu if p.last_target_cu is not None else 0, CMD_NONE)
+        tq, sp = abs(p.servo_torque_nm), abs(p.servo_speed_rad_s)
+        if tq > self.peak_torque:
+            self.peak_torque = tq
+        if sp > self.peak_speed:
+            self.peak_speed = sp
 
     # -- receiving --------------------------------------------------------------
     def handle(self, msg: can.Message, now: float | None = None) -> None:
         """Dispatch one received frame (``now``: wall time, real-time mode)."""
         if msg.arbitration_id != self._cmd.frame_id or msg.is_extended_id or msg.is_remote_frame \
                 or msg.is_error_frame:
+            if msg.arbitration_id == self._ctl_status.frame_id and not (msg.is_extended_id or msg.is_remote_frame
+                                                                        or msg.is_error_frame):
+                self._on_controller_status(msg)
+                return
             self.ignored += 1
             return
         # No is_rx test: this node never sends a ServoCommand, and python-can's
         # socketcan marks every frame made on this host is_rx=False (the
         # kernel's MSG_DONTROUTE), i.e. every frame on vcan0.
         self._on_command(msg, now)
+
+    def _on_controller_status(self, msg: can.Message) -> None:
+        """ControllerStatus (0x181): its CrankStopRequest goes to the
+        clutch-brake's safety relay.  Only a frame of the DBC's length that
+        passes its E2E check counts (a corrupted one is counted and dropped;
+        the relay is a stop input: nothing here can release it)."""
+        self._count(self.rx, "ControllerStatus")
+        data = msg.data
+        if len(data) != self._ctl_status.length or self._ctl_check.check(data) > self._ok:
+            self.controller_status_rejected += 1
+            return
+        if self._ctl_status.unpack(data)[self._ctl_stop] and self.started and not self.done:
+            p = self.plant
+            p.clutch.request(p.t, p.pulse, p.crank_speed_rpm, "controller CrankStopRequest")
 
     def _on_command(self, msg: can.Message, now: float | None) -> None:
         self._count(self.rx, "ServoCommand")
@@ -389,13 +456,20 @@ class PlantNode:
         """Wall time at which the next pulse is due (real time): the current
         pulse's simulated time plus the period at the current crank speed."""
         p = self.plant
+        if p.crank_stopped:
+            return self._t0_wall + p.t + self._stand_dt
         return self._t0_wall + p.t + p.dtheta / p.crank.omega
 
     def _pace(self, now: float) -> None:
         p = self.plant
         while not self.done and now >= self._next_pulse_due():
+            if p.crank_stopped:
+                self._stand_step()
+                continue
             self._finish_pulse()
-            p.advance()
+            if p.advance() is None:
+                self._crank_stood()
+                continue
             self._after_advance()
 
     def run(self, duration_s: float | None = None, linger: bool = False) -> int:
@@ -493,11 +567,13 @@ class PlantNode:
                           "stroke_cu": [p.amp.p.min_cu, p.amp.p.max_cu]},
             "crank": {"idle_rpm": self.idle_rpm, "min_rpm": self.min_crank_rpm, "max_rpm": self.max_crank_rpm,
                       "flywheel_drop_percent": drop, "flywheel_rise_percent": rise},
+            "clutch_brake": p.clutch.summary(p.N),
             "servo": {"peak_torque_nm": self.peak_torque,
                       "peak_torque_percent_rated": self.peak_torque / P.amplifier.rated_torque * 100.0,
                       "peak_speed_rpm": self.peak_speed * _RPM},
             "forming": {"peak_force_kn": self.peak_force / 1e3},
             "rx": self.rx, "tx": self.tx, "ignored": self.ignored,
+            "controller_status_rejected": self.controller_status_rejected,
             "trace_rows": len(self.trace),
             "meta": self.meta,
         }

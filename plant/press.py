@@ -17,9 +17,13 @@ current pulse k (None: none arrived, a missed deadline; the amplifier keeps
 the last target) -- runs, in order:
   1. Post the command to the amplifier, arriving at t_k + command_latency
      (the two CAN frames and the controller's ISR; the ideal plant: 0).
-  2. Crank: the load torque at pulse k (forming force and ram weight through
-     dy/dtheta1, plant/frame.py), held over the pulse; advance the crank
-     drive one pulse exactly -> t_(k+1), crank speed.
+  2. Crank: first the safety relay (the amplifier's alarm drops the
+     clutch-brake, plant/clutch_brake.py); the load torque at pulse k
+     (forming force and ram weight through dy/dtheta1, plant/frame.py), held
+     over the pulse; advance the crank drive one pulse exactly -> t_(k+1),
+     crank speed -- or, with the clutch open, the braked crank side, which
+     may stand before the next edge (``advance`` returns None, and
+     ``stand(dt)`` moves the servo on in time from then on).
   3. Servo samples t_n <= t_(k+1): at each, the rigid punch height from the
      linkage linearised at pulse k (y_k + dy/dtheta1 w_k (t_n - t_k) +
      dy/ds (s_n - s_k); over one pulse the second-order terms are below
@@ -55,6 +59,7 @@ from dataclasses import dataclass, replace
 
 from .amplifier import DISABLED, ENABLED, QUICK_STOP, Amplifier, AmplifierParams
 from .ballscrew import ScrewParams, ScrewSlider
+from .clutch_brake import ClutchBrake, ClutchBrakeParams
 from .crank_drive import CrankDrive, CrankDriveParams
 from .forming import Workpiece, WorkpieceParams
 from .frame import FrameParams, crank_load_torque, slider_force
@@ -75,6 +80,7 @@ class PlantParams:
 
     mechanism: Mechanism
     crank: CrankDriveParams
+    clutch: ClutchBrakeParams
     amplifier: AmplifierParams
     screw: ScrewParams
     frame: FrameParams
@@ -99,11 +105,13 @@ class PlantParams:
         screw = ScrewParams.from_machine(machine)
         ce, le = machine.crank_encoder, machine.linear_encoder
         start = sim.start_crank_pulse if start_pulse is None else int(start_pulse)
+        crank = CrankDriveParams.from_machine(machine, nominal_crank_rad_s=sim.crank_speed_rpm * TWO_PI / 60.0)
         if not 0 <= start < ce.pulses_per_rev:
             raise ValueError(f"start pulse {start} outside 0 .. {ce.pulses_per_rev - 1}")
         return cls(
             mechanism=as_built_mechanism(machine),
-            crank=CrankDriveParams.from_machine(machine, nominal_crank_rad_s=sim.crank_speed_rpm * TWO_PI / 60.0),
+            crank=crank,
+            clutch=ClutchBrakeParams.from_machine(machine, crank.loss_nms),
             amplifier=AmplifierParams.from_machine(machine, screw.contact_inertia),
             screw=screw,
             frame=FrameParams.from_machine(machine),
@@ -147,6 +155,7 @@ class PressPlant:
         self.dtheta = TWO_PI / self.N
         self.h = P.amplifier.sample_s
         self.crank = CrankDrive(P.crank, P.idle_rpm * TWO_PI / 60.0)
+        self.clutch = ClutchBrake(P.clutch)
         self.amp = Amplifier(P.amplifier)
         self.screw = ScrewSlider(P.screw, P.start_slider_mm, self.h)
         self.work = Workpiece(P.workpiece)
@@ -232,27 +241,70 @@ class PressPlant:
         self.last_target_cu = int(target_cu)
         self.amp.pending.append((t_a, int(target_cu), bool(enable), bool(quick_stop)))
 
-    def advance(self) -> SensorReading:
-        """Advance to the next crank pulse with the commands posted so far."""
+    def advance(self) -> SensorReading | None:
+        """Advance to the next crank pulse with the commands posted so far.
+        Returns its reading, or None when the clutch-brake stopped the crank
+        before the next pulse edge (no edge, no reading: ``crank_stopped``;
+        from then on ``stand(dt)`` moves time)."""
         P = self.params
-        # 2. crank
+        if self.clutch.stopped:
+            return None
+        # 2. crank (and first the safety relay: the amplifier's alarm)
         t0, w0 = self.t, self.crank.omega
+        cb = self.clutch
+        amp = self.amp
+        if cb.p.stop_on_amplifier_alarm and (amp.fault or amp.mode == QUICK_STOP) and cb.state != 3:
+            cb.request(t0, self.pulse, self.crank_speed_rpm,
+                       f"amplifier alarm (FaultCode {amp.fault})" if amp.fault else "amplifier quick stop")
         fp = P.frame
         tl = crank_load_torque(fp, self.forming_force_n, self.dy_dtheta)
-        t1 = t0 + self.crank.advance_angle(self.dtheta, tl)
-        # 3-4. servo samples up to t1, partial step to the pulse
-        if P.ideal_servo:
-            self._ideal_samples(t1, t0, self.y_rigid, self.slider_mm, self.dy_dtheta * w0, self.dy_ds)
-        elif self.fast:
-            self._samples_fast(t1, t0, self.y_rigid, self.slider_mm, self.dy_dtheta * w0, self.dy_ds)
+        stand = None
+        if cb.coupled and not cb.release_due(t0):
+            t1 = t0 + self.crank.advance_angle(self.dtheta, tl)
         else:
-            self._samples(t1, t0, self.y_rigid, self.slider_mm, self.dy_dtheta * w0, self.dy_ds)
-        # 5. the new pulse
+            cp = cb.p
+            dt, stand = self.crank.advance_angle_braked(self.dtheta, tl, cp.inertia_kgm2, cp.brake_torque_nm,
+                                                        cp.loss_nms)
+            t1 = t0 + dt
+        # 3-4. servo samples up to t1, partial step to the pulse
+        self._servo_to(t1, t0, self.dy_dtheta * w0)
         self.t = t1
+        if stand is not None:
+            # the crank stands a fraction of a pulse past this edge: the
+            # linkage is taken at the edge (a fraction of 0.036 deg)
+            cb.stand(t1, self.pulse, stand)
+            self._pulse_state()
+            return None
+        # 5. the new pulse
         self.pulse += 1
         self.pulses_stepped += 1
         if self.pulse % self.N == 0:
             self.work.new_blank()
+        self._pulse_state()
+        return self.reading
+
+    def _servo_to(self, t1: float, t0: float, jt_w: float) -> None:
+        if self.params.ideal_servo:
+            self._ideal_samples(t1, t0, self.y_rigid, self.slider_mm, jt_w, self.dy_ds)
+        elif self.fast:
+            self._samples_fast(t1, t0, self.y_rigid, self.slider_mm, jt_w, self.dy_ds)
+        else:
+            self._samples(t1, t0, self.y_rigid, self.slider_mm, jt_w, self.dy_ds)
+
+    @property
+    def crank_stopped(self) -> bool:
+        """The clutch-brake has stopped the crank (no more pulse edges)."""
+        return self.clutch.stopped
+
+    def stand(self, dt: float) -> SensorReading:
+        """The crank stands (``crank_stopped``): run the servo, the slider and
+        the punch on for ``dt`` s of time with the commands posted so far;
+        return the reading there (the same CrankCount, no edge)."""
+        if not self.clutch.stopped:
+            raise RuntimeError("stand() while the crank turns: use advance()")
+        t0 = self.t
+        self._servo_to(t0 + dt, t0, 0.0)
+        self.t = t0 + dt
         self._pulse_state()
         return self.reading
 

@@ -22,6 +22,9 @@ column below, plus ``columns`` and a ``meta`` JSON string).  Columns:
                    (real-time: answering an earlier pulse), 3 rejected
     amp_mode       amplifier state 0 disabled, 1 enabled, 2 quick stop
     amp_fault      amplifier fault code (ServoStatus.FaultCode)
+    clutch         clutch-brake 0 engaged, 1 responding, 2 braking, 3 stopped
+                   (plant/clutch_brake.py; once stopped, rows follow in time
+                   steps with the same pulse)
 
 Rows are appended to ``array`` columns (cheap per pulse, no numpy in the
 hot path) and converted once at the end.
@@ -39,7 +42,7 @@ COLUMNS = (
     ("pulse", "q"), ("k", "l"), ("t_s", "d"), ("punch_y_mm", "d"), ("punch_rigid_mm", "d"),
     ("slider_mm", "d"), ("screw_mm", "d"), ("crank_rpm", "d"), ("servo_rpm", "d"), ("servo_torque_nm", "d"),
     ("forming_force_n", "d"), ("linear_count", "l"), ("target_cu", "q"), ("command", "b"), ("amp_mode", "b"),
-    ("amp_fault", "b"),
+    ("amp_fault", "b"), ("clutch", "b"),
 )
 NAMES = tuple(n for n, _ in COLUMNS)
 CMD_NONE, CMD_TAKEN, CMD_LATE, CMD_REJECTED = 0, 1, 2, 3
@@ -57,7 +60,7 @@ class TruthTrace:
     def record(self, plant, target_cu: int, command: int) -> None:
         """Append the plant's state at its current pulse."""
         (ap_pulse, ap_k, ap_t, ap_y, ap_yr, ap_s, ap_x, ap_crank, ap_srpm, ap_tq, ap_f, ap_lin, ap_tgt, ap_cmd,
-         ap_mode, ap_fault) = self._appends
+         ap_mode, ap_fault, ap_clutch) = self._appends
         rd = plant.reading
         ap_pulse(plant.pulse)
         ap_k(rd.crank_count)
@@ -75,6 +78,7 @@ class TruthTrace:
         ap_cmd(command)
         ap_mode(plant.amp.mode)
         ap_fault(plant.amp.fault)
+        ap_clutch(plant.clutch.state)
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {n: np.frombuffer(self.cols[n], dtype=self.cols[n].typecode).copy() if len(self.cols[n])

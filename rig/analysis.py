@@ -160,6 +160,7 @@ def analyse(run_dir: Path, plan) -> dict:
             "commands": pl_sum.get("commands"),
             "flywheel_drop_percent": (pl_sum.get("crank") or {}).get("flywheel_drop_percent"),
             "stopped_by": (pl_sum.get("meta") or {}).get("stopped_by"),
+            "clutch_brake": pl_sum.get("clutch_brake"),
         }
     if fw_sum:
         out["firmware"] = {
@@ -208,6 +209,10 @@ def print_table(s: dict, log=print) -> None:
     pl = s.get("plant") or {}
     if pl.get("flywheel_drop_percent") is not None:
         rows.append(("flywheel speed drop", f"{pl['flywheel_drop_percent']:.2f} %"))
+    cb = pl.get("clutch_brake") or {}
+    if cb.get("stopped_pulse") is not None:
+        rows.append(("crank stopped (clutch-brake)", f"{cb['reason']}: {cb['stopping_angle_deg']:.2f} deg, "
+                     f"{cb['stopping_time_ms']:.1f} ms after the request"))
     bl = s.get("bus_load") or {}
     if "utilisation" in bl:
         rows.append(("bus load (analysis, 1 Mbit/s)", f"{bl['utilisation'] * 100:.1f} %"))

@@ -14,7 +14,7 @@ import hashlib
 from pathlib import Path
 from typing import Any, Iterator, Mapping
 
-from .schema import Check, ConfigError, Int, List, Map, Num, Str, increasing, load
+from .schema import Bool, Check, ConfigError, Int, List, Map, Num, Str, increasing, load
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 CONFIG_DIR = REPO_ROOT / "config"
@@ -185,6 +185,14 @@ MACHINE_SCHEMA = Map(
                 }
             ),
             rule=_drive_rule,
+        ),
+        "clutch_brake": Map(
+            fields={
+                "response_ms": Num(lo=0.0, hi=1000.0, unit="ms"),
+                "brake_torque_nm": Num(lo=1.0, hi=1e7, unit="N*m"),
+                "stop_on_amplifier_alarm": Bool(),
+                "record_after_stop_ms": Num(lo=0.0, hi=60000.0, unit="ms"),
+            }
         ),
         "crank_encoder": Map(
             fields={

@@ -1,6 +1,7 @@
 """Servo amplifier, motor and ballscrew: torque and speed limits, backlash, watchdog."""
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -117,6 +118,8 @@ def test_gravity_holds_the_slider_on_the_lower_flank_until_the_forming_force_rev
 
 def test_quick_stop_on_command_timeout(machine):
     plant = PressPlant.from_machine(machine, slider_mm=25.0)
+    # the amplifier alone: its alarm would stop the crank (tests/test_plant_clutch_brake.py)
+    plant.clutch.p = replace(plant.clutch.p, stop_on_amplifier_alarm=False)
     target = round(25.0 * 13107.2)
     for _ in range(10):
         plant.step_pulse(target + 5000, True, False)
