@@ -59,6 +59,13 @@ supervisor:
   encoder_jump: {max_counts_per_tick: 20}
   following_error: {limit_counts: 50, time_ms: 20}
   servo_heartbeat_timeout_ms: 300
+  # Faults whose safe state also asks the press to stop the crank
+  # (ControllerStatus CrankStopRequest -> the safety relay of the
+  # clutch-brake, plant/clutch_brake.py): those where the slider may not obey
+  # its retract -- it does not follow, or the servo is gone or commanded by
+  # someone else.  For the others the retract makes the punch safe and the
+  # crank idles on (the operator resets and restarts without re-engaging).
+  crank_stop_faults: [following_error, servo_heartbeat, servo_fault, command_spoof]
 
 node:
   status_period_ms: 10      # ControllerStatus 0x181 (DBC GenMsgCycleTime)

@@ -17,6 +17,7 @@ from typing import Any
 from rig.config import CONFIG_DIR, Section
 from rig.schema import Bool, Check, ConfigError, Int, List, Map, Num, Str, load
 
+from . import faults as F
 from .fixed import INT32_MAX, Q16
 
 DEFAULT_CONTROLLER = CONFIG_DIR / "controller.yaml"
@@ -92,6 +93,7 @@ CONTROLLER_SCHEMA = Map(fields={
             "time_ms": Int(lo=0, hi=100000, unit="ms"),
         }),
         "servo_heartbeat_timeout_ms": Int(lo=10, hi=100000, unit="ms"),
+        "crank_stop_faults": List(item=Str(choices=F.NAMES), max_len=F.N_FAULTS),
     }),
     "node": Map(fields={
         "status_period_ms": Int(lo=1, hi=10000, unit="ms"),
@@ -163,6 +165,7 @@ class ControllerParams:
     ring_records: int
     source: str = ""
     safe_retract: bool = False  # safe_state == retract
+    crank_stop_mask: int = 0    # fault bits whose safe state also asks the press to stop the crank
 
 
 def _gains(g: Any, frm: int, file: str, key: str) -> Gains:
@@ -203,6 +206,7 @@ def build_params(cfg: Section, *, source: str | None = None) -> ControllerParams
         ferr_limit=sup.following_error.limit_counts,
         ferr_time_us=sup.following_error.time_ms * 1000,
         servo_hb_timeout_us=sup.servo_heartbeat_timeout_ms * 1000,
+        crank_stop_mask=sum(1 << F.NAMES.index(n) for n in set(sup.crank_stop_faults)),
         status_period_us=node.status_period_ms * 1000,
         timing_period_us=node.timing_period_ms * 1000,
         heartbeat_period_us=node.heartbeat_period_ms * 1000,

@@ -31,7 +31,9 @@ extended, remote and error frames are counted as ``ignored``.  Neither ever
 raises.
 
 Timers (``timers(now_us)``, driven by the time passed in): ControllerStatus
-0x181 every ``status_period_ms``, ControllerTiming 0x281 every
+0x181 every ``status_period_ms`` (and at once when its CrankStopRequest
+rises: FAULT with a fault of ``supervisor.crank_stop_faults``, the press is
+to stop its crank with the clutch-brake), ControllerTiming 0x281 every
 ``timing_period_ms``, ControllerHeartbeat 0x701 every
 ``heartbeat_period_ms``; the supervisor's timeouts and auto start.  In FAULT
 with ``safe_state: retract``, when no sensor frame has been answered for two
@@ -176,6 +178,7 @@ class FirmwareNode:
         self._t0_ns = time.perf_counter_ns()
         self._ticks = 0
         self._next_status = 0
+        self._stop_sent = 0
         self._next_timing = 0
         self._next_hb = 0
         self._hb_sent = 0
@@ -388,6 +391,11 @@ class FirmwareNode:
         if self.isr.param_swaps != self._swaps_seen:
             self._sync_parameters()
         p = self.params
+        stop = self.crank_stop_request
+        if stop and not self._stop_sent:
+            # the request goes out at once, not at the next status period
+            self._next_status = now_us
+        self._stop_sent = stop
         if self._due(now_us, self._next_status):
             self._send_status()
             self._next_status = self._advance(self._next_status, p.status_period_us, now_us)
@@ -409,11 +417,18 @@ class FirmwareNode:
         self.bus.send(can.Message(arbitration_id=packer.frame_id, is_extended_id=False, data=data))
         self._count(self.tx, packer.name)
 
+    @property
+    def crank_stop_request(self) -> int:
+        """1 in FAULT with a fault of ``supervisor.crank_stop_faults`` latched:
+        the slider may not obey its retract, so the press must stop the crank
+        (ControllerStatus CrankStopRequest, to the clutch-brake's relay)."""
+        return 1 if self.sup.state == FAULT and self.isr.faults.flags & self.params.crank_stop_mask else 0
+
     def status_payload(self) -> bytes:
         sup, flags = self.sup, self.isr.faults.flags
         bits = [(flags >> i) & 1 for i in range(F.N_FAULTS)]
-        raw = self._status.pack(0, 0, sup.state, *bits, 0, sat16(self.isr.last_e), self.isr.mode,
-                                satu(self.deadline_misses, 4095))
+        raw = self._status.pack(0, 0, sup.state, *bits, self.crank_stop_request, 0, sat16(self.isr.last_e),
+                                self.isr.mode, satu(self.deadline_misses, 4095))
         return self._status_prot.seal(raw)
 
     def _send_status(self) -> None:

@@ -89,6 +89,7 @@ class ReplayResult:
     commands_differing: int = 0
     max_target_diff_cu: int = 0
     status_logged: int = 0
+    inputs_after_the_controller_stopped: int = 0
     status_replayed: int = 0
     status_differing: int = 0
     first: Difference | None = None
@@ -109,7 +110,8 @@ class ReplayResult:
 
     def report(self) -> str:
         lines = [f"replay {self.log}", f"  controller {self.config}", f"  image      {self.image}",
-                 f"  inputs fed {self.inputs} frames",
+                 f"  inputs fed {self.inputs} frames ({self.inputs_after_the_controller_stopped} logged after the "
+                 f"controller stopped: not fed)",
                  f"  ServoCommand: logged {self.commands_logged}, replayed {self.commands_replayed}, "
                  f"identical {self.commands_identical}, differing {self.commands_differing}, "
                  f"largest TargetPosition difference {self.max_target_diff_cu} cu",
@@ -175,10 +177,16 @@ def replay(log: str | Path, *, config: str | Path | None = None, image: str | Pa
     logged_status: list[bytes] = []
     last_sensor: dict[int, tuple[int, int]] = {}     # crank count -> (rev counter) of the latest frame
     try:
-        reader = can.LogReader(str(log))
+        frames = list(can.LogReader(str(log)))
     except Exception as exc:
         raise ConfigError(log, "", f"cannot read the log: {exc}") from None
-    for i, msg in enumerate(reader):
+    # Inputs logged after the controller's last frame reached a controller
+    # that had already stopped (the rig stops it first; the plant's NMT
+    # Stopped heartbeats come after): they are not fed.
+    end = max((i for i, m in enumerate(frames) if m.arbitration_id in own and not m.is_error_frame), default=-1) + 1
+    res.inputs_after_the_controller_stopped = sum(
+        1 for m in frames[end:] if m.arbitration_id not in own and not (m.is_error_frame or m.is_remote_frame))
+    for i, msg in enumerate(frames[:end]):
         aid = msg.arbitration_id
         if msg.is_error_frame or msg.is_remote_frame:
             continue

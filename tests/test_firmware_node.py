@@ -185,3 +185,57 @@ def test_real_time_mode_measures_isr_time_latency_and_late_ticks(tmp_path):
     assert summ["deadline_misses"] == int((recs["latency_ns"] > per * 1000).sum())
     timing = plant.of(0x281)
     assert timing and CODEC.packer("ControllerTiming").unpack(timing[-1].data)[1] > 0   # IsrTimeWorst
+
+
+def _status_stop_bits(plant):
+    st = CODEC.packer("ControllerStatus")
+    ix = st.index
+    return [(st.unpack(m.data)[ix["State"]], st.unpack(m.data)[ix["CrankStopRequest"]]) for m in plant.of(0x181)]
+
+
+@pytest.mark.parametrize("fault, stops", [("servo_fault", True), ("encoder_jump", False)])
+def test_crank_stop_request_goes_out_at_once_for_its_faults(fault, stops):
+    """FAULT with a fault of supervisor.crank_stop_faults raises
+    ControllerStatus.CrankStopRequest, in the same timer pass (not at the next
+    10 ms period); a fault the retract handles leaves it 0."""
+    ch = f"fw-{uuid.uuid4()}"
+    params = dataclasses.replace(load_params(), auto_start=True)
+    assert params.crank_stop_mask & (1 << F.NAMES.index("servo_fault"))
+    assert not params.crank_stop_mask & (1 << F.NAMES.index("encoder_jump"))
+    fw_bus = can.Bus(interface="virtual", channel=ch)
+    plant = MiniPlant(ch)
+    node = FirmwareNode(fw_bus, IMAGE, params, DB, lockstep=True)
+    ss, ss_prot = CODEC.packer("ServoStatus"), e2e.protector_for(DB, "ServoStatus")
+    plant.heartbeat()
+    for _ in range(200):
+        plant.send_sensor(offset=-2)
+        node.poll()
+    assert node.sup.state == RUNNING
+    plant.collect()
+    plant.got.clear()
+    for _ in range(3):                      # in the middle of a status period
+        plant.send_sensor(offset=-2)
+        node.poll()
+    plant.collect()
+    before = len(plant.of(0x181))
+    if fault == "servo_fault":
+        plant.bus.send(can.Message(arbitration_id=0x182, is_extended_id=False,
+                                   data=ss_prot.seal(ss.pack(0, 0, 1, 1, 1, 1, 1, 0, 0, 0))))
+        plant.send_sensor(offset=-2)
+    else:
+        plant.send_sensor(offset=500)
+    node.poll()
+    plant.collect()
+    assert node.sup.state == FAULT and fault in F.decode(node.isr.faults.flags)
+    bits = _status_stop_bits(plant)
+    if stops:
+        assert len(bits) == before + 1 and bits[-1] == (FAULT, 1)
+    else:
+        assert len(bits) == before
+    for _ in range(100):
+        plant.send_sensor(offset=-2)
+        node.poll()
+    plant.collect()
+    assert {b for b in _status_stop_bits(plant)[before:]} == {(FAULT, 1 if stops else 0)}
+    fw_bus.shutdown()
+    plant.bus.shutdown()

@@ -11,7 +11,9 @@ the pulses the press missed while it was itself behind (preempted, or busy
 with the controller in this one thread, it then sends the pulses it owes
 back to back: ``missed_while_catching_up``), which the controller may see
 fresh.  No timing figure is asserted: the counts are compared with each
-other.
+other.  The stall trips the amplifier's command watchdog; the clutch-brake
+would then stop the crank (plant/clutch_brake.py), so both crank-stop
+channels are off here: the press is to keep pacing through the stall.
 """
 
 from __future__ import annotations
@@ -40,12 +42,13 @@ def test_firmware_late_ticks_equal_plant_missed_pulses_on_a_stall():
     p = plan(machine, load_profile())
     img = p.image(DEFAULT_PROFILE, DEFAULT_MACHINE)
     params = dataclasses.replace(build_params(load_controller(DEFAULT_CONTROLLER), source=str(DEFAULT_CONTROLLER)),
-                                 auto_start=True)
+                                 auto_start=True, crank_stop_mask=0)
     db = load_database()
     ch = f"stall-{uuid.uuid4().hex}"
     b1, b2 = can.Bus(interface="virtual", channel=ch), can.Bus(interface="virtual", channel=ch)
     k0 = (machine.simulation.start_crank_pulse - machine.crank_encoder.index_offset_pulses) % 10000
     plant = PressPlant.from_machine(machine, rpm=RPM, slider_mm=img.uc[k0] * 10 / 131072)
+    plant.clutch.p = dataclasses.replace(plant.clutch.p, stop_on_amplifier_alarm=False)
     try:
         pn = PlantNode(b1, plant, db, mode="realtime", cycles=0.08)      # 800 pulses, ~1 s
         fw = FirmwareNode(b2, img, params, db, lockstep=False)
