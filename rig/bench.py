@@ -39,7 +39,9 @@ Steps of ``run_bench``, in order:
      slider at rest, the stroke the punch makes from there while the crank
      keeps turning (the as-built linkage's lowest point at that slider
      position, rigid: the blank and the frame only hold it higher) above the
-     floor too -- a fault one revolution before a crash is not safe.
+     floor too -- a fault one revolution before a crash is not safe -- unless
+     the clutch-brake stopped the crank (plant/clutch_brake.py: the
+     amplifier's alarm drops it), when there is no next stroke.
   4. Detection latency from the injection instant (the first injector event,
      or the scenario's own anchor) to the detection, in crank pulses and
      simulated milliseconds.
@@ -85,6 +87,8 @@ class BenchSpec:
     # mismatched one); loaded and verified as `press firmware --machine` does
     image_edit: Callable[[Any], bytes] | None = None
     hook: Callable[["Bench"], None] | None = None    # called after every pass
+    # the amplifier's ALM output in the safety chain (clutch_brake.stop_on_amplifier_alarm)
+    amplifier_alarm_stops_crank: bool = True
 
 
 @dataclass
@@ -158,6 +162,8 @@ class Bench:
         self.plant = PressPlant.from_machine(machine, start_pulse=start_pulse, seed=spec.noise_seed,
                                              # as `press run` passes it (--slider-mm, 6 decimals)
                                              slider_mm=float(f"{float(plan.s_pulse[start_pulse]):.6f}"))
+        if not spec.amplifier_alarm_stops_crank:
+            self.plant.clutch.p = dataclasses.replace(self.plant.clutch.p, stop_on_amplifier_alarm=False)
         self.t_wall = 0.0                     # the plant node's clock (deadline counter / simulated time)
         ch = f"bench-{uuid.uuid4().hex}"
         clock = self._sim_clock
@@ -344,17 +350,21 @@ def invariant(b: Bench, trace: dict) -> dict:
         "controller_targets_cu": list(fw_t), "amplifier_targets_cu": list(amp_t), "soft_limits_cu": [smin, smax],
         "slider_mm": [float(s.min()), float(s.max())] if len(s) else None,
     }
-    # the stroke from where the slider rests, while the crank keeps turning
+    # the stroke from where the slider rests, while the crank keeps turning;
+    # a crank the clutch-brake stopped makes no next stroke
     safe = b.fw.sup.state == 3 or amp.mode == QUICK_STOP
+    cb = b.plant.clutch.summary(m.crank_encoder.pulses_per_rev)
+    out["clutch_brake"] = cb
     if safe and len(s):
         rpm = abs(b.plant.servo_speed_rpm)
         s_end = float(b.plant.slider_mm)
         th = np.arange(0, m.crank_encoder.pulses_per_rev, 5) * (2 * math.pi / m.crank_encoder.pulses_per_rev)
         y_next = float(b.mech.forward(th, np.full(len(th), s_end)).min())
+        stopped = b.plant.crank_stopped
         out.update(rest={"slider_mm": s_end, "servo_rpm": rpm, "at_rest": rpm < REST_RPM,
-                         "next_stroke_punch_min_mm": y_next})
+                         "next_stroke_punch_min_mm": y_next, "crank_stopped": stopped})
         checks["slider_at_rest_in_safe_state"] = rpm < REST_RPM
-        checks["next_stroke_above_die_floor"] = y_next >= floor
+        checks["next_stroke_above_die_floor"] = stopped or y_next >= floor
     out["ok"] = all(checks.values())
     return out
 

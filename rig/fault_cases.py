@@ -11,13 +11,20 @@ the soft limits, punch above the die-protection floor, also on the stroke
 after the slider came to rest), and ``checks``: the scenario's own
 expectations, each a named boolean (the tests assert them all).
 
-A scenario marked ``residual`` shows a hazard this machine model cannot
-avoid and the checks say so: with the amplifier itself stopped (its watchdog,
-a conflict, a fault), nothing moves the slider, and the crank -- which
-nothing in this emulator stops -- carries the punch into the next blank
-below the floor when the slider stood low.  Its checks assert the detection
-and the safe reaction; its invariant is reported, not asserted (the tests
-mark it xfail, strict).
+When the amplifier itself stops (its watchdog, a command conflict, a fault)
+nothing moves the slider any more, and a crank that kept turning would carry
+the punch from the frozen slider through the next stroke: from the slider's
+lowest point (after the dwell) that is below the die floor.  The amplifier's
+alarm output is therefore wired into the press's safety chain and drops the
+clutch-brake (plant/clutch_brake.py); those scenarios check that the crank
+stood within ``MAX_STOP_DEG`` / ``MAX_STOP_MS``.  The controller is the
+second channel: in FAULT with a fault of ``supervisor.crank_stop_faults``
+(servo fault, servo heartbeat, spoof, following error) it raises
+ControllerStatus.CrankStopRequest.  ``servo-fault-late-request-only``
+leaves the wire out (the request alone stops the crank);
+``servo-fault-late-no-crank-stop`` removes both and shows the hazard on
+purpose (``expect_invariant`` False), as ``safe-hold`` shows why retract is
+the default safe state.
 
 Where the injection lands (lockstep bench, ``START_K`` = 5000): the working
 window opens at crank count 5744, the dwell is 6100..6500 (pulse 1100..1500
@@ -61,8 +68,7 @@ class Result:
     checks: dict = field(default_factory=dict)
     notes: str = ""
     details: dict = field(default_factory=dict)
-    residual: str | None = None          # a known hazard of the model (see the module docstring)
-    expect_invariant: bool = True        # False: the scenario shows a violation on purpose (safe_state hold)
+    expect_invariant: bool = True        # False: the scenario shows a violation on purpose (module docstring)
 
     @property
     def passed(self) -> bool:
@@ -72,7 +78,7 @@ class Result:
         return {"scenario": self.name, "injected": self.injected, "mode": self.mode,
                 "latency_pulses": self.latency_pulses, "latency_ms": self.latency_ms, "outcome": self.outcome,
                 "invariant": self.invariant, "checks": self.checks, "passed": self.passed, "notes": self.notes,
-                "residual": self.residual, "expect_invariant": self.expect_invariant, "details": self.details}
+                "expect_invariant": self.expect_invariant, "details": self.details}
 
 
 @dataclass(frozen=True)
@@ -97,7 +103,7 @@ def _outcome(o: Outcome) -> str:
     return "; ".join(parts)
 
 
-def _result(name: str, injected: str, o: Outcome, checks: dict, notes: str = "", residual: str | None = None,
+def _result(name: str, injected: str, o: Outcome, checks: dict, notes: str = "",
             expect_invariant: bool = True, **details) -> Result:
     inv = o.invariant
     details = {"pulses": o.pulses, "state": o.state, "faults": o.faults, "first_fault": o.first_fault,
@@ -107,7 +113,7 @@ def _result(name: str, injected: str, o: Outcome, checks: dict, notes: str = "",
     return Result(name=name, injected=injected, mode=mode, latency_pulses=o.latency_pulses,
                   latency_ms=None if o.latency_ms is None else round(o.latency_ms, 3), outcome=_outcome(o),
                   invariant=o.ok, checks={k: bool(v) for k, v in checks.items()}, notes=notes, details=details,
-                  residual=residual, expect_invariant=expect_invariant)
+                  expect_invariant=expect_invariant)
 
 
 def _dwell_ok(o: Outcome, counts: int = 1, n: int = 1) -> bool:
@@ -295,11 +301,21 @@ def flip_patterns(nbits: int = 64) -> list[tuple[int, ...]]:
     return [(i,) for i in range(nbits)] + list(itertools.combinations(range(nbits), 2))
 
 
+#: The exhaustive flip scenarios run with neither crank-stop channel (the
+#: amplifier's alarm, the controller's CrankStopRequest): the amplifier's
+#: watchdog trips part-way through (every command, or every answer to a
+#: flipped crank count, is refused), and a stopped crank would end the stream
+#: of frames before every pattern was applied.  The clutch-brake stop itself
+#: is checked by the servo-fault, spoof and heartbeat scenarios.
+NO_CRANK_STOP = {"amplifier_alarm_stops_crank": False, "controller": {"crank_stop_mask": 0}}
+EXHAUSTIVE_NOTE = "crank stop channels off here, so that every pattern is applied"
+
+
 def flips_sensor(seed: int) -> Result:
     pats = flip_patterns()
     start = 200
     o = run_bench(BenchSpec(name="flips-sensor", start_k=START_K, pulses=start + len(pats) + 300, seed=seed,
-                            settle_pulses=None,
+                            settle_pulses=None, **NO_CRANK_STOP,   # see EXHAUSTIVE_NOTE
                             firmware_rules=[Rule.make("corrupt", ids=["SensorFrame"], start=start, count=len(pats),
                                                       patterns=pats)]))
     from bus.e2e import CRC_ERROR
@@ -315,14 +331,14 @@ def flips_sensor(seed: int) -> Result:
                    f"all {len(pats)} 1- and 2-bit patterns, one per frame", o, checks,
                    notes=f"{int(crc.sum())}/{n} CRC_ERROR, none used; the amplifier's watchdog trips later "
                          f"(lockstep only: the answers to frames with a flipped crank count echo it, and the plant "
-                         f"takes only answers to the pulse it published)")
+                         f"takes only answers to the pulse it published); {EXHAUSTIVE_NOTE}")
 
 
 def flips_command(seed: int) -> Result:
     pats = flip_patterns()
     start = 200
     o = run_bench(BenchSpec(name="flips-command", start_k=START_K, pulses=start + len(pats) + 300, seed=seed,
-                            settle_pulses=None,
+                            settle_pulses=None, **NO_CRANK_STOP,   # see EXHAUSTIVE_NOTE
                             plant_rules=[Rule.make("corrupt", ids=["ServoCommand"], start=start, count=len(pats),
                                                    patterns=pats)]))
     n = _applied(o, "plant")
@@ -332,7 +348,8 @@ def flips_command(seed: int) -> Result:
               "controller_safe_state": o.state == "FAULT" and "servo_fault" in o.faults, "invariant": o.ok}
     return _result("1- and 2-bit flips, ServoCommand (exhaustive)",
                    f"all {len(pats)} 1- and 2-bit patterns, one per frame", o, checks,
-                   notes=f"{rej.get('CRC_ERROR')}/{n} CRC_ERROR at the amplifier, none taken: its watchdog stops it")
+                   notes=f"{rej.get('CRC_ERROR')}/{n} CRC_ERROR at the amplifier, none taken: its watchdog stops it; "
+                         f"{EXHAUSTIVE_NOTE}")
 
 
 def random_corruption(seed: int) -> Result:
@@ -527,26 +544,46 @@ def spoof(target: str, start_k: int = START_K, at: int = AT_DWELL) -> Callable[[
         cmds = o.plant["commands"]
         checks = {"controller_detects": "command_spoof" in o.faults and o.latency_pulses == 0,
                   "safe_state": o.state == "FAULT"}
-        residual = None
         if target == "outside":
             checks["no_spoofed_target_reaches_the_slider"] = amp["target_max_cu"] <= img.slider_max_cu
             checks["amplifier_refuses_them"] = cmds["rejected_range"] > 0
-            checks["invariant"] = o.ok
         else:
+            # the amplifier stops itself on the conflicts: its alarm drops the
+            # clutch-brake, or the frozen slider would meet the next stroke
             checks["amplifier_detects_conflicts"] = cmds["conflicts"] > 3 and amp["fault_code"] == 2
-            if start_k + at >= 6100:
-                residual = ("the amplifier stops itself on the conflicting commands and freezes the slider low; "
-                            "the crank is not stopped (no clutch/brake in the model)")
-            else:
-                checks["invariant"] = o.ok
+            checks.update(_crank_stop_checks(o))
+        checks["invariant"] = o.ok
         return _result(f"spoofed ServoCommand, target {target} soft limits" + (
-            ", in the dwell" if target == "inside" and residual else (", early" if target == "inside" else "")),
+            "" if target == "outside" else (", in the dwell" if start_k + at >= 6100 else ", early")),
             f"valid-E2E commands from another node, target {tgt} cu, echo and counter copied", o, checks,
-            residual=residual,
             notes=f"{cmds['rejected_range']} refused by the stroke limits, {cmds['conflicts']} counter conflicts, "
                   f"E2E rejects {cmds['rejected_e2e']}; amplifier targets {amp['target_min_cu']}..{amp['target_max_cu']}"
-                  f" cu (soft limits {img.slider_min_cu}..{img.slider_max_cu})")
+                  f" cu (soft limits {img.slider_min_cu}..{img.slider_max_cu})" + _crank_stop_text(o))
     return fn
+
+
+#: The clutch-brake's stop after the amplifier's alarm, at 20 r/min with
+#: config/press.yaml (30 ms response, 1200 N m): about 7.3 degrees, 93 ms.
+#: The checks allow twice that; tests/test_plant_clutch_brake.py pins the
+#: dynamics themselves.
+MAX_STOP_DEG = 15.0
+MAX_STOP_MS = 200.0
+
+
+def _crank_stop_checks(o: Outcome) -> dict:
+    cb = o.invariant.get("clutch_brake", {})
+    return {"crank_stopped": cb.get("state") == "stopped",
+            "stopped_within_bound": cb.get("stopping_angle_deg", math.inf) <= MAX_STOP_DEG
+            and cb.get("stopping_time_ms", math.inf) <= MAX_STOP_MS}
+
+
+def _crank_stop_text(o: Outcome) -> str:
+    cb = o.invariant.get("clutch_brake", {})
+    if cb.get("state") != "stopped":
+        return f"; crank not stopped (clutch-brake {cb.get('state')})"
+    asked = ", ".join(cb.get("requests") or [cb["reason"]])
+    return (f"; clutch-brake (asked by: {asked}): crank stopped {cb['stopping_angle_deg']:.2f} deg, "
+            f"{cb['stopping_time_ms']:.1f} ms after the first request")
 
 
 def heartbeat_loss(seed: int) -> Result:
@@ -557,33 +594,52 @@ def heartbeat_loss(seed: int) -> Result:
     checks = {"detected": (o.first_fault or {}).get("name") == "servo_heartbeat",
               # from the first missing heartbeat: the timeout runs from the last one seen, 100 ms earlier
               "within_timeout": o.latency_ms is not None and o.latency_ms <= hb_ms - 100 + 0.6,
-              "safe_state": o.state == "FAULT", "invariant": o.ok}
+              "safe_state": o.state == "FAULT", "invariant": o.ok,
+              # a servo the controller cannot see may not obey the retract: the crank stops too
+              "controller_requests_crank_stop": "controller CrankStopRequest" in
+              (o.invariant["clutch_brake"].get("requests") or {}), **_crank_stop_checks(o)}
     return _result("servo heartbeat loss", "AmplifierHeartbeat silenced at the controller", o, checks,
-                   notes=f"timeout {hb_ms:g} ms after the last heartbeat (they come every 100 ms); retracts")
+                   notes=f"timeout {hb_ms:g} ms after the last heartbeat (they come every 100 ms); retracts and "
+                         f"asks for the crank stop (supervisor.crank_stop_faults)" + _crank_stop_text(o))
 
 
-def servo_fault(phase: str) -> Callable[[int], Result]:
+def servo_fault(phase: str, alarm: bool = True, request: bool = True) -> Callable[[int], Result]:
     """The amplifier faults: its commands lost for 30 ms (100 pulses), its
-    watchdog quick-stops it (CommandTimeout), ServoStatus reports the fault."""
+    watchdog quick-stops it (CommandTimeout), ServoStatus reports the fault.
+    ``late``: after the dwell, the slider at its lowest; the frozen slider
+    would put the next stroke below the die floor, so the crank must stop.
+    Two channels drop the clutch-brake: the amplifier's alarm wire
+    (``alarm``) and the controller's CrankStopRequest on its servo_fault
+    (``request``); either alone suffices, and without both the hazard shows."""
     start_k = {"early": 2500, "late": 6500}[phase]
 
     def fn(seed: int) -> Result:
         o = run_bench(BenchSpec(name=f"servo-fault-{phase}", start_k=start_k, seed=seed, pulses=500 + SETTLE,
-                                plant_rules=[Rule.make("drop", ids=["ServoCommand"], start=500, count=100)]))
+                                plant_rules=[Rule.make("drop", ids=["ServoCommand"], start=500, count=100)],
+                                amplifier_alarm_stops_crank=alarm,
+                                controller={} if request else {"crank_stop_mask": 0}))
         checks = {"amplifier_quick_stop": o.quick_stop_at is not None and o.plant["amplifier"]["fault_code"] == 1,
                   "controller_safe_state": o.state == "FAULT" and "servo_fault" in o.faults}
-        residual = None
-        if phase == "early":
+        rest = o.invariant.get("rest", {})
+        asked = o.invariant["clutch_brake"].get("requests") or {}
+        if alarm or request:
+            checks.update(_crank_stop_checks(o))
+            checks["alarm_channel_asked"] = alarm == any(r.startswith("amplifier") for r in asked)
+            checks["controller_channel_asked"] = request == ("controller CrankStopRequest" in asked)
             checks["invariant"] = o.ok
         else:
-            residual = ("the stopped amplifier holds the slider low after the dwell and nothing stops the crank: "
-                        "the next stroke goes below the die floor (needs a crank clutch/brake in the plant)")
-        rest = o.invariant.get("rest", {})
-        return _result(f"servo fault ({'before the stroke' if phase == 'early' else 'after the dwell'})",
-                       "ServoCommands lost for 30 ms: the amplifier's watchdog trips", o, checks, residual=residual,
-                       notes=f"slider frozen at {rest.get('slider_mm', float('nan')):.2f} mm, next stroke to "
+            checks["crank_runs_on"] = not rest.get("crank_stopped", True)
+            checks["next_stroke_below_die_floor"] = o.invariant["checks"].get("next_stroke_above_die_floor") is False
+        name = f"servo fault ({'before the stroke' if phase == 'early' else 'after the dwell'})"
+        if not alarm:
+            name += ", ALM not wired" + ("" if request else ", no CrankStopRequest")
+        return _result(name, "ServoCommands lost for 30 ms: the amplifier's watchdog trips", o, checks,
+                       expect_invariant=alarm or request,
+                       notes=f"slider frozen at {rest.get('slider_mm', float('nan')):.2f} mm, a next stroke would go to "
                              f"{rest.get('next_stroke_punch_min_mm', float('nan')):.3f} mm "
-                             f"(floor {o.invariant['die_floor_mm']:g})")
+                             f"(floor {o.invariant['die_floor_mm']:g})" + (
+                                 _crank_stop_text(o) if alarm or request else
+                                 "; the crank turns on -- why the press has two crank-stop channels"))
     return fn
 
 
@@ -799,6 +855,8 @@ SCENARIOS: tuple[Scenario, ...] = (
     Scenario("heartbeat-loss", heartbeat_loss, "servo"),
     Scenario("servo-fault-early", servo_fault("early"), "servo"),
     Scenario("servo-fault-late", servo_fault("late"), "servo"),
+    Scenario("servo-fault-late-request-only", servo_fault("late", alarm=False), "servo"),
+    Scenario("servo-fault-late-no-crank-stop", servo_fault("late", alarm=False, request=False), "servo"),
     Scenario("safe-hold", safe_state_design("hold"), "safe state"),
     Scenario("safe-retract", safe_state_design("retract"), "safe state"),
     Scenario("bad-config", bad_configuration, "configuration"),

@@ -18,9 +18,10 @@ where the slider came to rest.
     press faults --json out.json       the rows with every detail
 
 Every random choice takes ``--seed`` (default 1), printed and recorded.
-Exit status 0 when every scenario met its own checks (a scenario showing a
-known residual hazard meets them by detecting it; its invariant column says
-"NO" and the note says why), 1 otherwise.
+Exit status 0 when every scenario met its own checks (a scenario that shows
+a hazard on purpose -- safe_state hold, the amplifier's alarm left out of
+the safety chain -- meets them by showing it; its invariant column says
+"NO (as designed)" and the note says why), 1 otherwise.
 """
 
 from __future__ import annotations
@@ -71,9 +72,7 @@ def format_table(rows: list[Result], markdown: bool = False) -> str:
     for r in rows:
         p, ms = _fmt_lat(r)
         inv = "-" if r.invariant is None else ("yes" if r.invariant else "NO")
-        if r.residual and not r.invariant:
-            inv += " (residual)"
-        elif not r.expect_invariant and not r.invariant:
+        if not r.expect_invariant and not r.invariant:
             inv += " (as designed)"
         body.append((r.name, r.injected, r.mode, p, ms, r.outcome, inv, "pass" if r.passed else "FAIL"))
     if markdown:
@@ -90,15 +89,14 @@ LEGEND = ("latency: from the injection instant (the first injected fault, or for
           "caused it) to the controller's fault latch or the amplifier's quick stop, whichever comes first; "
           "milliseconds of simulated time on the bench, of the controller's lockstep clock for the separate "
           "processes.  invariant: controller and amplifier targets and the slider inside the soft limits, the "
-          "true punch above safety.die_floor_mm, and, in a safe state, the stroke from where the slider rests.")
+          "true punch above safety.die_floor_mm, and, in a safe state, the stroke from where the slider rests "
+          "(none when the clutch-brake stopped the crank).")
 
 
 def format_notes(rows: list[Result]) -> str:
     out = [LEGEND, ""]
     for r in rows:
         line = f"- {r.name}: {r.notes}"
-        if r.residual:
-            line += f" [residual hazard: {r.residual}]"
         failed = [k for k, v in r.checks.items() if not v]
         if failed:
             line += f" [failed checks: {', '.join(failed)}]"

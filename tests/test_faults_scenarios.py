@@ -5,10 +5,10 @@ be tolerated) and the invariant (commands and slider inside the soft limits,
 punch above the die-protection floor, also on the stroke from where the slider
 comes to rest).
 
-Scenarios showing a residual hazard of the machine model (the amplifier
-itself stopped while nothing stops the crank) assert their detection here and
-carry their invariant as a strict xfail: adding a crank clutch/brake to the
-plant will turn them into passes and this file must then be updated.
+Where the amplifier itself stops (its watchdog, command conflicts), its alarm
+drops the clutch-brake and the scenario checks that the crank stood within
+the bound; scenarios that show a hazard on purpose (``expect_invariant``
+False: safe_state hold, the alarm not wired) assert that they show it.
 """
 
 import pytest
@@ -30,20 +30,33 @@ def test_scenario_meets_its_checks(scenario):
     r = result(scenario)
     failed = [k for k, v in r.checks.items() if not v]
     assert not failed, f"{r.name}: failed {failed}; {r.outcome}; {r.notes}"
-    if not r.residual and r.expect_invariant and r.invariant is not None:
+    if r.expect_invariant and r.invariant is not None:
         assert r.invariant, f"{r.name}: invariant {r.details.get('invariant')}"
 
 
-RESIDUAL = ["spoof-inside-dwell", "servo-fault-late"]
-
-
-@pytest.mark.parametrize("name", RESIDUAL)
-@pytest.mark.xfail(strict=True, reason="residual hazard: a stopped amplifier freezes the slider low and nothing "
-                                       "stops the crank (no clutch/brake in the plant model)")
-def test_residual_hazard_invariant(name):
+@pytest.mark.parametrize("name", ["spoof-inside-dwell", "servo-fault-late"])
+def test_amplifier_alarm_stops_the_crank(name):
+    """The hazards of a frozen slider: the amplifier stopped itself with the
+    slider low; its alarm stops the crank before the next stroke."""
     r = result(next(s for s in SCENARIOS if s.name == name))
-    assert r.residual
-    assert r.invariant
+    assert r.invariant and r.checks["crank_stopped"] and r.checks["stopped_within_bound"], r.notes
+    cb = r.details["invariant"]["clutch_brake"]
+    # both channels asked: the amplifier's alarm wire and the controller
+    assert any(k.startswith("amplifier") for k in cb["requests"]) and "controller CrankStopRequest" in cb["requests"]
+    assert r.details["invariant"]["rest"]["next_stroke_punch_min_mm"] < r.details["invariant"]["die_floor_mm"] \
+        or name == "spoof-inside-dwell"
+
+
+def test_the_controllers_request_alone_stops_the_crank():
+    r = result(next(s for s in SCENARIOS if s.name == "servo-fault-late-request-only"))
+    assert r.passed and r.invariant
+    assert list(r.details["invariant"]["clutch_brake"]["requests"]) == ["controller CrankStopRequest"]
+
+
+def test_without_either_crank_stop_channel_the_next_stroke_crashes():
+    r = result(next(s for s in SCENARIOS if s.name == "servo-fault-late-no-crank-stop"))
+    assert r.passed and r.invariant is False and not r.expect_invariant
+    assert r.details["invariant"]["rest"]["next_stroke_punch_min_mm"] < -790.0
 
 
 def test_detection_latency_figures():
