@@ -65,7 +65,9 @@ FAULTS: tuple[FaultInfo, ...] = (
               "or one reporting BootUp or Stopped (the amplifier rebooted or was stopped), while ARMED or RUNNING",
               "supervisor.servo_heartbeat_timeout_ms"),
     FaultInfo(SERVO_FAULT, "servo_fault", "FaultServoFault",
-              "a valid ServoStatus (0x182) with Fault = 1 (its FaultCode goes to the summary)",
+              "a valid ServoStatus (0x182) with Fault = 1 (its FaultCode goes to the summary), or, in ARMED or "
+              "RUNNING after it reported Enabled, one with Enabled = 0 or QuickStopActive = 1 (the amplifier "
+              "stopped under the controller)",
               "-"),
     FaultInfo(BAD_IMAGE, "bad_image", "FaultBadImage",
               "the table image failed to load or verify (table_image.py: CRC-32, magic, version, size, "

@@ -287,7 +287,8 @@ class FirmwareNode:
         fault = v[ix["Fault"]]
         if fault:
             self.servo_fault_codes.add(v[ix["FaultCode"]])
-        self.sup.on_servo_status(v[ix["Ready"]], fault, v[ix["FaultCode"]], now_us)
+        self.sup.on_servo_status(v[ix["Ready"]], fault, v[ix["FaultCode"]], now_us, v[ix["Enabled"]],
+                                 v[ix["QuickStopActive"]])
 
     def _on_servo_position(self, msg, now_us):
         self._count(self.rx, "ServoPosition")

@@ -71,7 +71,7 @@ class Supervisor:
     __slots__ = (
         "state", "faults", "image_ok", "auto_pending", "start_pending", "mode_request",
         "hb_seen", "hb_last_us", "hb_nmt", "hb_timeout_us",
-        "servo_fault_code", "servo_ready",
+        "servo_fault_code", "servo_ready", "servo_enabled_seen",
         "timeout_pulses", "timeout_max_us",
         "sensor_seen", "sensor_last_us", "period_us", "last_k",
         "rejected", "transitions",
@@ -90,6 +90,7 @@ class Supervisor:
         self.hb_timeout_us = params.servo_hb_timeout_us
         self.servo_fault_code = 0
         self.servo_ready = False
+        self.servo_enabled_seen = False   # ServoStatus Enabled seen since arming
         self.timeout_pulses = params.timeout_pulses
         self.timeout_max_us = params.timeout_max_us
         self.sensor_seen = False          # the ISR keeps these three current
@@ -125,12 +126,24 @@ class Supervisor:
         if (nmt == NMT_BOOTUP or nmt == NMT_STOPPED) and (self.state == ARMED or self.state == RUNNING):
             self.latch(F.SERVO_HEARTBEAT, self.last_k, now_us)
 
-    def on_servo_status(self, ready: int, fault: int, fault_code: int, now_us: int) -> None:
-        """A ServoStatus (0x182) that passed its E2E check."""
+    def on_servo_status(self, ready: int, fault: int, fault_code: int, now_us: int,
+                        enabled: int = 1, quick_stop: int = 0) -> None:
+        """A ServoStatus (0x182) that passed its E2E check.  Fault = 1
+        latches ServoFault; so does, in ARMED or RUNNING once it reported
+        Enabled since arming, one with Enabled = 0 or QuickStopActive = 1:
+        the amplifier stopped under a controller that commands it to move
+        (its STO or another node), with or without a fault code."""
         self.servo_ready = bool(ready)
         if fault:
             self.servo_fault_code = fault_code
             self.latch(F.SERVO_FAULT, self.last_k, now_us)
+            return
+        st = self.state
+        if st == ARMED or st == RUNNING:
+            if enabled and not quick_stop:
+                self.servo_enabled_seen = True
+            elif self.servo_enabled_seen:
+                self.latch(F.SERVO_FAULT, self.last_k, now_us)
 
     def on_operator(self, cmd: int, mode: int, now_us: int) -> bool:
         """An OperatorCommand that passed its E2E check.  Returns whether it
@@ -180,6 +193,7 @@ class Supervisor:
         """Enter ARMED; the sensor timeout runs from here even if no sensor
         frame has arrived yet."""
         self.state = ARMED
+        self.servo_enabled_seen = False
         if not self.sensor_seen:
             self.sensor_seen = True
             self.sensor_last_us = now_us

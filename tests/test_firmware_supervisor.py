@@ -101,6 +101,27 @@ def test_servo_heartbeat_loss_reboot_and_fault():
     assert s3.state == INIT and s3.faults.active(F.SERVO_FAULT) and s3.servo_fault_code == 5
 
 
+def test_amplifier_leaving_enabled_under_the_controller_is_a_servo_fault():
+    """No fault code, but the amplifier stopped (STO, another node): once it
+    reported Enabled since arming, Enabled = 0 or QuickStopActive latches
+    ServoFault; before it reported Enabled (the first status after arming
+    may still say disabled) it does not."""
+    for bad in ({"enabled": 0}, {"quick_stop": 1}):
+        s = sup()
+        s.on_servo_heartbeat(5, 0)
+        s.on_operator(CMD_ARM, 0, 0)
+        s.on_servo_status(1, 0, 0, 10, enabled=0)        # not yet enabled: no fault
+        assert s.state == ARMED and not s.faults.flags
+        s.on_servo_status(1, 0, 0, 20, enabled=1)
+        s.on_servo_status(1, 0, 0, 30, **{"enabled": 1, **bad})
+        assert s.state == FAULT and s.faults.active(F.SERVO_FAULT), bad
+    s = sup()
+    s.on_servo_heartbeat(5, 0)
+    s.on_servo_status(1, 0, 0, 10, enabled=1)
+    s.on_servo_status(1, 0, 0, 20, enabled=0)            # INIT: disabled is what it is told
+    assert s.state == INIT and not s.faults.flags
+
+
 def test_auto_start_once():
     s = sup(auto_start=True)
     s.poll(0)
