@@ -490,7 +490,8 @@ class PlantNode:
 
         def stop(signum, frame):  # noqa: ARG001
             self.stop_requested = True
-            self.meta["stopped_by"] = signal.Signals(signum).name
+            # lingering after the run was done: that reason stands
+            self.meta["terminated_by" if self.done else "stopped_by"] = signal.Signals(signum).name
 
         def finish(signum, frame):  # noqa: ARG001
             self.finish_requested = True

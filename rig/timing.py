@@ -331,7 +331,9 @@ def _speed_entry(rpm, period_us, run_dir, summ, arr, facts, spec, ppr, cond) -> 
         s = _read_json(run_dir / who / "summary.json") or {}
         setups[who] = (s.get("meta") or {}).get("timing_setup")
     pl_sum = _read_json(run_dir / "plant" / "summary.json") or {}
-    clean = (summ.get("status") == "completed" and fw_late == 0 and pl_missed == 0 and pulses > 0)
+    cb = pl_sum.get("clutch_brake") or {}
+    stopped = cb.get("state") == "stopped"
+    clean = (summ.get("status") == "completed" and fw_late == 0 and pl_missed == 0 and pulses > 0 and not stopped)
     return {
         "rpm": rpm, "period_us": period_us, "run_dir": str(run_dir), "status": summ.get("status"),
         "reason": summ.get("reason"), "conditions": cond, "ticks": ticks, "pulses": pulses,
@@ -350,6 +352,10 @@ def _speed_entry(rpm, period_us, run_dir, summ, arr, facts, spec, ppr, cond) -> 
         "bus_load": measured_bus_load(run_dir, spec.wire_bitrate or spec.analysis_bitrate, span),
         "dwell_max_abs_error_counts": dwell, "dwell_truth_max_abs_error_counts": truth,
         "timing_setup": setups, "clean": clean,
+        # the loop fell so far behind that the amplifier's watchdog (or the
+        # controller) stopped the press: the run ended early, the crank braked
+        "crank_stopped": {k: cb.get(k) for k in ("requests", "stopped_pulse", "stopping_angle_deg",
+                                                 "stopping_time_ms")} if stopped else None,
     }
 
 
@@ -384,6 +390,11 @@ def format_speed(e: dict) -> str:
                  f"the press itself (catching up) {m['plant_missed_while_catching_up']}; commands late "
                  f"{m['plant_commands_late']}; pulses whose command came after the next pulse's due time (not its "
                  f"actual send) {m['plant_late_by_timing']}")
+    cs = e.get("crank_stopped")
+    if cs:
+        lines.append(f"  ended early: the clutch-brake stopped the crank after {e['pulses']} pulses (asked by "
+                     f"{', '.join(cs.get('requests') or {})}; {_f(cs.get('stopping_angle_deg'), 2)} deg, "
+                     f"{_f(cs.get('stopping_time_ms'))} ms): the loop fell behind the amplifier's watchdog")
     lag = e.get("plant_send_lag")
     if lag:
         lines.append(f"  plant: pulse due -> SensorFrame sent (us): median {_f(lag['median'])}, p99 {_f(lag['p99'])}, "

@@ -14,11 +14,16 @@ cangen's full speed, sized to fit the receivers' kernel queues
 (net.core.rmem_default): beyond that the kernel drops frames for every
 socket, the control frames too, which is the loss scenario, not this one.
 
-Real time (one cycle at 20 r/min, a 300 µs interrupt period): the run
-completes and the nodes' counts agree with each other and with the bus; the
-misses are measured, not asserted (no timed assertions: the guest of `make
-test-vcan` is emulated, ~30x slower than its host, and cannot keep a 300 µs
-loop).  The figures go to the suite's summary.
+Real time (one cycle at 20 r/min, a 300 µs interrupt period): the run ends
+and the nodes' counts agree with each other and with the bus; the misses are
+measured, not asserted (no timed assertions: the guest of `make test-vcan`
+is emulated, ~30x slower than its host, and cannot keep a 300 µs loop).
+Where the loop cannot keep up, the commands come later than the amplifier's
+20 ms watchdog: it stops, the controller latches servo_fault, and the press
+must then stop its crank (plant/clutch_brake.py) -- so the run either
+completes the cycle or ends early with the crank stopped by the clutch-brake
+and the controller in FAULT; anything else fails.  The figures go to the
+suite's summary.
 """
 
 from __future__ import annotations
@@ -276,23 +281,33 @@ def test_realtime_cycle_completes_and_the_counts_agree(realtime, figures):
     }
     assert s["status"] == "completed", s.get("reason")
     pulses = pl["pulses"]
-    assert pulses == 10000
+    cb = pl["clutch_brake"]
+    figures["realtime_20rpm"]["clutch_brake"] = {k: cb.get(k) for k in ("state", "requests", "stopped_pulse",
+                                                                         "stopping_angle_deg", "stopping_time_ms")}
+    if pulses < 10000:
+        # the loop did not keep real time: the press stopped safely
+        assert cb["state"] == "stopped" and pl["meta"]["stopped_by"].startswith("crank stopped"), cb
+        assert fw["state"] == "FAULT" and "servo_fault" in (fw.get("faults") or {}).get("active", []), fw["faults"]
+    else:
+        assert pulses == 10000 and cb["state"] == "engaged"
     assert not [l for l in realtime.candump_other if "DROP" in l.upper()], realtime.candump_other[:5]
     on_bus_sensor = realtime.frames("candump", SENSOR, dlc=8)
     on_bus_cmd = realtime.frames("candump", COMMAND)
     # The plant published every pulse, every command the firmware sent is on the bus.
-    assert len(on_bus_sensor) == pl["tx"]["SensorFrame"] == pulses
+    # (a cycle publishes one frame per pulse; a stop has published the
+    # frame of the pulse it stood after too)
+    assert len(on_bus_sensor) == pl["tx"]["SensorFrame"] == (pulses if pulses == 10000 else pulses + 1)
     assert len(on_bus_cmd) == fw["tx"].get("ServoCommand", 0)
     # The firmware answered each sensor frame it received once (plus its safe
     # state's own commands, if it faulted while the frames stopped).
-    assert fw["rx"].get("SensorFrame", 0) == fw["ticks"] <= pulses
+    assert fw["rx"].get("SensorFrame", 0) == fw["ticks"] <= pl["tx"]["SensorFrame"]
     assert fw["tx"].get("ServoCommand", 0) == fw["ticks"] + fw.get("safe_commands", 0)
     assert 0 <= fw["deadline_misses"] <= fw["ticks"]
     # The plant's miss counter agrees with its per-pulse record, and it took
     # no more commands than reached it.
     with np.load(realtime.run_dir / "plant" / "trace.npz") as z:
-        cmd = z["command"]
-    assert len(cmd) == pulses
+        cmd = z["command"][z["clutch"] < 3]         # one row per published pulse (then the stand-still)
+    assert len(cmd) == pl["tx"]["SensorFrame"]
     assert pl["missed_deadlines"] == int((cmd == CMD_NONE).sum())
     assert pl["commands"]["taken"] <= pl["rx"].get("ServoCommand", 0) <= len(on_bus_cmd)
     # The rig's logger holds nothing candump did not see (it may have lost
