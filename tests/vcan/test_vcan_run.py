@@ -19,8 +19,9 @@ and the nodes' counts agree with each other and with the bus; the misses are
 measured, not asserted (no timed assertions: the guest of `make test-vcan`
 is emulated, ~30x slower than its host, and cannot keep a 300 µs loop).
 Where the loop cannot keep up, the commands come later than the amplifier's
-20 ms watchdog: it stops, the controller latches servo_fault, and the press
-must then stop its crank (plant/clutch_brake.py) -- so the run either
+20 ms watchdog or the controller's own timeouts: the controller latches a
+fault (servo fault, heartbeat, following error), and the press must then
+stop its crank (plant/clutch_brake.py) -- so the run either
 completes the cycle or ends early with the crank stopped by the clutch-brake
 and the controller in FAULT; anything else fails.  The figures go to the
 suite's summary.
@@ -287,7 +288,8 @@ def test_realtime_cycle_completes_and_the_counts_agree(realtime, figures):
     if pulses < 10000:
         # the loop did not keep real time: the press stopped safely
         assert cb["state"] == "stopped" and pl["meta"]["stopped_by"].startswith("crank stopped"), cb
-        assert fw["state"] == "FAULT" and "servo_fault" in (fw.get("faults") or {}).get("active", []), fw["faults"]
+        # whichever detection came first (servo fault, heartbeat, following error, sensor timeout)
+        assert fw["state"] == "FAULT" and (fw.get("faults") or {}).get("active"), fw["faults"]
     else:
         assert pulses == 10000 and cb["state"] == "engaged"
     assert not [l for l in realtime.candump_other if "DROP" in l.upper()], realtime.candump_other[:5]
