@@ -271,12 +271,7 @@ class PlantNode:
             self.min_crank_rpm = rpm
         elif rpm > self.max_crank_rpm:
             self.max_crank_rpm = rpm
-        tq = abs(p.servo_torque_nm)
-        if tq > self.peak_torque:
-            self.peak_torque = tq
-        sp = abs(p.servo_speed_rad_s)
-        if sp > self.peak_speed:
-            self.peak_speed = sp
+        self._servo_peaks(p)
         if p.forming_force_n > self.peak_force:
             self.peak_force = p.forming_force_n
         if last:
@@ -323,9 +318,13 @@ class PlantNode:
     def _stand_row(self) -> None:
         p = self.plant
         self.trace.record(p, p.last_target_cu if p.last_target_cu is not None else 0, CMD_NONE)
-        tq, sp = abs(p.servo_torque_nm), abs(p.servo_speed_rad_s)
+        self._servo_peaks(p)
+
+    def _servo_peaks(self, p: PressPlant) -> None:
+        tq = abs(p.servo_torque_nm)
         if tq > self.peak_torque:
             self.peak_torque = tq
+        sp = abs(p.servo_speed_rad_s)
         if sp > self.peak_speed:
             self.peak_speed = sp
 
