@@ -98,6 +98,9 @@ def _outcome(o: Outcome) -> str:
     if o.quick_stop_at is not None:
         code = o.plant["amplifier"]["fault_code"]
         parts.append(f"amplifier quick stop (FaultCode {code})")
+    cb = o.invariant.get("clutch_brake") or {}
+    if cb.get("state") == "stopped":
+        parts.append(f"crank stopped ({cb['stopping_angle_deg']:.1f} deg)")
     if not parts:
         return "tolerated" + (f" ({', '.join(o.faults)})" if o.faults else "")
     return "; ".join(parts)
@@ -820,11 +823,19 @@ def process_spoof(seed: int) -> Result:
               "safe_state": fw["state"] == "FAULT",
               "no_spoofed_target_reaches_the_slider": pl["amplifier"]["target_max_cu"] <= img.slider_max_cu,
               "amplifier_refuses_them": pl["commands"]["rejected_range"] > 0, "invariant": inv["ok"]}
+    # command_spoof is a crank-stop fault: the request crosses the bus to the plant's relay
+    cb = pl.get("clutch_brake") or {}
+    checks["crank_stopped_by_the_controllers_request"] = cb.get("state") == "stopped" and \
+        "controller CrankStopRequest" in (cb.get("requests") or {})
+    stop = f"; crank stopped ({cb['stopping_angle_deg']:.1f} deg)" if cb.get("state") == "stopped" else ""
     return Result(name="spoofed ServoCommand (separate processes)", injected=f"valid-E2E commands, target {tgt} cu",
                   mode="lockstep, processes", latency_pulses=lat_pulses, latency_ms=lat_ms,
-                  outcome="safe state: " + ", ".join(fw["faults"]["active"]), invariant=inv["ok"], checks=checks,
+                  outcome="safe state: " + ", ".join(fw["faults"]["active"]) + stop, invariant=inv["ok"],
+                  checks=checks,
                   notes=f"{pl['commands']['rejected_range']} refused by the amplifier's stroke limits; amplifier "
-                        f"targets up to {pl['amplifier']['target_max_cu']} cu",
+                        f"targets up to {pl['amplifier']['target_max_cu']} cu" + (
+                            f"; clutch-brake asked by {', '.join(cb['requests'])}: crank stopped "
+                            f"{cb['stopping_angle_deg']:.2f} deg, {cb['stopping_time_ms']:.1f} ms later" if stop else ""),
                   details={"run_dir": str(run_dir), "invariant": inv})
 
 
