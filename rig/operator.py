@@ -89,6 +89,7 @@ class OperatorStation:
         self.rev: int | None = None
         self.revolutions = 0                         # index pulses seen since the station started
         self.sensor_frames = 0
+        self.last_sensor_t: float | None = None     # monotonic time of the last SensorFrame
         self.acks: list[dict] = []
         self._tag = 0
         listeners = [self._on_frame]
@@ -125,6 +126,7 @@ class OperatorStation:
                 notify = True
             self.k, self.rev = k, rev
             self.sensor_frames += 1
+            self.last_sensor_t = time.monotonic()
             if self._watch_count is not None and k >= self._watch_count:
                 notify = True
         elif aid == 0x181 and len(data) == 8:

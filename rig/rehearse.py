@@ -336,6 +336,26 @@ class Rehearsal:
         self._wait(lambda x: x.revolutions >= r0 + n, max(0.1, t_end - time.monotonic()), f"{n} cycle(s)")
         return f"{n} cycle(s) passed{aligned}, controller {s.state_name()}"
 
+    def step_wait_crank_stop(self, st: Step, o: dict) -> str:
+        """No SensorFrame for ``quiet_s``: the clutch-brake stopped the crank."""
+        s = self.station
+        n0, k0 = s.sensor_frames, s.k
+        end = time.monotonic() + o["timeout_s"]
+        while True:
+            last = s.last_sensor_t
+            now = time.monotonic()
+            if last is not None and now - last >= o["quiet_s"]:
+                break
+            if now >= end:
+                raise StepFailed(f"the crank still turns after {o['timeout_s']:g} s (crank count {s.k}, "
+                                 f"{s.sensor_frames - n0} crank pulses since the step began)")
+            why = self._alive()
+            if why:
+                raise StepFailed(why)
+            time.sleep(0.02)
+        return (f"the crank stands at crank count {s.k} ({s.sensor_frames - n0} crank pulses after count {k0}), "
+                f"controller {s.state_name()}")
+
     def step_set_mode(self, st: Step, o: dict) -> str:
         m = MODE_VALUE[o["mode"]]
         self.station.command("set_mode", m)
@@ -578,6 +598,22 @@ def _time_at(ev: Evidence, pos) -> float:
     return float(ev.sensor_t[min(j, len(ev.sensor_t) - 1)]) if len(ev.sensor_t) else 0.0
 
 
+def _x_crank_stop(e, o, rh, ev, analysis, cycles, by_name, period_s):
+    r = by_name[o["after"]]
+    if r.status != junit.PASSED:
+        return False, f"step '{o['after']}' did not pass ({r.status}): nothing to measure the stop from"
+    stood = next((x for x in rh.results if x.step.kind == "wait_crank_stop"), None)
+    if stood is None or stood.status != junit.PASSED:
+        return False, "the crank was not seen to stand (wait_crank_stop did not pass)"
+    pulses = int((ev.sensor_pos >= r.pos_action).sum())
+    deg = pulses * 360.0 / rh.image.n
+    ok = deg <= o["within_deg"]
+    cb = (analysis.get("plant") or {}).get("clutch_brake") or {} if "plant" in rh.emulates else {}
+    by = f"; the plant's clutch-brake, asked by {', '.join(cb['requests'])}" if cb.get("requests") else ""
+    return ok, (f"the crank pulses ended {pulses} pulses = {deg:.2f} deg after step '{o['after']}' "
+                f"{'<=' if ok else '>'} {o['within_deg']:g} deg{by}")
+
+
 def _x_torque(e, o, rh, ev, analysis, cycles, by_name, period_s):
     bound = o["max_percent_rated"]
     if "plant" in rh.emulates and analysis.get("rehearsal_servo_peak_torque_pct") is not None:
@@ -602,7 +638,7 @@ def _x_misses(e, o, rh, ev, analysis, cycles, by_name, period_s):
 
 
 _EXPECT = {"dwell_accuracy": _x_dwell, "no_fault": _x_no_fault, "fault": _x_fault,
-           "servo_peak_torque": _x_torque, "deadline_misses": _x_misses}
+           "servo_peak_torque": _x_torque, "deadline_misses": _x_misses, "crank_stop": _x_crank_stop}
 
 
 def _slug(s: str) -> str:

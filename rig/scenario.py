@@ -96,6 +96,13 @@ STEPS: dict[str, Map] = {
         "plan": Str(doc="injection plan (bus/inject.py), relative to the scenario file"),
         "timeout_s": _timeout(10.0),
     }, doc="switch on the fault-injection plan of an emulated node"),
+    "wait_crank_stop": Map(fields={
+        **_COMMON,
+        "quiet_s": Num(lo=0.05, hi=60.0, unit="s", optional=True, default=1.0,
+                       doc="no SensorFrame for this long: the crank stands"),
+        "timeout_s": _timeout(60.0),
+    }, doc="wait until the press's clutch-brake has stopped the crank (no more crank pulses); nothing turns "
+           "after it, so only stop/fault_reset may follow"),
     "stop": Map(fields={**_COMMON, "expect_state": Str(choices=STATES, optional=True, default=None),
                         "timeout_s": _timeout(10.0)},
                 doc="Stop; expects ARMED (from RUNNING) or FAULT (from ARMED), or expect_state"),
@@ -116,6 +123,10 @@ EXPECTATIONS: dict[str, Map] = {
         "after": Str(doc="the step from whose action the time runs"),
         "within_ms": Num(lo=0.001, hi=3_600_000.0, unit="ms"),
     }, doc="the fault's flag appears in ControllerStatus within the time (press time)"),
+    "crank_stop": Map(fields={
+        "after": Str(doc="the step from whose action the angle runs"),
+        "within_deg": Num(lo=0.001, hi=3600.0, unit="deg"),
+    }, doc="the crank pulses end (the clutch-brake stopped the crank) within this crank angle after the step"),
     "servo_peak_torque": Map(fields={
         "max_percent_rated": Num(lo=0.0, hi=10000.0, unit="% of rated"),
     }, doc="peak servo torque of the rehearsal below the bound"),
@@ -367,6 +378,12 @@ def _check_feasible(sc: Scenario, lines: _Lines, fail) -> None:
                 fail(at(st), f"{st.label}: from_count", "the fixed gains have no from_count (segments only)")
             if o["segment"] == 0 and o["from_count"] not in (None, 0):
                 fail(at(st), f"{st.label}: from_count", f"{o['from_count']}: segment 0 starts at the index (0)")
+    stood = next((s for s in sc.steps if s.kind == "wait_crank_stop"), None)
+    if stood is not None:
+        for st in sc.steps[stood.index:]:
+            if st.kind not in ("stop", "fault_reset"):
+                fail(at(st), st.label, f"follows {stood.label}: the crank stands, so only 'stop' or 'fault_reset' "
+                                       "can follow")
     runs = [s for s in sc.steps if s.kind == "run"]
     expected_faults = [e for e in sc.expect if e.kind == "fault"]
     for e in sc.expect:
@@ -389,6 +406,13 @@ def _check_feasible(sc: Scenario, lines: _Lines, fail) -> None:
             if o["skip_cycles"] >= total:
                 fail(path + ("skip_cycles",), f"{e.label}: skip_cycles",
                      f"{o['skip_cycles']} is not below the {total} cycle(s) run: nothing would be measured")
+        elif e.kind == "crank_stop":
+            st = sc.step(o["after"])
+            if st is None:
+                fail(path + ("after",), f"{e.label}: after", f"{o['after']!r} is not a step of this scenario "
+                                                             f"(steps: {', '.join(s.name for s in sc.steps)})")
+            if stood is None or stood.index < st.index:
+                fail(path, e.label, f"needs a 'wait_crank_stop' step after {st.label}")
         elif e.kind == "no_fault" and expected_faults:
             fail(path, e.label, f"contradicts {expected_faults[0].label}, which expects a fault")
         elif e.kind == "fault":
@@ -396,6 +420,7 @@ def _check_feasible(sc: Scenario, lines: _Lines, fail) -> None:
             if st is None:
                 fail(path + ("after",), f"{e.label}: after", f"{o['after']!r} is not a step of this scenario "
                                                              f"(steps: {', '.join(s.name for s in sc.steps)})")
-            if not any(s.index >= st.index for s in runs) and st.kind != "run":
+            if not any(s.index >= st.index for s in sc.steps if s.kind in ("run", "wait_crank_stop")) \
+                    and st.kind != "run":
                 fail(path + ("after",), f"{e.label}: after", f"no 'run' step follows {st.label}: the press is "
                                                              "not watched after it")

@@ -56,6 +56,10 @@ BAD = [
      r":4: step 3 'run' \(a\): step name 'a' is used twice"),
     ("steps:\n  - bring_up\n  - run: {cycles: 1}\nexpect:\n  - servo_peak_torque: {max_percent_rated: -3}\n",
      r":5: expect 1 'servo_peak_torque': max_percent_rated: -3 is out of range"),
+    ("steps:\n  - bring_up\n  - wait_crank_stop\n  - run: {cycles: 1}\n",
+     r":4: step 3 'run': follows step 2 'wait_crank_stop': the crank stands"),
+    ("steps:\n  - bring_up\n  - run: {cycles: 1, name: a}\nexpect:\n  - crank_stop: {after: a, within_deg: 15}\n",
+     r":5: expect 1 'crank_stop': needs a 'wait_crank_stop' step after step 2 'run' \(a\)"),
     ("mode: fast\nsteps: [bring_up]\n", r":1: mode: 'fast' is not allowed \(allowed: lockstep, realtime\)"),
     ("steps:\n  - bring_up\n  -  [unclosed\n", r":4: not valid YAML"),
     ("steps:\n  - bring_up\nexpected: []\n", r":3: expected: unknown key"),
@@ -91,8 +95,9 @@ def test_shipped_scenarios_validate(path):
     assert sc.steps[0].kind == "bring_up" and sc.expect
 
 
-def test_three_scenarios_are_shipped():
-    assert {p.stem for p in SCENARIOS} >= {"sheet_forging_readiness", "encoder_loss_drill", "gain_change"}
+def test_four_scenarios_are_shipped():
+    assert {p.stem for p in SCENARIOS} >= {"sheet_forging_readiness", "encoder_loss_drill", "gain_change",
+                                           "spoof_drill"}
 
 
 # -- the shipped scenarios against the emulated nodes -----------------------------------
@@ -143,6 +148,19 @@ def test_encoder_loss_drill_injected_in_the_plant(shipped):
     assert s["rehearsal"]["injections"][0]["node"] == "plant"
     fw = json.loads((run_dir / "firmware" / "summary.json").read_text())
     assert fw["faults"]["latch_counts"] == {"sensor_plausibility": 1}   # one latch, recovered by FaultReset
+
+
+@pytest.mark.slow
+def test_spoof_drill_stops_the_crank(shipped):
+    """Both channels drop the clutch-brake; the crank stands, the run ends there."""
+    run_dir, s, _ = shipped["spoof_drill"]
+    pl = json.loads((run_dir / "plant" / "summary.json").read_text())
+    cb = pl["clutch_brake"]
+    assert cb["state"] == "stopped" and cb["stopping_angle_deg"] < 10.0
+    assert "controller CrankStopRequest" in cb["requests"] and any(r.startswith("amplifier") for r in cb["requests"])
+    assert pl["meta"]["stopped_by"].startswith("crank stopped")
+    fw = json.loads((run_dir / "firmware" / "summary.json").read_text())
+    assert fw["state"] == "FAULT" and "command_spoof" in fw["faults"]["active"]
 
 
 @pytest.mark.slow
