@@ -253,7 +253,7 @@ class PressPlant:
         t0, w0 = self.t, self.crank.omega
         cb = self.clutch
         amp = self.amp
-        if cb.p.stop_on_amplifier_alarm and (amp.fault or amp.mode == QUICK_STOP) and cb.state != 3:
+        if cb.p.stop_on_amplifier_alarm and (amp.fault or amp.mode == QUICK_STOP):
             cb.request(t0, self.pulse, self.crank_speed_rpm,
                        f"amplifier alarm (FaultCode {amp.fault})" if amp.fault else "amplifier quick stop")
         fp = P.frame
