@@ -59,7 +59,7 @@ from dataclasses import dataclass, replace
 
 from .amplifier import DISABLED, ENABLED, QUICK_STOP, Amplifier, AmplifierParams
 from .ballscrew import ScrewParams, ScrewSlider
-from .clutch_brake import ClutchBrake, ClutchBrakeParams
+from .clutch_brake import ENGAGED, RESPONDING, STOPPED, ClutchBrake, ClutchBrakeParams
 from .crank_drive import CrankDrive, CrankDriveParams
 from .forming import Workpiece, WorkpieceParams
 from .frame import FrameParams, crank_load_torque, slider_force
@@ -247,19 +247,22 @@ class PressPlant:
         before the next pulse edge (no edge, no reading: ``crank_stopped``;
         from then on ``stand(dt)`` moves time)."""
         P = self.params
-        if self.clutch.stopped:
-            return None
-        # 2. crank (and first the safety relay: the amplifier's alarm)
-        t0, w0 = self.t, self.crank.omega
         cb = self.clutch
+        state = cb.state
+        t0, w0 = self.t, self.crank.omega
+        if state == STOPPED:
+            return None
+        # 2. first the safety relay: the amplifier's alarm drops the clutch-brake
+        # (recorded as a channel that asked also when the stop is under way)
         amp = self.amp
-        if cb.p.stop_on_amplifier_alarm and (amp.fault or amp.mode == QUICK_STOP):
+        if (amp.fault or amp.mode == QUICK_STOP) and cb.p.stop_on_amplifier_alarm:
             cb.request(t0, self.pulse, self.crank_speed_rpm,
                        f"amplifier alarm (FaultCode {amp.fault})" if amp.fault else "amplifier quick stop")
-        fp = P.frame
-        tl = crank_load_torque(fp, self.forming_force_n, self.dy_dtheta)
+            state = cb.state
+        # 2. crank
+        tl = crank_load_torque(P.frame, self.forming_force_n, self.dy_dtheta)
         stand = None
-        if cb.coupled and not cb.release_due(t0):
+        if state == ENGAGED or (state == RESPONDING and not cb.release_due(t0)):
             t1 = t0 + self.crank.advance_angle(self.dtheta, tl)
         else:
             cp = cb.p
@@ -267,7 +270,12 @@ class PressPlant:
                                                         cp.loss_nms)
             t1 = t0 + dt
         # 3-4. servo samples up to t1, partial step to the pulse
-        self._servo_to(t1, t0, self.dy_dtheta * w0)
+        if P.ideal_servo:
+            self._ideal_samples(t1, t0, self.y_rigid, self.slider_mm, self.dy_dtheta * w0, self.dy_ds)
+        elif self.fast:
+            self._samples_fast(t1, t0, self.y_rigid, self.slider_mm, self.dy_dtheta * w0, self.dy_ds)
+        else:
+            self._samples(t1, t0, self.y_rigid, self.slider_mm, self.dy_dtheta * w0, self.dy_ds)
         self.t = t1
         if stand is not None:
             # the crank stands a fraction of a pulse past this edge: the
