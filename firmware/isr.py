@@ -244,6 +244,18 @@ class Isr:
         open (a later stage before that replaces it)."""
         self.shadow = shadow
 
+    def retract_step(self, up: int, steps: int) -> int:
+        """The FAULT retract: from ``up`` towards ``retract_cu`` by at most
+        ``steps`` slider-rate steps (int32: both ends are inside the soft
+        limits, so no sum leaves them)."""
+        goal = self.retract_cu
+        lim = self.rate * steps
+        if goal - up > lim:
+            return up + lim
+        if up - goal > lim:
+            return up - lim
+        return goal
+
     def safe_command(self, steps: int):
         """The FAULT safe state without a sensor frame (the node's timer when
         frames stop): the target moves ``steps`` slider-rate steps towards
@@ -251,16 +263,7 @@ class Isr:
         echoing the last crank count used.  Returns the ServoCommand payload
         (the mailbox, as on_sensor_frame); no telemetry record (no tick)."""
         up = self.up_prev if self.up_valid else (self.servo_actual if self.servo_actual_valid else self.retract_cu)
-        target = up
-        if self.retract:
-            goal = self.retract_cu
-            lim = self.rate * steps
-            if goal - up > lim:
-                target = up + lim
-            elif up - goal > lim:
-                target = up - lim
-            else:
-                target = goal
+        target = self.retract_step(up, steps) if self.retract else up
         self.up_prev = target
         self.up_valid = True
         out = self.tx
@@ -440,14 +443,7 @@ class Isr:
             if state == FAULT:
                 qs = self.quick_stop
                 if self.retract:                # towards retract_cu, inside the soft limits
-                    goal = self.retract_cu
-                    lim = self.rate
-                    if goal - up_prev > lim:
-                        target = up_prev + lim
-                    elif up_prev - goal > lim:
-                        target = up_prev - lim
-                    else:
-                        target = goal
+                    target = self.retract_step(up_prev, 1)
         else:                                   # INIT: disabled, target where the servo is
             enable = 0
             if self.servo_actual_valid:
