@@ -1,0 +1,520 @@
+/* fw_isr.c -- the interrupt service routine, one call per crank pulse (C
+ * port of firmware/isr.py; the steps, their order and every comparison are
+ * isr.py's, which is the reference: tests/firmware/test_c_isr.py compares
+ * outputs and state field for field).
+ *
+ * 1. SensorFrame: E2E check (fw_e2e.c), unpack with the code cantools
+ *    generates from config/press.dbc (press.h, built at build time), the E2E
+ *    window, plausibility (EncoderFault, k range, crank-count step, encoder
+ *    jump), crank-period EMA.
+ * 2. Table look-up: r(k), u_c(k), g(k) read in place from the verified
+ *    image; w(k) (window / segment) from the active bank.
+ * 3. e(k) = r - y (SATURATE); PID (fw_pid.c) when RUNNING in a closed mode
+ *    inside the window, else fade; shadow swap and mode change at an open
+ *    tick; corr = u*g / 2**(32+S), RHAZ, SATURATE; following error.
+ * 4. Slider target per state: rate limit (per crank pulse elapsed), soft
+ *    limits (latch SoftLimit), safe state, retract; the start interlock;
+ *    anti-windup feedback.
+ * 5. ServoCommand: pack (generated code), E2E protect.
+ * 6. One telemetry record of 20 int32 into the ring.
+ *
+ * Q formats: counts, cu, us Q0; gains and PID terms Q16; g(k) Q16.16.
+ * Every intermediate that Python computes unbounded is an int64 here
+ * (products, sums before a clamp); stored values are int32 (proved by the
+ * clamps, as in isr.py).  Time stamps wrap (uint32 differences).
+ */
+#include <string.h>
+
+#include "fw_isr.h"
+#include "fw_fixed.h"
+#include "press.h"
+
+#if defined(__BYTE_ORDER__) && (__BYTE_ORDER__ != __ORDER_LITTLE_ENDIAN__)
+#error "the table image and the telemetry record are little endian; this port reads them in place"
+#endif
+
+/* telemetry flags (telemetry.py) */
+#define F_LOOP (1 << 5)
+#define F_SLIDER_RATE (1 << 6)
+#define F_SOFT_MAX (1 << 7)
+#define F_SOFT_MIN (1 << 8)
+#define F_USED (1 << 9)
+#define F_ENABLE (1 << 10)
+#define F_QUICKSTOP (1 << 11)
+
+#define IMG_HEADER 128
+
+static int32_t rd32(const uint8_t *p)
+{
+    int32_t v;
+    memcpy(&v, p, 4);
+    return v;
+}
+
+static uint32_t rdu32(const uint8_t *p)
+{
+    uint32_t v;
+    memcpy(&v, p, 4);
+    return v;
+}
+
+/* -- image ---------------------------------------------------------------- */
+
+/* CRC-32 (zlib / IEEE 802.3, reflected, poly 0xEDB88320), bitwise: run once
+ * at load, not in the interrupt. */
+static uint32_t crc32_ieee(const uint8_t *p, uint32_t len)
+{
+    uint32_t c = 0xFFFFFFFFu, i;
+    int32_t j;
+    for (i = 0; i < len; i++) {
+        c ^= p[i];
+        for (j = 0; j < 8; j++)
+            c = (c & 1u) ? (c >> 1) ^ 0xEDB88320u : c >> 1;
+    }
+    return c ^ 0xFFFFFFFFu;
+}
+
+int32_t fw_image_check(const uint8_t *blob, int32_t len)
+{
+    uint32_t n;
+    uint64_t want;
+    if (blob == NULL || len < IMG_HEADER + 4)
+        return FW_IMG_SHORT;
+    if (crc32_ieee(blob, (uint32_t)len - 4u) != rdu32(blob + len - 4))
+        return FW_IMG_CRC;
+    if (memcmp(blob, "HPTI", 4) != 0)
+        return FW_IMG_MAGIC;
+    if ((blob[4] | (blob[5] << 8)) != 1)
+        return FW_IMG_VERSION;
+    if ((blob[6] | (blob[7] << 8)) != IMG_HEADER)
+        return FW_IMG_HEADER;
+    n = rdu32(blob + 8);
+    want = (uint64_t)IMG_HEADER + 12u * (uint64_t)n + 4u;
+    if ((uint64_t)(uint32_t)len != want)
+        return FW_IMG_SIZE;
+    if (blob[56] != 0 || blob[57] != 0 || blob[58] != 16)
+        return FW_IMG_QFORMAT;
+    if (!(rdu32(blob + 12) < n))
+        return FW_IMG_INDEX;
+    if (!(rd32(blob + 32) < rd32(blob + 36)))
+        return FW_IMG_LIMITS;
+    return FW_IMG_OK;
+}
+
+/* r(k), u_c(k), g(k) of a verified image (k < n). */
+#define IMG_REF(isr, k) rd32((isr)->image + IMG_HEADER + 4 * (k))
+#define IMG_UC(isr, k) rd32((isr)->image + IMG_HEADER + 4 * ((isr)->n + (k)))
+#define IMG_GAIN(isr, k) rd32((isr)->image + IMG_HEADER + 4 * (2 * (isr)->n + (k)))
+
+/* retract_target: the u_c extreme that raises the punch (min u_c when most
+ * g < 0, else max), clamped into the soft limits. */
+static int32_t retract_target(const struct fw_isr *isr)
+{
+    int32_t k, neg = 0, lo = INT32_MAX, hi = INT32_MIN, t;
+    for (k = 0; k < isr->n; k++) {
+        int32_t uc = IMG_UC(isr, k);
+        if (IMG_GAIN(isr, k) < 0)
+            neg++;
+        if (uc < lo)
+            lo = uc;
+        if (uc > hi)
+            hi = uc;
+    }
+    t = (2 * (int64_t)neg >= isr->n) ? lo : hi;
+    return fw_clamp(t, isr->smin, isr->smax);
+}
+
+/* -- parameter banks -------------------------------------------------------- */
+
+/* gain_tables + segment_table + window_table of isr.py into a bank. */
+static int32_t build_bank(const struct fw_isr *isr, struct fw_bank *b, const struct fw_params *p)
+{
+    int32_t m, j, k, nseg, nk;
+    uint32_t a = 0, z = 0;
+    if (p->n_segments < 1 || p->n_segments > FW_MAX_SEGMENTS)
+        return -1;
+    for (m = 0; m < FW_N_MODES; m++) {
+        nseg = m == FW_MODE_PIECEWISE ? p->n_segments : 1;
+        for (j = 0; j < FW_MAX_SEGMENTS; j++) {
+            const struct fw_gains *s = m == FW_MODE_PIECEWISE ? &p->segments[j] : &p->fixed;
+            struct fw_gains *g = &b->gains[m][j];
+            if (j >= nseg) {
+                g->from_count = g->kp = g->ki = g->kd = g->eps = 0;
+                continue;
+            }
+            g->from_count = s->from_count;
+            g->kp = s->kp;
+            g->ki = (m == FW_MODE_PID || m == FW_MODE_PIECEWISE) ? s->ki : 0;
+            g->kd = (m == FW_MODE_PD || m == FW_MODE_PID || m == FW_MODE_PIECEWISE) ? s->kd : 0;
+            g->eps = s->eps;
+        }
+    }
+    if (isr->image_ok) {
+        a = rdu32(isr->image + 48);
+        z = rdu32(isr->image + 52);
+    }
+    nk = isr->n < FW_SEG_TABLE ? isr->n : FW_SEG_TABLE;
+    j = 0;
+    for (k = 0; k < FW_SEG_TABLE; k++) {
+        int32_t in;
+        while (j + 1 < p->n_segments && k >= p->segments[j + 1].from_count)
+            j++;
+        if (k >= nk || !isr->image_ok)
+            in = 0;
+        else if (p->pid_always)
+            in = 1;
+        else if (a <= z)
+            in = a <= (uint32_t)k && (uint32_t)k <= z;
+        else
+            in = (uint32_t)k >= a || (uint32_t)k <= z;
+        b->w[k] = (uint8_t)(in ? j + 1 : 0);
+    }
+    return 0;
+}
+
+void fw_set_mode(struct fw_isr *isr, int32_t mode)
+{
+    isr->mode = mode;
+}
+
+int32_t fw_stage(struct fw_isr *isr, const struct fw_params *params)
+{
+    isr->shadow_pending = 0;
+    if (build_bank(isr, &isr->banks[!isr->bank], params) != 0)
+        return -1;
+    isr->shadow_pending = 1;
+    return 0;
+}
+
+/* -- make_controller ---------------------------------------------------------- */
+
+int32_t fw_init(struct fw_isr *isr, const uint8_t *image, int32_t image_len, const struct fw_params *p,
+                int32_t *ring_buf, int32_t ring_records)
+{
+    int32_t res = image == NULL ? FW_IMG_SHORT : fw_image_check(image, image_len);
+    struct fw_sup *s = &isr->sup;
+    int32_t i;
+    memset(isr, 0, sizeof *isr);
+    isr->ring.buf = ring_buf;
+    isr->ring.capacity = ring_records;
+    isr->image_ok = res == FW_IMG_OK;
+    isr->image = isr->image_ok ? image : NULL;
+    isr->n = isr->image_ok ? (int32_t)rdu32(image + 8) : 1;
+    if (isr->image_ok) {
+        isr->smin = rd32(image + 32);
+        isr->smax = rd32(image + 36);
+    } else {
+        isr->smin = INT32_MIN;
+        isr->smax = INT32_MAX;
+    }
+    /* faults + supervisor */
+    fw_faults_clear(&isr->faults);
+    for (i = 0; i < FW_N_FAULTS; i++)
+        isr->faults.count[i] = 0;
+    s->state = FW_INIT;
+    s->image_ok = isr->image_ok;
+    s->auto_pending = p->auto_start ? 1 : 0;
+    s->mode_request = -1;
+    s->hb_nmt = -1;
+    s->hb_timeout_us = p->servo_hb_timeout_us;
+    s->timeout_pulses = p->timeout_pulses;
+    s->timeout_max_us = p->timeout_max_us;
+    s->last_k = -1;
+    if (!isr->image_ok)
+        fw_sup_latch(isr, FW_F_BAD_IMAGE, -1, 0);
+    /* the ISR */
+    isr->pid_always = p->pid_always;
+    if (build_bank(isr, &isr->banks[0], p) != 0)
+        return -1;
+    isr->rate = p->slider_rate_cu;
+    isr->shift = 32 + p->output_shift;
+    isr->jump = p->jump_counts;
+    isr->ferr_limit = p->ferr_limit;
+    isr->ferr_time_us = p->ferr_time_us;
+    isr->e2e_mask = (p->e2e_window >= 32) ? 0xFFFFFFFFu : ((1u << p->e2e_window) - 1u);
+    isr->e2e_max = p->e2e_max_errors;
+    isr->armed_hold = p->armed_hold ? 1 : 0;
+    isr->quick_stop = p->safe_quick_stop ? 1 : 0;
+    isr->retract = (p->safe_retract && isr->image_ok) ? 1 : 0;
+    isr->retract_cu = isr->image_ok ? retract_target(isr) : 0;
+    fw_pid_init(&isr->pid, p->u_limit, p->du_limit);
+    fw_set_mode(isr, p->mode);
+    fw_e2e_rx_init(&isr->rx, p->sensor_data_id, PRESS_SENSOR_FRAME_LENGTH, p->e2e_max_delta);
+    fw_e2e_tx_init(&isr->txp, p->command_data_id, PRESS_SERVO_COMMAND_LENGTH);
+    return res;
+}
+
+/* -- the interrupt ---------------------------------------------------------------- */
+
+int32_t fw_retract_step(const struct fw_isr *isr, int32_t up, int32_t steps)
+{
+    int64_t goal = isr->retract_cu;
+    int64_t lim = (int64_t)isr->rate * steps;
+    if (goal - up > lim)
+        return (int32_t)(up + lim);
+    if ((int64_t)up - goal > lim)
+        return (int32_t)(up - lim);
+    return (int32_t)goal;
+}
+
+static const uint8_t *send(struct fw_isr *isr, int32_t enable, int32_t qs, int32_t k, int32_t target)
+{
+    struct press_servo_command_t cmd;
+    cmd.command_crc = 0;
+    cmd.command_alive = 0;
+    cmd.enable = (uint8_t)enable;
+    cmd.quick_stop = (uint8_t)qs;
+    cmd.crank_count_echo = (uint16_t)k;
+    cmd.target_position = target;
+    (void)press_servo_command_pack(isr->tx, &cmd, sizeof isr->tx);
+    (void)fw_e2e_protect(&isr->txp, isr->tx, PRESS_SERVO_COMMAND_LENGTH);
+    return isr->tx;
+}
+
+const uint8_t *fw_safe_command(struct fw_isr *isr, int32_t steps)
+{
+    int32_t up, target;
+    if (isr->up_valid)
+        up = isr->up_prev;
+    else
+        up = isr->servo_actual_valid ? isr->servo_actual : isr->retract_cu;
+    target = isr->retract ? fw_retract_step(isr, up, steps) : up;
+    isr->up_prev = target;
+    isr->up_valid = 1;
+    return send(isr, 1, isr->quick_stop, isr->k_prev, target);
+}
+
+void fw_on_servo_position(struct fw_isr *isr, int32_t actual_cu)
+{
+    isr->servo_actual = actual_cu;
+    isr->servo_actual_valid = 1;
+}
+
+const uint8_t *fw_on_sensor_frame(struct fw_isr *isr, const uint8_t *data, int32_t len, int32_t now_us)
+{
+    struct fw_sup *sup = &isr->sup;
+    struct fw_pid *pid = &isr->pid;
+    struct press_sensor_frame_t sf;
+    int32_t status, enc_fault, k, y, used, dk, flags, state, up_prev;
+    int32_t r, uc, g, e, corr, seg, u, enable, qs, ext, target;
+    int32_t *rec;
+    uint32_t hist;
+
+    status = fw_e2e_check(&isr->rx, data, len);
+    if (len != PRESS_SENSOR_FRAME_LENGTH || press_sensor_frame_unpack(&sf, data, (size_t)len) != 0)
+        return NULL;                            /* Python: the codec raises ValueError here */
+    enc_fault = sf.encoder_fault;
+    k = sf.crank_count;
+    y = sf.linear_count;
+    used = status <= FW_E2E_OK_SOME_LOST;
+    hist = ((isr->e2e_hist << 1) | (used ? 0u : 1u)) & isr->e2e_mask;
+    isr->e2e_hist = hist;
+    if (hist && fw_popcount32(hist) > isr->e2e_max)
+        fw_sup_latch(isr, FW_F_E2E, k, now_us);
+    /* 1. plausibility */
+    dk = 1;
+    flags = 0;
+    if (used) {
+        if (!isr->image_ok) {
+            used = 0;
+        } else if (enc_fault || k >= isr->n) {
+            fw_sup_latch(isr, FW_F_SENSOR_PLAUSIBILITY, k, now_us);
+            used = 0;
+            isr->have_prev = 0;
+        } else if (isr->have_prev) {
+            dk = k - isr->k_prev;
+            if (dk < 0)
+                dk += isr->n;
+            if (dk != 1 && (status == FW_E2E_OK || dk < 1 || dk > 15)) {
+                fw_sup_latch(isr, FW_F_SENSOR_PLAUSIBILITY, k, now_us);
+                used = 0;
+            } else {
+                int32_t dky = k - isr->ky_prev;
+                int64_t dy, bound;
+                if (dky <= 0)
+                    dky += isr->n;
+                dy = (int64_t)y - isr->y_prev;
+                bound = (int64_t)isr->jump * dky;
+                if (dy > bound || -dy > bound) {
+                    fw_sup_latch(isr, FW_F_ENCODER_JUMP, k, now_us);
+                    used = 0;
+                    isr->k_prev = k;
+                    isr->last_arrival = now_us;
+                } else if (dk == 1) {
+                    uint32_t dt = (uint32_t)now_us - (uint32_t)isr->last_arrival;
+                    if (0u < dt && dt <= (uint32_t)INT32_MAX) {
+                        int32_t p = sup->period_us;
+                        /* EMA weight 1/8, floor shift (Python >>) */
+                        sup->period_us = p == 0 ? (int32_t)dt
+                                                : (int32_t)(p + fw_asr64((int64_t)dt - p, 3));
+                    }
+                }
+            }
+        }
+        if (used) {
+            isr->k_prev = k;
+            isr->ky_prev = k;
+            isr->y_prev = y;
+            isr->last_arrival = now_us;
+            sup->sensor_last_us = now_us;
+            sup->last_k = k;
+            if (!isr->have_prev) {
+                isr->have_prev = 1;
+                sup->sensor_seen = 1;
+            }
+            flags = F_USED;
+        }
+    }
+    state = sup->state;
+    up_prev = isr->up_prev;
+    /* 2.-3. table look-up, error, PID, correction */
+    r = uc = g = e = corr = seg = 0;
+    if (used && isr->image_ok) {
+        const struct fw_bank *bank = &isr->banks[isr->bank];
+        int32_t w = bank->w[k];
+        r = IMG_REF(isr, k);
+        uc = IMG_UC(isr, k);
+        g = IMG_GAIN(isr, k);
+        e = fw_sub_sat(r, y);
+        isr->last_e = e;
+        if (w && state == FW_RUNNING && isr->mode != FW_MODE_OPEN) {
+            const struct fw_gains *gs;
+            if (isr->mode == FW_MODE_PIECEWISE)
+                seg = w - 1;
+            if (!isr->loop_was_on) {
+                fw_pid_start(pid, e);
+                isr->loop_was_on = 1;
+            }
+            gs = &bank->gains[isr->mode][seg];
+            u = fw_pid_step(pid, e, gs->kp, gs->ki, gs->kd, gs->eps, isr->ext_sat);
+            flags |= pid->flags | F_LOOP;
+        } else {
+            isr->loop_was_on = 0;
+            u = fw_pid_fade(pid);
+            if (isr->shadow_pending) {
+                /* parameter change: swap the shadow bank in (loop open) */
+                isr->bank = !isr->bank;
+                isr->shadow_pending = 0;
+                isr->param_swaps = (int32_t)(((uint32_t)isr->param_swaps + 1u) & (uint32_t)INT32_MAX);
+            }
+            if (sup->mode_request >= 0) {
+                fw_set_mode(isr, sup->mode_request);
+                sup->mode_request = -1;
+            }
+        }
+        if (u) {
+            /* corr = u*g / 2**(32+S), RHAZ, SATURATE (|u*g| < 2**62) */
+            corr = fw_shr_sat((int64_t)u * g, isr->shift);
+        }
+        /* following error (RUNNING only) */
+        if (state == FW_RUNNING && ((int64_t)e > isr->ferr_limit || -(int64_t)e > isr->ferr_limit)) {
+            if (!isr->ferr_on) {
+                isr->ferr_on = 1;
+                isr->ferr_t0 = now_us;
+            } else if ((uint32_t)now_us - (uint32_t)isr->ferr_t0 > (uint32_t)isr->ferr_time_us) {
+                fw_sup_latch(isr, FW_F_FOLLOWING_ERROR, k, now_us);
+                state = sup->state;
+            }
+        } else if (isr->ferr_on) {
+            isr->ferr_on = 0;
+        }
+    }
+    /* 4. the slider target */
+    if (!isr->up_valid)
+        up_prev = isr->servo_actual_valid ? isr->servo_actual : uc;
+    enable = 1;
+    qs = 0;
+    ext = 0;
+    if (state == FW_RUNNING || (state == FW_ARMED && (!isr->armed_hold || sup->start_pending))) {
+        int64_t t, lim;
+        if (used)
+            t = (int64_t)uc + corr;
+        else
+            t = up_prev;
+        t = fw_sat32(t);
+        lim = (int64_t)isr->rate * dk;
+        if (t - up_prev > lim) {
+            t = up_prev + lim;
+            flags |= F_SLIDER_RATE;
+            ext = 1;
+        } else if ((int64_t)up_prev - t > lim) {
+            t = up_prev - lim;
+            flags |= F_SLIDER_RATE;
+            ext = -1;
+        }
+        if (t > isr->smax) {
+            t = isr->smax;
+            flags |= F_SOFT_MAX;
+            ext = 1;
+            fw_sup_latch(isr, FW_F_SOFT_LIMIT, k, now_us);
+        } else if (t < isr->smin) {
+            t = isr->smin;
+            flags |= F_SOFT_MIN;
+            ext = -1;
+            fw_sup_latch(isr, FW_F_SOFT_LIMIT, k, now_us);
+        }
+        target = (int32_t)t;                    /* inside smin..smax */
+        if (sup->state == FW_FAULT) {
+            if (!(flags & (F_SOFT_MAX | F_SOFT_MIN)))
+                target = up_prev;
+            qs = isr->quick_stop;
+            ext = 0;
+        }
+    } else if (state == FW_ARMED || state == FW_FAULT) {
+        target = up_prev;
+        if (state == FW_FAULT) {
+            qs = isr->quick_stop;
+            if (isr->retract)
+                target = fw_retract_step(isr, up_prev, 1);
+        }
+    } else {
+        enable = 0;
+        if (isr->servo_actual_valid)
+            target = isr->servo_actual;
+        else if (used && isr->image_ok)
+            target = uc;
+        else
+            target = up_prev;
+    }
+    /* start interlock */
+    if (state == FW_ARMED && sup->start_pending && used && isr->image_ok && !(flags & F_SLIDER_RATE)
+        && (int64_t)-isr->ferr_limit <= e && e <= isr->ferr_limit)
+        fw_sup_go_running(isr);
+    isr->ext_sat = g < 0 ? -ext : ext;
+    isr->up_prev = target;
+    isr->up_valid = 1;
+    if (enable)
+        flags |= F_ENABLE;
+    if (qs)
+        flags |= F_QUICKSTOP;
+    /* 5. the answer */
+    send(isr, enable, qs, k, target);
+    /* 6. telemetry */
+    if (isr->ring.buf != NULL && isr->ring.capacity > 0) {
+        rec = isr->ring.buf + (size_t)isr->ring.head * FW_RECORD_FIELDS;
+        rec[0] = isr->seq;
+        rec[1] = now_us;
+        rec[2] = k;
+        rec[3] = r;
+        rec[4] = y;
+        rec[5] = e;
+        rec[6] = pid->p;
+        rec[7] = pid->i;
+        rec[8] = pid->d;
+        rec[9] = pid->u;
+        rec[10] = corr;
+        rec[11] = uc;
+        rec[12] = target;
+        rec[13] = flags;
+        rec[14] = sup->state | (isr->mode << 4) | (seg << 8);
+        rec[15] = (int32_t)isr->faults.flags;
+        rec[16] = status;
+        rec[17] = 0;
+        rec[18] = 0;
+        rec[19] = sup->period_us;
+        isr->ring.head = isr->ring.head + 1 == isr->ring.capacity ? 0 : isr->ring.head + 1;
+        isr->ring.written = (int32_t)(((uint32_t)isr->ring.written + 1u) & 0x7FFFFFFFu);
+    }
+    isr->seq = isr->seq < INT32_MAX ? isr->seq + 1 : 0;
+    return isr->tx;
+}
