@@ -518,9 +518,11 @@ def image_check(blob: bytes, variant: str | None = None) -> int:
 
 # -- state, either implementation -----------------------------------------------
 
-def snapshot(isr) -> dict:
+def snapshot(isr, *, tables: bool = True) -> dict:
     """Every state field of a Python Isr or a CIsr, as plain ints and lists
-    under the Python names (booleans as 0/1, None as -1)."""
+    under the Python names (booleans as 0/1, None as -1); ``tables`` adds
+    the per-crank-count window/segment table and the gains (what a
+    parameter swap changes)."""
     def iv(v):
         if v is None:
             return -1
@@ -544,15 +546,15 @@ def snapshot(isr) -> dict:
     out["e2e.no_new"] = chk.no_new
     out["e2e.lost"] = chk.lost
     out["e2e.counts"] = list(chk.counts)
-    if isinstance(isr, CIsr):
-        out["e2e.tx_counter"] = isr._txp_counter.value
-        out["shadow"] = 0 if isr.shadow is None else 1
-        out["tab.w"] = isr.window_segments() if isr.image_ok else b""
-    else:
-        out["e2e.tx_counter"] = isr.protect.__self__.counter
-        out["shadow"] = 0 if isr.shadow is None else 1
-        out["tab.w"] = bytes(t[3] for t in isr.tab[:16384]) if isr.image_ok else b""
-    out["gains"] = [tuple(g) for g in isr.gains]
+    c = isinstance(isr, CIsr)
+    out["e2e.tx_counter"] = isr._txp_counter.value if c else isr.protect.__self__.counter
+    out["shadow"] = 0 if isr.shadow is None else 1
+    if tables:
+        if c:
+            out["tab.w"] = isr.window_segments() if isr.image_ok else b""
+        else:
+            out["tab.w"] = bytes(t[3] for t in isr.tab[:16384]) if isr.image_ok else b""
+        out["gains"] = [tuple(g) for g in isr.gains]
     out["ring.head"] = isr.ring.head
     out["ring.written"] = isr.ring.written
     return out

@@ -1,0 +1,265 @@
+"""Software in the loop: one event sequence through the Python and the C controller, compared.
+
+An *event* is one call on the controller's interface, as the node or the
+golden scenario makes it (tuples, first item the kind):
+
+    ("sensor", payload, now_us)        Isr.on_sensor_frame
+    ("heartbeat", nmt, now_us)         sup.on_servo_heartbeat
+    ("operator", cmd, mode, now_us)    sup.on_operator
+    ("poll", now_us)                   sup.poll
+    ("servo_position", cu)             Isr.on_servo_position
+    ("servo_status", ready, fault, code, now_us, enabled, quick_stop)
+    ("safe_command", steps)            Isr.safe_command
+    ("stage", ControllerParams)        Isr.stage(Isr.build_shadow(params))
+    ("set_mode", mode)                 Isr.set_mode
+    ("missed",)                        the sensor checker's check(None)
+
+``apply(isr, ev)`` runs one event and returns its output: (result, command
+payload or b"", telemetry record or ()).  A payload the codec refuses
+(wrong length) gives ("ValueError", b"", ()).  ``lockstep(make_a, make_b,
+image, params, events)`` builds both controllers and compares output and
+``c_isr.snapshot`` (every state field) after every event, returning the
+first difference.  ``golden_events()`` records the golden scenario
+(firmware/golden.py) as such a sequence; ``write_events`` /
+``read_outputs`` are the file format of firmware/c/fw_run.c, the vector
+runner of the host and Cortex-M4 builds (docs in fw_run.c).
+"""
+
+from __future__ import annotations
+
+import struct
+from pathlib import Path
+
+from bus.codec import Codec
+from bus.dbc import load_database
+
+from . import c_isr
+from . import telemetry as T
+from .ports import sensor_ports
+
+KINDS = {"sensor": 1, "heartbeat": 2, "operator": 3, "poll": 4, "servo_position": 5, "safe_command": 6,
+         "servo_status": 7, "stage": 8, "set_mode": 9}
+OUT_WORDS = 25
+
+
+def apply(isr, ev: tuple):
+    kind = ev[0]
+    if kind == "sensor":
+        try:
+            out = isr.on_sensor_frame(ev[1], ev[2])
+        except ValueError:
+            return ("ValueError", b"", ())
+        rec = T.RECORD.unpack_from(isr.ring.buf, isr.ring.last_offset())
+        return (1, bytes(out), rec)
+    if kind == "heartbeat":
+        return (isr.sup.on_servo_heartbeat(ev[1], ev[2]), b"", ())
+    if kind == "operator":
+        return (bool(isr.sup.on_operator(ev[1], ev[2], ev[3])), b"", ())
+    if kind == "poll":
+        return (isr.sup.poll(ev[1]), b"", ())
+    if kind == "servo_position":
+        return (isr.on_servo_position(ev[1]), b"", ())
+    if kind == "servo_status":
+        return (isr.sup.on_servo_status(*ev[1:]), b"", ())
+    if kind == "safe_command":
+        return (1, bytes(isr.safe_command(ev[1])), ())
+    if kind == "stage":
+        return (isr.stage(isr.build_shadow(ev[1])), b"", ())
+    if kind == "set_mode":
+        return (isr.set_mode(ev[1]), b"", ())
+    if kind == "missed":
+        return (int(isr.check(None)), b"", ())
+    raise ValueError(f"unknown event kind {kind!r}")
+
+
+def ports(db=None, params=None):
+    db = db or load_database()
+    return sensor_ports(db, Codec(db), max_delta_counter=params.e2e_max_delta if params else 2)
+
+
+def diff_snapshots(a: dict, b: dict) -> list[str]:
+    return [f"{k}: {a.get(k)!r} != {b.get(k)!r}" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+
+
+def lockstep(make_a, make_b, image, params, events, *, ring_records: int = 64, db=None):
+    """Run events through both controllers; None when every output and every
+    state field agreed after every event, else (index, event, what)."""
+    db = db or load_database()
+    a = make_a(image, params, ports(db, params), ring_records=ring_records)
+    b = make_b(image, params, ports(db, params), ring_records=ring_records)
+    d = diff_snapshots(c_isr.snapshot(a), c_isr.snapshot(b))
+    if d:
+        return (-1, None, d)
+    swaps = a.param_swaps
+    last = len(events) - 1
+    for i, ev in enumerate(events):
+        oa, ob = apply(a, ev), apply(b, ev)
+        if oa != ob:
+            return (i, ev, [f"output {oa!r} != {ob!r}"])
+        # the tables only change with a parameter swap: compare them then
+        full = i == last or a.param_swaps != swaps or ev[0] in ("stage", "set_mode")
+        swaps = a.param_swaps
+        d = diff_snapshots(c_isr.snapshot(a, tables=full), c_isr.snapshot(b, tables=full))
+        if d:
+            return (i, ev, d)
+    return None
+
+
+# -- the golden scenario as events ----------------------------------------------
+
+class _RecSup:
+    def __init__(self, sup, log):
+        self._sup, self._log = sup, log
+
+    def __getattr__(self, name):
+        return getattr(self._sup, name)
+
+    def on_servo_heartbeat(self, nmt, now_us):
+        self._log.append(("heartbeat", nmt, now_us))
+        return self._sup.on_servo_heartbeat(nmt, now_us)
+
+    def on_operator(self, cmd, mode, now_us):
+        self._log.append(("operator", cmd, mode, now_us))
+        return self._sup.on_operator(cmd, mode, now_us)
+
+    def poll(self, now_us):
+        self._log.append(("poll", now_us))
+        return self._sup.poll(now_us)
+
+    def on_servo_status(self, *a):
+        self._log.append(("servo_status", *a))
+        return self._sup.on_servo_status(*a)
+
+
+class _RecIsr:
+    """A controller that records every interface call made on it."""
+
+    def __init__(self, isr, log):
+        self._isr, self._log = isr, log
+        self.sup = _RecSup(isr.sup, log)
+
+    def __getattr__(self, name):
+        return getattr(self._isr, name)
+
+    def on_sensor_frame(self, data, now_us):
+        self._log.append(("sensor", bytes(data), now_us))
+        return self._isr.on_sensor_frame(data, now_us)
+
+    def on_servo_position(self, cu):
+        self._log.append(("servo_position", cu))
+        return self._isr.on_servo_position(cu)
+
+    def safe_command(self, steps):
+        self._log.append(("safe_command", steps))
+        return self._isr.safe_command(steps)
+
+
+def golden_events():
+    """(image, params, ring_records, events) of the golden scenario, recorded
+    from firmware/golden.py run on the Python controller."""
+    from . import golden
+    from .isr import make_controller
+
+    log: list = []
+    got: dict = {}
+
+    def recording(image, params, ports, *, ring_records=None):
+        got.update(image=image, params=params, ring_records=ring_records)
+        return _RecIsr(make_controller(image, params, ports, ring_records=ring_records), log)
+
+    orig = golden.make_controller
+    golden.make_controller = recording
+    try:
+        golden.scenario_rows()
+    finally:
+        golden.make_controller = orig
+    return got["image"], got["params"], got["ring_records"], log
+
+
+# -- the vector runner's files (firmware/c/fw_run.c) ------------------------------
+
+def write_events(path: str | Path, image, params, events, *, ring_records: int = 8, db=None) -> Path:
+    """The event file of fw_run.c for these events ("missed" events are not
+    supported by the runner and are refused)."""
+    L = c_isr.lib()
+    db = db or load_database()
+    p = ports(db, params)
+    sid, cid = p.check.__self__.data_id, p.protect.__self__.data_id
+    blob = b"" if image is None else (bytes(image) if isinstance(image, (bytes, bytearray)) else image.to_bytes())
+    pblob = bytes(c_isr.params_struct(L, params, sid, cid))
+    out = bytearray(struct.pack("<4sii", b"FWEV", 1, len(pblob)) + pblob)
+    out += struct.pack("<i", len(blob)) + blob + bytes(-len(blob) % 4)
+    out += struct.pack("<ii", ring_records, len(events))
+    for ev in events:
+        kind = ev[0]
+        if kind not in KINDS:
+            raise ValueError(f"event kind {kind!r} is not supported by fw_run")
+        now, a, ln, data = 0, [0] * 6, 0, b""
+        if kind == "sensor":
+            data, now = bytes(ev[1]), ev[2]
+            ln = len(data)
+        elif kind in ("heartbeat",):
+            a[0], now = ev[1], ev[2]
+        elif kind == "operator":
+            a[0], a[1], now = ev[1], ev[2], ev[3]
+        elif kind == "poll":
+            now = ev[1]
+        elif kind in ("servo_position", "safe_command", "set_mode"):
+            a[0] = ev[1]
+        elif kind == "servo_status":
+            a[0], a[1], a[2], now, a[3], a[4] = ev[1:7]
+        out += struct.pack("<ii6ii", KINDS[kind], now, *a, ln) + data[:8].ljust(8, b"\0")
+        if kind == "stage":
+            out += bytes(c_isr.params_struct(L, ev[1], sid, cid))
+    path = Path(path)
+    path.write_bytes(bytes(out))
+    return path
+
+
+def read_outputs(path: str | Path, n_events: int) -> dict:
+    """fw_run's output file: init result, per event (kind, result, tx, record,
+    ticks), the state region, the calibration ticks."""
+    raw = Path(path).read_bytes()
+    magic, ver, init = struct.unpack_from("<4sii", raw, 0)
+    if magic != b"FWOU" or ver != 1:
+        raise ValueError(f"{path}: not a fw_run output file")
+    off = 12
+    rows = []
+    for _ in range(n_events):
+        kind, res = struct.unpack_from("<ii", raw, off)
+        tx = raw[off + 8: off + 16]
+        rec = struct.unpack_from("<20i", raw, off + 16)
+        (ticks,) = struct.unpack_from("<I", raw, off + 96)
+        rows.append((kind, res, tx, rec, ticks))
+        off += 4 * OUT_WORDS
+    (rsize,) = struct.unpack_from("<i", raw, off)
+    region = raw[off + 4: off + 4 + rsize]
+    off += 4 + rsize
+    cal = struct.unpack_from("<3I", raw, off)
+    return {"init": init, "rows": rows, "region": region, "calibration": cal}
+
+
+def expected_rows(image, params, events, *, db=None, ring_records: int = 64):
+    """What fw_run must write, from the Python controller: per event (kind,
+    result, tx, record) with the runner's conventions (0 for None / no
+    output, ValueError as result 0)."""
+    from .isr import make_controller
+    db = db or load_database()
+    isr = make_controller(image, params, ports(db, params), ring_records=ring_records)
+    rows = []
+    for ev in events:
+        res, tx, rec = apply(isr, ev)
+        if res == "ValueError":
+            res = 0
+        rows.append((KINDS[ev[0]], int(res or 0), tx.ljust(8, b"\0") if tx else bytes(8),
+                     tuple(rec) if rec else (0,) * 20))
+    return rows
+
+
+def region_of(cisr) -> bytes:
+    """The pointer-free state region fw_run dumps (image_ok .. tx) of a CIsr."""
+    import ctypes
+    L = cisr._L
+    a = L.off("isr", "image_ok")
+    b = L.off("isr", "tx") + 8
+    return ctypes.string_at(cisr._base + a, b - a)

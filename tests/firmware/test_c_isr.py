@@ -1,0 +1,405 @@
+"""The C controller (firmware/c/) against the Python firmware, bit for bit.
+
+The shared library is built once per session (``make -C firmware/c``; no
+gcc is a failure, not a skip).  Checked: the exported fixed-point and PID
+vectors (``press firmware-vectors``), the golden trace, full-state lockstep
+(every output and every state field after every event: firmware/sil.py) on
+the golden scenario and on hypothesis-generated event sequences (every E2E
+status, every supervisor state, saturations, time wraps, parameter swaps),
+and bad input (wrong length, bad CRC, wrong counter, corrupt images).  The
+sanitizer build (-fsanitize=address,undefined) reruns the sequences in a
+child process.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import os
+import struct
+import subprocess
+import sys
+import zlib
+from pathlib import Path
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from bus import e2e
+from bus.codec import Codec
+from bus.dbc import load_database
+from firmware import c_isr, golden, sil
+from firmware import isr as pyisr
+from firmware.config import build_params, load_controller
+from firmware.fixed import INT32_MAX, wrap32
+from firmware.supervisor import ARMED, FAULT, INIT, RUNNING
+from firmware.synthetic import synthetic_image
+from firmware.table_image import ImageError, TableImage
+from firmware.vectors import export
+
+ROOT = Path(__file__).resolve().parents[2]
+ASAN_CHILD = os.environ.get("FW_C_VARIANT") == "asan"
+
+
+@pytest.fixture(scope="session")
+def clib():
+    """Build (once) and load the library; a missing compiler fails here."""
+    variant = os.environ.get("FW_C_VARIANT", "host")
+    if os.environ.get("FW_C_NO_BUILD") != "1":     # the sanitizer child: built by its parent
+        c_isr.build(variant)
+    return c_isr.lib(variant)
+
+
+DB = load_database()
+CODEC = Codec(DB)
+PACK = CODEC.packer("SensorFrame").pack
+CRC = e2e.frame_crc_function(e2e.lean_checker_for(DB, "SensorFrame").data_id, 8)
+IMAGE = synthetic_image()
+GOLDEN_PARAMS = build_params(load_controller(golden.CONTROLLER), source=str(golden.CONTROLLER))
+
+
+# -- vectors ---------------------------------------------------------------------
+
+OPS = {"sat32": 0, "wrap32": 1, "add_sat": 2, "sub_sat": 3, "add_wrap": 4, "sub_wrap": 5, "neg_sat": 6,
+       "abs_sat": 7, "shr_sat": 8, "shl_sat": 9, "mul_q": 10, "corr": 11}
+
+
+def test_fixed_point_vectors(clib, tmp_path):
+    export(tmp_path, seed=7, count=400)
+    n = 0
+    with open(tmp_path / "fixed_ops.csv") as f:
+        for row in csv.DictReader(f):
+            got = clib.vec_fixed(OPS[row["op"]], int(row["a"]), int(row["b"]), int(row["s"]))
+            assert got == int(row["expected"]), row
+            n += 1
+    assert n > 4000
+
+
+def test_pid_vectors(clib, tmp_path):
+    export(tmp_path, seed=3, count=50)
+    pid = ctypes_pid(clib)
+    case = None
+    rows = 0
+    with open(tmp_path / "pid_steps.csv") as f:
+        for row in csv.DictReader(f):
+            r = {k: (v if k == "case" else int(v)) for k, v in row.items()}
+            if r["case"] != case:
+                case = r["case"]
+                clib.pid_init(pid.base, r["u_limit"], r["du_limit"])
+                clib.pid_start(pid.base, r["e"])
+            u = clib.pid_step(pid.base, r["e"], r["kp"], r["ki"], r["kd"], r["eps"], r["ext_sat"])
+            assert u == r["u"]
+            assert (pid.p, pid.i, pid.d, pid.du, pid.u, pid.flags) == \
+                (r["p"], r["i"], r["d"], r["du"], r["u"], r["flags"]), row
+            rows += 1
+    assert rows > 300
+
+
+def ctypes_pid(clib):
+    import ctypes
+    mem = ctypes.create_string_buffer(clib.sizes["pid"])
+    view = c_isr.CPid(clib, ctypes.addressof(mem))
+    object.__setattr__(view, "mem", mem)
+    object.__setattr__(view, "base", ctypes.addressof(mem))
+    return view
+
+
+# -- the golden trace and full-state lockstep ---------------------------------------
+
+def test_golden_trace_through_c(clib, monkeypatch):
+    monkeypatch.setattr(golden, "make_controller", c_isr.make_controller)
+    assert golden.compare() == []
+
+
+def test_golden_scenario_full_state(clib):
+    image, params, ring, events = sil.golden_events()
+    assert len(events) > 5000
+    assert sil.lockstep(pyisr.make_controller, c_isr.make_controller, image, params, events,
+                        ring_records=ring) is None
+
+
+def test_lockstep_detects_a_difference(clib):
+    """The comparison can fail: a C controller with another slider rate
+    differs in its state at once and in its commands at a rate-limited tick."""
+    image, params, ring, events = sil.golden_events()
+
+    def other(image, params, ports, ring_records=None):
+        return c_isr.make_controller(image, dataclasses.replace(params, slider_rate_cu=params.slider_rate_cu - 1),
+                                     ports, ring_records=ring_records)
+
+    res = sil.lockstep(pyisr.make_controller, other, image, params, events[:400], ring_records=ring)
+    assert res is not None and "isr.rate: 1600 != 1599" in res[2]
+    a = pyisr.make_controller(image, params, sil.ports(DB, params), ring_records=ring)
+    b = other(image, params, sil.ports(DB, params), ring_records=ring)
+    assert any(sil.apply(a, ev) != sil.apply(b, ev) for ev in events[:400])
+
+
+# -- generated sequences ---------------------------------------------------------------
+
+ACTIONS = ("good", "good", "good", "good", "good", "good", "lost", "repeat", "bad_crc", "counter15", "wrong_seq",
+           "wrong_len", "enc_fault", "k_jump", "y_jump", "y_extreme", "k_range", "time_jump", "heartbeat",
+           "operator", "poll", "servo_position", "servo_status", "safe_command", "stage", "set_mode", "missed",
+           "offset")
+
+
+class SensorNode:
+    """Frames as the plant sends them, with the faults an action asks for."""
+
+    def __init__(self, image, k0, t0, offset):
+        self.image, self.k, self.t, self.offset, self.counter, self.rev = image, k0, t0, offset, 0, 0
+        self.prev = None
+
+    def frame(self, *, k=None, y=None, fault=0, counter=None):
+        n = self.image.n if self.image is not None else 10000
+        kk = self.k if k is None else k
+        ref = self.image.ref[kk % n] if self.image is not None else 0
+        yy = ref + self.offset if y is None else y
+        raw = bytearray(PACK(0, 0, 1 if kk == 0 else 0, fault, kk & 0x3FFF, self.rev & 0xFFF, yy))
+        c = self.counter if counter is None else counter
+        raw[1] = (raw[1] & 0xF0) | c
+        raw[0] = CRC(raw)
+        self.prev = bytes(raw)
+        return bytes(raw)
+
+    def advance(self, pulses=1):
+        n = self.image.n if self.image is not None else 10000
+        self.k = (self.k + pulses) % n
+        self.counter = (self.counter + pulses) % 15
+        self.t = wrap32(self.t + 300 * pulses)
+
+
+def events_for(actions, image, params, k0, t0):
+    s = SensorNode(image, k0, t0, 2)
+    uc0 = image.uc[k0] if image is not None else 0
+    evs = [("heartbeat", 5, s.t), ("servo_position", uc0), ("operator", 5, 0, s.t), ("operator", 1, 0, s.t)]
+    for act, v in actions:
+        t = s.t
+        if act == "good":
+            evs.append(("sensor", s.frame(), t))
+            s.advance()
+        elif act == "lost":
+            s.advance(1 + v % 3)
+            evs.append(("sensor", s.frame(), s.t))
+            s.advance()
+        elif act == "repeat" and s.prev is not None:
+            evs.append(("sensor", s.prev, t))
+        elif act == "bad_crc":
+            f = bytearray(s.frame())
+            f[1 + v % 7] ^= 1 << (v % 8)
+            evs.append(("sensor", bytes(f), t))
+            s.advance()
+        elif act == "counter15":
+            evs.append(("sensor", s.frame(counter=15), t))
+        elif act == "wrong_seq":
+            s.counter = (s.counter + 4 + v % 10) % 15
+            evs.append(("sensor", s.frame(), t))
+            s.advance()
+        elif act == "wrong_len":
+            f = s.frame()
+            evs.append(("sensor", f[: v % 8] if v % 2 else f + bytes(1 + v % 3), t))
+        elif act == "enc_fault":
+            evs.append(("sensor", s.frame(fault=1), t))
+            s.advance()
+        elif act == "k_jump":
+            s.k = (s.k + 2 + v % 40) % (image.n if image is not None else 10000)
+            evs.append(("sensor", s.frame(), t))
+            s.advance()
+        elif act == "y_jump":
+            evs.append(("sensor", s.frame(y=(image.ref[s.k] if image else 0) + 25 + v % 200), t))
+            s.advance()
+        elif act == "y_extreme":
+            evs.append(("sensor", s.frame(y=(1 << 21) - 1 if v % 2 else -(1 << 21)), t))
+            s.advance()
+        elif act == "k_range":
+            evs.append(("sensor", s.frame(k=10000 + v % 6384), t))
+            s.advance()
+        elif act == "time_jump":
+            s.t = wrap32(s.t + [30_000, 60_000, 400_000, 1 << 31, (1 << 32) - 7][v % 5])
+            evs.append(("poll", s.t))
+        elif act == "offset":
+            s.offset = [0, 1, -3, 12, 60, -200][v % 6]
+        elif act == "heartbeat":
+            evs.append(("heartbeat", (0, 4, 5, 127)[v % 4], t))
+        elif act == "operator":
+            evs.append(("operator", v % 7, (v >> 3) % 6, t))
+        elif act == "poll":
+            evs.append(("poll", t))
+        elif act == "servo_position":
+            evs.append(("servo_position", uc0 + (v % 40001) - 20000 if v % 5 else INT32_MAX - v % 3))
+        elif act == "servo_status":
+            evs.append(("servo_status", v & 1, (v >> 1) % 5 == 0, (v >> 4) % 7, t, (v >> 8) & 1, (v >> 9) % 3 == 0))
+        elif act == "safe_command":
+            evs.append(("safe_command", 1 + v % 1000))
+        elif act == "stage":
+            segs = list(params.segments)
+            j = v % len(segs)
+            segs[j] = dataclasses.replace(segs[j], kp=v % (40 << 16), eps=1 + v % 50)
+            if len(segs) > 1 and v % 3 == 0:
+                segs[1] = dataclasses.replace(segs[1], from_count=1 + v % 9999)
+            evs.append(("stage", dataclasses.replace(params, segments=tuple(segs),
+                                                      fixed=dataclasses.replace(params.fixed, ki=v % (3 << 16)))))
+        elif act == "set_mode":
+            evs.append(("set_mode", v % 5))
+        elif act == "missed":
+            evs.append(("missed",))
+        if v % 11 == 0:
+            evs.append(("poll", s.t))
+    return evs
+
+
+def narrow(image):
+    lo, hi = min(image.uc), max(image.uc)
+    span = hi - lo
+    return dataclasses.replace(image, slider_min_cu=lo + span // 3, slider_max_cu=hi - span // 3)
+
+
+def params_variant(v: int):
+    p = GOLDEN_PARAMS
+    return dataclasses.replace(
+        p, mode=v % 5, armed_hold=bool(v & 8), safe_quick_stop=(v >> 4) % 3 == 1, safe_retract=(v >> 4) % 3 == 2,
+        auto_start=bool(v & 64), pid_always=bool(v & 128),
+        u_limit=[p.u_limit, 3 << 16, INT32_MAX][(v >> 8) % 3], du_limit=[p.du_limit, 1 << 14, 1 << 30][(v >> 10) % 3],
+        slider_rate_cu=[p.slider_rate_cu, 7, 1 << 24][(v >> 12) % 3],
+        jump_counts=[p.jump_counts, 1, 100000][(v >> 14) % 3], ferr_limit=[p.ferr_limit, 2, 32767][(v >> 16) % 3],
+        ferr_time_us=[p.ferr_time_us, 0][(v >> 18) % 2], e2e_max_errors=[p.e2e_max_errors, 0, 30][(v >> 19) % 3],
+        e2e_window=[31, 5][(v >> 21) % 2] if [p.e2e_max_errors, 0, 30][(v >> 19) % 3] < 5 else 31,
+        timeout_max_us=[p.timeout_max_us, 1000][(v >> 22) % 2], e2e_max_delta=1 + (v >> 23) % 14)
+
+
+IMAGES = {"synthetic": IMAGE, "narrow": narrow(IMAGE), "none": None}
+K0 = (IMAGE.window_start_k - 30, 6280, 9990, 17)
+
+
+@settings(max_examples=int(os.environ.get("FW_C_EXAMPLES", "60")), deadline=None,
+          suppress_health_check=[HealthCheck.too_slow])
+@given(actions=st.lists(st.tuples(st.sampled_from(ACTIONS), st.integers(0, 2**31 - 1)), min_size=1, max_size=300),
+       pv=st.integers(0, 2**31 - 1), img=st.sampled_from(sorted(IMAGES)), k0=st.sampled_from(K0),
+       t0=st.sampled_from((0, INT32_MAX - 3000, -(1 << 31) + 5)))
+def test_generated_sequences_bit_exact(clib, actions, pv, img, k0, t0):
+    image = IMAGES[img]
+    params = params_variant(pv)
+    events = events_for(actions, image, params, k0, t0)
+    res = sil.lockstep(pyisr.make_controller, c_isr.make_controller, image, params, events)
+    assert res is None, res
+
+
+def test_sequences_reach_every_status_and_state(clib):
+    """The generator above is not idle: one long sequence visits every
+    supervisor state and every E2E status, saturates the PID and the soft
+    limits, and both implementations agree throughout."""
+    import random
+    rng = random.Random(5)
+    acts = []
+    for i in range(3000):
+        if i % 500 == 450:
+            acts += [("operator", 3), ("operator", 1)]     # FaultReset (to ARMED), Start
+        a = "good" if rng.random() < 0.75 else rng.choice(ACTIONS)
+        acts.append((a, rng.randrange(2**31)))
+    params = dataclasses.replace(GOLDEN_PARAMS, pid_always=True, u_limit=3 << 16, ferr_limit=32767,
+                                 jump_counts=100000, e2e_max_errors=30)
+    states, statuses, flags = set(), set(), 0
+    for image in (IMAGE, narrow(IMAGE)):     # narrow soft limits: the clamps
+        events = events_for(acts, image, params, IMAGE.window_start_k, INT32_MAX - 30_000)
+        isr = c_isr.make_controller(image, params, sil.ports(DB, params), ring_records=64)
+        for ev in events:
+            out = sil.apply(isr, ev)
+            states.add(isr.sup.state)
+            if ev[0] == "sensor" and out[0] == 1:
+                statuses.add(out[2][16])
+                flags |= out[2][13]
+            elif ev[0] == "missed":
+                statuses.add(out[0])
+        assert sil.lockstep(pyisr.make_controller, c_isr.make_controller, image, params, events) is None
+    assert states == {INIT, ARMED, RUNNING, FAULT}
+    assert statuses == set(range(6))
+    assert flags & (1 << 3) or flags & (1 << 4)              # PID output saturated
+    assert flags & (1 << 7) or flags & (1 << 8)              # soft limit clamp
+
+
+# -- bad input ----------------------------------------------------------------------------
+
+def test_wrong_length_frame_raises_in_both(clib):
+    for make in (pyisr.make_controller, c_isr.make_controller):
+        isr = make(IMAGE, GOLDEN_PARAMS, sil.ports(DB, GOLDEN_PARAMS), ring_records=8)
+        good = SensorNode(IMAGE, 100, 0, 0).frame()
+        for bad in (good[:7], good + b"\0", b""):
+            with pytest.raises(ValueError):
+                isr.on_sensor_frame(bad, 0)
+        assert isr.check.__self__.counts[5] == 3
+        assert isr.ring.written == 0 and isr.seq == 0
+
+
+@pytest.mark.parametrize("action", ["bad_crc", "counter15", "wrong_seq", "repeat", "wrong_len"])
+def test_bad_frames_behave_alike(clib, action):
+    acts = [("good", 0)] * 5 + [(action, v) for v in range(1, 40, 3)] + [("good", 0)] * 5
+    events = events_for(acts, IMAGE, GOLDEN_PARAMS, IMAGE.window_start_k - 10, 0)
+    assert sil.lockstep(pyisr.make_controller, c_isr.make_controller, IMAGE, GOLDEN_PARAMS, events) is None
+
+
+def _refresh_crc(blob: bytes) -> bytes:
+    return blob[:-4] + struct.pack("<I", zlib.crc32(blob[:-4]))
+
+
+def corrupt_images():
+    good = IMAGE.to_bytes()
+    hdr = bytearray(good)
+    yield "ok", good
+    yield "short", good[:100]
+    yield "truncated", good[:-8]
+    yield "crc", good[:200] + bytes([good[200] ^ 1]) + good[201:]
+    for name, off, val in (("magic", 0, b"HPTX"), ("version", 4, b"\x02\x00"), ("header", 6, b"\x80\x01"),
+                           ("n", 8, struct.pack("<I", IMAGE.n + 1)), ("q", 58, b"\x0f"),
+                           ("index", 12, struct.pack("<I", IMAGE.n)),
+                           ("limits", 32, struct.pack("<ii", 5, 5))):
+        b = bytearray(hdr)
+        b[off:off + len(val)] = val
+        yield name, _refresh_crc(bytes(b))
+
+
+CORRUPT = dict(corrupt_images())
+
+
+@pytest.mark.parametrize("name", list(CORRUPT))
+def test_corrupt_image_same_verdict_and_state(clib, name):
+    blob = CORRUPT[name]
+    try:
+        TableImage.from_bytes(blob)
+        py_ok = True
+    except ImageError:
+        py_ok = False
+    assert (c_isr.image_check(blob) == 0) == py_ok
+    assert py_ok == (name == "ok")
+    py_image = TableImage.from_bytes(blob) if py_ok else None
+    events = events_for([("good", 0)] * 20 + [("operator", 3), ("good", 0)], py_image, GOLDEN_PARAMS, 100, 0)
+
+    def c_make(image, params, ports, ring_records=None):
+        return c_isr.make_controller(blob, params, ports, ring_records=ring_records)
+
+    assert sil.lockstep(pyisr.make_controller, c_make, py_image, GOLDEN_PARAMS, events) is None
+
+
+# -- the sanitizer build ---------------------------------------------------------------------
+
+def _runtime(name: str) -> str:
+    return subprocess.run(["gcc", f"-print-file-name={name}"], capture_output=True, text=True, check=True).stdout.strip()
+
+
+@pytest.mark.skipif(ASAN_CHILD, reason="this is the sanitizer child run")
+def test_sanitizer_build_runs_the_sequences(clib):
+    c_isr.build("asan")
+    # make and gcc are not run under the preloaded sanitizer runtime (slow): the
+    # child uses the library built here
+    env = dict(os.environ, FW_C_VARIANT="asan", FW_C_EXAMPLES="25", FW_C_NO_BUILD="1",
+               LD_PRELOAD=f"{_runtime('libasan.so')} {_runtime('libubsan.so')}",
+               ASAN_OPTIONS="detect_leaks=0:abort_on_error=1", UBSAN_OPTIONS="halt_on_error=1:print_stacktrace=1")
+    r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", __file__,
+                        "-k", "generated or bad or corrupt or golden_scenario or reach or asan_loaded"],
+                       cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    assert " passed" in r.stdout and "asan_loaded" not in r.stdout.split("passed")[-1]
+
+
+@pytest.mark.skipif(not ASAN_CHILD, reason="runs in the sanitizer child only")
+def test_asan_loaded(clib):
+    assert clib.path == c_isr.LIBS["asan"]
