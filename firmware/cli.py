@@ -30,6 +30,9 @@ def register(sub) -> None:
                    help="timers from the crank tick count, not the clock (bit-for-bit reproducible)")
     p.add_argument("--measure", action="store_true", help="measure ISR time and latency in lockstep mode too")
     p.add_argument("--auto-start", action="store_true", help="arm and start without an operator station")
+    p.add_argument("--impl", choices=("python", "c"), default="python",
+                   help="ISR implementation: the Python firmware or its C port (firmware/c, built on first use); "
+                        "default %(default)s")
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     p.add_argument("--max-ticks", type=int, default=None, help="stop after this many sensor frames")
     add_bus_arguments(p)
@@ -95,7 +98,8 @@ def cmd_firmware(args) -> int:
     try:
         node = FirmwareNode(bus, image, params, db, lockstep=args.lockstep,
                             measure=True if args.measure else None, out_dir=args.out, image_error=err,
-                            meta={"config": args.config, "image": args.image, "argv": sys.argv[1:]})
+                            meta={"config": args.config, "image": args.image, "argv": sys.argv[1:]},
+                            impl=args.impl)
         if plan is not None:
             bus.clock = lambda: node.now_us() * 1e-6      # injector events in the node's time base
             node.meta["inject"] = {"seed": bus.seed, "plan": plan.source, "rules": plan.describe()}

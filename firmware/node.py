@@ -87,6 +87,7 @@ NMT_BOOTUP, NMT_OPERATIONAL, NMT_PREOP = 0, 5, 127
 DRAIN_EVERY = 4096          # records between telemetry drains to disk
 STAMP_HORIZON_S = 10.0      # a receive stamp older than this (or in the future) is not an arrival time
 TIMING_LIMIT = 4_000_000    # ticks kept in timing.npz (32 bytes each)
+IMPLS = ("python", "c")     # ISR implementations: firmware/isr.py, firmware/c (firmware/c_isr.py)
 
 
 def nominal_period_us(image) -> int:
@@ -118,7 +119,7 @@ class FirmwareNode:
 
     def __init__(self, bus: can.BusABC, image, params: ControllerParams, db, *, lockstep: bool = False,
                  measure: bool | None = None, out_dir: str | Path | None = None,
-                 image_error: str | None = None, meta: dict | None = None) -> None:
+                 image_error: str | None = None, meta: dict | None = None, impl: str = "python") -> None:
         self.bus = bus
         self.db = db
         self.codec = Codec(db)
@@ -128,8 +129,14 @@ class FirmwareNode:
         self.lockstep = lockstep
         self.measure = (not lockstep) if measure is None else measure
         self.meta = dict(meta or {})
-        self.isr: Isr = make_controller(image, params, sensor_ports(db, self.codec,
-                                                                    max_delta_counter=params.e2e_max_delta))
+        # impl "c": the C port of the ISR (firmware/c_isr.py), same interface
+        if impl not in IMPLS:
+            raise ValueError(f"unknown firmware implementation {impl!r} (allowed: {', '.join(IMPLS)})")
+        self.impl = impl
+        make = make_controller
+        if impl == "c":
+            from .c_isr import make_controller as make
+        self.isr: Isr = make(image, params, sensor_ports(db, self.codec, max_delta_counter=params.e2e_max_delta))
         self.sup = self.isr.sup
         self.period_us = nominal_period_us(image)
         c = self.codec
@@ -534,6 +541,7 @@ class FirmwareNode:
             inter = None
         return {
             "state": STATE_NAMES[self.sup.state],
+            "impl": self.impl,
             "inter_arrival": inter,
             "mode": MODE_NAMES[self.isr.mode],
             "faults": self.isr.faults.snapshot(),

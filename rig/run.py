@@ -81,6 +81,7 @@ class RunSpec:
     inject_firmware: Path | None = None
     inject_plant: Path | None = None
     inject_seed: int | None = None
+    impl: str = "python"                  # the firmware's ISR: python, or c (firmware/c, via firmware/c_isr.py)
 
 
 class RunFailed(RuntimeError):
@@ -217,7 +218,7 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
     status = {"status": "running", "reason": None}
     summary: dict = {}
     seed = spec.seed if spec.seed is not None else int(load_machine(spec.machine).simulation.noise_seed)
-    log(f"run {run_dir} (seed {seed}, {spec.mode}, {spec.cycles:g} cycles)")
+    log(f"run {run_dir} (seed {seed}, {spec.mode}, {spec.cycles:g} cycles, firmware {spec.impl})")
 
     # 1. configuration copies
     cfg_dir = run_dir / "config"
@@ -267,7 +268,7 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
         fw_argv = press_argv(
             "firmware", "--config", str(controller_file), "--image", str(run_dir / image.name),
             "--machine", str(spec.machine),
-            "--out", str(run_dir / "firmware"), "--auto-start",
+            "--out", str(run_dir / "firmware"), "--auto-start", "--impl", spec.impl,
             *(["--lockstep"] if spec.mode == "lockstep" else []), *bus_args, *spec.firmware_args,
             *inject_argv.get("firmware", []),
         )
@@ -397,6 +398,8 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rpm", type=float, default=None, help="crank speed, r/min (default: the machine file's)")
     p.add_argument("--seed", type=int, default=None, help="plant noise seed (default: the machine file's)")
     p.add_argument("--runs-dir", default="runs", help="parent of the run directories (default: %(default)s)")
+    p.add_argument("--impl", choices=("python", "c"), default="python",
+                   help="firmware ISR implementation: python or its C port (default %(default)s)")
     p.add_argument("--name", default=None, help="run directory name (default: a timestamp)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -435,7 +438,7 @@ def spec_from_args(args) -> RunSpec:
         controller=Path(args.controller_config), mode=args.mode,
         controller_mode=getattr(args, "controller", None), cycles=args.cycles, rpm=args.rpm, seed=args.seed,
         bus_args=bus_args, plots=not args.no_plots, progress=not args.no_progress and sys.stderr.isatty(),
-        mirror=_mirror_from_args(args),
+        mirror=_mirror_from_args(args), impl=getattr(args, "impl", "python"),
     )
 
 
