@@ -6,7 +6,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: run test bench timing setup clean test-vcan vm-packages
+.PHONY: run test bench timing setup clean test-vcan vm-packages sil pil
 
 setup: $(STAMP)
 
@@ -50,11 +50,32 @@ else
 	$(VCAN_ENV) $(BIN)/python vm/guest.py run --smp $(VM_SMP) -- $(VCAN_TESTS)
 endif
 
+# Software in the loop: the C port of the ISR (firmware/c/, fw_isr.h is the
+# contract) built for the host (gcc -O2, and -fsanitize=address,undefined)
+# and compared bit for bit with the Python firmware: vectors, golden trace,
+# full-state lockstep on hypothesis sequences, bad input, and a lockstep
+# `press run --impl c` whose bus.log matches the Python firmware's.
+SIL_PKGS := gcc libc6-dev make
+PIL_PKGS := gcc-arm-none-eabi libnewlib-arm-none-eabi qemu-system-arm valgrind
+
+sil: $(STAMP)
+	@$(MAKE) --no-print-directory vm-packages VM_PKGS="$(SIL_PKGS)"
+	$(MAKE) --no-print-directory -C firmware/c host asan PYTHON=$(abspath $(BIN)/python)
+	$(BIN)/python -m pytest -q tests/firmware/test_c_isr.py tests/system/test_c_run.py
+
+# Processor in the loop: the same C for a Cortex-M4 (arm-none-eabi-gcc), run
+# under qemu-system-arm -M mps2-an386 over the vectors (bit-exact), with the
+# report: sizes, worst stack, instructions per ISR call (target and host
+# callgrind) and the budget at 168 MHz (build/c/pil/report.txt).
+pil: $(STAMP)
+	@$(MAKE) --no-print-directory vm-packages VM_PKGS="$(PIL_PKGS)"
+	$(BIN)/python -m firmware.pil
+
 vm-packages:
 	@missing=$$(for p in $(VM_PKGS); do dpkg -s $$p >/dev/null 2>&1 || echo $$p; done); \
 	if [ -n "$$missing" ]; then \
-	  if [ "$$(id -u)" != 0 ]; then echo "make test-vcan: install (as root):" $$missing; exit 2; fi; \
-	  echo "make test-vcan: installing" $$missing; \
+	  if [ "$$(id -u)" != 0 ]; then echo "make: install (as root):" $$missing; exit 2; fi; \
+	  echo "make: installing" $$missing; \
 	  export DEBIAN_FRONTEND=noninteractive; \
 	  apt-get update -q && apt-get install -y -q --no-install-recommends $$missing; \
 	fi

@@ -38,7 +38,15 @@ from . import telemetry as T
 from .ports import sensor_ports
 
 KINDS = {"sensor": 1, "heartbeat": 2, "operator": 3, "poll": 4, "servo_position": 5, "safe_command": 6,
-         "servo_status": 7, "stage": 8, "set_mode": 9}
+         "servo_status": 7, "stage": 8, "set_mode": 9,
+         # vector events of fw_run only (firmware/pil.py): fixed-point op, PID start and step
+         "fixed": 11, "pid_start": 12, "pid_step": 13}
+
+
+def _lohi(v: int) -> tuple[int, int]:
+    u = v & 0xFFFFFFFFFFFFFFFF
+    lo, hi = u & 0xFFFFFFFF, u >> 32
+    return (lo - (1 << 32) if lo >= 1 << 31 else lo), (hi - (1 << 32) if hi >= 1 << 31 else hi)
 OUT_WORDS = 25
 
 
@@ -208,6 +216,10 @@ def write_events(path: str | Path, image, params, events, *, ring_records: int =
             a[0] = ev[1]
         elif kind == "servo_status":
             a[0], a[1], a[2], now, a[3], a[4] = ev[1:7]
+        elif kind == "fixed":
+            a = [ev[1], *_lohi(ev[2]), *_lohi(ev[3]), ev[4]]
+        elif kind in ("pid_start", "pid_step"):
+            a[:len(ev) - 1] = ev[1:]
         out += struct.pack("<ii6ii", KINDS[kind], now, *a, ln) + data[:8].ljust(8, b"\0")
         if kind == "stage":
             out += bytes(c_isr.params_struct(L, ev[1], sid, cid))

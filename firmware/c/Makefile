@@ -25,7 +25,7 @@ CSTD    := -std=c99 -Wall -Wextra -Werror -O2
 HOSTFP  := -mgeneral-regs-only
 ARMCC   ?= arm-none-eabi-gcc
 ARMFLAGS := -mcpu=cortex-m4 -mthumb -mfloat-abi=soft -O2 -std=c99 -Wall -Wextra -Werror \
-            -ffunction-sections -fdata-sections -fstack-usage
+            -ffunction-sections -fdata-sections -fstack-usage -fcallgraph-info=su
 SAN     := -fsanitize=address,undefined -fno-sanitize-recover=all -fno-omit-frame-pointer -g
 
 .PHONY: host asan arm gen clean

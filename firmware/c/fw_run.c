@@ -34,6 +34,9 @@
 #define EV_STAGE 8
 #define EV_SET_MODE 9
 #define EV_LATCH 10
+#define EV_FIXED 11         /* a: op, a lo, a hi, b lo, b hi, s -> rec[0..1] = result lo, hi */
+#define EV_PID_START 12     /* a: u_limit, du_limit, e: a fresh PID, started at e */
+#define EV_PID_STEP 13      /* a: e, kp, ki, kd, eps, ext_sat -> rec = p, i, d, du, u, flags */
 
 #define IMAGE_MAX (256 * 1024)
 #define RING_MAX 8
@@ -42,6 +45,12 @@ static struct fw_isr isr;
 static struct fw_params params, staged;
 static uint8_t image[IMAGE_MAX];
 static int32_t ring[RING_MAX * FW_RECORD_FIELDS];
+static struct fw_pid vec_pid;
+
+static int64_t join64(int32_t lo, int32_t hi)
+{
+    return (int64_t)(((uint64_t)(uint32_t)hi << 32) | (uint32_t)lo);
+}
 
 #ifdef FW_TARGET
 #define SYST_CSR (*(volatile uint32_t *)0xE000E010u)
@@ -170,6 +179,25 @@ int main(int argc, char **argv)
             break;
         case EV_SET_MODE: fw_set_mode(&isr, w[2]); break;
         case EV_LATCH: fw_sup_latch(&isr, w[2], w[3], w[1]); break;
+        case EV_FIXED: {
+            int64_t v = fw_vec_fixed(w[2], join64(w[3], w[4]), join64(w[5], w[6]), w[7]);
+            rec[0] = (int32_t)(uint32_t)((uint64_t)v & 0xFFFFFFFFu);
+            rec[1] = (int32_t)(uint32_t)((uint64_t)v >> 32);
+            break;
+        }
+        case EV_PID_START:
+            fw_pid_init(&vec_pid, w[2], w[3]);
+            fw_pid_start(&vec_pid, w[4]);
+            break;
+        case EV_PID_STEP:
+            ret = fw_pid_step(&vec_pid, w[2], w[3], w[4], w[5], w[6], w[7]);
+            rec[0] = vec_pid.p;
+            rec[1] = vec_pid.i;
+            rec[2] = vec_pid.d;
+            rec[3] = vec_pid.du;
+            rec[4] = vec_pid.u;
+            rec[5] = vec_pid.flags;
+            break;
         default:
             fprintf(stderr, "fw_run: unknown event kind %ld\n", (long)w[0]);
             return 2;
