@@ -6,7 +6,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: run test bench timing setup clean test-vcan vm-packages
+.PHONY: run test test-all bench timing setup clean test-vcan vm-packages
 
 setup: $(STAMP)
 
@@ -19,7 +19,12 @@ $(STAMP): pyproject.toml
 run: $(STAMP)
 	$(BIN)/press run
 
+# the fast tier: tests/<package>/, no child processes (tests/conftest.py)
 test: $(STAMP)
+	$(BIN)/python -m pytest -q -m "not slow"
+
+# both tiers: the fast one and tests/system/ (multi-process runs)
+test-all: $(STAMP)
 	$(BIN)/python -m pytest -q
 
 bench: $(STAMP)

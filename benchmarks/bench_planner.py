@@ -35,7 +35,7 @@ def _median_ms(fn, repeats: int) -> float:
 def run(quick: bool = False) -> list[dict]:
     from planner.plan import plan
     from planner.spline import CubicHermiteSpline, EndCondition
-    from rig.config import load_machine, load_profile
+    from core.config import load_machine, load_profile
 
     machine, profile = load_machine(), load_profile()
     reps = 5 if quick else 30

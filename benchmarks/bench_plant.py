@@ -24,7 +24,7 @@ REAL_TIME_PULSES_S = 10000 * 20.0 / 60.0
 
 def _tables():
     from planner.plan import plan
-    from rig.config import load_machine, load_profile
+    from core.config import load_machine, load_profile
     m = load_machine()
     p = plan(m, load_profile())
     _, uc, _ = p.table_arrays()
@@ -56,7 +56,7 @@ def _lockstep_rate(machine, plan_, pulses: int, transport: str = "virtual") -> t
     from firmware.node import FirmwareNode
     from plant.node import PlantNode
     from plant.press import PressPlant
-    from rig.config import DEFAULT_MACHINE, DEFAULT_PROFILE
+    from core.config import DEFAULT_MACHINE, DEFAULT_PROFILE
 
     img = plan_.image(DEFAULT_PROFILE, DEFAULT_MACHINE)
     params = dataclasses.replace(build_params(load_controller(DEFAULT_CONTROLLER), source=str(DEFAULT_CONTROLLER)),
@@ -98,7 +98,7 @@ def run(quick: bool = False) -> list[dict]:
          "note": f"{1e6 / fast:.1f} us per pulse; 100 us amplifier samples (3 per pulse at 20 r/min)"},
         {"benchmark": "plant fast path", "figure": "crank pulses/s", "value": fast, "unit": "pulses/s",
          "baseline": "components' reference methods", "baseline_value": slow, "ratio": fast / slow,
-         "note": "same results bit for bit (tests/test_plant_press.py)"},
+         "note": "same results bit for bit (tests/plant/test_plant_press.py)"},
     ]
     try:
         rate, s = _lockstep_rate(machine, plan_, 3000 if quick else 20000)

@@ -24,7 +24,7 @@ import sys
 import threading
 from pathlib import Path
 
-from rig.schema import ConfigError
+from core.schema import ConfigError
 
 from .config import DEFAULT_BUS_CONFIG, load_bus_config
 from .transport import add_bus_arguments, bus_from_args
@@ -74,7 +74,7 @@ def _cmd_hub(args: argparse.Namespace) -> int:
         else:
             print(f"press hub: error: cannot listen on {host}:{port}: {exc.strerror or exc}", file=sys.stderr)
         return 2
-    from rig import rtsetup
+    from core import rtsetup
     setup = rtsetup.apply_from_args(args)   # before the loop thread starts: it inherits affinity and policy
     if setup:
         print(f"press hub: timing set-up {setup}", file=sys.stderr, flush=True)
@@ -139,7 +139,7 @@ def _cmd_busload(args: argparse.Namespace) -> int:
     if args.pulses_per_rev is not None:
         ppr = args.pulses_per_rev
     else:
-        from rig.config import DEFAULT_MACHINE, load_machine
+        from core.config import DEFAULT_MACHINE, load_machine
 
         ppr = load_machine(args.machine or DEFAULT_MACHINE).crank_encoder.pulses_per_rev
     divider = _pick(args.divider, b.control_divider)
@@ -233,7 +233,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "stuffed transmission time, pending frames arbitrated by identifier (default: off)")
     p.add_argument("--stats-json", default=None, metavar="FILE",
                    help="at exit write the counters and the wire's response times per identifier to FILE")
-    from rig import rtsetup
+    from core import rtsetup
     rtsetup.add_arguments(p)
     p.set_defaults(func=_cmd_hub)
 

@@ -42,7 +42,7 @@ width, and (``strict=True``) that they lie within the DBC's ``[min|max]``
 with cantools' own rule (tolerance ``|scale| * 1e-6`` on the scaled value;
 values found in the signal's value table are exempt).  ``Codec.decode``
 mirrors ``cantools ... decode(scaling=..., decode_choices=...)``.  Both are
-proven equal to cantools bit for bit in tests/test_bus_codec.py.
+proven equal to cantools bit for bit in tests/bus/test_bus_codec.py.
 """
 
 from __future__ import annotations
@@ -219,7 +219,7 @@ class _SignalCheck:
         self.choices = s.conversion.choices or {}
         # The DBC range in raw units (cantools checks the scaled value with a
         # tolerance of |scale|*1e-6, i.e. 1e-6 raw units: the same set of
-        # integers; tests/test_bus_codec.py checks both sides of every bound).
+        # integers; tests/bus/test_bus_codec.py checks both sides of every bound).
         lo, hi = self.bit_lo, self.bit_hi
         if scale:
             bounds = []

@@ -1,7 +1,7 @@
 """Schema and loader of config/bus.yaml (the CAN layer's settings).
 
-``load_bus_config(path)`` returns a read-only ``rig.config.Section``; every
-bad value raises ``rig.schema.ConfigError`` naming the file, the key path and
+``load_bus_config(path)`` returns a read-only ``core.config.Section``; every
+bad value raises ``core.schema.ConfigError`` naming the file, the key path and
 the allowed range.  The DBC path is resolved relative to the YAML file.
 """
 
@@ -10,8 +10,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from rig.config import Section
-from rig.schema import Check, ConfigError, Int, List, Map, Node, Num, Str, load
+from core.config import Section
+from core.schema import Check, ConfigError, Int, List, Map, Node, Num, Str, load
 
 from .dbc import REPO_ROOT
 

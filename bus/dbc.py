@@ -15,7 +15,7 @@ accessors here:
 * ``min_interval_ms(msg)`` ``GenMsgDelayTime`` for event messages (ms);
 * ``deadline_pulses(msg)`` ``DeadlinePulses`` for crank-paced messages.
 
-A file that is missing or does not parse raises ``rig.schema.ConfigError``
+A file that is missing or does not parse raises ``core.schema.ConfigError``
 naming the file, so every ``press`` subcommand reports it the same way.
 """
 
@@ -27,7 +27,7 @@ from typing import Any
 import cantools
 from cantools.database.can import Database, Message
 
-from rig.schema import ConfigError
+from core.schema import ConfigError
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_DBC = REPO_ROOT / "config" / "press.dbc"

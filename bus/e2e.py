@@ -44,7 +44,7 @@ init value, the data id and the final xor, and ``Pj`` is the 256-entry table
 of byte ``j``'s contribution (the byte table applied ``L-j`` times).  No loop
 and no data dependency between lookups: about 0.5 us per 8-byte frame.
 
-Detection: exhaustive tests (tests/test_bus_e2e.py) show every 1- and 2-bit
+Detection: exhaustive tests (tests/bus/test_bus_e2e.py) show every 1- and 2-bit
 flip of any protected frame is a CRC_ERROR.  The code's Hamming distance over
 an 8-byte frame is 3, not 4: of the 41,664 3-bit patterns of a 64-bit frame,
 198 pass the CRC (measured once; CAN's own CRC-15 sits underneath).

@@ -70,7 +70,7 @@ Time: ``clock()`` (seconds, default ``time.monotonic``) stamps events and
 paces ``delay``/``rate_hz``; an in-process simulation passes its simulated
 clock, so lockstep runs stay bit-for-bit reproducible.
 
-Plans are YAML (``load_plan(path)``, schema ``INJECT_SCHEMA`` in rig.schema's
+Plans are YAML (``load_plan(path)``, schema ``INJECT_SCHEMA`` in core.schema's
 terms: every error names the file, the key path and the allowed range), or
 one rule per command-line string (``parse_rule_arg``): a YAML flow mapping
 ``"{action: drop, ids: [SensorFrame], probability: 0.01}"`` or the short form
@@ -94,7 +94,7 @@ from typing import Any, Callable, Iterable, Iterator
 import can
 import yaml
 
-from rig.schema import Bool, ConfigError, Int, List, Map, Node, Num, Str, read_yaml
+from core.schema import Bool, ConfigError, Int, List, Map, Node, Num, Str, read_yaml
 
 __all__ = [
     "FaultyBus", "InjectPlan", "Rule", "INJECT_SCHEMA", "ACTIONS", "load_plan", "plan_from_data",

@@ -80,7 +80,7 @@ def add_mirror_arguments(parser) -> None:
 
 def bus_args_from(args) -> dict[str, Any] | None:
     """open_bus keyword arguments of the mirror options (None: no mirror)."""
-    from rig.schema import ConfigError
+    from core.schema import ConfigError
 
     iface = getattr(args, "mirror_interface", None)
     if not iface:

@@ -41,7 +41,7 @@ import can
 import can.cli
 import can.util
 
-from rig.schema import ConfigError
+from core.schema import ConfigError
 
 DEFAULT_SOCKETCAND_HOST = "127.0.0.1"
 DEFAULT_SOCKETCAND_PORT = 29536

@@ -7,8 +7,8 @@ import sys
 from pathlib import Path
 
 from bus.transport import add_bus_arguments, bus_from_args
-from rig.config import REPO_ROOT
-from rig.schema import ConfigError
+from core.config import REPO_ROOT
+from core.schema import ConfigError
 
 from .config import DEFAULT_CONTROLLER, build_params, check_against_image, load_controller
 
@@ -35,7 +35,7 @@ def register(sub) -> None:
     add_bus_arguments(p)
     from bus.inject import add_inject_arguments
     add_inject_arguments(p)
-    from rig import rtsetup
+    from core import rtsetup
     rtsetup.add_arguments(p)
     p.set_defaults(func=cmd_firmware)
 
@@ -78,7 +78,7 @@ def cmd_firmware(args) -> int:
         params = dataclasses.replace(params, auto_start=True)
     machine = None
     if args.machine:
-        from rig.config import load_machine
+        from core.config import load_machine
         machine = load_machine(args.machine)
     image, err = load_image(args.image, machine)
     if err:
@@ -103,7 +103,7 @@ def cmd_firmware(args) -> int:
         print(f"press firmware: {'lockstep' if args.lockstep else 'real-time'} on "
               f"{getattr(args, 'interface', '?')}:{getattr(args, 'channel', '?')}, "
               f"out {args.out}", file=sys.stderr)
-        from rig import rtsetup
+        from core import rtsetup
         node.meta["timing_setup"] = rtsetup.apply_from_args(args)
         rc = node.run(duration_s=args.duration, max_ticks=args.max_ticks)
     finally:

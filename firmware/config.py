@@ -10,21 +10,18 @@ value that does not fit, naming the file and key.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from rig.config import CONFIG_DIR, Section
-from rig.schema import Bool, Check, ConfigError, Int, List, Map, Num, Str, load
+from core.config import CONFIG_DIR, Section
+from core.schema import Bool, Check, ConfigError, Int, List, Map, Num, Str, load
 
 from . import faults as F
 from .fixed import INT32_MAX, Q16
+from .params import MODE_NAMES, MODES, ControllerParams, Gains  # noqa: F401 (re-exported for the loaders' users)
 
 DEFAULT_CONTROLLER = CONFIG_DIR / "controller.yaml"
 
-#: DBC ControllerMode value of each mode name (OperatorCommand.Mode too).
-MODES = {"open_loop": 0, "p": 1, "pd": 2, "pid": 3, "piecewise": 4}
-MODE_NAMES = {v: k for k, v in MODES.items()}
 
 _GAINS = {
     "kp": Num(lo=0.0, hi=1000.0, doc="proportional gain, PID units per count of delta e"),
@@ -121,51 +118,6 @@ def to_q(value: float, q: int, *, file: str = "", key: str = "", lo: int = -(1 <
     if not lo <= raw <= hi:
         raise ConfigError(file, key, f"{value!r} does not fit Q{q} int32 (raw {raw}, allowed {lo} .. {hi})")
     return raw
-
-
-@dataclass(frozen=True)
-class Gains:
-    """One gain segment in firmware units: Q16 gains, Q0 epsilon."""
-
-    from_count: int
-    kp: int
-    ki: int
-    kd: int
-    eps: int
-
-
-@dataclass(frozen=True)
-class ControllerParams:
-    """Everything the ISR, PID and supervisor read, as ints (Q noted)."""
-
-    mode: int                   # DBC ControllerMode value
-    auto_start: bool
-    armed_hold: bool            # armed_output == hold
-    safe_quick_stop: bool       # safe_state == quick_stop
-    output_shift: int
-    pid_always: bool            # pid.active == always
-    fixed: Gains
-    segments: tuple[Gains, ...]
-    u_limit: int                # Q16 PID units
-    du_limit: int               # Q16 PID units per tick
-    slider_rate_cu: int         # Q0 cu per tick
-    timeout_pulses: int
-    timeout_max_us: int
-    e2e_window: int
-    e2e_max_errors: int
-    e2e_max_delta: int
-    jump_counts: int
-    ferr_limit: int             # counts
-    ferr_time_us: int
-    servo_hb_timeout_us: int
-    status_period_us: int
-    timing_period_us: int
-    heartbeat_period_us: int
-    deadline_pulses: int
-    ring_records: int
-    source: str = ""
-    safe_retract: bool = False  # safe_state == retract
-    crank_stop_mask: int = 0    # fault bits whose safe state also asks the press to stop the crank
 
 
 def _gains(g: Any, frm: int, file: str, key: str) -> Gains:

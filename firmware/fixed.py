@@ -28,7 +28,7 @@ Q16      Q15.16: gains, PID terms and PID output (PID units, see pid.py),
 Porting to C: ``int32_t`` values, ``int64_t`` products, ``>>`` on signed
 values is arithmetic (guaranteed since C23, and on every compiler in use for
 32-bit MCUs); the Python ``>>`` on ints is arithmetic too.  The module uses
-integer operations only (checked by tests/test_firmware_nofloat.py).
+integer operations only (checked by tests/firmware/test_firmware_nofloat.py).
 """
 
 from __future__ import annotations

@@ -31,7 +31,7 @@ returns the ServoCommand payload that answers it.  Steps, in code order:
    waits for the echo), TargetPosition = u_p(k).
 6. One telemetry record (telemetry.py) with one ``pack_into``.
 
-Parameter changes (firmware/parameters.py): the node stages a ``Shadow``
+Parameter changes (firmware/param_store.py): the node stages a ``Shadow``
 (gain tables and flash records built outside the interrupt) with
 ``stage``; step 3 swaps it in at the first tick whose loop is open, before
 a pending mode change, by reference assignments only, and counts the swap
@@ -51,7 +51,7 @@ following-error limit (supervisor.py, start interlock).
 
 Integer arithmetic only, and no object is created in this path beyond
 Python's own ints and the returned payload (the codec's and the E2E
-port's work is the bus layer's): tests/test_firmware_nofloat.py checks the
+port's work is the bus layer's): tests/firmware/test_firmware_nofloat.py checks the
 modules' syntax and runs every state value against int32.  The
 saturations are fixed.py's, written in line for speed.
 """
@@ -60,9 +60,9 @@ from __future__ import annotations
 
 from . import faults as F
 from . import telemetry as T
-from .config import ControllerParams, MODES
+from .params import MODES, ControllerParams
 from .fixed import INT32_MAX, INT32_MIN
-from .parameters import Shadow
+from .param_store import Shadow
 from .pid import Pid
 from .supervisor import ARMED, FAULT, INIT, RUNNING, Supervisor
 
@@ -153,7 +153,7 @@ class Isr:
         "mode", "seq", "k_prev", "y_prev", "ky_prev", "have_prev", "up_prev", "up_valid", "loop_was_on",
         "ext_sat", "e2e_hist", "ferr_on", "ferr_t0", "servo_actual", "servo_actual_valid",
         "last_e", "last_arrival", "image_ok",
-        # parameter changes (firmware/parameters.py): staged shadow, swaps done
+        # parameter changes (firmware/param_store.py): staged shadow, swaps done
         "shadow", "param_swaps",
     )
 

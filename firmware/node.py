@@ -19,7 +19,7 @@ Per received frame (``handle(msg, now_us)``):
   ``press timing``.
 * ServoStatus 0x182 (E2E checked), ServoPosition 0x282, AmplifierHeartbeat
   0x702, OperatorCommand 0x030 (E2E checked) -> the supervisor / ISR.
-* ControllerParameter 0x040 (E2E checked) -> firmware/parameters.py: validated
+* ControllerParameter 0x040 (E2E checked) -> firmware/param_store.py: validated
   and staged at once, answered by ControllerParameterAck 0x041 (Accepted or
   the rejection); when the ISR has swapped the change in (loop open), a
   second ack says Applied.
@@ -76,9 +76,9 @@ from bus.codec import Codec
 
 from . import faults as F
 from . import telemetry as T
-from .config import MODE_NAMES, ControllerParams
+from .params import MODE_NAMES, ControllerParams
 from .fixed import sat16, satu, wrap32
-from . import parameters as PR
+from . import param_store as PR
 from .isr import Isr, make_controller
 from .ports import sensor_ports
 from .supervisor import ARMED, FAULT, INIT, RUNNING, STATE_NAMES

@@ -50,12 +50,12 @@ integral action held it.  Kd 0.5 on Δ²e adds a little phase lead against the
 ±1-count quantisation of y.  The switch at crank count 6300 (180°, mid-dwell)
 to Ki 0.5 halves λ (ζ up by √2) for the second half of the dwell, Kp 3 keeps
 the P share.  The output shift is configuration, because τ belongs to the
-amplifier: a stiffer servo allows a smaller S.  tests/test_firmware_loop.py
+amplifier: a stiffer servo allows a smaller S.  tests/firmware/test_firmware_loop.py
 closes the loop around a lagging servo model and shows S = 5 settling and
 S = 0 oscillating.  On the project's plant (plant/, MR-J2S-class position
 loop 70 rad/s with 50 % speed feed-forward) and the planner's image, three
 revolutions in lockstep give through the dwell of the last one
-(tests/test_firmware_closed_loop.py):
+(tests/firmware/test_firmware_closed_loop.py):
 
     open loop           e in -15 .. -11 counts (the punch leaves BDC)
     P, PD (S = 5)       -15 .. -11 (the weak P changes nothing)

@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from rig.config import DEFAULT_MACHINE, DEFAULT_PROFILE
+from core.config import DEFAULT_MACHINE, DEFAULT_PROFILE
 
 
 def register(sub) -> None:

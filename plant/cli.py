@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from rig.config import DEFAULT_MACHINE
+from core.config import DEFAULT_MACHINE
 
 DEFAULT_OUT = "runs/plant"
 
@@ -52,13 +52,13 @@ def register(sub) -> None:
         p.add_argument("-b", "--bitrate", type=int, default=1_000_000)
     from bus.inject import add_inject_arguments
     add_inject_arguments(p)
-    from rig import rtsetup
+    from core import rtsetup
     rtsetup.add_arguments(p)
     p.set_defaults(func=cmd_plant)
 
 
 def _range_check(args, machine) -> None:
-    from rig.schema import ConfigError
+    from core.schema import ConfigError
     if args.rpm is not None and not 1.0 <= args.rpm <= 120.0:
         raise ConfigError("--rpm", "", f"{args.rpm} is out of range (allowed 1 .. 120 r/min)")
     n = machine.crank_encoder.pulses_per_rev
@@ -75,7 +75,7 @@ def _range_check(args, machine) -> None:
 def cmd_plant(args: argparse.Namespace) -> int:
     from bus.dbc import load_database
     from bus.transport import bus_from_args
-    from rig.config import load_machine
+    from core.config import load_machine
 
     from .node import PlantNode
     from .press import PressPlant
@@ -101,7 +101,7 @@ def cmd_plant(args: argparse.Namespace) -> int:
     try:
         node = PlantNode(bus, plant, db, mode=args.mode, cycles=args.cycles, deadline_s=args.deadline_ms / 1e3,
                          out_dir=args.out, meta=meta)
-        from rig import rtsetup
+        from core import rtsetup
         node.meta["timing_setup"] = rtsetup.apply_from_args(args)
         rc = node.run(duration_s=args.duration, linger=args.linger)
     finally:

@@ -32,7 +32,7 @@ from typing import Any
 
 import yaml
 
-from .schema import Bool, Check, ConfigError, List, Map, Num, Str
+from core.schema import Bool, Check, ConfigError, List, Map, Num, Str
 
 KINDS = ("machine", "profile", "controller")
 
@@ -50,7 +50,7 @@ RULE_KEYS = {
 
 def _kind(kind: str):
     from firmware.config import CONTROLLER_SCHEMA, DEFAULT_CONTROLLER, build_params, load_controller
-    from .config import DEFAULT_MACHINE, DEFAULT_PROFILE, MACHINE_SCHEMA_CHECKED, PROFILE_SCHEMA, load_machine, load_profile
+    from core.config import DEFAULT_MACHINE, DEFAULT_PROFILE, MACHINE_SCHEMA_CHECKED, PROFILE_SCHEMA, load_machine, load_profile
 
     if kind == "machine":
         return DEFAULT_MACHINE, MACHINE_SCHEMA_CHECKED, load_machine

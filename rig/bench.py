@@ -9,7 +9,7 @@ with the spec's rules, in one thread, with no clock read anywhere:
   frames x nominal period, its timers after every frame as in
   ``FirmwareNode.run``, one plant pulse per answered command; a bench and a
   `press run` with the same seeds give the same telemetry,
-  tests/test_faults_process.py).  The
+  tests/system/test_faults_process.py).  The
   plant's deadline clock is a counter: when neither node moved a frame in a
   pass (a frame was lost or is held), it jumps past the deadline and the
   plant advances the pulse with the last command, as a real lockstep plant
@@ -123,7 +123,7 @@ class Outcome:
 @functools.lru_cache(maxsize=4)
 def _setup(machine_path: str, profile_path: str):
     from planner.plan import plan_files
-    from rig.config import load_machine
+    from core.config import load_machine
     from plant.mechanism import as_built_mechanism
 
     plan = plan_files(machine_path, profile_path)
@@ -134,7 +134,7 @@ def _setup(machine_path: str, profile_path: str):
 
 def setup(machine_path=None, profile_path=None):
     """(plan, image, machine, as-built mechanism) of the default files (cached)."""
-    from rig.config import DEFAULT_MACHINE, DEFAULT_PROFILE
+    from core.config import DEFAULT_MACHINE, DEFAULT_PROFILE
     return _setup(str(machine_path or DEFAULT_MACHINE), str(profile_path or DEFAULT_PROFILE))
 
 

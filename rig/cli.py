@@ -15,7 +15,7 @@ import argparse
 import importlib
 import sys
 
-from .schema import ConfigError
+from core.schema import ConfigError
 
 #: Modules whose ``register(subparsers)`` adds subcommands, in help order.
 COMMAND_MODULES = (

@@ -1,4 +1,4 @@
-"""The fault scenarios of `press faults` and tests/test_faults_*.py.
+"""The fault scenarios of `press faults` and tests/*/test_faults_*.py.
 
 Each scenario runs the real nodes -- in process on the fault bench
 (rig/bench.py, lockstep or simulated real time) or as separate processes
@@ -567,7 +567,7 @@ def spoof(target: str, start_k: int = START_K, at: int = AT_DWELL) -> Callable[[
 
 #: The clutch-brake's stop after the amplifier's alarm, at 20 r/min with
 #: config/press.yaml (30 ms response, 1200 N m): about 7.3 degrees, 93 ms.
-#: The checks allow twice that; tests/test_plant_clutch_brake.py pins the
+#: The checks allow twice that; tests/plant/test_plant_clutch_brake.py pins the
 #: dynamics themselves.
 MAX_STOP_DEG = 15.0
 MAX_STOP_MS = 200.0

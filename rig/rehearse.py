@@ -51,12 +51,12 @@ import numpy as np
 import yaml
 
 from . import junit
-from .config import DEFAULT_MACHINE, DEFAULT_PROFILE, REPO_ROOT, load_machine
+from core.config import DEFAULT_MACHINE, DEFAULT_PROFILE, REPO_ROOT, load_machine
 from .operator import HB_AMPLIFIER, HB_CONTROLLER, HB_PLANT, STATE_NAMES, OperatorStation
 from .procs import NodeSet, press_argv
 from .run import DEFAULT_CONTROLLER, RunFailed, _free_port_hub, _hub_bus_args, _run_name, ensure_image
 from .scenario import Expectation, Scenario, ScenarioError, Step, load_scenario
-from .schema import ConfigError
+from core.schema import ConfigError
 
 INIT, ARMED, RUNNING, FAULT = range(4)
 MODE_VALUE = {"open_loop": 0, "p": 1, "pd": 2, "pid": 3, "piecewise": 4}
@@ -365,7 +365,7 @@ class Rehearsal:
         return f"mode {o['mode']}"
 
     def step_set_gains(self, st: Step, o: dict) -> str:
-        from firmware import parameters as PR
+        from firmware import param_store as PR
         from firmware.config import to_q
 
         gain_set = PR.FIXED if o["fixed"] else PR.SEGMENTS

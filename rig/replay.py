@@ -42,7 +42,7 @@ from pathlib import Path
 
 import can
 
-from .schema import ConfigError
+from core.schema import ConfigError
 
 
 class _CaptureBus:
@@ -141,7 +141,7 @@ def _defaults(log: Path, config: str | None, image: str | None) -> tuple[Path, P
             image = imgs[0]
         else:
             from firmware.cli import DEFAULT_IMAGE
-            from .config import REPO_ROOT
+            from core.config import REPO_ROOT
             image = REPO_ROOT / DEFAULT_IMAGE
     return Path(config), Path(image)
 

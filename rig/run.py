@@ -39,9 +39,9 @@ from pathlib import Path
 
 import yaml
 
-from .config import DEFAULT_MACHINE, DEFAULT_PROFILE, REPO_ROOT, file_sha256, load_machine, load_profile
+from core.config import DEFAULT_MACHINE, DEFAULT_PROFILE, REPO_ROOT, file_sha256, load_machine, load_profile
 from .procs import NodeSet, press_argv
-from .schema import ConfigError
+from core.schema import ConfigError
 
 DEFAULT_CONTROLLER = REPO_ROOT / "config" / "controller.yaml"
 MODES = ("open-loop", "p", "pd", "pid", "piecewise")

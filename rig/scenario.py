@@ -51,7 +51,7 @@ import yaml
 
 from firmware.faults import NAMES as FAULT_NAMES
 
-from .schema import Bool, ConfigError, Int, List, Map, Node, Num, Str, _Loader
+from core.schema import Bool, ConfigError, Int, List, Map, Node, Num, Str, _Loader
 
 CONTROLLER_MODES = ("open_loop", "p", "pd", "pid", "piecewise")
 STATES = ("INIT", "ARMED", "RUNNING", "FAULT")

@@ -57,9 +57,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import DEFAULT_MACHINE, DEFAULT_PROFILE, load_machine
+from core.config import DEFAULT_MACHINE, DEFAULT_PROFILE, load_machine
 from .run import DEFAULT_CONTROLLER, RunSpec, execute
-from .schema import ConfigError
+from core.schema import ConfigError
 
 DEFAULT_RPMS = (10.0, 20.0, 30.0, 40.0, 60.0)
 FIGURES = (

@@ -4,7 +4,7 @@ own logger, can-utils injecting what the reliability scenarios inject.
 
 Lockstep (one full cycle, 10,000 pulses): the dwell accuracy, the faults and
 the frame counts are checked as in the end-to-end test on the hub
-(tests/test_rig_run.py).  While it runs, cansend puts a SensorFrame with a
+(tests/system/test_rig_run.py).  While it runs, cansend puts a SensorFrame with a
 wrong DLC and an error frame on the bus and cangen floods it with frames of
 identifiers nobody owns (a standard 0x7E5 and the extended 0x00000010, which
 must not pass for the SensorFrame 0x010); as rig/fault_cases.py requires,

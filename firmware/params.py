@@ -1,0 +1,61 @@
+"""The controller's integer parameters: what the ISR, PID and supervisor read.
+
+Plain frozen dataclasses of int32 values in named Q formats (firmware/fixed.py),
+with no YAML and no I/O: ``firmware/config.py`` builds them from
+config/controller.yaml, a test or a replay may build them directly.  Importing
+this module (and so ``firmware.isr``) pulls in neither YAML nor the schema
+machinery.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+#: DBC ControllerMode value of each mode name (OperatorCommand.Mode too).
+MODES = {"open_loop": 0, "p": 1, "pd": 2, "pid": 3, "piecewise": 4}
+MODE_NAMES = {v: k for k, v in MODES.items()}
+
+
+@dataclass(frozen=True)
+class Gains:
+    """One gain segment in firmware units: Q16 gains, Q0 epsilon."""
+
+    from_count: int
+    kp: int
+    ki: int
+    kd: int
+    eps: int
+
+
+@dataclass(frozen=True)
+class ControllerParams:
+    """Everything the ISR, PID and supervisor read, as ints (Q noted)."""
+
+    mode: int                   # DBC ControllerMode value
+    auto_start: bool
+    armed_hold: bool            # armed_output == hold
+    safe_quick_stop: bool       # safe_state == quick_stop
+    output_shift: int
+    pid_always: bool            # pid.active == always
+    fixed: Gains
+    segments: tuple[Gains, ...]
+    u_limit: int                # Q16 PID units
+    du_limit: int               # Q16 PID units per tick
+    slider_rate_cu: int         # Q0 cu per tick
+    timeout_pulses: int
+    timeout_max_us: int
+    e2e_window: int
+    e2e_max_errors: int
+    e2e_max_delta: int
+    jump_counts: int
+    ferr_limit: int             # counts
+    ferr_time_us: int
+    servo_hb_timeout_us: int
+    status_period_us: int
+    timing_period_us: int
+    heartbeat_period_us: int
+    deadline_pulses: int
+    ring_records: int
+    source: str = ""
+    safe_retract: bool = False  # safe_state == retract
+    crank_stop_mask: int = 0    # fault bits whose safe state also asks the press to stop the crank

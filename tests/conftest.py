@@ -1,0 +1,40 @@
+"""Test tiers.
+
+- ``tests/<package>/``: the fast tier (``make test``).  No child processes:
+  a test there that starts one fails (the guard below), so the tier stays
+  fast and self-contained.
+- ``tests/system/``: multi-process and long runs, marked ``slow`` by their
+  folder (``make test-all`` runs both tiers).  A test elsewhere may opt in
+  with ``@pytest.mark.slow`` when it must start a process.
+- ``tests/vcan/``: needs a real vcan0 (``make test-vcan``), collected only
+  when named.
+"""
+
+from __future__ import annotations
+
+import subprocess
+from pathlib import Path
+
+import pytest
+
+SYSTEM = Path(__file__).resolve().parent / "system"
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if SYSTEM in Path(str(item.fspath)).resolve().parents:
+            item.add_marker(pytest.mark.slow)
+
+
+@pytest.fixture(autouse=True)
+def _no_child_processes_in_the_fast_tier(request, monkeypatch):
+    if request.node.get_closest_marker("slow") is not None:
+        return
+    real = subprocess.Popen._execute_child
+
+    def refuse(self, args, *a, **kw):
+        raise AssertionError(f"the fast tier starts no child process ({args!r}): "
+                             "move the test to tests/system/ or mark it slow")
+
+    monkeypatch.setattr(subprocess.Popen, "_execute_child", refuse)
+    del real
