@@ -51,8 +51,8 @@ Contract
   frame or a connection is pending), for ``can.Notifier`` and selectors.
 * ``stats``: dict tx, rx, rx_dropped, rx_invalid, tx_dropped_full,
   tx_dropped_full_per_peer {name: n}, peers (other live nodes), peers_dead
-  (peers dropped: closed or died, dead files removed),
-  queue_frames.
+  (peers dropped: closed or died; a dead one's file is removed),
+  queue_frames; ``unread_bytes()``: per peer, bytes sent it has not read.
 * ``shutdown()`` closes everything and removes our socket file; the last node
   removes dead nodes' files, ``.gen`` and the directory.
   ``_detect_available_configs()`` lists channels with at least one node file.
@@ -69,7 +69,9 @@ import select
 import socket
 import stat
 import struct
+import sys
 import tempfile
+import termios
 import time
 from itertools import count
 from pathlib import Path
@@ -328,6 +330,21 @@ class PressIpcBus(can.BusABC):
             self._closed_drops[p.name] = self._closed_drops.get(p.name, 0) + p.dropped
         p.sock.close()
         self._dead += 1
+        if p.own or not _CHANNEL.fullmatch(p.name):
+            return
+        path = str(self._dir / p.name)            # a node killed without shutdown leaves its file
+        if os.path.exists(path) and _probe_dead(path):
+            try:
+                dfd = self._lock_dir()
+            except OSError:
+                return
+            try:
+                if _probe_dead(path):
+                    os.unlink(path)
+            except FileNotFoundError:
+                pass
+            finally:
+                os.close(dfd)
 
     # -- sending ------------------------------------------------------------------
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
@@ -454,6 +471,15 @@ class PressIpcBus(can.BusABC):
         if self._listener is not None:
             self._accept_pending()
         return [p.name for p in self._peers if not p.own]
+
+    def unread_bytes(self) -> dict[str, int]:
+        """Per peer: bytes we sent that it has not read yet (SIOCOUTQ; ~768 per queued frame)."""
+        out = {}
+        for p in self._peers:
+            if not p.own:
+                buf = fcntl.ioctl(p.fd, termios.TIOCOUTQ, b"\0\0\0\0")
+                out[p.name] = int.from_bytes(buf, sys.byteorder, signed=True)
+        return out
 
     @property
     def node_name(self) -> str:
