@@ -54,7 +54,8 @@ Contract
   (peers dropped: closed or died; a dead one's file is removed),
   queue_frames; ``unread_bytes()``: per peer, bytes sent it has not read.
 * ``shutdown()`` closes everything and removes our socket file; the last node
-  removes dead nodes' files, ``.gen`` and the directory.
+  removes dead nodes' files, ``.gen`` and the directory (in a forked child the
+  inherited bus only closes its copies of the descriptors).
   ``_detect_available_configs()`` lists channels with at least one node file.
 """
 
@@ -181,6 +182,7 @@ class PressIpcBus(can.BusABC):
         self._gen = 0
         self._listener: socket.socket | None = None
         self._path = ""
+        self._pid = os.getpid()
         try:
             self._join()
         except OSError as exc:
@@ -508,6 +510,9 @@ class PressIpcBus(can.BusABC):
         if self._is_shutdown:
             return
         super().shutdown()
+        if os.getpid() != self._pid:            # a forked child's copy: the files are the parent's
+            self._close_all()
+            return
         try:
             dfd = self._lock_dir()
         except OSError:

@@ -322,3 +322,19 @@ def test_oversized_data_is_refused(channel):
             a.send(can.Message(arbitration_id=1, is_extended_id=False, is_fd=True, data=bytes(65)))
     finally:
         a.shutdown()
+
+
+def test_forked_child_shutdown_leaves_the_parents_node(channel):
+    a, b = _pair(channel)
+    try:
+        pid = os.fork()
+        if pid == 0:                                       # the child's inherited copy: close, remove nothing
+            a.shutdown()
+            os._exit(0)
+        assert os.waitpid(pid, 0)[1] == 0
+        assert a.node_name in os.listdir(ipc.channel_dir(channel))
+        b.send(can.Message(arbitration_id=0x42, is_extended_id=False))
+        assert a.recv(2.0).arbitration_id == 0x42
+    finally:
+        a.shutdown()
+        b.shutdown()
