@@ -43,7 +43,11 @@ Contract
   (tests/bus/test_ipc_bus.py measures it), 77 ms at 3,333 frames/s.
 * Receive: one ``epoll`` over the listener and the connections
   (level-triggered, one event per call: the kernel rotates ready
-  connections, so senders are served round robin), one ``recv``; the
+  connections, so senders are served round robin), one ``recv``.  With a
+  single connection (two nodes, the closed loop) one system call per frame:
+  timeout 0 is a ``recv(MSG_DONTWAIT)``; None or >= 50 ms a blocking
+  ``recv`` bounded by SO_RCVTIMEO in 50 ms slices (a node joining meanwhile
+  is accepted within a slice; shorter timeouts use epoll's precise ones).  The
   timestamp is ``time.time()`` on arrival; ``is_rx`` False for our own
   frames (``receive_own_messages=True`` loops them through a connection to
   ourselves, so they wake ``fileno()`` like any other).  Filters: python-can's
@@ -102,6 +106,10 @@ _CHANNEL = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9_.-]{0,63}")
 _GEN_FILE = ".gen"
 _SUN_PATH_MAX = 107
 _instances = count()
+_Message = can.Message
+_new_message = object.__new__
+_SLICE_S = 0.05                      # the single-connection blocking receive checks for joins this often
+_SLICE_TIMEVAL = struct.pack("@ll", 0, int(_SLICE_S * 1e6))
 
 
 def ipc_base(ipc_dir: str | os.PathLike | None = None) -> Path:
@@ -127,7 +135,7 @@ def channel_dir(channel: Any, ipc_dir: str | os.PathLike | None = None) -> Path:
 
 
 class _Peer:
-    __slots__ = ("name", "sock", "fd", "dropped", "last_seq", "own")
+    __slots__ = ("name", "sock", "fd", "dropped", "last_seq", "own", "timed")
 
     def __init__(self, name: str, sock: socket.socket, own: bool = False) -> None:
         self.name = name
@@ -136,6 +144,7 @@ class _Peer:
         self.dropped = 0
         self.last_seq = -1
         self.own = own
+        self.timed = False                      # SO_RCVTIMEO set (the single-connection receive path)
 
 
 def _probe_dead(path: str) -> bool:
@@ -393,15 +402,101 @@ class PressIpcBus(can.BusABC):
                 self._drop(p)
 
     # -- receiving ----------------------------------------------------------------
+    def _take(self, p: _Peer, d: bytes) -> can.Message | None:
+        """Decode datagram ``d`` from peer ``p`` (None for a HELLO or an invalid one).
+
+        The Message is made with ``object.__new__`` and its slots set directly: every
+        attribute ``Message.__init__`` sets, a third of its cost (its keyword handling)."""
+        now = time.time()
+        if len(d) >= 16:
+            ver, kind, seq, can_id, n, flags = _HEAD.unpack_from(d)
+            if kind <= KIND_FD and ver == VERSION and len(d) == (80 if kind else 24):
+                last = p.last_seq
+                if last >= 0 and seq != (last + 1) & 0xFFFFFFFF:
+                    self._rx_dropped += (seq - last - 1) & 0xFFFFFFFF
+                p.last_seq = seq
+                self._rx += 1
+                m = _new_message(_Message)
+                m.timestamp = now
+                m.channel = self.channel
+                m.is_rx = not p.own
+                m.is_extended_id = ext = can_id >= CAN_EFF_FLAG
+                m.is_error_frame = err = bool(can_id & CAN_ERR_FLAG)
+                m.arbitration_id = can_id & CAN_EFF_MASK if ext or err else can_id & CAN_SFF_MASK
+                if can_id & CAN_RTR_FLAG:
+                    m.is_remote_frame = True
+                    m.data = bytearray()
+                    m.dlc = n
+                else:
+                    m.is_remote_frame = False
+                    if n > 8 and not kind:
+                        n = 8
+                    m.data = bytearray(d[16:16 + n])
+                    m.dlc = len(m.data)
+                if kind:
+                    m.is_fd = True
+                    m.bitrate_switch = bool(flags & CANFD_BRS)
+                    m.error_state_indicator = bool(flags & CANFD_ESI)
+                else:
+                    m.is_fd = m.bitrate_switch = m.error_state_indicator = False
+                return m
+        if len(d) >= _HDR.size and _HDR.unpack_from(d)[1] == KIND_HELLO:
+            p.name = d[_HDR.size:].decode(errors="replace")
+        else:
+            self._rx_invalid += 1
+        return None
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        """``BusABC.recv``; without filters straight to the frame (no per-frame log call)."""
+        if self._filters is None:
+            return self._recv_internal(timeout)[0]
+        return super().recv(timeout)
+
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-        poll = self._ep.poll
+        if timeout == 0 and len(self._by_fd) == 1 and self._gen_view[0] == self._gen:
+            p = next(iter(self._by_fd.values()))      # one connection, a look without waiting: one recv
+            try:
+                d = p.sock.recv(128, _DONTWAIT)
+            except (BlockingIOError, InterruptedError):
+                return None, False
+            except OSError:
+                d = b""
+            if d:
+                msg = self._take(p, d)
+                if msg is not None:
+                    return msg, False
+            else:
+                self._drop(p)
         end = None if timeout is None else time.monotonic() + timeout
-        left = -1 if timeout is None else timeout
+        if (timeout is None or timeout >= _SLICE_S) and len(self._by_fd) == 1:
+            # One connection and nothing else to watch: a blocking recv bounded by SO_RCVTIMEO
+            # (one system call per frame, no epoll_wait).  A join shows in .gen, checked per slice.
+            p = next(iter(self._by_fd.values()))
+            if not p.timed:
+                p.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, _SLICE_TIMEVAL)
+                p.timed = True
+            while self._gen_view[0] == self._gen and self._by_fd.get(p.fd) is p:
+                try:
+                    d = p.sock.recv(128)
+                except (BlockingIOError, InterruptedError):
+                    d = None                        # a slice passed
+                except OSError:
+                    d = b""
+                if d:
+                    msg = self._take(p, d)
+                    if msg is not None:
+                        return msg, False
+                elif d is not None:
+                    self._drop(p)                   # end of stream: the peer closed or died
+                    break
+                if end is not None and end - time.monotonic() < _SLICE_S:
+                    break
+        poll = self._ep.poll
+        left = -1 if end is None else max(0.0, end - time.monotonic())
         while True:
             events = poll(left, 1)
             if events:
-                fd = events[0][0]
-                p = self._by_fd.get(fd)
+                p = self._by_fd.get(events[0][0])
                 if p is None:
                     self._accept_pending()
                 else:
@@ -412,45 +507,18 @@ class PressIpcBus(can.BusABC):
                     except OSError:
                         d = b""
                     if d:
-                        now = time.time()
-                        if len(d) >= 16:
-                            ver, kind, seq, can_id, n, flags = _HEAD.unpack_from(d)
-                            if kind <= KIND_FD and ver == VERSION and len(d) == (80 if kind else 24):
-                                last = p.last_seq
-                                if last >= 0 and seq != (last + 1) & 0xFFFFFFFF:
-                                    self._rx_dropped += (seq - last - 1) & 0xFFFFFFFF
-                                p.last_seq = seq
-                                self._rx += 1
-                                ext = bool(can_id & CAN_EFF_FLAG)
-                                err = bool(can_id & CAN_ERR_FLAG)
-                                rtr = bool(can_id & CAN_RTR_FLAG)
-                                if kind:
-                                    n = min(n, 64)
-                                    return can.Message(
-                                        timestamp=now, arbitration_id=can_id & CAN_EFF_MASK if ext or err
-                                        else can_id & CAN_SFF_MASK, is_extended_id=ext, is_remote_frame=rtr,
-                                        is_error_frame=err, channel=self.channel, dlc=n, data=d[16:16 + n],
-                                        is_fd=True, bitrate_switch=bool(flags & CANFD_BRS),
-                                        error_state_indicator=bool(flags & CANFD_ESI), is_rx=not p.own), False
-                                n = min(n, 8) if not rtr else n
-                                return can.Message(
-                                    timestamp=now, arbitration_id=can_id & CAN_EFF_MASK if ext or err
-                                    else can_id & CAN_SFF_MASK, is_extended_id=ext, is_remote_frame=rtr,
-                                    is_error_frame=err, channel=self.channel, dlc=n,
-                                    data=None if rtr else d[16:16 + n], is_rx=not p.own), False
-                        if len(d) >= _HDR.size and _HDR.unpack_from(d)[1] == KIND_HELLO:
-                            p.name = d[_HDR.size:].decode(errors="replace")
-                        else:
-                            self._rx_invalid += 1
+                        msg = self._take(p, d)
+                        if msg is not None:
+                            return msg, False
                     elif d is not None:
-                        self._drop(p)           # end of stream: the peer closed or died
+                        self._drop(p)               # end of stream: the peer closed or died
             if end is None:
                 continue
             left = end - time.monotonic()
             if left <= 0:
                 if not events:
                     return None, False
-                left = 0                        # something was read (a HELLO, a closed peer): look once more
+                left = 0                            # something was read (a HELLO, a closed peer): look once more
 
     # -- the rest -----------------------------------------------------------------
     @property

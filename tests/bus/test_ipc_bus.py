@@ -338,3 +338,26 @@ def test_forked_child_shutdown_leaves_the_parents_node(channel):
     finally:
         a.shutdown()
         b.shutdown()
+
+
+def test_node_joining_while_a_single_peer_receive_blocks(channel):
+    """The one-connection blocking receive still accepts a joiner (within a 50 ms slice)."""
+    import threading
+
+    a, b = _pair(channel)
+    got = []
+    t = threading.Thread(target=lambda: got.append(a.recv(10.0)))
+    try:
+        t.start()
+        c = _bus(channel)
+        try:
+            c.send(can.Message(arbitration_id=0x77, is_extended_id=False, data=b"\x01"))
+            t.join(15)
+            assert got and got[0] is not None and got[0].arbitration_id == 0x77
+            assert sorted(a.peer_names) == sorted([b.node_name, c.node_name])
+        finally:
+            c.shutdown()
+    finally:
+        t.join(15)
+        a.shutdown()
+        b.shutdown()
