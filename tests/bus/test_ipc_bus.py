@@ -247,11 +247,12 @@ def test_full_queue_drops_counts_and_gap_is_seen(channel, fd):
             x.shutdown()
 
 
-def test_default_queue_depth_is_256_frames(channel):
+@pytest.mark.parametrize("fd", [False, True])
+def test_default_queue_depth_is_256_frames(channel, fd):
     a, b = _pair(channel)
     try:
         for k in range(400):
-            a.send(can.Message(arbitration_id=1, is_extended_id=False, data=bytes(8)))
+            a.send(can.Message(arbitration_id=1, is_extended_id=False, is_fd=fd, data=bytes(64 if fd else 8)))
         assert a.stats["tx_dropped_full"] == 400 - 256 and a.stats["queue_frames"] == 256
         assert len(_drain(b, 0.1)) == 256
     finally:
