@@ -14,7 +14,10 @@ Contract
   ``<pid>-<n>``; ``.gen`` holds a u32 join counter (mmap'd).
 * Join (under ``flock`` of the directory): bind and listen, connect to every
   socket already in the directory (a refused one is a dead node's file:
-  removed), send each a HELLO with our name, bump ``.gen``.  So every pair of
+  removed) from a socket bound to the abstract address
+  ``\0press_ipc/<uid>/<our name>><its name>/<x>`` (so ``accept`` names us at
+  once), send each a HELLO with our name (the name for a peer that cannot
+  bind so), bump ``.gen``.  So every pair of
   nodes shares exactly ONE connection, used both ways; an older node accepts
   it when its listener is readable (in ``recv``) or, in ``send``, when
   ``.gen`` changed (one memory read per send, no directory listing or
@@ -272,6 +275,10 @@ class PressIpcBus(can.BusABC):
         s = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
         s.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, self._sndbuf)
         s.setblocking(False)
+        try:                                    # our name, for accept() to return: see _accept_pending
+            s.bind(b"\0press_ipc/%d/%s>%s/%x" % (os.getuid(), self._name.encode(), name.encode(), id(s)))
+        except OSError:
+            pass                                # then the HELLO names us
         try:
             s.connect(path)
         except (ConnectionRefusedError, FileNotFoundError):
@@ -301,13 +308,17 @@ class PressIpcBus(can.BusABC):
         self._gen = self._gen_view[0]
         while True:
             try:
-                s, _ = lst.accept()
+                s, addr = lst.accept()
             except (BlockingIOError, InterruptedError):
                 return
             except OSError:
                 return
             s.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, self._sndbuf)
             p = _Peer("?", s)
+            if isinstance(addr, bytes) and addr.startswith(b"\0press_ipc/"):
+                # the connector's abstract address names it at once (its HELLO may still be on the way)
+                p.name = addr.split(b"/")[2].split(b">")[0].decode(errors="replace")
+                p.own = p.name == self._name
             try:
                 first = s.recv(128, _DONTWAIT)  # the connector sent HELLO right after connecting
             except (BlockingIOError, InterruptedError):

@@ -362,3 +362,20 @@ def test_node_joining_while_a_single_peer_receive_blocks(channel):
         t.join(15)
         a.shutdown()
         b.shutdown()
+
+
+def test_accept_names_a_peer_before_its_hello(channel):
+    """The joiner's abstract address names it at accept time (stats may run before its HELLO arrives)."""
+    a = _bus(channel)
+    raw = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    try:
+        raw.bind(b"\0press_ipc/%d/999-9>%s/1" % (os.getuid(), a.node_name.encode()))
+        raw.connect(str(ipc.channel_dir(channel) / a.node_name))
+        assert a.peer_names == ["999-9"]
+        raw.setblocking(False)
+        for _ in range(300):
+            a.send(can.Message(arbitration_id=1, is_extended_id=False))
+        assert a.stats["tx_dropped_full_per_peer"] == {"999-9": 300 - 256}
+    finally:
+        raw.close()
+        a.shutdown()
