@@ -7,7 +7,9 @@ sent by one node is delivered to every other node on NAME, no hub process.
 Contract
 --------
 * Channel directory ``<base>/<NAME>/`` (NAME: ``[A-Za-z0-9_.-]``, not
-  starting with ``.``, at most 64 characters), base = the ``ipc_dir``
+  starting with ``.``, at most 64 characters; none given: ``can0``; a bad
+  one or a bad ``queue_frames``: ``IpcArgumentError``, a ValueError and a
+  ``CanInitializationError``), base = the ``ipc_dir``
   argument, else ``$PRESS_IPC_DIR``, else ``$XDG_RUNTIME_DIR/press_ipc``,
   else ``/dev/shm/press_ipc-<uid>``, else ``<tmp>/press_ipc-<uid>``.  Each
   node owns one listening AF_UNIX ``SOCK_SEQPACKET`` socket there, named
@@ -87,9 +89,10 @@ from typing import Any
 
 import can
 
-__all__ = ["PressIpcBus", "channel_dir", "ipc_base"]
+__all__ = ["IpcArgumentError", "PressIpcBus", "channel_dir", "ipc_base"]
 
 VERSION = 1
+DEFAULT_CHANNEL = "can0"             # the project's default channel name (bus/transport.py)
 KIND_CLASSIC, KIND_FD, KIND_HELLO = 0, 1, 2
 CAN_EFF_FLAG, CAN_RTR_FLAG, CAN_ERR_FLAG = 0x80000000, 0x40000000, 0x20000000
 CAN_EFF_MASK, CAN_SFF_MASK = 0x1FFFFFFF, 0x7FF
@@ -113,6 +116,10 @@ _Message = can.Message
 _new_message = object.__new__
 _SLICE_S = 0.05                      # the single-connection blocking receive checks for joins this often
 _SLICE_TIMEVAL = struct.pack("@ll", 0, int(_SLICE_S * 1e6))
+
+
+class IpcArgumentError(can.CanInitializationError, ValueError):
+    """A bad argument (channel name, queue_frames): a configuration error, not a run-time one."""
 
 
 def ipc_base(ipc_dir: str | os.PathLike | None = None) -> Path:
@@ -168,15 +175,20 @@ def _probe_dead(path: str) -> bool:
 class PressIpcBus(can.BusABC):
     """A node on a broker-free local virtual CAN bus (see the module docstring)."""
 
-    def __init__(self, channel: Any = "vcan0", can_filters=None, receive_own_messages: bool = False,
+    def __init__(self, channel: Any = DEFAULT_CHANNEL, can_filters=None, receive_own_messages: bool = False,
                  fd: bool = False, queue_frames: int = 256, ipc_dir: str | None = None, **kwargs: Any) -> None:
+        if channel is None:
+            channel = DEFAULT_CHANNEL
         try:
             self._dir = channel_dir(channel, ipc_dir)
         except ValueError as exc:
-            raise can.CanInitializationError(str(exc)) from None
-        queue_frames = int(queue_frames)
-        if queue_frames < 1:
-            raise can.CanInitializationError(f"press_ipc queue_frames={queue_frames}: allowed is >= 1")
+            raise IpcArgumentError(str(exc)) from None
+        try:
+            queue_frames = int(queue_frames)
+            if queue_frames < 1:
+                raise ValueError
+        except (TypeError, ValueError):
+            raise IpcArgumentError(f"press_ipc queue_frames={queue_frames!r}: allowed is an integer >= 1") from None
         self.channel = str(channel)
         self.channel_info = f"press_ipc virtual bus {self.channel} ({self._dir})"
         self._can_protocol = can.CanProtocol.CAN_FD if fd else can.CanProtocol.CAN_20

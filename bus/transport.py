@@ -17,8 +17,9 @@ algorithm and delayed ACKs add up to ~40 ms to small frames).
 Supported and tested: ``virtual`` (in-process), ``socketcand`` (``press hub``
 or a real socketcand daemon), ``socketcan`` (vcan0/can0 where the kernel has
 AF_CAN; this project's CI machine has not, so those tests skip with the
-reason).  Any other python-can interface works by construction: its options
-pass through ``**kwargs`` / ``--bus-kwargs``.
+reason), ``press_ipc`` (bus/ipc.py, the hub-less local bus; a bad channel
+name or ``queue_frames`` is a ConfigError).  Any other python-can interface
+works by construction: its options pass through ``**kwargs`` / ``--bus-kwargs``.
 
 ``peer_closed(bus)`` tells a quiet socketcand bus from one whose server went
 away (python-can's client does not notice end of stream).
@@ -99,6 +100,10 @@ def open_bus(interface: str | None = None, channel: Any = None, bitrate: int | N
         return can.Bus(**cfg)
     except (can.CanInterfaceNotImplementedError, ImportError) as exc:
         raise ConfigError(_ORIGIN, "interface", f"{cfg.get('interface')}: {exc}") from None
+    except can.CanInitializationError as exc:
+        if isinstance(exc, ValueError):      # a bad argument (bus.ipc.IpcArgumentError): exit 2, one line
+            raise ConfigError(_ORIGIN, "channel" if "channel" in str(exc) else "bus-kwargs", str(exc)) from None
+        raise
     except TimeoutError as exc:  # socketcand: nobody listening (python-can retries for 10 s)
         where = f"{cfg.get('host')}:{cfg.get('port')}"
         raise ConnectionError(f"cannot reach a socketcand server at {where} (is `press hub` running?): {exc}"

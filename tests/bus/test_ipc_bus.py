@@ -379,3 +379,28 @@ def test_accept_names_a_peer_before_its_hello(channel):
     finally:
         raw.close()
         a.shutdown()
+
+
+def test_open_bus_turns_bad_arguments_into_config_errors(channel):
+    from bus.transport import open_bus
+    from rig.schema import ConfigError
+
+    with pytest.raises(ConfigError, match=r"channel: press_ipc channel 'a/b': allowed are"):
+        open_bus("press_ipc", "a/b")
+    with pytest.raises(ConfigError, match=r"bus-kwargs: press_ipc queue_frames=0: allowed is an integer >= 1"):
+        open_bus("press_ipc", channel, queue_frames=0)
+    bus = open_bus("press_ipc", channel)
+    try:
+        assert isinstance(bus, ipc.PressIpcBus) and bus.channel == channel
+    finally:
+        bus.shutdown()
+
+
+def test_no_channel_means_can0():
+    bus = can.Bus(interface="press_ipc", channel=None, ipc_dir=str(ipc.ipc_base()) + f"-t{os.getpid()}")
+    try:
+        assert bus.channel == "can0"
+    finally:
+        bus.shutdown()
+    assert not (ipc.ipc_base(str(ipc.ipc_base()) + f"-t{os.getpid()}") / "can0").exists()
+    os.rmdir(str(ipc.ipc_base()) + f"-t{os.getpid()}")
