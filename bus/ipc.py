@@ -45,7 +45,9 @@ Contract
   to ``net.unix.max_dgram_qlen``).  ``queue_frames`` (default 256) sets
   SO_SNDBUF to ``queue_frames * 768 / 2`` (the kernel doubles it; a small
   datagram's skb costs ~768 bytes): 256 frames here for classic and FD frames
-  (tests/bus/test_ipc_bus.py measures it), 77 ms at 3,333 frames/s.
+  (tests/bus/test_ipc_bus.py measures it), 77 ms at 3,333 frames/s.  The
+  kernel caps SO_SNDBUF at 2 x ``net.core.wmem_max``; ``stats["queue_frames"]``
+  is the depth after that cap.
 * Receive: one ``epoll`` over the listener and the connections
   (level-triggered, one event per call: the kernel rotates ready
   connections, so senders are served round robin), one ``recv``.  With a
@@ -193,7 +195,13 @@ class PressIpcBus(can.BusABC):
         self.channel_info = f"press_ipc virtual bus {self.channel} ({self._dir})"
         self._can_protocol = can.CanProtocol.CAN_FD if fd else can.CanProtocol.CAN_20
         self._sndbuf = max(2048, queue_frames * SKB_BYTES // 2)
-        self._queue_frames = queue_frames
+        probe = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        try:                                    # the kernel caps SO_SNDBUF at net.core.wmem_max (x2)
+            probe.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, self._sndbuf)
+            self._queue_frames = min(queue_frames, -(-probe.getsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF)
+                                                     // SKB_BYTES))
+        finally:
+            probe.close()
         self._receive_own = bool(receive_own_messages)
         self._seq = 0xFFFFFFFF
         self._peers: list[_Peer] = []            # send targets (incl. our own loop when receive_own)

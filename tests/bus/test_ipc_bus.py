@@ -404,3 +404,13 @@ def test_no_channel_means_can0():
         bus.shutdown()
     assert not (ipc.ipc_base(str(ipc.ipc_base()) + f"-t{os.getpid()}") / "can0").exists()
     os.rmdir(str(ipc.ipc_base()) + f"-t{os.getpid()}")
+
+
+def test_queue_depth_reported_after_the_kernels_cap(channel):
+    cap = int(open("/proc/sys/net/core/wmem_max").read()) * 2
+    want = cap // ipc.SKB_BYTES + 1000                     # more than SO_SNDBUF may hold
+    a = _bus(channel, queue_frames=want)
+    try:
+        assert a.stats["queue_frames"] == -(-cap // ipc.SKB_BYTES) < want
+    finally:
+        a.shutdown()
