@@ -93,7 +93,7 @@ STEPS: dict[str, Map] = {
     "inject": Map(fields={
         **_COMMON,
         "node": Str(choices=("firmware", "plant")),
-        "plan": Str(doc="injection plan (bus/inject.py), relative to the scenario file"),
+        "plan": Str(doc="injection plan (bus/inject/), relative to the scenario file"),
         "timeout_s": _timeout(10.0),
     }, doc="switch on the fault-injection plan of an emulated node"),
     "wait_crank_stop": Map(fields={
@@ -325,7 +325,7 @@ def load_scenario(path: str | Path) -> Scenario:
             try:
                 from bus.inject import load_plan
             except ModuleNotFoundError:
-                fail(("steps", st.index - 1, "inject"), st.label, "fault injection (bus/inject.py) is not installed")
+                fail(("steps", st.index - 1, "inject"), st.label, "fault injection (bus/inject/) is not installed")
             load_plan(plan)          # a bad plan fails here too, naming its own file and key
             st.options["plan"] = plan
     _check_feasible(sc, lines, fail)

@@ -1,4 +1,4 @@
-"""bus/inject.py: every rule on a python-can bus, seeds, windows, counters, plans and their errors."""
+"""bus/inject/: every rule on a python-can bus, seeds, windows, counters, plans and their errors."""
 
 from __future__ import annotations
 
