@@ -12,11 +12,12 @@ read and write -- and a bare python-can ping-pong over the hub takes ~300 µs
 per round trip, of which the hub and the kernel take ~125 µs
 (benchmarks/bench_loop.py measures both clients).  This one:
 
-* ``send``: one ``%``-formatted bytes line (a 256-entry table of hex
-  tokens), one ``sendall``;
+* ``send``: one ``%``-formatted bytes line (bus/socketcand_protocol.py's
+  ``format_send``: a 256-entry table of hex tokens), one ``sendall``;
 * receive: one ``recv`` of up to 64 KiB (non-blocking first, ``select``
   only when the socket is empty and a timeout asks to wait), every complete
-  ``< frame ID SECS.USECS DATA >`` in the bytes buffer parsed at once into
+  ``< frame ID SECS.USECS DATA >`` in the bytes buffer parsed at once
+  (``split_messages``, lenient: bytes outside messages skipped) into
   ``can.Message`` objects (``is_rx``, the channel, the server's timestamp),
   the incomplete tail kept for the next read; ``< error ... >`` becomes an
   error frame as in python-can; other messages (``< ok >``, ``< echo >``)
@@ -39,9 +40,11 @@ from typing import Any
 
 import can
 
+from .socketcand_protocol import (DEFAULT_HOST, DEFAULT_PORT, HI, OK, RAWMODE, format_send, open_line, parse_error_frame,
+                                  parse_frame, split_messages)
+
 __all__ = ["PressSocketcandBus"]
 
-_TOK = tuple(b"%X" % b for b in range(256))
 _DONTWAIT = socket.MSG_DONTWAIT
 _CONNECT_S = 10.0
 
@@ -49,7 +52,7 @@ _CONNECT_S = 10.0
 class PressSocketcandBus(can.BusABC):
     """python-can bus for a socketcand server in raw mode (see the module docstring)."""
 
-    def __init__(self, channel: str = "can0", host: str = "127.0.0.1", port: int = 29536, tcp_tune: bool = True,
+    def __init__(self, channel: str = "can0", host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, tcp_tune: bool = True,
                  can_filters=None, **kwargs: Any) -> None:
         self.channel = channel
         self.channel_info = f"press socketcand client on {channel}@{host}:{port}"
@@ -67,11 +70,11 @@ class PressSocketcandBus(can.BusABC):
                 time.sleep(0.05)
         if tcp_tune:
             self.socket.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        self._expect(b"< hi >")
-        self.socket.sendall(b"< open %s >" % str(channel).encode("ascii"))
-        self._expect(b"< ok >")
-        self.socket.sendall(b"< rawmode >")
-        self._expect(b"< ok >")
+        self._expect(HI)
+        self.socket.sendall(open_line(channel))
+        self._expect(OK)
+        self.socket.sendall(RAWMODE)
+        self._expect(OK)
         self.socket.settimeout(None)        # blocking sends; receives ask for MSG_DONTWAIT
         super().__init__(channel=channel, can_filters=can_filters, **kwargs)
 
@@ -115,34 +118,22 @@ class PressSocketcandBus(can.BusABC):
         self._parse(self._buf + data if self._buf else data)
 
     def _parse(self, buf: bytes) -> None:
-        find = buf.find
-        pos = 0
+        bodies, pos, _ = split_messages(buf, strict=False)
         rx = self._rx
         ch = self.channel
-        while True:
-            start = find(b"<", pos)
-            if start < 0:
-                pos = len(buf)
-                break
-            end = find(b">", start)
-            if end < 0:
-                pos = start
-                break
-            parts = buf[start + 1:end].split()
-            pos = end + 1
+        for body in bodies:
+            parts = body.split()
             if not parts:
                 continue
             kind = parts[0]
             if kind == b"frame" and len(parts) >= 3:
-                idt = parts[1]
-                data = bytearray.fromhex(parts[3].decode("ascii")) if len(parts) > 3 else bytearray()
-                rx.append(can.Message(timestamp=float(parts[2]), arbitration_id=int(idt, 16),
-                                      is_extended_id=len(idt) != 3, data=data, dlc=len(data), channel=ch,
-                                      is_rx=True))
+                ts, can_id, ext, data = parse_frame(parts)
+                rx.append(can.Message(timestamp=ts, arbitration_id=can_id, is_extended_id=ext, data=data,
+                                      dlc=len(data), channel=ch, is_rx=True))
             elif kind == b"error" and len(parts) >= 3:
-                rx.append(can.Message(timestamp=float(parts[2]), arbitration_id=int(parts[1], 16) & 0x1FFFFFFF,
-                                      is_error_frame=True, data=bytearray(1), dlc=1, is_extended_id=True,
-                                      channel=ch, is_rx=True))
+                ts, can_id = parse_error_frame(parts)
+                rx.append(can.Message(timestamp=ts, arbitration_id=can_id, is_error_frame=True, data=bytearray(1),
+                                      dlc=1, is_extended_id=True, channel=ch, is_rx=True))
         self._buf = buf[pos:]
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
@@ -160,14 +151,7 @@ class PressSocketcandBus(can.BusABC):
 
     # -- sending --------------------------------------------------------------
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        data = msg.data
-        n = msg.dlc
-        tok = _TOK
-        body = b" ".join([tok[b] for b in data[:n]])
-        if msg.is_extended_id:
-            line = b"< send %08X %X %s >" % (msg.arbitration_id & 0x1FFFFFFF, n, body)
-        else:
-            line = b"< send %03X %X %s >" % (msg.arbitration_id & 0x7FF, n, body)
+        line = format_send(msg.arbitration_id, msg.is_extended_id, msg.data, msg.dlc)
         try:
             self.socket.sendall(line)           # blocking: a full socket buffer waits, the order is kept
         except OSError as exc:

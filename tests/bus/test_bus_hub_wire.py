@@ -12,7 +12,8 @@ import time
 import pytest
 
 from bus.busload import frame_bits
-from bus.hub import Hub, arbitration_key
+from bus.hub import Hub
+from bus.wire import arbitration_key
 
 from tests.bus.test_bus_hub import raw_client, recv_until, wait_for
 
