@@ -158,7 +158,7 @@ class Amplifier:
         """A valid (E2E-checked) command that reaches the amplifier at ``arrival_s``."""
         self.pending.append((arrival_s, target_cu, enable, quick_stop))
 
-    def _activate(self, t_a: float, target_cu: int, enable: bool, quick_stop: bool, x: float,
+    def activate(self, t_a: float, target_cu: int, enable: bool, quick_stop: bool, x: float,
                   w: float | None = None) -> None:
         p = self.p
         period = t_a - self.last_arrival
@@ -212,7 +212,7 @@ class Amplifier:
         p = self.p
         pending = self.pending
         while pending and pending[0][0] <= t:
-            self._activate(*pending.popleft(), x, w)
+            self.activate(*pending.popleft(), x, w)
         mode = self.mode
         if mode == ENABLED and t > self.deadline:
             self._enter_quick_stop(FAULT_COMMAND_TIMEOUT, w)
@@ -278,7 +278,3 @@ class Amplifier:
     @property
     def enabled(self) -> bool:
         return self.mode == ENABLED
-
-    @property
-    def quick_stop_active(self) -> bool:
-        return self.mode == QUICK_STOP

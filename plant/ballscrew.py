@@ -90,7 +90,7 @@ class ScrewSlider:
         self.T = 0.0
         self.vs = 0.0              # slider speed in flight, mm/s
         self.locked = True         # brake holding the shaft
-        self._m_rh = params.slider_mass * params.r_m / sample_s
+        self.m_rh = params.slider_mass * params.r_m / sample_s
 
     # -- helpers -----------------------------------------------------------
     def _load(self, f_ext: float, w: float) -> float:
@@ -151,7 +151,7 @@ class ScrewSlider:
             if hb > 0.0:
                 sat = w0 / W_EPS
                 sat = 1.0 if sat > 1.0 else (-1.0 if sat < -1.0 else sat)
-                n = self._m_rh * (w1 - w0) - f_ext + p.guide_friction_n * sat
+                n = self.m_rh * (w1 - w0) - f_ext + p.guide_friction_n * sat
                 if (side > 0 and n > 0.0) or (side < 0 and n < 0.0):
                     self.side = 0
                     self.vs = w1 * p.r_mm

@@ -92,10 +92,6 @@ class CrankDrive:
     def equilibrium(self, load_torque_nm: float) -> float:
         return (self.A - load_torque_nm) / self.B
 
-    def motor_torque_nm(self, omega: float | None = None) -> float:
-        w = self.omega if omega is None else omega
-        return self.p.slip_gain_nms * (self.sync_speed_motor_rad_s - self.p.ratio * w)
-
     def advance_angle(self, dtheta: float, load_torque_nm: float) -> float:
         """Advance by ``dtheta`` rad under a constant ``load_torque_nm``;
         return the time taken (s) and update the speed (steps 3-4)."""
@@ -116,15 +112,6 @@ class CrankDrive:
         self.omega = w
         self.load_torque_nm = load_torque_nm
         return t
-
-    def advance_time(self, dt: float, load_torque_nm: float) -> float:
-        """Advance by ``dt`` s under a constant load; return the angle turned (rad)."""
-        weq = (self.A - load_torque_nm) / self.B
-        dw = self.omega - weq
-        e = math.exp(-dt / self.tau)
-        self.omega = weq + dw * e
-        self.load_torque_nm = load_torque_nm
-        return weq * dt + dw * self.tau * (1.0 - e)
 
     # -- clutch open: the crank side against the brake (plant/clutch_brake.py) --
     def advance_angle_braked(self, dtheta: float, load_torque_nm: float, inertia_kgm2: float,

@@ -64,6 +64,7 @@ from .crank_drive import CrankDrive, CrankDriveParams
 from .forming import Workpiece, WorkpieceParams
 from .frame import FrameParams, crank_load_torque, slider_force
 from .mechanism import Mechanism, as_built_mechanism, nominal_mechanism, scalar_kernel
+from .press_fast import FastConstants, samples_fast
 from .sensors import REV_COUNTER_MODULO, CrankEncoder, LinearEncoder, SensorReading
 
 TWO_PI = 2.0 * math.pi
@@ -164,7 +165,7 @@ class PressPlant:
         self.mech = P.mechanism
         self._fj = scalar_kernel(P.mechanism)
         self._index_offset = P.index_offset
-        self._revs_before = self.crank_enc._before
+        self._revs_before = self.crank_enc.index_pulses_before
         #: Above this rigid punch height no contact is possible within one
         #: pulse (the punch moves < 0.1 mm per pulse): the force is exactly 0
         #: and is not evaluated.
@@ -192,14 +193,7 @@ class PressPlant:
         #: Inline the common case of step 3 (``_samples_fast``); False runs
         #: the components' reference methods only (same results, slower).
         self.fast = True
-        ap, sp, c = self.amp.p, self.screw.p, self.screw.coef
-        self._fast_constants = (
-            self.h, P.workpiece.series_stiffness_n_per_mm, P.workpiece.y_top_mm, P.frame.slider_weight_n,
-            P.frame.ram_weight_n, ap.kp, ap.ff, ap.max_speed, ap.max_torque, self.amp.gain, ap.ti, ap.fe_limit,
-            sp.r_m, sp.r_mm, 1.0 - sp.efficiency, sp.contact_inertia, sp.half_backlash_mm, self.screw._m_rh,
-            c.a, c.b1, c.b2, c.half_dt2, sp.current_lag_s, sp.guide_friction_n * sp.r_m,
-            sp.guide_friction_n,
-        )
+        self._fast_constants = FastConstants.of(self)
         self._pulse_state()
 
     @classmethod
@@ -347,146 +341,8 @@ class PressPlant:
             self._u = None
         self._peek(t1)
 
-    def _samples_fast(self, t1, t0, y0, s0, jt_w, js) -> None:
-        """Step 3 with the common case inlined on local variables: amplifier
-        enabled, slider on a flank, brake off.  The same arithmetic, in the
-        same order, as ``Amplifier.sample`` (ENABLED branch), ``frame.slider_force``,
-        ``Workpiece.force``, ``ScrewSlider.step`` and ``ScrewSlider.peek``
-        (contact): tests prove the trace equal to ``_samples`` bit for bit.
-        Anything else (quick stop, brake, flight, following error, the
-        watchdog) stores the state back and takes the reference path."""
-        amp, sc, wk = self.amp, self.screw, self.work
-        (h, ks, y_top, w_slider, w_ram, kp, ff, max_w, tmax, gain, ti, fe_lim,
-         r_m, r_mm, eta1, J, hb, m_rh, a, b1, b2, hdt2, tau, fgr, fg) = self._fast_constants
-        near = y0 < self._contact_above
-        pending = amp.pending
-        next_due = pending[0][0] if pending else INF
-        n, u, fs, brake = self.n, self._u, self._fs, self._brake
-        x, w, T, s, side = sc.x, sc.w, sc.T, sc.s, sc.side
-        integ, ref_from, ref_to, ref_t0, ref_T = amp.integral, amp.ref_from, amp.ref_to, amp.ref_t0, amp.ref_T
-        deadline = amp.deadline
-        fast = amp.mode == ENABLED and side != 0
-        q, yld = wk.plastic_mm, wk.yield_n
-        while True:
-            tn = n * h
-            if u is None:
-                if tn >= next_due:
-                    amp.integral = integ
-                    while pending and pending[0][0] <= tn:
-                        amp._activate(*pending.popleft(), x, w)
-                    next_due = pending[0][0] if pending else INF
-                    integ, ref_from, ref_to, ref_t0, ref_T = amp.integral, amp.ref_from, amp.ref_to, amp.ref_t0, amp.ref_T
-                    deadline = amp.deadline
-                    fast = amp.mode == ENABLED and side != 0
-                slow = not fast or tn > deadline
-                if not slow:
-                    # Amplifier.sample, ENABLED
-                    dt = tn - ref_t0
-                    if dt < ref_T:
-                        slope = (ref_to - ref_from) / ref_T
-                        xr = ref_from + slope * dt
-                    else:
-                        slope = 0.0
-                        xr = ref_to
-                    e = xr - x
-                    if e > fe_lim or e < -fe_lim:
-                        slow = True
-                    else:
-                        # Workpiece.force
-                        if near:
-                            y_r = y0 + jt_w * (tn - t0) + js * (s - s0)
-                            f = ks * (y_top - y_r - q)
-                            if f <= 0.0:
-                                f = 0.0
-                            elif f > yld:
-                                f = wk.force(y_r)
-                                q, yld = wk.plastic_mm, wk.yield_n
-                        else:
-                            f = 0.0
-                        fs = w_slider + (f - w_ram) * js
-                        amp.x_ref = xr
-                        wr = kp * e + ff * slope
-                        if wr > max_w:
-                            wr = max_w
-                        elif wr < -max_w:
-                            wr = -max_w
-                        ew = wr - w
-                        u = gain * (ew + integ / ti)
-                        if u > tmax:
-                            u = tmax
-                            if ew < 0.0:
-                                integ += ew * h
-                        elif u < -tmax:
-                            u = -tmax
-                            if ew > 0.0:
-                                integ += ew * h
-                        else:
-                            integ += ew * h
-                        amp.w_ref = wr
-                        brake = False
-                if slow:
-                    amp.integral = integ
-                    sc.x, sc.w, sc.T, sc.s = x, w, T, s
-                    self._sample(tn, t0, y0, s0, jt_w, js)
-                    u, fs, brake = self._u, self._fs, self._brake
-                    integ, ref_from, ref_to, ref_t0, ref_T = amp.integral, amp.ref_from, amp.ref_to, amp.ref_t0, amp.ref_T
-                    deadline = amp.deadline
-                    q, yld = wk.plastic_mm, wk.yield_n
-                    fast = amp.mode == ENABLED and side != 0
-            if (n + 1) * h > t1:
-                break
-            if side and not brake:
-                # ScrewSlider.step, contact
-                fr = fs * r_m
-                sat = w  # / W_EPS = 1 rad/s
-                if sat > 1.0:
-                    sat = 1.0
-                elif sat < -1.0:
-                    sat = -1.0
-                load = -fr + (eta1 * abs(fr) + fgr) * sat
-                d = T - u
-                w1 = w + (u * h + d * b1 - load * h) / J
-                x = x + w * h + (u * hdt2 + d * b2 - load * hdt2) / J
-                T = u + d * a
-                s = x * r_mm + side * hb
-                if hb > 0.0:
-                    nn = m_rh * (w1 - w) - fs + fg * sat
-                    if (side > 0 and nn > 0.0) or (side < 0 and nn < 0.0):
-                        side = sc.side = 0
-                        sc.vs = w1 * r_mm
-                        fast = False
-                w = w1
-                sc.locked = False
-            else:
-                sc.x, sc.w, sc.T, sc.s = x, w, T, s
-                sc.step(u, fs, brake)
-                x, w, T, s, side = sc.x, sc.w, sc.T, sc.s, sc.side
-                fast = amp.mode == ENABLED and side != 0
-            n += 1
-            u = None
-        amp.integral = integ
-        sc.x, sc.w, sc.T, sc.s = x, w, T, s
-        self.n, self._u, self._fs, self._brake = n, u, fs, brake
-        # ScrewSlider.peek, contact
-        dt = t1 - tn
-        if side and not brake and dt > 0.0:
-            e = math.exp(-dt / tau)
-            b1p = tau * (1.0 - e)
-            hd2 = 0.5 * dt * dt
-            fr = fs * r_m
-            sat = w
-            if sat > 1.0:
-                sat = 1.0
-            elif sat < -1.0:
-                sat = -1.0
-            load = -fr + (eta1 * abs(fr) + fgr) * sat
-            d = T - u
-            w1 = w + (u * dt + d * b1p - load * dt) / J
-            x1 = x + w * dt + (u * hd2 + d * (tau * (dt - b1p)) - load * hd2) / J
-            self.x_rad, self.servo_speed_rad_s, self.servo_torque_nm = x1, w1, u + d * e
-            self.slider_mm = x1 * r_mm + side * hb
-        else:
-            self._peek(t1)
+    #: Step 3 with the common case inlined (plant/press_fast.py).
+    _samples_fast = samples_fast
 
     # -- ideal servo -----------------------------------------------------------
     def _ideal_samples(self, t1, t0, y0, s0, jt_w, js) -> None:
@@ -533,20 +389,12 @@ class PressPlant:
         return self.reading.crank_count
 
     @property
-    def crank_angle_deg(self) -> float:
-        return (self.pulse % self.N) * 360.0 / self.N
-
-    @property
     def crank_speed_rad_s(self) -> float:
         return self.crank.omega
 
     @property
     def crank_speed_rpm(self) -> float:
         return self.crank.omega * 60.0 / TWO_PI
-
-    @property
-    def flywheel_speed_rpm(self) -> float:
-        return self.crank_speed_rpm * self.params.crank.flywheel_ratio
 
     @property
     def servo_speed_rpm(self) -> float:

@@ -55,14 +55,14 @@ class CrankEncoder:
         self.offset = index_offset
         self.start = start_pulse
         # floor((p0 - 1 - offset) / N): the index pulses before the start
-        self._before = (start_pulse - 1 - index_offset) // pulses_per_rev
+        self.index_pulses_before = (start_pulse - 1 - index_offset) // pulses_per_rev
 
     def count(self, p: int) -> int:
         return (p - self.offset) % self.n
 
     def revs(self, p: int) -> int:
         """Index pulses passed from the start pulse up to pulse p (inclusive)."""
-        return (p - self.offset) // self.n - self._before
+        return (p - self.offset) // self.n - self.index_pulses_before
 
 
 class LinearEncoder:
@@ -86,8 +86,4 @@ class LinearEncoder:
     def count(self, y_mm: float) -> int:
         if self.noise_rms > 0.0:
             y_mm += self._noise()
-        return math.floor((y_mm - self.zero) / self.res + 0.5)
-
-    def count_exact(self, y_mm: float) -> int:
-        """The count without noise (for analysis)."""
         return math.floor((y_mm - self.zero) / self.res + 0.5)
