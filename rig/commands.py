@@ -35,5 +35,5 @@ def register(sub) -> None:
     register_rehearse(sub)
     register_replay(sub)
 
-    from .faults import register as register_faults
+    from .fault_table import register as register_faults
     register_faults(sub)

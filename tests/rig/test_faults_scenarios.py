@@ -1,4 +1,4 @@
-"""The fault scenarios of `press faults` (rig/fault_cases.py), in process on the
+"""The fault scenarios of `press faults` (rig/fault_scenarios/), in process on the
 fault bench, with their assertions: each scenario's own checks (detection,
 latency bounds in crank pulses, counters, dwell accuracy where the fault is to
 be tolerated) and the invariant (commands and slider inside the soft limits,
@@ -13,7 +13,7 @@ False: safe_state hold, the alarm not wired) assert that they show it.
 
 import pytest
 
-from rig.fault_cases import SCENARIOS
+from rig.fault_scenarios import SCENARIOS
 
 IN_PROCESS = [s for s in SCENARIOS if not s.process]
 _cache = {}

@@ -7,7 +7,7 @@ import json
 
 import pytest
 
-from rig.fault_cases import BY_NAME
+from rig.fault_scenarios import BY_NAME
 
 pytestmark = pytest.mark.slow
 

@@ -7,7 +7,7 @@ the frame counts are checked as in the end-to-end test on the hub
 (tests/system/test_rig_run.py).  While it runs, cansend puts a SensorFrame with a
 wrong DLC and an error frame on the bus and cangen floods it with frames of
 identifiers nobody owns (a standard 0x7E5 and the extended 0x00000010, which
-must not pass for the SensorFrame 0x010); as rig/fault_cases.py requires,
+must not pass for the SensorFrame 0x010); as rig/fault_scenarios/ requires,
 the controller rejects and counts the wrong DLC, both nodes ignore and count
 the rest, nothing trips, and lockstep stays exact.  The flood is a burst at
 cangen's full speed, sized to fit the receivers' kernel queues

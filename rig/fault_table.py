@@ -1,8 +1,8 @@
 """`press faults`: run the fault scenarios and print one table.
 
-Scenarios are rig/fault_cases.py's (``SCENARIOS``): each runs the real nodes
+Scenarios are rig/fault_scenarios/'s (``SCENARIOS``): each runs the real nodes
 (in process on the fault bench, or as separate processes through ``press
-run``'s ``execute``), injects one kind of fault with bus/inject.py and
+run``'s ``execute``), injects one kind of fault with bus.inject and
 reports the injected fault, the detection latency in crank pulses and
 milliseconds (simulated time on the bench; the controller's own clock for the
 separate processes), the outcome (safe state and the faults latched, or
@@ -31,17 +31,17 @@ import sys
 import time
 from pathlib import Path
 
-from .fault_cases import SCENARIOS, Result, Scenario
+from .fault_scenarios import SCENARIOS, FaultScenario, Result
 
 
-def select(patterns: list[str] | None = None, process: bool = True) -> list[Scenario]:
+def select(patterns: list[str] | None = None, process: bool = True) -> list[FaultScenario]:
     out = [s for s in SCENARIOS if process or not s.process]
     if patterns:
         out = [s for s in out if any(p in s.name for p in patterns)]
     return out
 
 
-def run(scenarios: list[Scenario], seed: int = 1, log=None) -> list[Result]:
+def run(scenarios: list[FaultScenario], seed: int = 1, log=None) -> list[Result]:
     rows = []
     for s in scenarios:
         t = time.monotonic()

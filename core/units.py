@@ -1,0 +1,85 @@
+"""Derived units, each defined once: slider command units, linear counts, crank counts, wrapped int32.
+
+Outside the ISR's fixed-point hot path (firmware/fixed.py keeps its own Q
+formats and wrap helpers for the integer-only code).  The machine facts
+behind the factors are in docs/press-model.md.
+
+==========================  ===================================================
+function                    contract
+==========================  ===================================================
+``cu_per_mm(upr, lead)``    slider command units per mm: ``upr / lead_mm``
+                            (units per motor revolution, ballscrew lead)
+``mm_to_cu(mm, upr, lead)`` ``round(mm * upr / lead_mm)``, half to even
+``cu_to_mm(cu, upr, lead)`` ``cu * lead_mm / upr`` (float)
+``counts_to_mm(c, res)``    linear-encoder counts -> mm: ``c * res_mm``
+``mm_to_counts(mm, res)``   ``round(mm / res_mm)``
+``crank_angle_rad(k, n)``   crank count -> angle, ``2 pi k / n`` (k need not be
+                            reduced)
+``crank_angle_deg(k, n)``   ``360 k / n``
+``crank_count(deg, n)``     angle in degrees -> nearest count, ``round(n deg/360)``
+``crank_delta(a, b, n)``    ``(a - b) mod n`` in ``0 .. n-1``: pulses from count b
+                            forward to count a
+``pulse_period_us(mrpm,n)`` nominal crank-pulse period at ``mrpm`` 1/1000 r/min,
+                            integer µs, floor: ``60e9 // (mrpm n)``, >= 1
+``wrap32(x)``               two's-complement int32 of an integer (mod 2**32)
+``sat32(x)``                ``x`` clamped to int32 ``[-2**31, 2**31-1]``
+==========================  ===================================================
+"""
+
+from __future__ import annotations
+
+import math
+
+__all__ = ["INT32_MIN", "INT32_MAX", "cu_per_mm", "mm_to_cu", "cu_to_mm", "counts_to_mm", "mm_to_counts",
+           "crank_angle_rad", "crank_angle_deg", "crank_count", "crank_delta", "pulse_period_us", "wrap32", "sat32"]
+
+INT32_MIN, INT32_MAX = -(1 << 31), (1 << 31) - 1
+
+
+def cu_per_mm(units_per_motor_rev: float, lead_mm: float) -> float:
+    return units_per_motor_rev / lead_mm
+
+
+def mm_to_cu(mm: float, units_per_motor_rev: float, lead_mm: float) -> int:
+    return int(round(mm * units_per_motor_rev / lead_mm))
+
+
+def cu_to_mm(cu: float, units_per_motor_rev: float, lead_mm: float) -> float:
+    return cu * lead_mm / units_per_motor_rev
+
+
+def counts_to_mm(counts, resolution_mm: float):
+    return counts * resolution_mm
+
+
+def mm_to_counts(mm: float, resolution_mm: float) -> int:
+    return int(round(mm / resolution_mm))
+
+
+def crank_angle_rad(k, n: int):
+    return k * (2 * math.pi / n)
+
+
+def crank_angle_deg(k, n: int):
+    return k * 360.0 / n
+
+
+def crank_count(deg: float, n: int) -> int:
+    return int(round(n * deg / 360.0))
+
+
+def crank_delta(a: int, b: int, n: int) -> int:
+    return (a - b) % n
+
+
+def pulse_period_us(crank_speed_mrpm: int, n: int) -> int:
+    return max(1, (60_000_000 * 1000) // (crank_speed_mrpm * n))
+
+
+def wrap32(x: int) -> int:
+    x &= 0xFFFFFFFF
+    return x - (1 << 32) if x & 0x80000000 else x
+
+
+def sat32(x: int) -> int:
+    return INT32_MIN if x < INT32_MIN else INT32_MAX if x > INT32_MAX else x
