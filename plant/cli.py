@@ -41,15 +41,8 @@ def register(sub) -> None:
                    help="after the last cycle write the trace, print 'cycles done' and stay on the bus until "
                         "SIGINT/SIGTERM before announcing NMT Stopped (the rig stops the controller first)")
     p.add_argument("--out", default=DEFAULT_OUT, help="trace.npz and summary.json directory (default: %(default)s)")
-    try:
-        from bus.transport import add_bus_arguments
-        add_bus_arguments(p)
-    except ModuleNotFoundError as exc:  # pragma: no cover - bus layer absent
-        if exc.name != "bus.transport":
-            raise
-        p.add_argument("-i", "--interface", default="virtual")
-        p.add_argument("-c", "--channel", default="press")
-        p.add_argument("-b", "--bitrate", type=int, default=1_000_000)
+    from bus.transport import add_bus_arguments
+    add_bus_arguments(p)
     from bus.inject import add_inject_arguments
     add_inject_arguments(p)
     from core import rtsetup

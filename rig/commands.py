@@ -18,13 +18,8 @@ def register(sub) -> None:
                    help="controller mode (default: the controller file's, piecewise)")
     p.set_defaults(func=cmd_run)
 
-    try:
-        from .experiment import register as register_experiment
-    except ModuleNotFoundError as exc:
-        if exc.name != "rig.experiment":
-            raise
-    else:
-        register_experiment(sub)
+    from .experiment import register as register_experiment
+    register_experiment(sub)
 
     from .timing import register as register_timing
     register_timing(sub)

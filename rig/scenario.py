@@ -216,9 +216,6 @@ class Scenario:
                 return s
         return None
 
-    def run_cycles(self) -> int:
-        return sum(s.options["cycles"] for s in self.steps if s.kind == "run")
-
 
 # -- line-aware YAML ------------------------------------------------------------
 
@@ -322,10 +319,7 @@ def load_scenario(path: str | Path) -> Scenario:
             if not plan.is_file():
                 fail(("steps", st.index - 1, "inject", "plan"), f"{st.label}: plan",
                      f"{st.options['plan']!r}: file not found (relative to {base})")
-            try:
-                from bus.inject import load_plan
-            except ModuleNotFoundError:
-                fail(("steps", st.index - 1, "inject"), st.label, "fault injection (bus/inject/) is not installed")
+            from bus.inject import load_plan
             load_plan(plan)          # a bad plan fails here too, naming its own file and key
             st.options["plan"] = plan
     _check_feasible(sc, lines, fail)
