@@ -13,7 +13,7 @@ Steps, in the order the code runs them:
      ``D = T``.
    Queuing jitter ``J`` per message is a parameter (default 0).
 2. Worst-case frame length with bit stuffing, including the 3-bit
-   interframe space (press-model.md, "CAN facts"; Davis et al. 2007):
+   interframe space (docs/press-model.md, "CAN facts"; Davis et al. 2007):
    standard ids ``8n + 47 + floor((34 + 8n - 1) / 4)`` bits (135 for 8
    bytes), extended ``8n + 67 + floor((54 + 8n - 1) / 4)`` (160 for 8).
    Transmission time ``C = bits / bitrate``.

@@ -1,5 +1,5 @@
 # The machine: a 25 t hybrid mechanical press (paper §2.1, Fig. 1).
-# Nominal numbers are the designed geometry of ../shared/reference/press-model.md;
+# Nominal numbers are the designed geometry of docs/press-model.md;
 # the planner uses `linkage`, the plant uses `linkage` + `as_built`.
 # Frame: origin at the crank axis, x right, y up, millimetres; the slider
 # coordinate s is positive downward along the vertical ballscrew guide;
@@ -61,7 +61,7 @@ crank_drive:                     # constant-speed motor, belt, flywheel, gearing
   gear_ratio: 20.0               # flywheel : crank
   # Dynamics of the drive (plant/crank_drive.py).  With the flywheel's
   # 5 x 20^2 = 2000 kg m^2 these give the ~2100 kg m^2 at the crank of
-  # press-model.md.
+  # docs/press-model.md.
   motor_rotor_inertia_kgm2: 0.012  # 4 kW 4-pole (IEC 112M) rotor, catalogue 0.011..0.015; x 72^2 = 62 at the crank
   crank_inertia_kgm2: 40.0       # crankshaft, bull gear and pinion shaft at the crank (design estimate)
   drive_efficiency: 0.93         # V-belt ~0.96 x two spur stages 0.985^2
@@ -86,7 +86,7 @@ crank_encoder:
   pulses_per_rev: 10000          # paper §4.3
   # The index pulse (count 0) sits this many pulses after TDC.  The paper does
   # not say; 8700 puts the paper's gain switch at count 6300 on 180 deg, the
-  # middle of the dwell (press-model.md, "Results the paper reports").
+  # middle of the dwell (docs/press-model.md, "Results the paper reports").
   index_offset_pulses: 8700
 
 linear_encoder:
@@ -116,7 +116,7 @@ safety:
   # crank-axis frame).  1.0 mm under the planned dwell at -784.0 (the blank's
   # full depth, workpiece.full_depth_mm): deeper, the blank's flow curve asks
   # for about 120 kN, three times the planned 40 kN and more than the servo
-  # can hold at the punch (~94 kN, press-model.md).  `press faults` checks the
+  # can hold at the punch (~94 kN, docs/press-model.md).  `press faults` checks the
   # true punch against it in every scenario, and the stroke the punch would
   # make from where the slider comes to rest.
   die_floor_mm: -785.0
@@ -146,7 +146,7 @@ amplifier:                       # MR-J2S-class amplifier of the slider servo (p
   # Current loop as a first-order lag of the torque: ~800 Hz bandwidth.
   current_lag_ms: 0.2
   # SensorFrame and ServoCommand, 8-byte frames of 111..135 bits at 1 Mbit/s
-  # (press-model.md, CAN facts), plus ~20 us of controller ISR: the target
+  # (docs/press-model.md, CAN facts), plus ~20 us of controller ISR: the target
   # answering crank pulse k reaches the amplifier this long after the pulse.
   command_latency_us: 250.0
   # No valid ServoCommand for this long: the amplifier quick-stops (fault
@@ -184,7 +184,7 @@ workpiece:                       # plant/forming.py: sheet forging, one blank pe
   # (the planned dwell height, Table 3 points 4-5): 0.9 mm below the top.
   full_depth_mm: -784.0
   # 40 kN: the planner's kineto-static estimate (profile forming_load); 16 %
-  # of the 245 kN rating; the servo can hold ~94 kN at the punch (press-model.md).
+  # of the 245 kN rating; the servo can hold ~94 kN at the punch (docs/press-model.md).
   peak_force_kn: 40.0
   # Flow curve F = F_peak (p / p_full)^n of the plastic penetration p: the
   # contact area and work hardening grow together (n between 1 and 2).

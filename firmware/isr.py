@@ -485,7 +485,7 @@ class Isr:
 def retract_target(image) -> int:
     """The die-safe slider target of an image (configuration time): the u_c
     extreme that raises the punch -- min u_c when the slider-per-punch gain
-    g(k) = ds/dy is negative (the linkage of press-model.md: larger s, lower
+    g(k) = ds/dy is negative (the linkage of docs/press-model.md: larger s, lower
     punch, everywhere), max u_c when it is positive -- inside the soft limits."""
     neg = sum(1 for v in image.gain if v < 0)
     t = min(image.uc) if 2 * neg >= len(image.gain) else max(image.uc)

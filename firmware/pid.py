@@ -21,48 +21,9 @@ Numbers (fixed.py): e in Q0 counts; Kp, Ki, Kd in Q15.16; every term, Δu and
 u in Q15.16 PID units.  Products Q16 x Q0 are exact in 64 bits and saturated
 to int32 (no shift, no rounding); sums saturate.  ε is Q0 counts.
 
-Unit of the PID output -- why one PID unit is 1/32 of a linear-encoder count
-------------------------------------------------------------------------------
-One PID unit (PU) is 2**-S linear-encoder counts of punch correction, S =
-``pid.output_shift`` (default 5: 1 PU = 1/32 count = 0.625 µm at the punch).
-The ISR turns the correction into slider command units with the image's
-g(k) = ∂s/∂y (cu per count, about 870 cu/count through the dwell), so 1 PU is
-about 27 cu = 2.1 µm of slider there, and the loop gain from correction to
-punch is 1 whatever the crank angle (the paper's nonlinearity, §4.4, is taken
-out by g(k)).
-
-The paper's gains (Kp 2, Ki 1, Kd 0.5) were tuned on a loop closed once per
-crank pulse, T = 300 µs at 20 r/min.  Read in plain counts (S = 0), Ki = 1
-adds the whole error to the correction every 300 µs: an integral rate
-λ = Ki/T = 3333 /s.  The servo does not follow that: its amplifier closes
-speed and position loops of a few tens of Hz, an equivalent lag τ of several
-milliseconds (10-30 ticks) plus one or two ticks of CAN frame delay.  An
-integrator in front of a first-order lag closes as τs² + s + λ, damping
-ζ = 1/(2·sqrt(λτ)): with S = 0 and τ = 5 ms, ζ = 0.12, and with the frame
-delay the loop is unstable -- the oscillation the lead warned about.  With
-S = 5, λ = Ki·2**-5/T = 104 /s: ζ = 0.69 at τ = 5 ms (0.49 at 10 ms), and an
-error decays in about 1/λ ≈ 10 ms ≈ 32 ticks, a tenth of the 400-tick
-(14.4°) dwell, so "±1 count at BDC" (§4.4, Fig. 19) is reachable inside the
-dwell.  The proportional part is then Kp·2**-5 ≈ 0.06-0.09 count of
-correction per count of error: a weak P, which is what the paper saw --
-P (Kp 3) and PD (Kp 3, Kd 1) alone let the punch leave BDC (Fig. 18) and the
-integral action held it.  Kd 0.5 on Δ²e adds a little phase lead against the
-±1-count quantisation of y.  The switch at crank count 6300 (180°, mid-dwell)
-to Ki 0.5 halves λ (ζ up by √2) for the second half of the dwell, Kp 3 keeps
-the P share.  The output shift is configuration, because τ belongs to the
-amplifier: a stiffer servo allows a smaller S.  tests/firmware/test_firmware_loop.py
-closes the loop around a lagging servo model and shows S = 5 settling and
-S = 0 oscillating.  On the project's plant (plant/, MR-J2S-class position
-loop 70 rad/s with 50 % speed feed-forward) and the planner's image, three
-revolutions in lockstep give through the dwell of the last one
-(tests/firmware/test_firmware_closed_loop.py):
-
-    open loop           e in -15 .. -11 counts (the punch leaves BDC)
-    P, PD (S = 5)       -15 .. -11 (the weak P changes nothing)
-    piecewise S = 5     -1 .. 0    (the paper's ±1 count)
-    piecewise S = 6     -1 .. 0    (slower, twice the gain margin)
-    piecewise S = 4     -38 .. 17  (oscillating: S = 5 has ~6 dB margin)
-    piecewise S = 0     -47 .. -41
+Output unit: one PID unit (PU) is 2**-S linear-encoder counts of punch
+correction, S = ``pid.output_shift`` (default 5: 1 PU = 1/32 count); why S
+= 5, and the closed-loop results per mode: docs/pid-tuning.md.
 
 The saturations are fixed.sat32 written out in line (a call per clamp would
 double the cost of a step in Python); tests check them against fixed.py.

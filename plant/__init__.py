@@ -1,4 +1,4 @@
-"""The press as the controller sees it (issue 5): physics, sensors, servo amplifier, CAN node.
+"""The press as the controller sees it: physics, sensors, servo amplifier, CAN node.
 
 One module per component, in the order a crank pulse runs them
 (``press.PressPlant.step_pulse`` states the steps):

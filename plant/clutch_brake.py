@@ -42,8 +42,8 @@ States and the crank's equation in each (plant/crank_drive.py):
   restarts.
 
 Figures (`press faults`, 20 r/min, as shipped): a request is followed by a
-stop within about ten degrees of crank; the closing note of issue 8 and the
-`crank-stop` tests carry the measured numbers.
+stop within about ten degrees of crank; the `crank-stop` tests carry the
+measured numbers.
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 
 The constant-speed motor (CSM) turns the flywheel through the belt and the
 crank through the gearing; the belt and the gears are taken as rigid, so the
-whole drive is one inertia at the crank (press-model.md, "Constant-speed motor
+whole drive is one inertia at the crank (docs/press-model.md, "Constant-speed motor
 and flywheel").
 
 Steps (run once per crank pulse by plant/press.py, in this order):

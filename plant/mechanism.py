@@ -1,6 +1,6 @@
 """Kinematics of the press linkage (the 2-DOF five-bar plus the punch dyad).
 
-Geometry and equations follow ../shared/reference/press-model.md.  Frame: origin
+Geometry and equations follow docs/press-model.md.  Frame: origin
 at the crank axis, x right, y up, millimetres.  Inputs are the crank angle
 ``theta1`` (rad, 0 at TDC) and the slider coordinate ``s`` (mm, positive
 downward along the vertical ballscrew guide); the output is the punch pin
@@ -49,7 +49,7 @@ class KinematicsError(ValueError):
 
 @dataclass(frozen=True)
 class Linkage:
-    """Link lengths and guide positions, mm and degrees (press-model.md)."""
+    """Link lengths and guide positions, mm and degrees (docs/press-model.md)."""
 
     crank_radius_mm: float
     upper_link_mm: float

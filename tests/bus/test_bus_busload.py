@@ -25,7 +25,7 @@ def spec(name, fid, n, period, kind="Cyclic", deadline=None):
 
 
 def test_frame_bits_formula():
-    # 8n + 47 + floor((34 + 8n - 1) / 4), press-model.md "CAN facts"
+    # 8n + 47 + floor((34 + 8n - 1) / 4), docs/press-model.md "CAN facts"
     assert [frame_bits(n) for n in range(9)] == [55, 65, 75, 85, 95, 105, 115, 125, 135]
     assert frame_bits(8, extended=True) == 160
     assert frame_bits(0, extended=True) == 80

@@ -85,7 +85,7 @@ def test_optimised_servo_leaves_points_3_to_6_unchanged(the_plan):
 
 def test_default_profile_figures(the_plan, machine):
     f = the_plan.figures
-    # press-model.md: ~735 r/min at 20 rpm, 9.7 mm of slider travel in the dwell.
+    # docs/press-model.md: ~735 r/min at 20 rpm, 9.7 mm of slider travel in the dwell.
     assert 700 < f["peak_servo_speed_rpm"] < 760
     assert f["dwell_slider_travel_mm"] == pytest.approx(9.7, abs=0.1)
     assert f["torque_within_max"] and f["servo_speed_within_limit"] and f["slider_within_soft_limits"]

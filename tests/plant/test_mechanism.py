@@ -1,4 +1,4 @@
-"""Kinematics of the linkage against press-model.md's figures and identities."""
+"""Kinematics of the linkage against docs/press-model.md's figures and identities."""
 
 import math
 
@@ -32,7 +32,7 @@ def test_natural_stroke_figures(mech):
 
 
 def test_slider_figures_along_dwell(mech):
-    # press-model.md: slider positions that hold the punch at -784.0 mm.
+    # docs/press-model.md: slider positions that hold the punch at -784.0 mm.
     for deg, s in [(172.8, 32.540), (180.0, 36.12), (187.2, 42.22)]:
         assert mech.inverse(math.radians(deg), -784.0) == pytest.approx(s, abs=0.006)
 

@@ -21,7 +21,7 @@ def machine():
 
 def test_drive_figures_from_the_machine_file(machine):
     p = CrankDriveParams.from_machine(machine)
-    assert p.inertia_kgm2 == pytest.approx(2100, rel=0.01)          # press-model.md: ~2100 kg m^2
+    assert p.inertia_kgm2 == pytest.approx(2100, rel=0.01)          # docs/press-model.md: ~2100 kg m^2
     assert p.ratio == 72.0
     assert p.rated_torque_motor_nm == pytest.approx(4000 / (1440 * 2 * math.pi / 60))
     # rated slip 60 r/min at the motor: rated torque at the crank costs 4 % of speed

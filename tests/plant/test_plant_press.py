@@ -1,6 +1,6 @@
 """The whole plant: determinism, the fast path, and the feed-forward acceptance figures.
 
-Acceptance (issue 5): with the planned feed-forward an ideal plant keeps the
+Acceptance: with the planned feed-forward an ideal plant keeps the
 punch on the reference within quantisation; with the default plant the
 open-loop feed-forward alone shows a measurable deviation at the rear of the
 dwell.  The feed-forward is the planner's (planner.plan: u_c(k) and r(k) per
