@@ -49,11 +49,11 @@ from typing import Any
 
 import yaml
 
-from firmware.faults import NAMES as FAULT_NAMES
-
 from core.schema import Bool, ConfigError, Int, List, Map, Node, Num, Str, _Loader
+from firmware.faults import NAMES as FAULT_NAMES
+from firmware.params import MODES
 
-CONTROLLER_MODES = ("open_loop", "p", "pd", "pid", "piecewise")
+CONTROLLER_MODES = tuple(MODES)          # open_loop, p, pd, pid, piecewise (firmware/params.py)
 STATES = ("INIT", "ARMED", "RUNNING", "FAULT")
 
 _COMMON = {
