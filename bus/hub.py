@@ -275,6 +275,12 @@ class Hub:
                         list(self._closed), self.frames_in, self.frames_out, self.dropped, self.clients_total,
                         self.clients_rejected)
 
+    def ready_clients(self, channel: str | None = None) -> int:
+        """Raw-mode clients (of ``channel``, or of any) past their settle delay:
+        frames sent now reach them at once."""
+        chans = [channel] if channel is not None else list(self._channels)
+        return sum(1 for ch in chans for c in list(self._channels.get(ch, ())) if not c.ready_at and not c.closed)
+
     # -- the loop ------------------------------------------------------------
     def _loop(self) -> None:
         sel = self._sel

@@ -12,6 +12,7 @@ import pytest
 
 from bus.hub import Hub
 from bus.transport import open_bus
+from tests.helpers import hub_ready, poll
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -48,13 +49,8 @@ def recv_until(s: socket.socket, n_frames: int, timeout: float = 5.0) -> bytes:
     return buf
 
 
-def wait_for(cond, timeout=5.0):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(0.01)
-    return False
+def wait_for(cond, timeout=5.0) -> bool:
+    return bool(poll(cond, timeout))
 
 
 @pytest.fixture
@@ -70,7 +66,7 @@ def msg(can_id, data=b"", ext=False):
 def test_protocol_strings_exactly(hub):
     rx = raw_client(hub.port)
     tx = raw_client(hub.port, raw=False)  # BCM mode may send too
-    time.sleep(0.1)
+    hub_ready(hub, 1)
     tx.sendall(b"< send 010 8 0 1 2 a b c D ff >< send 12345678 0  >< send 7FF 1 5 >")
     got = recv_until(rx, 3)
     parts = got.replace(b"><", b">\n<").split(b"\n")
@@ -91,7 +87,7 @@ def test_protocol_strings_exactly(hub):
 def test_python_can_clients_fan_out_to_others_not_echoed(hub):
     buses = [open_bus("socketcand", port=hub.port) for _ in range(3)]
     try:
-        time.sleep(0.1)
+        hub_ready(hub, 3)
         buses[0].send(msg(0x10, b"\x01\x02"))
         buses[1].send(msg(0x1ABCDEF, b"", ext=True))
         buses[2].send(msg(0x7FF, bytes(range(8))))
@@ -119,7 +115,7 @@ def test_channels_are_separate_buses(hub):
     a0 = raw_client(hub.port, "can0")
     b0 = raw_client(hub.port, "can0")
     c1 = raw_client(hub.port, "vcan1")
-    time.sleep(0.1)
+    hub_ready(hub, 3)
     a0.sendall(b"< send 001 1 1 >")
     assert b"< frame 001" in recv_until(b0, 1)
     assert recv_until(c1, 1, timeout=0.3) == b""
@@ -131,7 +127,7 @@ def test_ordered_lossless_burst_between_python_can_clients(hub):
     a = open_bus("socketcand", port=hub.port)
     b = open_bus("socketcand", port=hub.port)
     try:
-        time.sleep(0.1)
+        hub_ready(hub, 2)
         n = 5000
         for k in range(n):
             a.send(msg(k % 0x800, k.to_bytes(4, "little")))

@@ -7,7 +7,6 @@ wire are all pending when it goes idle, however loaded the machine is.
 
 from __future__ import annotations
 
-import time
 
 import pytest
 
@@ -16,6 +15,7 @@ from bus.hub import Hub
 from bus.wire import arbitration_key
 
 from tests.bus.test_bus_hub import raw_client, recv_until, wait_for
+from tests.helpers import hub_ready
 
 BITRATE = 1_000
 
@@ -39,7 +39,7 @@ def test_pending_frames_go_by_identifier_when_the_wire_goes_idle():
     with Hub(port=0, settle_s=0.0, bitrate=BITRATE) as hub:
         rx = raw_client(hub.port)
         a, b = raw_client(hub.port), raw_client(hub.port)
-        time.sleep(0.05)
+        hub_ready(hub, 3)
         a.sendall(b"< send 300 8 0 0 0 0 0 0 0 0 >")          # starts on the idle wire at once
         assert wait_for(lambda: hub.frames_in == 1)
         # while 0x300 is on the wire (135 ms): a burst from b and two from a
@@ -65,7 +65,7 @@ def test_equal_identifiers_keep_their_order_and_receivers_all_see_one_order():
     with Hub(port=0, settle_s=0.0, bitrate=BITRATE * 10) as hub:
         rx1, rx2 = raw_client(hub.port), raw_client(hub.port)
         tx = raw_client(hub.port)
-        time.sleep(0.05)
+        hub_ready(hub, 3)
         tx.sendall(b"".join(b"< send 010 1 %x >" % i for i in range(12)) + b"< send 00F 1 ff >")
         g1, g2 = recv_until(rx1, 13, timeout=10.0), recv_until(rx2, 13, timeout=10.0)
     d1 = [line.split()[-2] for line in g1.replace(b"><", b">\n<").split(b"\n")]

@@ -13,6 +13,7 @@ from bus.socketcand import PressSocketcandBus
 from bus.transport import open_bus, peer_closed
 
 from tests.bus.test_bus_hub import raw_client, recv_until, wait_for
+from tests.helpers import hub_ready
 
 
 @pytest.fixture
@@ -38,7 +39,7 @@ def test_registered_as_a_python_can_interface_with_the_hub_defaults(hub):
 def test_frames_cross_between_the_two_clients_exactly(hub, sender, receiver):
     tx, rx = open_bus(sender, port=hub.port), open_bus(receiver, port=hub.port)
     try:
-        time.sleep(0.15)
+        hub_ready(hub, 2)
         for can_id, ext, data in _frames():
             tx.send(can.Message(arbitration_id=can_id, is_extended_id=ext, data=data))
         got = []
@@ -72,7 +73,7 @@ def test_protocol_lines_and_frames_right_after_the_handshake(hub):
 def test_verified_exchange_and_peer_closed():
     with Hub(port=0, settle_s=0.0) as hub:
         a, b = open_bus("press_socketcand", port=hub.port), open_bus("press_socketcand", port=hub.port)
-        time.sleep(0.1)
+        hub_ready(hub, 2)
         import threading
 
         res = {}

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
 
 import can
 import pytest
@@ -13,6 +12,7 @@ from bus.hub import Hub
 from bus.transport import (DEFAULT_SOCKETCAND_PORT, add_bus_arguments, af_can_available, bus_from_args, open_bus,
                            resolve_bus_config)
 from core.schema import ConfigError
+from tests.helpers import hub_ready, wait_until
 
 
 @pytest.fixture
@@ -96,7 +96,7 @@ def test_socketcand_through_the_hub(clean_env):
         a = bus_from_args(ap.parse_args(["-i", "socketcand", "--bus-kwargs", f"port={hub.port}"]))
         b = open_bus("socketcand", "can0", port=hub.port)
         try:
-            time.sleep(0.1)
+            hub_ready(hub, 2)
             a.send(can.Message(arbitration_id=0x1FFFFFFF, data=b"\xff" * 8, is_extended_id=True))
             m = b.recv(2.0)
             assert m.arbitration_id == 0x1FFFFFFF and m.is_extended_id and bytes(m.data) == b"\xff" * 8
@@ -141,7 +141,7 @@ def test_cantools_monitor_style_bus_options_reach_the_hub(clean_env):
         mon = can.cli.create_bus_from_namespace(ns)
         tx = open_bus("socketcand", port=hub.port)
         try:
-            time.sleep(0.1)
+            hub_ready(hub, 2)
             tx.send(can.Message(arbitration_id=0x181, data=bytes(8), is_extended_id=False))
             assert mon.recv(2.0).arbitration_id == 0x181
         finally:
@@ -158,8 +158,7 @@ def test_peer_closed_tells_quiet_from_gone(clean_env):
     try:
         assert bus.recv(0.05) is None and not peer_closed(bus)
         hub.stop()
-        time.sleep(0.1)
-        assert bus.recv(0.05) is None and peer_closed(bus)
+        wait_until(lambda: bus.recv(0.01) is None and peer_closed(bus), what="the client to see the hub gone")
     finally:
         bus.shutdown()
     v = open_bus("virtual", "t-peer")

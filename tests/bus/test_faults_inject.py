@@ -265,12 +265,13 @@ def test_stats_are_plain_data_with_first_events():
 def test_any_transport_socketcand_through_the_hub():
     from bus.hub import Hub
     from bus.transport import open_bus
+    from tests.helpers import hub_ready
     with Hub(port=0, settle_s=0.05) as hub:
         a = open_bus("socketcand", "can0", port=hub.port)
         b = FaultyBus(open_bus("socketcand", "can0", port=hub.port),
                       InjectPlan(rules=[Rule.make("drop", ids=[0x010], start=1, count=1)]), 1, db=DB)
         try:
-            time.sleep(0.15)
+            hub_ready(hub, 2)
             for i in range(3):
                 a.send(msg(0x010, bytes([i])))
             got = []
