@@ -13,14 +13,13 @@ import can
 import numpy as np
 import pytest
 
-plan_mod = pytest.importorskip("planner.plan")
-plant_node = pytest.importorskip("plant.node")
-plant_press = pytest.importorskip("plant.press")
-
-from bus.dbc import load_database  # noqa: E402
-from firmware.config import MODES, load_params  # noqa: E402
-from firmware.node import FirmwareNode  # noqa: E402
-from core.config import DEFAULT_MACHINE, DEFAULT_PROFILE, load_machine  # noqa: E402
+import planner.plan as plan_mod
+import plant.node as plant_node
+import plant.press as plant_press
+from bus.dbc import load_database
+from firmware.config import MODES, load_params
+from firmware.node import FirmwareNode
+from core.config import DEFAULT_MACHINE, DEFAULT_PROFILE, load_machine
 
 pytestmark = pytest.mark.slow
 DB = load_database()

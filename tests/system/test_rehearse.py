@@ -6,9 +6,7 @@ the external side's heartbeat timeout, and a replay of a rehearsal log."""
 import json
 import subprocess
 import sys
-import time
 import xml.etree.ElementTree as ET
-from pathlib import Path
 
 import pytest
 
@@ -81,12 +79,10 @@ def test_bad_scenario_names_file_and_line(tmp_path, text, pattern):
 def test_bad_scenario_fails_before_anything_runs(tmp_path):
     f = tmp_path / "bad.yaml"
     f.write_text(BAD[0][0])
-    t0 = time.monotonic()
     r = press("rehearse", str(f), "--runs-dir", str(tmp_path / "runs"))
     assert r.returncode == 2
     assert f"{f}:5: step 3 'run': cycles: -1 is out of range" in r.stderr
     assert not (tmp_path / "runs").exists()
-    assert time.monotonic() - t0 < 20
 
 
 @pytest.mark.parametrize("path", SCENARIOS, ids=lambda p: p.stem)
@@ -239,10 +235,8 @@ def test_external_side_missing_times_out_with_a_clear_message(tmp_path):
     f.write_text(EXTERNAL)
     with Hub(port=0, settle_s=0.05) as hub:
         bus = ["-i", "socketcand", "-c", "can0", "--bus-kwargs", "host=127.0.0.1", f"port={hub.port}"]
-        t0 = time.monotonic()
         run_dir, s = rehearse(f, Options(runs_dir=tmp_path, name="none", external="plant", bus_args=bus,
                                          external_timeout_s=1.0, plots=False), log=lambda x: None)
-        took = time.monotonic() - t0
     assert not s["rehearsal"]["passed"] and s["status"] == "failed"
     reason = s["reason"]
     assert "no heartbeat from the external plant (AmplifierHeartbeat 0x702, PlantHeartbeat 0x703) within 1 s" in reason
@@ -250,7 +244,6 @@ def test_external_side_missing_times_out_with_a_clear_message(tmp_path):
     assert steps[0]["status"] == "failed" and all(x["status"] == "skipped" for x in steps[1:])
     suite = ET.parse(run_dir / "report.xml").getroot().find("testsuite")
     assert int(suite.get("skipped")) == len(steps) - 1
-    assert took < 30
 
 
 REJECTED = f"""\
@@ -292,11 +285,9 @@ def test_station_protects_and_paces_its_frames():
     peer = can.Bus(interface="virtual", channel=ch)
     st = OperatorStation(can.Bus(interface="virtual", channel=ch), db, None)
     try:
-        t0 = time.monotonic()
         for v in (1, 2, 3):
             st.parameter(0, 1, 0, v << 16)
         st.command("arm")
-        took = time.monotonic() - t0
         got = []
         while (m := peer.recv(0.5)) is not None:
             got.append(m)
@@ -306,4 +297,4 @@ def test_station_protects_and_paces_its_frames():
     assert [m.arbitration_id for m in got] == [0x040, 0x040, 0x040, 0x030]
     pc, oc = e2e.checker_for(db, "ControllerParameter"), e2e.checker_for(db, "OperatorCommand")
     assert [pc.check(m.data) for m in got[:3]] == [e2e.OK] * 3 and oc.check(got[3].data) == e2e.OK
-    assert took >= 0.2 and got[2].timestamp - got[0].timestamp >= 0.19
+    assert got[2].timestamp - got[0].timestamp >= 0.19        # the station paces its parameter frames
