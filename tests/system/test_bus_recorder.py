@@ -9,7 +9,6 @@ import signal
 import subprocess
 import sys
 import threading
-import time
 from pathlib import Path
 
 import can
@@ -21,6 +20,7 @@ from bus.e2e import protector_for
 from bus.hub import Hub
 from bus.recorder import BusLog, decode_log, record
 from bus.transport import open_bus
+from tests.helpers import hub_ready, wait_until
 
 REPO = Path(__file__).resolve().parents[2]
 DB = load_database()
@@ -99,8 +99,8 @@ def test_log_is_on_disk_while_recording(tmp_path):
     try:
         for _, _, m in traffic(5):
             log(m)
-        time.sleep(0.4)  # the timer flushes even though no more frames arrive
-        assert len(list(can.LogReader(str(path)))) == 16
+        # the timer flushes even though no more frames arrive
+        wait_until(lambda: len(list(can.LogReader(str(path)))) == 16, 5.0, "the flush timer to write 16 frames")
     finally:
         log.close()
     log.close()  # idempotent
@@ -154,13 +154,16 @@ def _start_recorder(port: int, out: Path, *extra: str) -> subprocess.Popen:
     return p
 
 
-def _send_frames(port: int, n: int) -> None:
-    tx = open_bus("socketcand", port=port)
+def _send_frames(hub: Hub, n: int) -> None:
+    """``n`` frames to the recorder (its client and ours settled first), all of them handed to its socket."""
+    tx = open_bus("socketcand", port=hub.port)
     try:
-        time.sleep(0.2)
+        hub_ready(hub, 2, timeout=30.0)
+        out0 = hub.stats().frames_out
         for k in range(n):
             tx.send(can.Message(arbitration_id=0x100 + k % 16, data=k.to_bytes(2, "little"), is_extended_id=False))
-        time.sleep(0.3)
+        wait_until(lambda: hub.stats().frames_out - out0 >= n and not any(c.queued for c in hub.stats().clients),
+                   30.0, f"the hub to pass {n} frames on to the recorder")
     finally:
         tx.shutdown()
 
@@ -170,8 +173,8 @@ def test_press_record_flushes_on_ctrl_c_and_sigterm(tmp_path, sig):
     with Hub(port=0, settle_s=0.05) as hub:
         out = tmp_path / "r.log"
         p = _start_recorder(hub.port, out)
-        time.sleep(0.3)
-        _send_frames(hub.port, 500)
+        _send_frames(hub, 500)
+        wait_until(lambda: len(list(can.LogReader(str(out)))) == 500, 10.0, "the recorder to take 500 frames")
         p.send_signal(sig)
         _, err = p.communicate(timeout=30)
     assert p.returncode == 0, err
@@ -185,8 +188,7 @@ def test_press_record_survives_the_hub_dying(tmp_path):
     hub.start()
     out = tmp_path / "crash.blf"
     p = _start_recorder(hub.port, out)
-    time.sleep(0.3)
-    _send_frames(hub.port, 300)
+    _send_frames(hub, 300)
     hub.stop()  # the peer goes away mid-run
     _, err = p.communicate(timeout=30)
     assert p.returncode == 0, err
@@ -198,8 +200,9 @@ def test_recorder_killed_outright_loses_at_most_the_flush_interval(tmp_path):
     with Hub(port=0, settle_s=0.05) as hub:
         out = tmp_path / "killed.log"
         p = _start_recorder(hub.port, out)
-        time.sleep(0.3)
-        _send_frames(hub.port, 200)  # ends with 0.3 s of silence > flush interval 0.1 s
+        _send_frames(hub, 200)
+        # no more frames: the flush timer (0.1 s) writes them before the kill
+        wait_until(lambda: len(list(can.LogReader(str(out)))) == 200, 10.0, "the recorder's timer to flush 200 frames")
         p.kill()
         p.communicate(timeout=30)
     assert len(list(can.LogReader(str(out)))) == 200
