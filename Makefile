@@ -23,9 +23,10 @@ run: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest -q -m "not slow"
 
-# both tiers: the fast one and tests/system/ (multi-process runs)
+# both tiers: the fast one and tests/system/ (multi-process runs); every
+# property test with its full example count (hypothesis profile ci)
 test-all: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q --hypothesis-profile=ci
 
 bench: $(STAMP)
 	$(BIN)/python -m benchmarks

@@ -8,6 +8,11 @@
   with ``@pytest.mark.slow`` when it must start a process.
 - ``tests/vcan/``: needs a real vcan0 (``make test-vcan``), collected only
   when named.
+
+Hypothesis profiles: ``dev`` (the default, ``make test``) runs a tenth of
+each property test's examples (``tests.helpers.examples``, at least 20);
+``ci`` (``make test-all``, CI: ``--hypothesis-profile=ci``) runs the full
+count written in the test.
 """
 
 from __future__ import annotations
@@ -16,6 +21,11 @@ import subprocess
 from pathlib import Path
 
 import pytest
+from hypothesis import settings
+
+settings.register_profile("dev", max_examples=10)
+settings.register_profile("ci", max_examples=100)
+settings.load_profile("dev")
 
 SYSTEM = Path(__file__).resolve().parent / "system"
 

@@ -1,4 +1,5 @@
-"""Polling with a deadline instead of fixed sleeps: ``wait_until``, ``poll``, ``hub_ready``."""
+"""Test helpers: polling with a deadline instead of fixed sleeps (``wait_until``, ``poll``,
+``hub_ready``) and the example counts of the hypothesis profiles (``examples``)."""
 
 from __future__ import annotations
 
@@ -31,3 +32,11 @@ def hub_ready(hub, n: int, channel: str | None = None, timeout: float = 5.0) -> 
     if not poll(lambda: hub.ready_clients(channel) >= n, timeout):
         raise AssertionError(f"timed out after {timeout:g} s waiting for {n} settled raw-mode client(s) on the hub "
                              f"(have {hub.ready_clients(channel)})")
+
+
+def examples(full: int) -> int:
+    """A property test's example count: ``full`` under the ``ci`` profile (tests/conftest.py), a tenth
+    (at least 20, at most ``full``) under ``dev``."""
+    from hypothesis import settings
+    scale = settings.default.max_examples / 100
+    return full if scale >= 1 else min(full, max(20, round(full * scale)))

@@ -18,6 +18,7 @@ from hypothesis import strategies as st
 
 from bus.codec import Codec, CodecError, EncodeRangeError
 from bus.dbc import DEFAULT_DBC, load_database
+from tests.helpers import examples
 
 SYNTHETIC_DBC = """VERSION ""
 NS_ :
@@ -65,7 +66,7 @@ CODECS = {"press": Codec(PRESS), "synthetic": Codec(SYNTH)}
 DBS = {"press": PRESS, "synthetic": SYNTH}
 CASES = [(k, m.name) for k, db in DBS.items() for m in db.messages]
 
-HYP = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+HYP = settings(max_examples=examples(300), deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
 def _raw_range(sig):

@@ -14,6 +14,7 @@ from bus.dbc import e2e_data_id, load_database, protected_messages
 from bus.e2e import (CRC8_H2F, CRC8_P01, CRC8_SAE_J1850, CRC_ERROR, NO_NEW_DATA, OK, OK_SOME_LOST, REPEATED,
                      WRONG_SEQUENCE, Checker, Crc8, E2EState, E2EStatus, Protector, StateMachine, checker_for,
                      frame_crc_function, protector_for)
+from tests.helpers import examples
 
 DB = load_database()
 PROTECTED = [m.name for m in protected_messages(DB)]
@@ -57,14 +58,14 @@ def test_crc_check_values(crc, check):
     assert bitwise_crc8(b"123456789", crc.poly, crc.init, crc.xorout) == check
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=examples(300), deadline=None)
 @given(data=st.binary(max_size=70))
 def test_table_crc_equals_bitwise(data):
     for crc in (CRC8_SAE_J1850, CRC8_H2F, CRC8_P01):
         assert crc(data) == bitwise_crc8(data, crc.poly, crc.init, crc.xorout)
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=examples(300), deadline=None)
 @given(data_id=st.integers(0, 0xFFFF), frame=st.binary(min_size=2, max_size=64))
 def test_frame_crc_is_crc_of_id_then_bytes_1_on(data_id, frame):
     f = frame_crc_function(data_id, len(frame))
@@ -280,7 +281,7 @@ def _frame_stream(ops):
     return out
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=examples(300), deadline=None)
 @given(ops=st.lists(st.tuples(st.sampled_from(["good", "good", "good", "crc", "short", "none"]),
                               st.integers(0, 15)), max_size=60),
        run=st.lists(st.integers(0, 15), max_size=30), max_delta=st.integers(1, 14))

@@ -8,6 +8,7 @@ from hypothesis import given, settings, strategies as st
 
 from core.config import DEFAULT_MACHINE, DEFAULT_PROFILE, load_machine, load_profile
 from core.schema import ConfigError
+from tests.helpers import examples
 
 MACHINE = yaml.safe_load(open(DEFAULT_MACHINE))
 PROFILE = yaml.safe_load(open(DEFAULT_PROFILE))
@@ -90,7 +91,7 @@ NUMERIC_LEAVES = [
 ]
 
 
-@settings(max_examples=150, deadline=None)
+@settings(max_examples=examples(150), deadline=None)
 @given(
     leaf=st.sampled_from(NUMERIC_LEAVES),
     bad=st.one_of(st.just(1e12), st.just(-1e12), st.just(float("nan")), st.text(max_size=5), st.none(),

@@ -7,6 +7,7 @@ from hypothesis import given, settings, strategies as st
 
 from firmware import fixed as fx
 from firmware.fixed import INT32_MAX, INT32_MIN
+from tests.helpers import examples
 
 i32 = st.integers(INT32_MIN, INT32_MAX)
 EDGES = [INT32_MIN, INT32_MIN + 1, -65536, -2, -1, 0, 1, 2, 65536, INT32_MAX - 1, INT32_MAX]
@@ -64,7 +65,7 @@ def test_mul_q_exact_on_edges(a, b, s):
     assert fx.mul_q(a, b, s) == clamp32(rhaz(Fraction(a * b, 1 << s)))
 
 
-@settings(max_examples=3000, deadline=None)
+@settings(max_examples=examples(3000), deadline=None)
 @given(i32, i32, st.integers(0, 62))
 def test_mul_q_exact_and_within_one_lsb_of_float(a, b, s):
     got = fx.mul_q(a, b, s)
@@ -74,7 +75,7 @@ def test_mul_q_exact_and_within_one_lsb_of_float(a, b, s):
     assert INT32_MIN <= got <= INT32_MAX and isinstance(got, int)
 
 
-@settings(max_examples=2000, deadline=None)
+@settings(max_examples=examples(2000), deadline=None)
 @given(i32, i32)
 def test_add_sub_saturate_and_wrap(a, b):
     assert fx.add_sat(a, b) == clamp32(a + b)
@@ -86,14 +87,14 @@ def test_add_sub_saturate_and_wrap(a, b):
     assert fx.mul_wrap(a, b) == fx.wrap32(a * b)
 
 
-@settings(max_examples=2000, deadline=None)
+@settings(max_examples=examples(2000), deadline=None)
 @given(st.integers(-(1 << 62), 1 << 62), st.integers(0, 62))
 def test_shifts(x, s):
     assert fx.shr_rhaz(x, s) == rhaz(Fraction(x, 1 << s))
     assert fx.shr_sat(x, s) == clamp32(rhaz(Fraction(x, 1 << s)))
 
 
-@settings(max_examples=2000, deadline=None)
+@settings(max_examples=examples(2000), deadline=None)
 @given(i32, st.integers(0, 31))
 def test_shl_sat(a, s):
     assert fx.shl_sat(a, s) == clamp32(a * (1 << s))

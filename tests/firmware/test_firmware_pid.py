@@ -8,6 +8,7 @@ from hypothesis import given, settings, strategies as st
 from firmware import fixed as fx
 from firmware import pid as P
 from firmware.pid import Pid
+from tests.helpers import examples
 
 Q = 1 << 16
 BIG = (1 << 31) - (1 << 16)   # limits that never bind
@@ -117,7 +118,7 @@ def test_start_and_fade():
     assert pid.fade() == -q(1)
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=examples(300), deadline=None)
 @given(st.lists(st.integers(fx.INT32_MIN, fx.INT32_MAX), min_size=1, max_size=40),
        st.integers(0, 1 << 30), st.integers(0, 1 << 30), st.integers(0, 1 << 30),
        st.integers(0, fx.INT32_MAX), st.integers(0, (1 << 31) - 1), st.integers(0, (1 << 31) - 1))

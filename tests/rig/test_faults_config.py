@@ -12,9 +12,10 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 
 from firmware.table_image import ImageError, TableImage
 from rig.badconfig import KINDS, check_invalid, check_valid
+from tests.helpers import examples
 
 _n = itertools.count()
-SETTINGS = settings(max_examples=90, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+SETTINGS = settings(max_examples=examples(90), deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 
 
 @SETTINGS
@@ -24,7 +25,7 @@ def test_invalid_files_are_rejected_naming_file_key_and_range(tmp_path, kind, se
     assert ok, msg
 
 
-@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=examples(30), deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(kind=st.sampled_from(KINDS), seed=st.integers(0, 2**32 - 1))
 def test_valid_variants_are_accepted(tmp_path, kind, seed):
     ok, msg = check_valid(kind, random.Random(seed), tmp_path, f"{kind}-ok-{next(_n)}.yaml")
@@ -37,7 +38,7 @@ def blob():
     return setup()[1].to_bytes()
 
 
-@settings(max_examples=100, deadline=None)
+@settings(max_examples=examples(100), deadline=None)
 @given(data=st.data())
 def test_any_corruption_of_the_image_is_refused(blob, data):
     b = bytearray(blob)

@@ -15,7 +15,11 @@ import pytest
 
 from rig.fault_scenarios import SCENARIOS
 
-IN_PROCESS = [s for s in SCENARIOS if not s.process]
+#: The longest in-process scenarios (a generated configuration campaign, a
+#: full-bus flood under tracemalloc, a revolution and more with random drops)
+#: run in the slow tier: tests/system/test_faults_scenarios_long.py.
+LONG = ("bad-config", "flood", "drops-0.1", "drops-1")
+IN_PROCESS = [s for s in SCENARIOS if not s.process and s.name not in LONG]
 _cache = {}
 
 
@@ -25,13 +29,16 @@ def result(s):
     return _cache[s.name]
 
 
-@pytest.mark.parametrize("scenario", IN_PROCESS, ids=lambda s: s.name)
-def test_scenario_meets_its_checks(scenario):
-    r = result(scenario)
+def check_scenario(r) -> None:
     failed = [k for k, v in r.checks.items() if not v]
     assert not failed, f"{r.name}: failed {failed}; {r.outcome}; {r.notes}"
     if r.expect_invariant and r.invariant is not None:
         assert r.invariant, f"{r.name}: invariant {r.details.get('invariant')}"
+
+
+@pytest.mark.parametrize("scenario", IN_PROCESS, ids=lambda s: s.name)
+def test_scenario_meets_its_checks(scenario):
+    check_scenario(result(scenario))
 
 
 @pytest.mark.parametrize("name", ["spoof-inside-dwell", "servo-fault-late"])
