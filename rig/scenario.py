@@ -49,11 +49,11 @@ from typing import Any
 
 import yaml
 
-from firmware.faults import NAMES as FAULT_NAMES
-
 from core.schema import Bool, ConfigError, Int, List, Map, Node, Num, Str, _Loader
+from firmware.faults import NAMES as FAULT_NAMES
+from firmware.params import MODES
 
-CONTROLLER_MODES = ("open_loop", "p", "pd", "pid", "piecewise")
+CONTROLLER_MODES = tuple(MODES)          # open_loop, p, pd, pid, piecewise (firmware/params.py)
 STATES = ("INIT", "ARMED", "RUNNING", "FAULT")
 
 _COMMON = {
@@ -93,7 +93,7 @@ STEPS: dict[str, Map] = {
     "inject": Map(fields={
         **_COMMON,
         "node": Str(choices=("firmware", "plant")),
-        "plan": Str(doc="injection plan (bus/inject.py), relative to the scenario file"),
+        "plan": Str(doc="injection plan (bus/inject/), relative to the scenario file"),
         "timeout_s": _timeout(10.0),
     }, doc="switch on the fault-injection plan of an emulated node"),
     "wait_crank_stop": Map(fields={
@@ -216,9 +216,6 @@ class Scenario:
                 return s
         return None
 
-    def run_cycles(self) -> int:
-        return sum(s.options["cycles"] for s in self.steps if s.kind == "run")
-
 
 # -- line-aware YAML ------------------------------------------------------------
 
@@ -322,10 +319,7 @@ def load_scenario(path: str | Path) -> Scenario:
             if not plan.is_file():
                 fail(("steps", st.index - 1, "inject", "plan"), f"{st.label}: plan",
                      f"{st.options['plan']!r}: file not found (relative to {base})")
-            try:
-                from bus.inject import load_plan
-            except ModuleNotFoundError:
-                fail(("steps", st.index - 1, "inject"), st.label, "fault injection (bus/inject.py) is not installed")
+            from bus.inject import load_plan
             load_plan(plan)          # a bad plan fails here too, naming its own file and key
             st.options["plan"] = plan
     _check_feasible(sc, lines, fail)
