@@ -383,7 +383,7 @@ def test_accept_names_a_peer_before_its_hello(channel):
 
 def test_open_bus_turns_bad_arguments_into_config_errors(channel):
     from bus.transport import open_bus
-    from rig.schema import ConfigError
+    from core.schema import ConfigError
 
     with pytest.raises(ConfigError, match=r"channel: press_ipc channel 'a/b': allowed are"):
         open_bus("press_ipc", "a/b")
