@@ -3,14 +3,23 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import signal
 import sys
 from pathlib import Path
 
+from bus.dbc import DEFAULT_DBC, load_database
+from bus.inject import FaultyBus, add_inject_arguments, plan_from_args
 from bus.transport import add_bus_arguments, bus_from_args
-from core.config import REPO_ROOT
+from core import rtsetup
+from core.config import REPO_ROOT, load_machine
 from core.schema import ConfigError
 
+from . import golden
 from .config import DEFAULT_CONTROLLER, build_params, check_against_image, load_controller
+from .node import FirmwareNode
+from .table_image import ImageError, TableImage
+from .vectors import export
 
 DEFAULT_IMAGE = "out/plan/sheet_forging.img"
 
@@ -33,9 +42,7 @@ def register(sub) -> None:
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     p.add_argument("--max-ticks", type=int, default=None, help="stop after this many sensor frames")
     add_bus_arguments(p)
-    from bus.inject import add_inject_arguments
     add_inject_arguments(p)
-    from core import rtsetup
     rtsetup.add_arguments(p)
     p.set_defaults(func=cmd_firmware)
 
@@ -54,7 +61,6 @@ def load_image(path: str, machine=None):
     """(image, error message): a bad image is not fatal -- the node runs in
     INIT with BadImage and refuses to arm.  With a machine (a loaded
     machine file) an image planned for another machine is bad too."""
-    from .table_image import ImageError, TableImage
     try:
         img = TableImage.load(path)
     except ImageError as exc:
@@ -67,18 +73,12 @@ def load_image(path: str, machine=None):
 
 
 def cmd_firmware(args) -> int:
-    from bus.dbc import DEFAULT_DBC, load_database
-
-    from .node import FirmwareNode
-
     cfg = load_controller(args.config)
     params = build_params(cfg, source=args.config)
     if args.auto_start:
-        import dataclasses
         params = dataclasses.replace(params, auto_start=True)
     machine = None
     if args.machine:
-        from core.config import load_machine
         machine = load_machine(args.machine)
     image, err = load_image(args.image, machine)
     if err:
@@ -86,12 +86,12 @@ def cmd_firmware(args) -> int:
     else:
         check_against_image(params, image.n)
     db = load_database(args.dbc or DEFAULT_DBC)
-    from bus.inject import FaultyBus, install_trigger_signal, plan_from_args
     plan = plan_from_args(args, db)
     bus = bus_from_args(args)
+    hooks = {}
     if plan is not None:
         bus = FaultyBus(bus, plan, plan.seed, db=db)
-        install_trigger_signal(bus)           # SIGUSR2 arms the after_trigger rules
+        hooks[signal.SIGUSR2] = lambda name: bus.trigger()    # SIGUSR2 arms the after_trigger rules
     try:
         node = FirmwareNode(bus, image, params, db, lockstep=args.lockstep,
                             measure=True if args.measure else None, out_dir=args.out, image_error=err,
@@ -103,32 +103,27 @@ def cmd_firmware(args) -> int:
         print(f"press firmware: {'lockstep' if args.lockstep else 'real-time'} on "
               f"{getattr(args, 'interface', '?')}:{getattr(args, 'channel', '?')}, "
               f"out {args.out}", file=sys.stderr)
-        from core import rtsetup
         node.meta["timing_setup"] = rtsetup.apply_from_args(args)
-        rc = node.run(duration_s=args.duration, max_ticks=args.max_ticks)
+        rc = node.run(duration_s=args.duration, max_ticks=args.max_ticks, hooks=hooks)
     finally:
         bus.shutdown()
         if plan is not None:
             bus.write_stats(Path(args.out) / "inject.json")
     s = node.summary()
-    isr = s["isr_time"]
-    timing = f", ISR median {isr['median_us']:.1f} us p99 {isr['p99_us']:.1f} us" if isr else ""
-    print(f"press firmware: {s['ticks']} ticks, state {s['state']}, faults {s['faults']['active'] or 'none'}"
-          f"{timing}, late ticks {s['deadline_misses']}; wrote {Path(args.out) / 'summary.json'}", file=sys.stderr)
+    isr = s.isr_time
+    timing = f", ISR median {isr.median_us:.1f} us p99 {isr.p99_us:.1f} us" if isr else ""
+    print(f"press firmware: {s.ticks} ticks, state {s.state}, faults {s.faults['active'] or 'none'}"
+          f"{timing}, late ticks {s.deadline_misses}; wrote {Path(args.out) / 'summary.json'}", file=sys.stderr)
     return rc
 
 
 def cmd_vectors(args) -> int:
-    from .vectors import export
-
     for p in export(args.out, seed=args.seed, count=args.count):
         print(p)
     return 0
 
 
 def cmd_golden(args) -> int:
-    from . import golden
-
     if args.write:
         path = golden.write()
         print(f"wrote {path.relative_to(REPO_ROOT)}: review the diff before committing")

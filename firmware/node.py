@@ -50,29 +50,33 @@ received times the nominal crank-pulse period of the image (300 µs at
 clock, and execution times are not written into telemetry or frames
 (unless ``measure`` is set), so a lockstep run is bit-for-bit reproducible.
 
+Clocks are arguments (bus/node_runner.py): ``clock_us`` (the real-time
+``now_us``, monotonic wrapped int32 µs), ``perf_ns`` (ISR and latency
+measurement) and ``wall_s`` (the wall clock the receive stamps are on).
+
 ``poll(now_us=None)`` handles every frame already queued (non-blocking
 ``recv(0)``) and runs the timers: one process can drive this node and the
-plant on a python-can ``virtual`` bus in one thread.  ``run()`` blocks,
-handles SIGINT/SIGTERM, and always ends in ``close()``, which drains the
-telemetry (streamed to ``telemetry.bin`` while running) into
-``telemetry.npz`` and writes ``summary.json``.
+plant on a python-can ``virtual`` bus in one thread.  ``run()`` blocks
+(``bus.node_runner.run_node``: SIGINT/SIGTERM, extra signal hooks such as
+SIGUSR2 for an injector's trigger) and always ends in ``close()``, which
+drains the telemetry (streamed to ``telemetry.bin`` while running) into
+``telemetry.npz`` and writes ``summary.json`` (``FirmwareSummary``,
+firmware/summary.py; atomically).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
-import signal
 import time
-from array import array
 from pathlib import Path
-from typing import Any
+from typing import Callable, Mapping
 
 import can
 import numpy as np
 
 from bus import e2e
 from bus.codec import Codec
+from bus.node_runner import TimingLog, atomic_savez, atomic_write_json, monotonic_us, run_node
 
 from . import faults as F
 from . import telemetry as T
@@ -81,7 +85,8 @@ from .fixed import sat16, satu, wrap32
 from . import param_store as PR
 from .isr import Isr, make_controller
 from .ports import sensor_ports
-from .supervisor import ARMED, FAULT, INIT, RUNNING, STATE_NAMES
+from .summary import CommandTarget, FirmwareSummary, InterArrival, TelemetryInfo, TimeStats
+from .supervisor import ARMED, FAULT, RUNNING, STATE_NAMES
 
 NMT_BOOTUP, NMT_OPERATIONAL, NMT_PREOP = 0, 5, 127
 DRAIN_EVERY = 4096          # records between telemetry drains to disk
@@ -118,7 +123,9 @@ class FirmwareNode:
 
     def __init__(self, bus: can.BusABC, image, params: ControllerParams, db, *, lockstep: bool = False,
                  measure: bool | None = None, out_dir: str | Path | None = None,
-                 image_error: str | None = None, meta: dict | None = None) -> None:
+                 image_error: str | None = None, meta: dict | None = None,
+                 clock_us: Callable[[], int] | None = None, perf_ns: Callable[[], int] = time.perf_counter_ns,
+                 wall_s: Callable[[], float] = time.time) -> None:
         self.bus = bus
         self.db = db
         self.codec = Codec(db)
@@ -175,7 +182,9 @@ class FirmwareNode:
         self.target_min_cu: int | None = None   # TargetPosition extremes sent
         self.target_max_cu: int | None = None
         # clocks and timers (µs, wrapped int32)
-        self._t0_ns = time.perf_counter_ns()
+        self._perf_ns = perf_ns
+        self._wall_s = wall_s
+        self.clock_us = clock_us if clock_us is not None else monotonic_us(perf_ns=perf_ns)
         self._ticks = 0
         self._next_status = 0
         self._stop_sent = 0
@@ -187,7 +196,8 @@ class FirmwareNode:
         self.latency_ns = _Stats()
         self.deadline_misses = 0
         self.stamp_fallbacks = 0    # ticks whose latency was measured from the pick-up (no usable stamp)
-        self._tm = (array("d"), array("d"), array("d"), array("q")) if self.measure else None
+        # per tick: receive stamp, pick-up and send (wall s), ISR time (ns)
+        self.timing = TimingLog(TIMING_LIMIT, rx_s="d", pick_s="d", tx_s="d", isr_ns="q") if self.measure else None
         self.rx: dict[str, int] = {}
         self.tx: dict[str, int] = {}
         self.ignored = 0
@@ -209,7 +219,7 @@ class FirmwareNode:
         """The node's current time (see the module docstring)."""
         if self.lockstep:
             return wrap32(self._ticks * self.period_us)
-        return wrap32((time.perf_counter_ns() - self._t0_ns) // 1000)
+        return self.clock_us()
 
     # -- receiving --------------------------------------------------------------
     def handle(self, msg: can.Message, now_us: int | None = None) -> None:
@@ -228,7 +238,8 @@ class FirmwareNode:
         table[name] = table.get(name, 0) + 1
 
     def _on_sensor(self, msg: can.Message, now_us: int | None) -> None:
-        t_arr = time.perf_counter_ns()
+        perf_ns = self._perf_ns
+        t_arr = perf_ns()
         self._ticks += 1
         if now_us is None:
             now_us = self.now_us()
@@ -237,21 +248,21 @@ class FirmwareNode:
             self.ignored += 1
             return
         isr = self.isr
-        t0 = time.perf_counter_ns()
+        t0 = perf_ns()
         out = isr.on_sensor_frame(data, now_us)
-        t1 = time.perf_counter_ns()
+        t1 = perf_ns()
         m = self._cmd_msg
         m.data = bytearray(out)
         m.timestamp = 0.0
         self.bus.send(m)
-        t2 = time.perf_counter_ns()
+        t2 = perf_ns()
         self._last_cmd = bytes(out)
         self._last_cmd_us = now_us
         self._note_target(isr.up_prev)
         self._count(self.tx, "ServoCommand")
         self._count(self.rx, "SensorFrame")
         if self.measure:
-            t_tx = time.time()
+            t_tx = self._wall_s()
             isr_ns = t1 - t0
             rx = msg.timestamp
             if 0.0 <= t_tx - rx < STAMP_HORIZON_S:
@@ -259,12 +270,7 @@ class FirmwareNode:
             else:
                 lat = t2 - t_arr
                 self.stamp_fallbacks += 1
-            tm = self._tm
-            if len(tm[3]) < TIMING_LIMIT:
-                tm[0].append(rx)
-                tm[1].append(t_tx - (t2 - t_arr) * 1e-9)
-                tm[2].append(t_tx)
-                tm[3].append(isr_ns)
+            self.timing.append(rx, t_tx - (t2 - t_arr) * 1e-9, t_tx, isr_ns)
             self.isr_ns.add(isr_ns)
             self.latency_ns.add(lat)
             period = self.sup.period_us or self.period_us
@@ -463,105 +469,99 @@ class FirmwareNode:
         self.timers(self.now_us() if now_us is None else now_us)
         return n
 
-    def run(self, duration_s: float | None = None, max_ticks: int | None = None) -> int:
+    def request_stop(self, why: str) -> None:
+        """End ``run()`` at its next turn (SIGINT/SIGTERM, or a caller)."""
+        self.stop_requested = True
+        self.meta["stopped_by"] = why
+
+    def run(self, duration_s: float | None = None, max_ticks: int | None = None,
+            hooks: Mapping[int, Callable[[str], None]] | None = None) -> int:
         """Blocking loop until SIGINT/SIGTERM, ``duration_s`` or ``max_ticks``
-        sensor frames; always closes.  Returns the process exit status (0, or
+        sensor frames; always closes.  ``hooks``: more signals to handle
+        (signum -> fn(signal name)).  Returns the process exit status (0, or
         1 when the controller ended in FAULT)."""
-        old = {}
-
-        def stop(signum, frame):  # noqa: ARG001
-            self.stop_requested = True
-            self.meta["stopped_by"] = signal.Signals(signum).name
-
-        for s in (signal.SIGINT, signal.SIGTERM):
-            try:
-                old[s] = signal.signal(s, stop)
-            except ValueError:      # not the main thread: the caller handles signals
-                pass
-        end = None if duration_s is None else time.monotonic() + duration_s
-        try:
-            self.timers(self.now_us())
-            lockstep = self.lockstep
-            # Lockstep time advances with the sensor frames only, so the timers
-            # have nothing to do between frames: block on the bus instead of
-            # waking at 1 kHz (which on a slow or emulated CPU starves the
-            # peer starting beside it).
-            wait = 0.05 if lockstep else 0.001
-            while not self.stop_requested:
-                msg = self.bus.recv(timeout=wait)
-                if msg is not None:
-                    self.handle(msg)
-                    while True:
-                        if lockstep:
-                            # Timers after every frame, so what a frame sees
-                            # never depends on how the transport batched the
-                            # frames before it (bit-for-bit lockstep).
-                            self.timers(self.now_us())
-                        msg = self.bus.recv(0)
-                        if msg is None:
-                            break
-                        self.handle(msg)
-                self.timers(self.now_us())
-                if end is not None and time.monotonic() >= end:
-                    self.meta.setdefault("stopped_by", "duration")
-                    break
-                if max_ticks is not None and self._ticks >= max_ticks:
-                    self.meta.setdefault("stopped_by", "max_ticks")
-                    break
-        finally:
-            for s, h in old.items():
-                signal.signal(s, h)
-            self.close()
+        run_node(self, lambda: self._loop(duration_s, max_ticks), hooks)
         return 1 if self.sup.state == FAULT else 0
 
+    def _loop(self, duration_s: float | None, max_ticks: int | None) -> None:
+        perf_ns = self._perf_ns
+        end = None if duration_s is None else perf_ns() + int(duration_s * 1e9)
+        self.timers(self.now_us())
+        lockstep = self.lockstep
+        # Lockstep time advances with the sensor frames only, so the timers
+        # have nothing to do between frames: block on the bus instead of
+        # waking at 1 kHz (which on a slow or emulated CPU starves the
+        # peer starting beside it).
+        wait = 0.05 if lockstep else 0.001
+        while not self.stop_requested:
+            msg = self.bus.recv(timeout=wait)
+            if msg is not None:
+                self.handle(msg)
+                while True:
+                    if lockstep:
+                        # Timers after every frame, so what a frame sees
+                        # never depends on how the transport batched the
+                        # frames before it (bit-for-bit lockstep).
+                        self.timers(self.now_us())
+                    msg = self.bus.recv(0)
+                    if msg is None:
+                        break
+                    self.handle(msg)
+            self.timers(self.now_us())
+            if end is not None and perf_ns() >= end:
+                self.meta.setdefault("stopped_by", "duration")
+                break
+            if max_ticks is not None and self._ticks >= max_ticks:
+                self.meta.setdefault("stopped_by", "max_ticks")
+                break
+
     # -- the end ----------------------------------------------------------------
-    def summary(self) -> dict[str, Any]:
+    def summary(self) -> FirmwareSummary:
         recs = self._telemetry_array() if self.out_dir else self.isr.ring.records()
         isr_ns = recs["isr_ns"][recs["isr_ns"] > 0] if len(recs) else np.zeros(0)
         lat = recs["latency_ns"][recs["latency_ns"] > 0] if len(recs) else np.zeros(0)
 
-        def stats(a):
+        def stats(a) -> TimeStats | None:
             if len(a) == 0:
                 return None
-            return {"median_us": float(np.median(a)) / 1000, "p99_us": float(np.percentile(a, 99)) / 1000,
-                    "max_us": float(a.max()) / 1000, "n": int(len(a))}
+            return TimeStats(median_us=float(np.median(a)) / 1000, p99_us=float(np.percentile(a, 99)) / 1000,
+                             max_us=float(a.max()) / 1000, n=int(len(a)))
 
+        inter = None
         if len(recs) > 1:   # inter-arrival of the sensor frames (wrapped µs stamps)
             dt = ((np.diff(recs["t_us"].astype(np.int64)) + (1 << 31)) % (1 << 32)) - (1 << 31)
-            inter = {"median_us": float(np.median(dt)), "p99_us": float(np.percentile(dt, 99)),
-                     "max_us": float(dt.max()), "min_us": float(dt.min())}
-        else:
-            inter = None
-        return {
-            "state": STATE_NAMES[self.sup.state],
-            "inter_arrival": inter,
-            "mode": MODE_NAMES[self.isr.mode],
-            "faults": self.isr.faults.snapshot(),
-            "servo_fault_codes": sorted(self.servo_fault_codes),
-            "ticks": self._ticks,
-            "lockstep": self.lockstep,
-            "isr_time": stats(isr_ns),
-            "latency": stats(lat),
-            "deadline_misses": self.deadline_misses,
-            "latency_stamp_fallbacks": self.stamp_fallbacks,
-            "deadline_pulses": self.params.deadline_pulses,
-            "measured_period_us": self.sup.period_us,
-            "nominal_period_us": self.period_us,
-            "rx": self.rx, "tx": self.tx, "ignored": self.ignored, "rejected_dlc": self.rejected_dlc,
-            "safe_commands": self.safe_commands,
-            "command_target_cu": {"min": self.target_min_cu, "max": self.target_max_cu,
-                                  "soft_limits": [self.isr.smin, self.isr.smax] if self.image is not None else None,
-                                  "retract": self.isr.retract_cu if self.isr.retract else None},
-            "operator_commands_rejected": self.sup.rejected,
-            "operator_e2e_rejected": self.operator_rejected_e2e,
-            "servo_status_e2e_rejected": self.servo_status_rejected_e2e,
-            "parameters": {**self.parameters.summary(), "e2e_rejected": self.param_rejected_e2e},
-            "sensor_e2e_counts": dict(zip([s.name for s in e2e.E2EStatus], self._sensor_counts())),
-            "telemetry": {"records": int(len(recs)), "dropped": self.isr.ring.dropped,
-                          "fields": list(T.NAMES)},
-            "image_error": self.image_error,
-            "meta": self.meta,
-        }
+            inter = InterArrival(median_us=float(np.median(dt)), p99_us=float(np.percentile(dt, 99)),
+                                 max_us=float(dt.max()), min_us=float(dt.min()))
+        isr = self.isr
+        return FirmwareSummary(
+            state=STATE_NAMES[self.sup.state],
+            inter_arrival=inter,
+            mode=MODE_NAMES[isr.mode],
+            faults=isr.faults.snapshot(),
+            servo_fault_codes=sorted(self.servo_fault_codes),
+            ticks=self._ticks,
+            lockstep=self.lockstep,
+            isr_time=stats(isr_ns),
+            latency=stats(lat),
+            deadline_misses=self.deadline_misses,
+            latency_stamp_fallbacks=self.stamp_fallbacks,
+            deadline_pulses=self.params.deadline_pulses,
+            measured_period_us=self.sup.period_us,
+            nominal_period_us=self.period_us,
+            rx=self.rx, tx=self.tx, ignored=self.ignored, rejected_dlc=self.rejected_dlc,
+            safe_commands=self.safe_commands,
+            command_target_cu=CommandTarget(min=self.target_min_cu, max=self.target_max_cu,
+                                            soft_limits=[isr.smin, isr.smax] if self.image is not None else None,
+                                            retract=isr.retract_cu if isr.retract else None),
+            operator_commands_rejected=self.sup.rejected,
+            operator_e2e_rejected=self.operator_rejected_e2e,
+            servo_status_e2e_rejected=self.servo_status_rejected_e2e,
+            parameters={**self.parameters.summary(), "e2e_rejected": self.param_rejected_e2e},
+            sensor_e2e_counts=dict(zip([s.name for s in e2e.E2EStatus], self._sensor_counts())),
+            telemetry=TelemetryInfo(records=int(len(recs)), dropped=isr.ring.dropped, fields=list(T.NAMES)),
+            image_error=self.image_error,
+            meta=self.meta,
+        )
 
     def _sensor_counts(self) -> list[int]:
         chk = getattr(self.isr.check, "__self__", None)
@@ -574,8 +574,8 @@ class FirmwareNode:
         raw = (self.out_dir / "telemetry.bin").read_bytes()
         return T.to_array(raw[: len(raw) - len(raw) % T.SIZE])
 
-    def close(self) -> dict[str, Any] | None:
-        """Write telemetry and summary (idempotent)."""
+    def close(self) -> FirmwareSummary | None:
+        """Write telemetry, timing and summary (idempotent: None after the first)."""
         if self.closed:
             return None
         self.closed = True
@@ -583,12 +583,9 @@ class FirmwareNode:
             return self.summary()
         recs = self._telemetry_array()
         self._bin.close()
-        np.savez(self.out_dir / "telemetry.npz", records=recs, fields=np.array(T.NAMES))
-        if self._tm is not None:
-            rx, pick, tx, isr_ns = (np.frombuffer(a, dtype=a.typecode) if len(a) else np.zeros(0, a.typecode)
-                                    for a in self._tm)
-            np.savez(self.out_dir / "timing.npz", rx_s=rx, pick_s=pick, tx_s=tx, isr_ns=isr_ns,
-                     stamp_fallbacks=np.array(self.stamp_fallbacks))
+        atomic_savez(self.out_dir / "telemetry.npz", records=recs, fields=np.array(T.NAMES))
+        if self.timing is not None:
+            self.timing.save(self.out_dir / "timing.npz", stamp_fallbacks=np.array(self.stamp_fallbacks))
         summ = self.summary()
-        (self.out_dir / "summary.json").write_text(json.dumps(summ, indent=2, default=str) + "\n")
+        atomic_write_json(self.out_dir / "summary.json", summ.to_dict())
         return summ

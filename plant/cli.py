@@ -3,9 +3,19 @@
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
+from pathlib import Path
 
-from core.config import DEFAULT_MACHINE
+from bus.dbc import load_database
+from bus.inject import FaultyBus, add_inject_arguments, plan_from_args
+from bus.transport import add_bus_arguments, bus_from_args
+from core import rtsetup
+from core.config import DEFAULT_MACHINE, load_machine
+from core.schema import ConfigError
+
+from .node import PlantNode
+from .press import PressPlant
 
 DEFAULT_OUT = "runs/plant"
 
@@ -41,24 +51,13 @@ def register(sub) -> None:
                    help="after the last cycle write the trace, print 'cycles done' and stay on the bus until "
                         "SIGINT/SIGTERM before announcing NMT Stopped (the rig stops the controller first)")
     p.add_argument("--out", default=DEFAULT_OUT, help="trace.npz and summary.json directory (default: %(default)s)")
-    try:
-        from bus.transport import add_bus_arguments
-        add_bus_arguments(p)
-    except ModuleNotFoundError as exc:  # pragma: no cover - bus layer absent
-        if exc.name != "bus.transport":
-            raise
-        p.add_argument("-i", "--interface", default="virtual")
-        p.add_argument("-c", "--channel", default="press")
-        p.add_argument("-b", "--bitrate", type=int, default=1_000_000)
-    from bus.inject import add_inject_arguments
+    add_bus_arguments(p)
     add_inject_arguments(p)
-    from core import rtsetup
     rtsetup.add_arguments(p)
     p.set_defaults(func=cmd_plant)
 
 
 def _range_check(args, machine) -> None:
-    from core.schema import ConfigError
     if args.rpm is not None and not 1.0 <= args.rpm <= 120.0:
         raise ConfigError("--rpm", "", f"{args.rpm} is out of range (allowed 1 .. 120 r/min)")
     n = machine.crank_encoder.pulses_per_rev
@@ -73,13 +72,6 @@ def _range_check(args, machine) -> None:
 
 
 def cmd_plant(args: argparse.Namespace) -> int:
-    from bus.dbc import load_database
-    from bus.transport import bus_from_args
-    from core.config import load_machine
-
-    from .node import PlantNode
-    from .press import PressPlant
-
     machine = load_machine(args.machine)
     _range_check(args, machine)
     db = load_database(args.dbc) if args.dbc else load_database()
@@ -90,28 +82,26 @@ def cmd_plant(args: argparse.Namespace) -> int:
     print(f"press plant: {args.mode}, {P.idle_rpm:g} r/min, seed {P.seed}, start pulse {P.start_pulse}, "
           f"slider {P.start_slider_mm:g} mm, sample {P.amplifier.sample_s * 1e6:g} us, out {args.out}",
           file=sys.stderr, flush=True)
-    from bus.inject import FaultyBus, install_trigger_signal, plan_from_args
     plan = plan_from_args(args, db)
     bus = bus_from_args(args)
+    hooks = {}
     if plan is not None:      # injector events on the simulated clock
         bus = FaultyBus(bus, plan, plan.seed, db=db, clock=lambda: plant.t)
-        install_trigger_signal(bus)           # SIGUSR2 arms the after_trigger rules
+        hooks[signal.SIGUSR2] = lambda name: bus.trigger()    # SIGUSR2 arms the after_trigger rules
         meta["inject"] = {"seed": bus.seed, "plan": plan.source, "rules": plan.describe()}
         print(f"press plant: injecting faults ({plan.describe()}), seed {bus.seed}", file=sys.stderr, flush=True)
     try:
         node = PlantNode(bus, plant, db, mode=args.mode, cycles=args.cycles, deadline_s=args.deadline_ms / 1e3,
                          out_dir=args.out, meta=meta)
-        from core import rtsetup
         node.meta["timing_setup"] = rtsetup.apply_from_args(args)
-        rc = node.run(duration_s=args.duration, linger=args.linger)
+        rc = node.run(duration_s=args.duration, linger=args.linger, hooks=hooks)
     finally:
         bus.shutdown()
         if plan is not None:
-            from pathlib import Path
             bus.write_stats(Path(args.out) / "inject.json")
     s = node.summary()
-    print(f"press plant: {s['pulses']} pulses ({s['cycles']:.2f} rev), missed {s['missed_deadlines']}, "
-          f"rejected {s['commands']['rejected_total']}, late {s['commands']['late']}, flywheel drop "
-          f"{s['crank']['flywheel_drop_percent']:.2f} %, stopped by {s['meta'].get('stopped_by')}",
+    print(f"press plant: {s.pulses} pulses ({s.cycles:.2f} rev), missed {s.missed_deadlines}, "
+          f"rejected {s.commands.rejected_total}, late {s.commands.late}, flywheel drop "
+          f"{s.crank.flywheel_drop_percent:.2f} %, stopped by {s.meta.get('stopped_by')}",
           file=sys.stderr)
     return rc

@@ -47,33 +47,37 @@ frame, timer and trace row is a function of the seed and the commands only:
 bit for bit reproducible).  The amplifier's own command watchdog is part of
 the physics (plant/amplifier.py: quick stop after ``command_timeout_ms``).
 
-``poll(now)`` is non-blocking (one process can drive this node and the
-firmware node on a python-can ``virtual`` bus in one thread); ``run()``
-blocks, handles SIGINT/SIGTERM and always ends in ``close()``: NMT Stopped
-heartbeats of both nodes, then ``trace.npz`` (plant/trace.py) and
-``summary.json`` in ``out_dir``.  ``close`` also runs from ``__exit__`` and
-is idempotent, so every exit path leaves the trace behind.
+``clock`` (an argument, monotonic seconds) is the node's wall clock; the
+simulated time is the plant's own.  ``poll(now)`` is non-blocking (one
+process can drive this node and the firmware node on a python-can
+``virtual`` bus in one thread); ``run()`` blocks (``bus.node_runner.run_node``:
+SIGINT/SIGTERM, SIGUSR1 to finish, extra hooks such as SIGUSR2 for an
+injector's trigger) and always ends in ``close()``: NMT Stopped heartbeats of
+both nodes, then ``trace.npz`` (plant/trace.py) and ``summary.json``
+(``PlantSummary``, plant/summary.py; atomically) in ``out_dir``.  ``close``
+also runs from ``__exit__`` and is idempotent, so every exit path leaves the
+trace behind.
 """
 
 from __future__ import annotations
 
-import json
 import math
 import signal
 import sys
 import time
-from array import array
 from pathlib import Path
-from typing import Any
+from typing import Callable, Mapping
 
 import can
 import numpy as np
 
 from bus import e2e
 from bus.codec import Codec
+from bus.node_runner import TimingLog, atomic_write_json, run_node, wrap32
 
 from .amplifier import ENABLED, FAULT_COMMAND_REJECTED, QUICK_STOP
 from .press import PressPlant
+from .summary import AmplifierState, CommandCounts, CrankStats, PlantSummary, ServoPeaks
 from .trace import CMD_LATE, CMD_NONE, CMD_TAKEN, TruthTrace
 
 NMT_BOOTUP, NMT_STOPPED, NMT_OPERATIONAL = 0, 4, 5
@@ -90,16 +94,13 @@ def _sat(v: int, lo: int, hi: int) -> int:
     return lo if v < lo else hi if v > hi else v
 
 
-def _wrap32(v: int) -> int:
-    return ((v + (1 << 31)) & 0xFFFFFFFF) - (1 << 31)
-
-
 class PlantNode:
     """The Plant and Amplifier nodes around a PressPlant (see the module docstring)."""
 
     def __init__(self, bus: can.BusABC, plant: PressPlant, db, *, mode: str = LOCKSTEP,
                  cycles: float | None = None, deadline_s: float = DEFAULT_DEADLINE_S,
-                 out_dir: str | Path | None = None, meta: dict | None = None, clock=time.monotonic) -> None:
+                 out_dir: str | Path | None = None, meta: dict | None = None,
+                 clock: Callable[[], float] = time.monotonic, wall_s: Callable[[], float] = time.time) -> None:
         if mode not in (LOCKSTEP, REALTIME):
             raise ValueError(f"mode {mode!r} (allowed: {LOCKSTEP}, {REALTIME})")
         self.bus, self.plant, self.db, self.mode = bus, plant, db, mode
@@ -128,8 +129,11 @@ class PlantNode:
         self._ok = int(e2e.E2EStatus.OK_SOME_LOST)
         self.trace = TruthTrace()
         # per published pulse (real time): k, due, sent, command handled (clock s), command stamp (wall s)
-        self._tm = (array("l"), array("d"), array("d"), array("d"), array("d"))
-        self._wall_minus_clock = time.time() - clock()
+        self.timing = TimingLog(TIMING_LIMIT, k="l", due_s="d", sent_s="d", cmd_s="d", cmd_stamp_s="d")
+        self._tm_k = self.timing.column("k")
+        self._tm_cmd = self.timing.column("cmd_s")
+        self._tm_stamp = self.timing.column("cmd_stamp_s")
+        self._wall_minus_clock = wall_s() - clock()
         # state of the exchange
         self.started = False
         self.done = False
@@ -189,13 +193,8 @@ class PlantNode:
         self._answered = False
         self._row_cmd = CMD_NONE
         self._wait_since = self.clock()
-        if not self.lockstep and len(self._tm[0]) < TIMING_LIMIT:
-            tm = self._tm
-            tm[0].append(rd.crank_count)
-            tm[1].append(self._t0_wall + self.plant.t)
-            tm[2].append(self._wait_since)
-            tm[3].append(math.nan)
-            tm[4].append(math.nan)
+        if not self.lockstep:
+            self.timing.append(rd.crank_count, self._t0_wall + self.plant.t, self._wait_since, math.nan, math.nan)
         self._count(self.tx, "SensorFrame")
 
     def _send(self, packer, data: bytes) -> None:
@@ -213,7 +212,7 @@ class PlantNode:
             _sat(self.rejected_total, 0, 255),
         )
         self._send(self._status, self._status_prot.seal(raw))
-        self._send(self._pos, self._pos.pack(_wrap32(p.servo_position_cu), _wrap32(p.position_error_cu)))
+        self._send(self._pos, self._pos.pack(wrap32(p.servo_position_cu), wrap32(p.position_error_cu)))
 
     def _send_heartbeats(self, nmt: int | None = None) -> None:
         if nmt is None:
@@ -396,12 +395,12 @@ class PlantNode:
         # real time: hand it to the amplifier at the simulated time it arrived
         now = self.clock() if now is None else now
         self.plant.command(target, enable, quick_stop, arrival_s=now - self._t0_wall)
-        tk, tc = self._tm[0], self._tm[3]
+        tk, tc = self._tm_k, self._tm_cmd
         for i in range(len(tk) - 1, max(len(tk) - 16, 0) - 1, -1):   # the pulse it answers (newest first)
             if tk[i] == echo:
                 if tc[i] != tc[i]:          # NaN: the first command for that pulse
                     tc[i] = now
-                    self._tm[4][i] = msg.timestamp
+                    self._tm_stamp[i] = msg.timestamp
                 break
         self.taken += 1
         if echo != k:
@@ -471,7 +470,18 @@ class PlantNode:
                 continue
             self._after_advance()
 
-    def run(self, duration_s: float | None = None, linger: bool = False) -> int:
+    def request_stop(self, why: str) -> None:
+        """End ``run()`` at its next turn (SIGINT/SIGTERM, or a caller)."""
+        self.stop_requested = True
+        # lingering after the run was done: that reason stands
+        self.meta["terminated_by" if self.done else "stopped_by"] = why
+
+    def request_finish(self, why: str = "") -> None:  # noqa: ARG002
+        """End the cycles at the pulse being published (SIGUSR1)."""
+        self.finish_requested = True
+
+    def run(self, duration_s: float | None = None, linger: bool = False,
+            hooks: Mapping[int, Callable[[str], None]] | None = None) -> int:
         """Blocking loop until SIGINT/SIGTERM, ``duration_s`` (wall) or the
         configured cycles; always closes.  Returns 0, or 1 when the amplifier
         ended in a fault.
@@ -484,101 +494,82 @@ class PlantNode:
 
         SIGUSR1 ends the cycles now, at the pulse being published, as if the
         last one were done (``press rehearse`` ends a rehearsal this way: the
-        plant runs without ``--cycles`` until the scenario's last step)."""
-        old = {}
-
-        def stop(signum, frame):  # noqa: ARG001
-            self.stop_requested = True
-            # lingering after the run was done: that reason stands
-            self.meta["terminated_by" if self.done else "stopped_by"] = signal.Signals(signum).name
-
-        def finish(signum, frame):  # noqa: ARG001
-            self.finish_requested = True
-
-        for s, h in ((signal.SIGINT, stop), (signal.SIGTERM, stop), (signal.SIGUSR1, finish)):
-            try:
-                old[s] = signal.signal(s, h)
-            except ValueError:      # not the main thread: the caller handles signals
-                pass
-        try:
-            if not self.lockstep:
-                self._await_bus()
-            self.start()
-            end = None if duration_s is None else self.wall_start + duration_s
-            recv = self.bus.recv
-            while not (self.done or self.stop_requested):
-                if self.finish_requested:
-                    self.done = True
-                    self.meta.setdefault("stopped_by", "finish (SIGUSR1)")
-                    break
-                now = self.clock()
-                if end is not None and now >= end:
-                    self.meta.setdefault("stopped_by", "duration")
-                    break
-                if self.lockstep:
-                    wait = self._wait_since + self.deadline_s - now
-                else:
-                    wait = self._next_pulse_due() - now
-                msg = recv(timeout=min(max(wait, 0.0), 0.05))
-                if msg is not None:
-                    self.handle(msg)
-                self.poll()
-            if self.done:
-                self.meta.setdefault("stopped_by", "cycles")
-                if linger:
-                    self._write_outputs(self.summary())
-                    print("press plant: cycles done", file=sys.stderr, flush=True)
-                    while not self.stop_requested:
-                        self.bus.recv(timeout=0.05)  # drain; the press is stopped
-        except BaseException as exc:
-            self.meta["stopped_by"] = f"exception: {type(exc).__name__}: {exc}"
-            raise
-        finally:
-            for s, h in old.items():
-                signal.signal(s, h)
-            self.close()
+        plant runs without ``--cycles`` until the scenario's last step).
+        ``hooks``: more signals to handle (signum -> fn(signal name))."""
+        run_node(self, lambda: self._loop(duration_s, linger),
+                 {signal.SIGUSR1: self.request_finish, **(hooks or {})})
         return 1 if self.plant.amp.fault else 0
 
+    def _loop(self, duration_s: float | None, linger: bool) -> None:
+        if not self.lockstep:
+            self._await_bus()
+        self.start()
+        end = None if duration_s is None else self.wall_start + duration_s
+        recv = self.bus.recv
+        while not (self.done or self.stop_requested):
+            if self.finish_requested:
+                self.done = True
+                self.meta.setdefault("stopped_by", "finish (SIGUSR1)")
+                break
+            now = self.clock()
+            if end is not None and now >= end:
+                self.meta.setdefault("stopped_by", "duration")
+                break
+            if self.lockstep:
+                wait = self._wait_since + self.deadline_s - now
+            else:
+                wait = self._next_pulse_due() - now
+            msg = recv(timeout=min(max(wait, 0.0), 0.05))
+            if msg is not None:
+                self.handle(msg)
+            self.poll()
+        if self.done:
+            self.meta.setdefault("stopped_by", "cycles")
+            if linger:
+                self._write_outputs(self.summary())
+                print("press plant: cycles done", file=sys.stderr, flush=True)
+                while not self.stop_requested:
+                    self.bus.recv(timeout=0.05)  # drain; the press is stopped
+
     # -- the end ----------------------------------------------------------------
-    def summary(self) -> dict[str, Any]:
+    def summary(self) -> PlantSummary:
         p = self.plant
         P = p.params
         wall = (self.wall_end or self.clock()) - (self.wall_start or self.clock())
         drop = (self.idle_rpm - self.min_crank_rpm) / self.idle_rpm * 100.0
         rise = (self.max_crank_rpm - self.idle_rpm) / self.idle_rpm * 100.0
-        return {
-            "mode": self.mode,
-            "seed": P.seed,
-            "idle_crank_rpm": P.idle_rpm,
-            "pulses": p.pulses_stepped,
-            "cycles": p.pulses_stepped / p.N,
-            "simulated_s": p.t,
-            "wall_s": wall,
-            "real_time_factor": (p.t / wall) if wall > 0 else None,
-            "commands": {"taken": self.taken, "late": self.late, "rejected_e2e": dict(self.rejected),
-                         "rejected_stale": self.stale, "rejected_range": self.rejected_range,
-                         "conflicts": self.conflicts,
-                         "rejected_total": self.rejected_total},
-            "missed_deadlines": self.missed,
-            "missed_while_catching_up": self.missed_catch_up,
-            "amplifier": {"mode": ["disabled", "enabled", "quick_stop"][p.amp.mode], "fault_code": p.amp.fault,
-                          "commands_taken": p.amp.commands_taken, "target_min_cu": p.amp.target_min_cu,
-                          "target_max_cu": p.amp.target_max_cu,
-                          "stroke_cu": [p.amp.p.min_cu, p.amp.p.max_cu]},
-            "crank": {"idle_rpm": self.idle_rpm, "min_rpm": self.min_crank_rpm, "max_rpm": self.max_crank_rpm,
-                      "flywheel_drop_percent": drop, "flywheel_rise_percent": rise},
-            "clutch_brake": p.clutch.summary(p.N),
-            "servo": {"peak_torque_nm": self.peak_torque,
-                      "peak_torque_percent_rated": self.peak_torque / P.amplifier.rated_torque * 100.0,
-                      "peak_speed_rpm": self.peak_speed * _RPM},
-            "forming": {"peak_force_kn": self.peak_force / 1e3},
-            "rx": self.rx, "tx": self.tx, "ignored": self.ignored,
-            "controller_status_rejected": self.controller_status_rejected,
-            "trace_rows": len(self.trace),
-            "meta": self.meta,
-        }
+        a = p.amp
+        return PlantSummary(
+            mode=self.mode,
+            seed=P.seed,
+            idle_crank_rpm=P.idle_rpm,
+            pulses=p.pulses_stepped,
+            cycles=p.pulses_stepped / p.N,
+            simulated_s=p.t,
+            wall_s=wall,
+            real_time_factor=(p.t / wall) if wall > 0 else None,
+            commands=CommandCounts(taken=self.taken, late=self.late, rejected_e2e=dict(self.rejected),
+                                   rejected_stale=self.stale, rejected_range=self.rejected_range,
+                                   conflicts=self.conflicts, rejected_total=self.rejected_total),
+            missed_deadlines=self.missed,
+            missed_while_catching_up=self.missed_catch_up,
+            amplifier=AmplifierState(mode=["disabled", "enabled", "quick_stop"][a.mode], fault_code=a.fault,
+                                     commands_taken=a.commands_taken, target_min_cu=a.target_min_cu,
+                                     target_max_cu=a.target_max_cu, stroke_cu=[a.p.min_cu, a.p.max_cu]),
+            crank=CrankStats(idle_rpm=self.idle_rpm, min_rpm=self.min_crank_rpm, max_rpm=self.max_crank_rpm,
+                             flywheel_drop_percent=drop, flywheel_rise_percent=rise),
+            clutch_brake=p.clutch.summary(p.N),
+            servo=ServoPeaks(peak_torque_nm=self.peak_torque,
+                             peak_torque_percent_rated=self.peak_torque / P.amplifier.rated_torque * 100.0,
+                             peak_speed_rpm=self.peak_speed * _RPM),
+            forming={"peak_force_kn": self.peak_force / 1e3},
+            rx=self.rx, tx=self.tx, ignored=self.ignored,
+            controller_status_rejected=self.controller_status_rejected,
+            trace_rows=len(self.trace),
+            meta=self.meta,
+        )
 
-    def close(self) -> dict[str, Any] | None:
+    def close(self) -> PlantSummary | None:
         """NMT Stopped heartbeats, trace.npz and summary.json (idempotent)."""
         if self.closed:
             return None
@@ -593,18 +584,14 @@ class PlantNode:
         self._write_outputs(summary)
         return summary
 
-    def _write_outputs(self, summary: dict[str, Any]) -> None:
+    def _write_outputs(self, summary: PlantSummary) -> None:
         if self.out_dir:
             self.out_dir.mkdir(parents=True, exist_ok=True)
-            self.trace.write(self.out_dir / "trace.npz", meta={k: v for k, v in summary.items()
-                                                               if k not in ("rx", "tx")})
-            if self._tm[0]:
-                k, due, sent, cmd, stamp = (np.frombuffer(a, dtype=a.typecode) for a in self._tm)
-                np.savez(self.out_dir / "timing.npz", k=k, due_s=due, sent_s=sent, cmd_s=cmd, cmd_stamp_s=stamp,
-                         wall_minus_clock=np.array(self._wall_minus_clock))
-            tmp = self.out_dir / "summary.json.tmp"
-            tmp.write_text(json.dumps(summary, indent=2, default=_json_default))
-            tmp.replace(self.out_dir / "summary.json")
+            d = summary.to_dict()
+            self.trace.write(self.out_dir / "trace.npz", meta={k: v for k, v in d.items() if k not in ("rx", "tx")})
+            if len(self.timing):
+                self.timing.save(self.out_dir / "timing.npz", wall_minus_clock=np.array(self._wall_minus_clock))
+            atomic_write_json(self.out_dir / "summary.json", d, trailing_newline=False)
 
     def __enter__(self) -> "PlantNode":
         return self
@@ -613,11 +600,3 @@ class PlantNode:
         if exc[0] is not None and "stopped_by" not in self.meta:
             self.meta["stopped_by"] = f"exception: {exc[0].__name__}: {exc[1]}"
         self.close()
-
-
-def _json_default(o):
-    if isinstance(o, (np.integer,)):
-        return int(o)
-    if isinstance(o, (np.floating,)):
-        return float(o)
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")

@@ -14,25 +14,23 @@ A cycle is one revolution counted from the index pulse (crank count 0).
 
 from __future__ import annotations
 
-import json
 from collections import Counter
 from pathlib import Path
 
+import can
 import numpy as np
+
+from bus.busload import analyse_database
+from bus.dbc import load_database
+from firmware import telemetry as T
+from firmware.summary import FirmwareSummary
+from firmware.table_image import TableImage
+from plant.summary import PlantSummary
 
 STATE_RUNNING = 2
 
 
-def _load_json(p: Path) -> dict | None:
-    try:
-        return json.loads(p.read_text())
-    except (OSError, ValueError):
-        return None
-
-
 def load_telemetry(fw_dir: Path) -> np.ndarray | None:
-    from firmware import telemetry as T
-
     npz = fw_dir / "telemetry.npz"
     if npz.exists():
         with np.load(npz) as z:
@@ -62,8 +60,6 @@ def cycles_of(k: np.ndarray) -> np.ndarray:
 
 
 def _bus_counts(log: Path) -> dict:
-    import can
-
     if not log.exists():
         return {}
     ids: Counter = Counter()
@@ -81,8 +77,6 @@ def _bus_counts(log: Path) -> dict:
 
 
 def analyse(run_dir: Path, plan) -> dict:
-    from firmware.table_image import TableImage
-
     out: dict = {}
     machine = plan.machine
     le = machine.linear_encoder
@@ -90,8 +84,8 @@ def analyse(run_dir: Path, plan) -> dict:
     img = TableImage.load(img_files[0]) if img_files else None
     rec = load_telemetry(run_dir / "firmware")
     trace = load_trace(run_dir / "plant")
-    fw_sum = _load_json(run_dir / "firmware" / "summary.json")
-    pl_sum = _load_json(run_dir / "plant" / "summary.json")
+    fw_sum = FirmwareSummary.load(run_dir / "firmware" / "summary.json")
+    pl_sum = PlantSummary.load(run_dir / "plant" / "summary.json")
     rated = machine.servo.rated_torque_nm
 
     if rec is not None and len(rec) and img is not None:
@@ -152,29 +146,29 @@ def analyse(run_dir: Path, plan) -> dict:
                     continue
                 truth.append({"cycle": int(c) + 1, "max_abs_error_counts": float(np.abs(err[m]).max())})
             out["dwell_truth"] = truth
-    if pl_sum:
+    if pl_sum is not None:
         out["plant"] = {
-            "pulses": pl_sum.get("pulses"),
-            "cycles": pl_sum.get("cycles"),
-            "missed_deadlines": pl_sum.get("missed_deadlines"),
-            "commands": pl_sum.get("commands"),
-            "flywheel_drop_percent": (pl_sum.get("crank") or {}).get("flywheel_drop_percent"),
-            "stopped_by": (pl_sum.get("meta") or {}).get("stopped_by"),
-            "clutch_brake": pl_sum.get("clutch_brake"),
+            "pulses": pl_sum.pulses,
+            "cycles": pl_sum.cycles,
+            "missed_deadlines": pl_sum.missed_deadlines,
+            "commands": pl_sum.commands.to_dict(),
+            "flywheel_drop_percent": pl_sum.crank.flywheel_drop_percent,
+            "stopped_by": pl_sum.meta.get("stopped_by"),
+            "clutch_brake": pl_sum.clutch_brake,
         }
-    if fw_sum:
+    if fw_sum is not None:
         out["firmware"] = {
-            "state": fw_sum.get("state"),
-            "mode": fw_sum.get("mode"),
-            "faults": fw_sum.get("faults"),
-            "deadline_misses": fw_sum.get("deadline_misses"),
-            "ticks": fw_sum.get("ticks"),
-            "isr_time": fw_sum.get("isr_time"),
-            "latency": fw_sum.get("latency"),
+            "state": fw_sum.state,
+            "mode": fw_sum.mode,
+            "faults": fw_sum.faults,
+            "deadline_misses": fw_sum.deadline_misses,
+            "ticks": fw_sum.ticks,
+            "isr_time": fw_sum.isr_time.to_dict() if fw_sum.isr_time else None,
+            "latency": fw_sum.latency.to_dict() if fw_sum.latency else None,
         }
     bus = _bus_counts(run_dir / "bus.log")
     out["bus_log"] = bus
-    pulses = (pl_sum or {}).get("pulses")
+    pulses = pl_sum.pulses if pl_sum is not None else None
     if bus.get("frames_by_id") and pulses:
         fb = bus["frames_by_id"]
         out["bus_log"]["sensor_frames_per_pulse"] = fb.get("0x010", 0) / pulses
@@ -185,9 +179,6 @@ def analyse(run_dir: Path, plan) -> dict:
 
 def _busload(machine, plan) -> dict | None:
     try:
-        from bus.busload import analyse_database
-        from bus.dbc import load_database
-
         a = analyse_database(load_database(), bitrate=1_000_000, crank_speed_rpm=plan.profile.crank_speed_rpm,
                              pulses_per_rev=machine.crank_encoder.pulses_per_rev)
         return {"utilisation": float(a.utilisation), "bitrate": 1_000_000, "loop_ok": bool(a.loop_ok)}
@@ -234,12 +225,11 @@ def print_table(s: dict, log=print) -> None:
 
 
 def write_plots(run_dir: Path, plan) -> list[Path]:
+    # matplotlib is heavy and only for the plots: imported here, not at the top
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from firmware.table_image import TableImage
 
     rec = load_telemetry(run_dir / "firmware")
     trace = load_trace(run_dir / "plant")

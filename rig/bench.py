@@ -289,11 +289,11 @@ def evaluate(b: Bench) -> Outcome:
         first = min(names, key=lambda n: (snap["first"].get(n, {}).get("t_us", 0), n)) if names else None
         out.first_fault = {"names": names, "name": first, **(snap["first"].get(first) or {}),
                            "pulse": b.detected_at[0], "t_s": b.detected_at[1]}
-    fs = fw.summary()
+    fs = fw.summary().to_dict()
     out.firmware = {k: fs[k] for k in ("state", "faults", "rejected_dlc", "ignored", "safe_commands",
                                         "command_target_cu", "sensor_e2e_counts", "servo_fault_codes", "ticks",
                                         "rx", "tx")}
-    ps = pn.summary()
+    ps = pn.summary().to_dict()
     out.plant = {k: ps[k] for k in ("pulses", "commands", "missed_deadlines", "amplifier", "ignored", "rx")}
     out.inject = {"firmware": b.fw_bus.stats(), "plant": b.pl_bus.stats()}
     anchor = b.spec.anchor(out) if b.spec.anchor else first_injection(out)

@@ -58,8 +58,11 @@ from pathlib import Path
 import numpy as np
 
 from core.config import DEFAULT_MACHINE, DEFAULT_PROFILE, load_machine
-from .run import DEFAULT_CONTROLLER, RunSpec, execute
 from core.schema import ConfigError
+from firmware.summary import FirmwareSummary
+from plant.summary import PlantSummary
+
+from .run import DEFAULT_CONTROLLER, RunSpec, execute
 
 DEFAULT_RPMS = (10.0, 20.0, 30.0, 40.0, 60.0)
 FIGURES = (
@@ -326,12 +329,11 @@ def _speed_entry(rpm, period_us, run_dir, summ, arr, facts, spec, ppr, cond) -> 
                 "loop chain": stats(facts.get("_chain", []))}
     dwell = [d["max_abs_error_counts"] for d in summ.get("dwell", [])]
     truth = [d["max_abs_error_counts"] for d in summ.get("dwell_truth", [])]
-    setups = {}
-    for who in ("firmware", "plant"):
-        s = _read_json(run_dir / who / "summary.json") or {}
-        setups[who] = (s.get("meta") or {}).get("timing_setup")
-    pl_sum = _read_json(run_dir / "plant" / "summary.json") or {}
-    cb = pl_sum.get("clutch_brake") or {}
+    fw_sum = FirmwareSummary.load(run_dir / "firmware" / "summary.json")
+    pl_sum = PlantSummary.load(run_dir / "plant" / "summary.json")
+    setups = {who: s.meta.get("timing_setup") if s is not None else None
+              for who, s in (("firmware", fw_sum), ("plant", pl_sum))}
+    cb = (pl_sum.clutch_brake if pl_sum is not None else None) or {}
     stopped = cb.get("state") == "stopped"
     clean = (summ.get("status") == "completed" and fw_late == 0 and pl_missed == 0 and pulses > 0 and not stopped)
     return {
@@ -342,7 +344,7 @@ def _speed_entry(rpm, period_us, run_dir, summ, arr, facts, spec, ppr, cond) -> 
                    is not None else None, "firmware_late": fw_late,
                    "firmware_late_rate": (fw_late / ticks) if ticks and fw_late is not None else None,
                    "plant_late_by_timing": facts.get("plant_late_by_timing"),
-                   "plant_missed_while_catching_up": pl_sum.get("missed_while_catching_up"),
+                   "plant_missed_while_catching_up": pl_sum.missed_while_catching_up if pl_sum is not None else None,
                    "plant_commands_late": (pl.get("commands") or {}).get("late")},
         "plant_send_lag": facts.get("plant_send_lag"), "joined_ticks": facts.get("joined_ticks"),
         "stamp_fallbacks": facts.get("stamp_fallbacks"),

@@ -88,8 +88,8 @@ def test_lockstep_answers_every_frame_with_its_echo_and_sends_cyclic_frames(tmp_
     assert st.unpack(status[-1].data)[st.index["State"]] == RUNNING
     hb = [m.data[0] for m in plant.of(0x701)]
     assert hb[0] == 0 and hb[-1] == 5 and len(hb) == 2       # BootUp, then Operational
-    assert summ["state"] == "RUNNING" and summ["ticks"] == 400
-    assert summ["isr_time"] is None                           # lockstep: not measured
+    assert summ.state == "RUNNING" and summ.ticks == 400
+    assert summ.isr_time is None                           # lockstep: not measured
     out = tmp_path / "run"
     recs = np.load(out / "telemetry.npz")["records"]
     assert len(recs) == 400 and recs["k"][0] == 5600
@@ -131,7 +131,7 @@ def test_operator_commands_and_spoof_over_the_bus(tmp_path):
     node.poll()
     assert node.sup.state == FAULT and node.isr.faults.active(F.COMMAND_SPOOF)
     summ = node.close()
-    assert summ["faults"]["active"] == ["command_spoof"]
+    assert summ.faults["active"] == ["command_spoof"]
     for b in (fw_bus, plant.bus, rogue):
         b.shutdown()
 
@@ -155,12 +155,12 @@ def test_real_time_mode_measures_isr_time_latency_and_late_ticks(tmp_path):
     recs = np.load(tmp_path / "rt" / "telemetry.npz")["records"]
     assert len(recs) == 300 and (recs["isr_ns"] > 0).all()
     assert (recs["latency_ns"] >= recs["isr_ns"]).all()
-    assert summ["isr_time"]["n"] == 300 and summ["latency"]["median_us"] >= summ["isr_time"]["median_us"]
-    period = summ["measured_period_us"]
+    assert summ.isr_time.n == 300 and summ.latency.median_us >= summ.isr_time.median_us
+    period = summ.measured_period_us
     assert period > 0
     # a late tick: latency above deadline_pulses (1) measured periods (nominal before one is measured)
     per = np.where(recs["period_us"] > 0, recs["period_us"], 300).astype(np.int64)
-    assert summ["deadline_misses"] == int((recs["latency_ns"] > per * 1000).sum())
+    assert summ.deadline_misses == int((recs["latency_ns"] > per * 1000).sum())
     timing = plant.of(0x281)
     assert timing and CODEC.packer("ControllerTiming").unpack(timing[-1].data)[1] > 0   # IsrTimeWorst
 

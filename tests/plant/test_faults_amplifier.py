@@ -91,9 +91,9 @@ def test_out_of_range_target_is_refused_counted_and_keeps_the_sequence():
         send(cb, prot, k, target, counter=c)                      # the real controller, same counter
         node.poll()
         s = node.summary()
-        assert s["commands"]["rejected_range"] == 1 and s["commands"]["rejected_total"] == 1
-        assert s["commands"]["taken"] == 6 and s["pulses"] == 6
-        assert s["amplifier"]["target_max_cu"] == target and s["commands"]["conflicts"] == 0
+        assert s.commands.rejected_range == 1 and s.commands.rejected_total == 1
+        assert s.commands.taken == 6 and s.pulses == 6
+        assert s.amplifier.target_max_cu == target and s.commands.conflicts == 0
     finally:
         pb.shutdown()
         cb.shutdown()
@@ -116,10 +116,10 @@ def test_counter_conflicts_stop_the_amplifier_true_duplicates_do_not(second_send
             node.poll()
         s = node.summary()
         if second_sender:
-            assert s["commands"]["conflicts"] == 20
+            assert s.commands.conflicts == 20
             assert node.plant.amp.mode == QUICK_STOP and node.plant.amp.fault == FAULT_COMMAND_REJECTED
         else:
-            assert s["commands"]["conflicts"] == 0 and s["commands"]["rejected_e2e"]["REPEATED"] == 20
+            assert s.commands.conflicts == 0 and s.commands.rejected_e2e["REPEATED"] == 20
             assert node.plant.amp.mode == ENABLED and node.plant.amp.fault == 0
     finally:
         pb.shutdown()

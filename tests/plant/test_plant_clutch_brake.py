@@ -141,9 +141,9 @@ def test_the_node_ends_the_run_where_the_crank_stood(machine):
         tr = node.trace.arrays()
         while peer.recv(0) is not None:
             pass
-    cb = s["clutch_brake"]
-    assert cb["state"] == "stopped" and s["meta"]["stopped_by"] == "crank stopped (clutch-brake: test)"
-    assert s["crank"]["min_rpm"] > 19.0             # the flywheel runs on uncoupled
+    cb = s.clutch_brake
+    assert cb["state"] == "stopped" and s.meta["stopped_by"] == "crank stopped (clutch-brake: test)"
+    assert s.crank.min_rpm > 19.0             # the flywheel runs on uncoupled
     st = tr["clutch"] == STOPPED
     assert st.sum() > 900 and (np.diff(tr["t_s"][st]) > 0).all() and (tr["pulse"][st] == cb["stopped_pulse"]).all()
     assert tr["t_s"][-1] == pytest.approx(cb["stopped_at_s"] + 0.3, abs=1e-9)

@@ -99,12 +99,12 @@ def test_lockstep_is_bit_for_bit_reproducible(machine, db):
     _, ctl, a, s = _run(machine, db, 1500, target=target)
     _, _, b, _ = _run(machine, db, 1500, target=target)
     assert a == b
-    assert s["pulses"] == 1500 and s["missed_deadlines"] == 0 and s["commands"]["taken"] == 1500
+    assert s.pulses == 1500 and s.missed_deadlines == 0 and s.commands.taken == 1500
     assert all(st <= e2e.E2EStatus.OK for st in ctl.statuses)          # our frames pass the E2E check
     ids = [i for i, _ in a]
     assert ids.count(0x010) == 1500                 # the start frame and one per pulse but the last
     # ServoStatus/ServoPosition every 10 ms and heartbeats every 100 ms of simulated time
-    sim = s["simulated_s"]
+    sim = s.simulated_s
     assert ids.count(0x182) in (int(sim / 0.010), int(sim / 0.010) + 1) and ids.count(0x282) == ids.count(0x182)
     assert ids.count(0x702) in (int(sim / 0.100) + 1, int(sim / 0.100) + 2)   # + the final Stopped
     assert a[-1] == (0x703, bytes([NMT_STOPPED])) and a[-2] == (0x702, bytes([NMT_STOPPED]))
@@ -112,7 +112,7 @@ def test_lockstep_is_bit_for_bit_reproducible(machine, db):
 
 def test_missed_deadline_keeps_the_last_command(machine, db, tmp_path):
     node, _, _, s = _run(machine, db, 300, out_dir=tmp_path, skip={100, 200, 201})
-    assert s["missed_deadlines"] == 3 and s["commands"]["taken"] == 297
+    assert s.missed_deadlines == 3 and s.commands.taken == 297
     cols, meta = load_trace(tmp_path / "trace.npz")
     assert len(cols["pulse"]) == 300 and meta["pulses"] == 300
     cmd = cols["command"]
@@ -124,10 +124,10 @@ def test_missed_deadline_keeps_the_last_command(machine, db, tmp_path):
 
 def test_bad_and_stale_commands_are_rejected_and_counted(machine, db):
     node, _, frames, s = _run(machine, db, 200, corrupt={10, 50}, stale={80})
-    c = s["commands"]
-    assert c["rejected_e2e"]["CRC_ERROR"] == 2
-    assert c["rejected_stale"] == 1
-    assert s["missed_deadlines"] == 1               # the stale answer was the only one to pulse 80
+    c = s.commands
+    assert c.rejected_e2e["CRC_ERROR"] == 2
+    assert c.rejected_stale == 1
+    assert s.missed_deadlines == 1               # the stale answer was the only one to pulse 80
     # the count reaches the controller in ServoStatus.RejectedCommands
     status = Codec(db).packer("ServoStatus")
     last = [d for i, d in frames if i == 0x182][-1]
@@ -169,6 +169,6 @@ def test_realtime_mode_takes_commands_as_they_come(machine, db):
     finally:
         pb.shutdown()
         cb.shutdown()
-    assert 130 <= s["pulses"] <= 135                # 40 ms at 300 us per pulse
-    assert s["commands"]["taken"] > 100
-    assert s["commands"]["late"] > 0 and s["missed_deadlines"] >= 10
+    assert 130 <= s.pulses <= 135                # 40 ms at 300 us per pulse
+    assert s.commands.taken > 100
+    assert s.commands.late > 0 and s.missed_deadlines >= 10

@@ -163,8 +163,8 @@ def test_node_keeps_retracting_when_sensor_frames_stop_in_real_time_only(lockste
             assert targets == sorted(targets, reverse=True) and targets[-1] == retract_target(IMAGE)
             assert all(c["Enable"] == 1 for c in cmds)
             s = node.summary()
-            assert s["safe_commands"] == node.safe_commands
-            assert s["command_target_cu"]["min"] == retract_target(IMAGE)
+            assert s.safe_commands == node.safe_commands
+            assert s.command_target_cu.min == retract_target(IMAGE)
     finally:
         node.bus.shutdown()
         peer.bus.shutdown()
@@ -178,7 +178,7 @@ def test_wrong_length_frames_are_counted_never_raise_and_a_short_spoof_still_lat
             peer.send(fid, bytes(range(n)))
         node.poll()
         s = node.summary()
-        assert s["rejected_dlc"] == {"SensorFrame": 1, "ServoPosition": 1, "AmplifierHeartbeat": 1,
+        assert s.rejected_dlc == {"SensorFrame": 1, "ServoPosition": 1, "AmplifierHeartbeat": 1,
                                      "ServoStatus": 1, "OperatorCommand": 1, "PlantHeartbeat": 1,
                                      "ControllerParameter": 1}
         assert node._ticks == 0 and not node.isr.faults.flags

@@ -71,10 +71,10 @@ def test_firmware_late_ticks_equal_plant_missed_pulses_on_a_stall():
         b1.shutdown()
         b2.shutdown()
     assert stalled
-    missed, late = s_pl["missed_deadlines"], s_fw["deadline_misses"]
-    catch_up = s_pl["missed_while_catching_up"]
+    missed, late = s_pl.missed_deadlines, s_fw.deadline_misses
+    catch_up = s_pl.missed_while_catching_up
     expected = STALL_S / (60.0 / (RPM * 10000))
     assert missed >= 0.8 * expected, (missed, late, expected)
     # pulses the press missed while catching up may count on one side only
     assert abs(missed - late) <= max(5, 0.05 * missed) + catch_up, (missed, late, catch_up)
-    assert s_fw["latency_stamp_fallbacks"] == 0
+    assert s_fw.latency_stamp_fallbacks == 0
