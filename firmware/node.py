@@ -75,8 +75,8 @@ import can
 import numpy as np
 
 from bus import e2e
-from bus.codec import Codec
 from bus.node_runner import TimingLog, atomic_savez, atomic_write_json, monotonic_us, run_node
+from bus.wiring import Wiring
 
 from . import faults as F
 from . import telemetry as T
@@ -128,7 +128,8 @@ class FirmwareNode:
                  wall_s: Callable[[], float] = time.time) -> None:
         self.bus = bus
         self.db = db
-        self.codec = Codec(db)
+        w = self.wiring = Wiring(db)
+        self.codec = w.codec
         self.params = params
         self.image = image
         self.image_error = image_error
@@ -139,24 +140,23 @@ class FirmwareNode:
                                                                     max_delta_counter=params.e2e_max_delta))
         self.sup = self.isr.sup
         self.period_us = nominal_period_us(image)
-        c = self.codec
-        self._sensor_id = c.packer("SensorFrame").frame_id
-        self._cmd_id = c.packer("ServoCommand").frame_id
-        self._status = c.packer("ControllerStatus")
-        self._timing = c.packer("ControllerTiming")
-        self._hb = c.packer("ControllerHeartbeat")
-        self._servo_status = c.packer("ServoStatus")
-        self._servo_pos = c.packer("ServoPosition")
-        self._amp_hb = c.packer("AmplifierHeartbeat")
-        self._operator = c.packer("OperatorCommand")
-        self._plant_hb_id = c.packer("PlantHeartbeat").frame_id
-        self._status_prot = e2e.protector_for(db, "ControllerStatus")
-        self._servo_check = e2e.checker_for(db, "ServoStatus")
-        self._op_check = e2e.checker_for(db, "OperatorCommand")
-        self._param = c.packer("ControllerParameter")
-        self._param_ack = c.packer("ControllerParameterAck")
-        self._param_check = e2e.checker_for(db, "ControllerParameter")
-        self._param_ack_prot = e2e.protector_for(db, "ControllerParameterAck")
+        self._sensor_id = w.frame_id("SensorFrame")
+        self._cmd_id = w.frame_id("ServoCommand")
+        self._status = w.packer("ControllerStatus")
+        self._timing = w.packer("ControllerTiming")
+        self._hb = w.packer("ControllerHeartbeat")
+        self._servo_status = w.packer("ServoStatus")
+        self._servo_pos = w.packer("ServoPosition")
+        self._amp_hb = w.packer("AmplifierHeartbeat")
+        self._operator = w.packer("OperatorCommand")
+        self._plant_hb_id = w.frame_id("PlantHeartbeat")
+        self._status_prot = w.protector("ControllerStatus")
+        self._servo_check = w.checker("ServoStatus")
+        self._op_check = w.checker("OperatorCommand")
+        self._param = w.packer("ControllerParameter")
+        self._param_ack = w.packer("ControllerParameterAck")
+        self._param_check = w.checker("ControllerParameter")
+        self._param_ack_prot = w.protector("ControllerParameterAck")
         self.parameters = PR.ParameterStore(params, self.isr.n)
         self._swaps_seen = 0
         self.param_rejected_e2e = 0
@@ -174,6 +174,7 @@ class FirmwareNode:
         self._last_cmd = b""
         # DBC length of every message handled (a ServoCommand of any length
         # from elsewhere is still a spoof: not checked here)
+        c = self.codec
         self._lengths = {fid: (c.packer_for_id(fid).name, c.packer_for_id(fid).length)
                          for fid in self._dispatch if fid != self._cmd_id}
         self.rejected_dlc: dict[str, int] = {}

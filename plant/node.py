@@ -72,8 +72,8 @@ import can
 import numpy as np
 
 from bus import e2e
-from bus.codec import Codec
 from bus.node_runner import TimingLog, atomic_write_json, run_node, wrap32
+from bus.wiring import Wiring
 
 from .amplifier import ENABLED, FAULT_COMMAND_REJECTED, QUICK_STOP
 from .press import PressPlant
@@ -110,18 +110,19 @@ class PlantNode:
         self.out_dir = Path(out_dir) if out_dir else None
         self.meta = dict(meta or {})
         self.clock = clock
-        c = self.codec = Codec(db)
-        self._sensor = c.packer("SensorFrame")
-        self._cmd = c.packer("ServoCommand")
-        self._status = c.packer("ServoStatus")
-        self._pos = c.packer("ServoPosition")
-        self._plant_hb = c.packer("PlantHeartbeat")
-        self._amp_hb = c.packer("AmplifierHeartbeat")
-        self._sensor_prot = e2e.protector_for(db, "SensorFrame")
-        self._status_prot = e2e.protector_for(db, "ServoStatus")
-        self._cmd_check = e2e.checker_for(db, "ServoCommand")
-        self._ctl_status = c.packer("ControllerStatus")
-        self._ctl_check = e2e.checker_for(db, "ControllerStatus")
+        w = self.wiring = Wiring(db)
+        self.codec = w.codec
+        self._sensor = w.packer("SensorFrame")
+        self._cmd = w.packer("ServoCommand")
+        self._status = w.packer("ServoStatus")
+        self._pos = w.packer("ServoPosition")
+        self._plant_hb = w.packer("PlantHeartbeat")
+        self._amp_hb = w.packer("AmplifierHeartbeat")
+        self._sensor_prot = w.protector("SensorFrame")
+        self._status_prot = w.protector("ServoStatus")
+        self._cmd_check = w.checker("ServoCommand")
+        self._ctl_status = w.packer("ControllerStatus")
+        self._ctl_check = w.checker("ControllerStatus")
         self._ctl_stop = self._ctl_status.index["CrankStopRequest"]
         self.controller_status_rejected = 0
         self._sensor_msg = can.Message(arbitration_id=self._sensor.frame_id, is_extended_id=False, dlc=8,

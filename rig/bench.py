@@ -59,8 +59,18 @@ from typing import Any, Callable
 import can
 import numpy as np
 
+from bus.dbc import load_database
 from bus.inject import FaultyBus, InjectPlan, Rule
+from core.config import DEFAULT_MACHINE, DEFAULT_PROFILE, load_machine
+from firmware import faults as F
+from firmware.config import load_params
+from firmware.node import FirmwareNode
+from firmware.supervisor import STATE_NAMES
+from firmware.table_image import ImageError, TableImage
 from firmware.telemetry import F_USED
+from plant.mechanism import as_built_mechanism
+from plant.node import LOCKSTEP as PL_LOCK, REALTIME as PL_RT, PlantNode
+from plant.press import PressPlant
 
 LOCKSTEP, REALTIME = "lockstep", "realtime"
 QUICK_STOP = 2
@@ -122,9 +132,8 @@ class Outcome:
 
 @functools.lru_cache(maxsize=4)
 def _setup(machine_path: str, profile_path: str):
+    # the planner pulls in scipy (about 2 s): imported where it is used, not by every `press` process
     from planner.plan import plan_files
-    from core.config import load_machine
-    from plant.mechanism import as_built_mechanism
 
     plan = plan_files(machine_path, profile_path)
     image = plan.image(profile_path, machine_path)
@@ -134,13 +143,11 @@ def _setup(machine_path: str, profile_path: str):
 
 def setup(machine_path=None, profile_path=None):
     """(plan, image, machine, as-built mechanism) of the default files (cached)."""
-    from core.config import DEFAULT_MACHINE, DEFAULT_PROFILE
     return _setup(str(machine_path or DEFAULT_MACHINE), str(profile_path or DEFAULT_PROFILE))
 
 
 @functools.lru_cache(maxsize=1)
 def _db():
-    from bus.dbc import load_database
     return load_database()
 
 
@@ -148,11 +155,6 @@ class Bench:
     """The two nodes, their injectors and the observations of one run."""
 
     def __init__(self, spec: BenchSpec):
-        from firmware.config import load_params
-        from firmware.node import FirmwareNode
-        from plant.node import LOCKSTEP as PL_LOCK, REALTIME as PL_RT, PlantNode
-        from plant.press import PressPlant
-
         self.spec = spec
         plan, image, machine, mech = setup()
         self.plan, self.image, self.machine, self.mech = plan, image, machine, mech
@@ -253,7 +255,6 @@ class Bench:
 
 def verify_image(blob: bytes, machine, source: str = "flash"):
     """(image, None) or (None, why): firmware/cli.py load_image's checks on bytes."""
-    from firmware.table_image import ImageError, TableImage
     try:
         img = TableImage.from_bytes(blob, source=source)
     except ImageError as exc:
@@ -274,8 +275,6 @@ def run_bench(spec: BenchSpec) -> Outcome:
 # -- evaluation ------------------------------------------------------------------
 
 def evaluate(b: Bench) -> Outcome:
-    from firmware import faults as F
-    from firmware.supervisor import STATE_NAMES
 
     fw, pn, p = b.fw, b.pn, b.plant
     trace = pn.trace.arrays()

@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
-from .run import MODES, add_run_arguments, cmd_run
+from .experiment import register as register_experiment
+from .faults import register as register_faults
+from .rehearsal import register as register_rehearse
+from .replay import register as register_replay
+from .run import MODES, add_run_arguments, cmd_run, controller_mode
+from .timing import register as register_timing
 
 
 def register(sub) -> None:
@@ -14,26 +19,13 @@ def register(sub) -> None:
                     "runs/<name>/.",
     )
     add_run_arguments(p)
-    p.add_argument("--controller", choices=MODES, default=None,
-                   help="controller mode (default: the controller file's, piecewise)")
+    p.add_argument("--controller", type=controller_mode, choices=MODES, default=None,
+                   help="controller mode, the DBC's OperatorCommand.Mode spelling (default: the controller "
+                        "file's, piecewise; the old spelling open-loop is still accepted)")
     p.set_defaults(func=cmd_run)
 
-    try:
-        from .experiment import register as register_experiment
-    except ModuleNotFoundError as exc:
-        if exc.name != "rig.experiment":
-            raise
-    else:
-        register_experiment(sub)
-
-    from .timing import register as register_timing
+    register_experiment(sub)
     register_timing(sub)
-
-    from .rehearse import register as register_rehearse
-    from .replay import register as register_replay
-
     register_rehearse(sub)
     register_replay(sub)
-
-    from .faults import register as register_faults
     register_faults(sub)

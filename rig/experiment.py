@@ -25,10 +25,13 @@ from pathlib import Path
 
 import numpy as np
 
+from firmware.table_image import TableImage
+
+from .analysis import cycles_of, load_telemetry
 from .run import RunSpec, add_run_arguments, execute, spec_from_args
 
 CASES = (
-    ("open-loop", "open-loop", None),
+    ("open-loop", "open_loop", None),
     ("P", "p", {"kp": 3.0, "ki": 0.0, "kd": 0.0}),
     ("PD", "pd", {"kp": 3.0, "ki": 0.0, "kd": 1.0}),
     ("piecewise PID", "piecewise", None),
@@ -101,14 +104,11 @@ def format_table(rows: list[dict]) -> str:
 
 
 def _overlay(root: Path, rows: list[dict]) -> None:
+    # matplotlib is heavy and only for the plot: imported here, not at the top
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from firmware.table_image import TableImage
-
-    from .analysis import cycles_of, load_telemetry
 
     fig, ax = plt.subplots(figsize=(10, 5.5))
     img = None

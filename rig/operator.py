@@ -23,8 +23,14 @@ works against the emulated nodes and against real hardware:
   (a real adapter a second program may not open) its frames are logged
   when sent.
 
+Command codes, controller states and modes come from the DBC's value
+tables and the heartbeat ids from its ``<Node>Heartbeat`` messages
+(bus/wiring.py): ``command("fault_reset")``, ``command("set_mode",
+mode=station.modes["open_loop"])``, ``station.states[raw]`` ->
+``"FAULT"``, ``station.hb["plant"]`` -> 0x703.
+
 ``position()`` is the number of frames recorded so far: a step's span in
-the log, for the evaluation afterwards (rig/rehearse.py).  ``wait_for(pred,
+the log, for the evaluation afterwards (rig/rehearsal/).  ``wait_for(pred,
 timeout)`` blocks until ``pred(station)`` holds (re-checked on every
 relevant frame) or the wall-clock timeout passes.
 """
@@ -39,13 +45,9 @@ from typing import Callable
 import can
 
 from bus import e2e
-from bus.codec import Codec
 from bus.dbc import min_interval_ms
 from bus.recorder import BusLog
-
-STATE_NAMES = ("INIT", "ARMED", "RUNNING", "FAULT")
-CMD = {"start": 1, "stop": 2, "fault_reset": 3, "set_mode": 4, "arm": 5}
-HB_CONTROLLER, HB_AMPLIFIER, HB_PLANT = 0x701, 0x702, 0x703
+from bus.wiring import Wiring
 
 
 class OperatorStation:
@@ -54,17 +56,25 @@ class OperatorStation:
         self.bus = bus
         self.tx_bus = tx_bus
         self.db = db
-        c = self.codec = Codec(db)
-        self._op = c.packer("OperatorCommand")
-        self._param = c.packer("ControllerParameter")
-        self._status = c.packer("ControllerStatus")
-        self._servo = c.packer("ServoStatus")
-        self._sensor = c.packer("SensorFrame")
-        self._ack = c.packer("ControllerParameterAck")
-        self._op_prot = e2e.protector_for(db, "OperatorCommand")
-        self._param_prot = e2e.protector_for(db, "ControllerParameter")
-        self._status_check = e2e.checker_for(db, "ControllerStatus", max_delta_counter=14)
-        self._ack_check = e2e.checker_for(db, "ControllerParameterAck", max_delta_counter=14)
+        w = self.wiring = Wiring(db)
+        self.codec = w.codec
+        self._op = w.packer("OperatorCommand")
+        self._param = w.packer("ControllerParameter")
+        self._status = w.packer("ControllerStatus")
+        self._servo = w.packer("ServoStatus")
+        self._sensor = w.packer("SensorFrame")
+        self._ack = w.packer("ControllerParameterAck")
+        self._op_prot = w.protector("OperatorCommand")
+        self._param_prot = w.protector("ControllerParameter")
+        self._status_check = w.checker("ControllerStatus", max_delta_counter=14)
+        self._ack_check = w.checker("ControllerParameterAck", max_delta_counter=14)
+        self.commands = w.values("OperatorCommand", "Command")     # "fault_reset" -> 3
+        self.modes = w.values("OperatorCommand", "Mode")           # "open_loop" -> 0
+        self.states = w.names("ControllerStatus", "State")         # 3 -> "FAULT"
+        self.state_codes = {v: k for k, v in self.states.items()}  # "FAULT" -> 3
+        self.hb = w.heartbeats()                                    # "plant" -> 0x703
+        self._hb_ids = frozenset(self.hb.values())
+        self._ids = (self._sensor.frame_id, self._status.frame_id, self._ack.frame_id, self._servo.frame_id)
         self._min_gap = {p.frame_id: (min_interval_ms(db.get_message_by_name(p.name)) or 0) / 1000
                          for p in (self._op, self._param)}
         self._last_sent: dict[int, float] = {}
@@ -118,7 +128,8 @@ class OperatorStation:
         aid = msg.arbitration_id
         data = msg.data
         notify = False
-        if aid == 0x010 and len(data) == 8:
+        sensor_id, status_id, ack_id, servo_id = self._ids
+        if aid == sensor_id and len(data) == 8:
             v = self._sensor.unpack(data)
             k, rev = v[4], v[5]
             if self.rev is not None and rev != self.rev:
@@ -129,7 +140,7 @@ class OperatorStation:
             self.last_sensor_t = time.monotonic()
             if self._watch_count is not None and k >= self._watch_count:
                 notify = True
-        elif aid == 0x181 and len(data) == 8:
+        elif aid == status_id and len(data) == 8:
             if self._status_check.check(data) > e2e.OK_SOME_LOST:
                 self.status_e2e_errors += 1
             else:
@@ -141,14 +152,14 @@ class OperatorStation:
                 self.deadline_misses = v[ix["DeadlineMisses"]]
                 self.status_frames += 1
                 notify = True
-        elif aid == 0x041 and len(data) == 8:
+        elif aid == ack_id and len(data) == 8:
             if self._ack_check.check(data) <= e2e.OK_SOME_LOST:
                 self.acks.append(dict(zip(self._ack.signals, self._ack.unpack(data))))
                 notify = True
-        elif aid == 0x182 and len(data) == 8:
+        elif aid == servo_id and len(data) == 8:
             v = self._servo.unpack(data)
             self.servo = dict(zip(self._servo.signals, v))
-        elif aid in (HB_CONTROLLER, HB_AMPLIFIER, HB_PLANT) and len(data) >= 1:
+        elif aid in self._hb_ids and len(data) >= 1:
             self.heartbeats[aid] = data[0] & 0x7F
             if aid not in self.heartbeat_first:
                 self.heartbeat_first[aid] = time.monotonic()
@@ -212,8 +223,9 @@ class OperatorStation:
             self._last_sent[fid] = time.monotonic()
 
     def command(self, name: str, mode: int = 0) -> None:
-        """OperatorCommand: arm, start, stop, fault_reset, set_mode (with mode)."""
-        self._send(self._op.frame_id, self._op_prot.seal(self._op.pack(0, 0, CMD[name], mode)))
+        """OperatorCommand by its DBC value-table spelling (arm, start, stop,
+        fault_reset, set_mode with ``mode`` raw, see ``self.modes``)."""
+        self._send(self._op.frame_id, self._op_prot.seal(self._op.pack(0, 0, self.commands[name], mode)))
 
     def parameter(self, gain_set: int, segment: int, parameter: int, raw: int) -> int:
         """ControllerParameter; returns the tag the acknowledgements will carry."""
@@ -232,7 +244,7 @@ class OperatorStation:
         return self.log.frames if self.log is not None else self.frames
 
     def state_name(self) -> str:
-        return "unknown" if self.state is None else STATE_NAMES[self.state] if self.state < 4 else str(self.state)
+        return "unknown" if self.state is None else self.states.get(self.state, str(self.state))
 
     def close(self) -> None:
         try:

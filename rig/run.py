@@ -26,26 +26,39 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import re
 import shutil
-import signal
-import socket
 import sys
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import can
 import yaml
+from tqdm import tqdm
 
-from core.config import DEFAULT_MACHINE, DEFAULT_PROFILE, REPO_ROOT, file_sha256, load_machine, load_profile
-from .procs import NodeSet, press_argv
+from bus.inject import load_plan
+from bus.mirror import add_mirror_arguments, bus_args_from, open_mirror
+from bus.node_runner import atomic_write_json
+from bus.recorder import BusLog
+from core.config import DEFAULT_MACHINE, DEFAULT_PROFILE, REPO_ROOT, load_machine
 from core.schema import ConfigError
+from firmware.config import load_controller
+
+from .analysis import analyse, print_table, write_plots
+from .procs import press_argv
+from .scenario import CONTROLLER_MODES
+from .session import RunFailed, RunSession, ensure_image  # noqa: F401 (ensure_image, RunFailed: re-exported)
 
 DEFAULT_CONTROLLER = REPO_ROOT / "config" / "controller.yaml"
-MODES = ("open-loop", "p", "pd", "pid", "piecewise")
-_MODE_KEY = {"open-loop": "open_loop", "p": "p", "pd": "pd", "pid": "pid", "piecewise": "piecewise"}
+#: controller modes, the DBC's OperatorCommand.Mode value table in the YAML spelling (open_loop, p, ...)
+MODES = CONTROLLER_MODES
+#: old command-line spellings still accepted (README before the one-spelling rule used --controller open-loop)
+MODE_ALIASES = {"open-loop": "open_loop"}
+
+
+def controller_mode(text: str) -> str:
+    """argparse type of ``--controller``: the mode's one spelling, or an old alias of it."""
+    return MODE_ALIASES.get(text, text)
 
 
 @dataclass
@@ -83,56 +96,18 @@ class RunSpec:
     inject_seed: int | None = None
 
 
-class RunFailed(RuntimeError):
-    pass
-
-
-# -- step 2: the table image ---------------------------------------------------
-
-def ensure_image(profile_path: Path, machine_path: Path, image_dir: Path, log=print) -> tuple[Path, object]:
-    """Path of an up-to-date image for the profile, planning it if needed; and the Plan
-    (always computed: the rig needs the slider's start position)."""
-    from firmware.table_image import ImageError, TableImage
-    from planner.plan import plan
-
-    machine = load_machine(machine_path)
-    profile = load_profile(profile_path)
-    path = image_dir / f"{profile.name}.img"
-    p = plan(machine, profile)
-    reason = None
-    try:
-        img = TableImage.load(path)
-        if img.profile_sha256.hex() != file_sha256(profile_path):
-            reason = "profile changed"
-        elif img.machine_sha256.hex() != file_sha256(machine_path):
-            reason = "machine file changed"
-    except ImageError as exc:
-        reason = "missing" if not path.exists() else f"unreadable ({exc})"
-    if reason:
-        image_dir.mkdir(parents=True, exist_ok=True)
-        p.image(profile_path, machine_path).write(path)
-        log(f"planned {profile.name} ({reason}): {path}")
-    return path, p
-
-
 # -- helpers ---------------------------------------------------------------------
 
 def _run_name(spec: RunSpec) -> str:
-    if spec.name:
-        if not re.fullmatch(r"[A-Za-z0-9._-]+", spec.name):
-            raise ConfigError("--name", "", f"{spec.name!r} is not a valid run name (letters, digits, . _ -)")
-        return spec.name
-    return time.strftime("%Y%m%d-%H%M%S")
+    return spec.name or time.strftime("%Y%m%d-%H%M%S")
 
 
 def _write_controller(spec: RunSpec, dest: Path) -> Path:
-    from firmware.config import load_controller
-
     load_controller(spec.controller)  # validate the source first: errors name the user's file
     raw = yaml.safe_load(Path(spec.controller).read_text())
     raw["auto_start"] = True
     if spec.controller_mode:
-        raw["mode"] = _MODE_KEY[spec.controller_mode]
+        raw["mode"] = spec.controller_mode
     if spec.fixed_gains:
         raw["pid"]["fixed"] = {**raw["pid"]["fixed"], **spec.fixed_gains}
     out = dest / "controller.yaml"
@@ -142,30 +117,26 @@ def _write_controller(spec: RunSpec, dest: Path) -> Path:
 
 
 class _Watcher:
-    """The rig's own bus client: records every frame and counts sensor frames
-    (and forwards every frame to a mirror bus, when given)."""
+    """The rig's own bus client: records every frame, counts sensor frames and
+    notes the first heartbeat of each node (and forwards every frame to a
+    mirror bus, when given)."""
 
-    def __init__(self, bus, log_path: Path, mirror=None):
-        import can
-
-        from bus.recorder import BusLog
-
+    def __init__(self, bus, log_path: Path, sensor_id: int, heartbeat_ids: dict[str, int], mirror=None):
         self.bus = bus
         self.log = BusLog(log_path)
         self.sensor_frames = 0
-        self.first_heartbeat: dict[int, float] = {}
-        self.plant_stopped = threading.Event()
+        self.heartbeat_first: dict[int, float] = {}     # frame id -> monotonic s of its first heartbeat
+        self._sensor_id = sensor_id
+        self._hb_ids = frozenset(heartbeat_ids.values())
         self.mirror = mirror
         self._notifier = can.Notifier(bus, [self.log, self._count] + ([mirror] if mirror else []), timeout=0.05)
 
     def _count(self, msg) -> None:
         aid = msg.arbitration_id
-        if aid == 0x010:
+        if aid == self._sensor_id:
             self.sensor_frames += 1
-        elif aid >= 0x700:
-            self.first_heartbeat.setdefault(aid, time.monotonic())
-            if aid == 0x703 and msg.dlc >= 1 and msg.data[0] == 4:   # NMT Stopped
-                self.plant_stopped.set()
+        elif aid in self._hb_ids:
+            self.heartbeat_first.setdefault(aid, time.monotonic())
 
     def close(self) -> None:
         try:
@@ -177,42 +148,12 @@ class _Watcher:
                 self.mirror.stop()
 
 
-def _free_port_hub(nodes: NodeSet, run_dir: Path, timeout_s: float = 15.0, extra: list[str] = ()) -> int:
-    hub = nodes.start("hub", press_argv("hub", "--port", "0", "-q", "--stats-json", str(run_dir / "hub.json"),
-                                        *extra))
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        m = re.search(r"listening on [\d.]+:(\d+)", hub.tail(50))
-        if m:
-            return int(m.group(1))
-        if not hub.alive():
-            raise RunFailed(f"the hub exited at start-up: {hub.tail()}")
-        time.sleep(0.02)
-    raise RunFailed("the hub did not report its port within 15 s")
-
-
-def _hub_bus_args(port: int, interface: str = "socketcand") -> list[str]:
-    return ["-i", interface, "-c", "can0", "--bus-kwargs", "host=127.0.0.1", f"port={port}"]
-
-
-def _open_watch_bus(bus_args: list[str]):
-    from bus.transport import add_bus_arguments, bus_from_args
-
-    ap = argparse.ArgumentParser()
-    add_bus_arguments(ap)
-    return bus_from_args(ap.parse_args(bus_args))
-
-
 # -- the run -----------------------------------------------------------------------
 
 def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
     """Run end to end; returns (run directory, summary).  Never leaves a node running."""
-    from .analysis import analyse, print_table, write_plots
-
-    run_dir = spec.runs_dir / _run_name(spec)
-    if run_dir.exists() and any(run_dir.iterdir()):
-        raise ConfigError("--name", "", f"run directory {run_dir} already exists and is not empty")
-    run_dir.mkdir(parents=True, exist_ok=True)
+    ses = RunSession.create(spec.runs_dir, _run_name(spec), log)
+    run_dir = ses.run_dir
     t_start = time.time()
     status = {"status": "running", "reason": None}
     summary: dict = {}
@@ -220,99 +161,73 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
     log(f"run {run_dir} (seed {seed}, {spec.mode}, {spec.cycles:g} cycles)")
 
     # 1. configuration copies
-    cfg_dir = run_dir / "config"
-    cfg_dir.mkdir()
-    for src in (spec.profile, spec.machine):
-        shutil.copy2(src, cfg_dir / Path(src).name)
-    controller_file = _write_controller(spec, cfg_dir)
+    ses.copy_config(spec.profile, spec.machine)
+    controller_file = _write_controller(spec, ses.cfg_dir)
     inject_argv = {}
     for node_name, plan_path in (("firmware", spec.inject_firmware), ("plant", spec.inject_plant)):
         if plan_path is not None:
-            from bus.inject import load_plan
             load_plan(plan_path)          # validate first: errors name the user's file
-            dest = cfg_dir / f"inject-{node_name}.yaml"
+            dest = ses.cfg_dir / f"inject-{node_name}.yaml"
             shutil.copy2(plan_path, dest)
             inject_argv[node_name] = ["--inject", str(dest)] + (
                 ["--inject-seed", str(spec.inject_seed)] if spec.inject_seed is not None else [])
 
     # 2. image
-    image, the_plan = ensure_image(Path(spec.profile), Path(spec.machine), spec.image_dir, log)
-    shutil.copy2(image, run_dir / image.name)
+    image, the_plan = ses.image(Path(spec.profile), Path(spec.machine), spec.image_dir)
     machine = the_plan.machine
     start_pulse = int(machine.simulation.start_crank_pulse)
     start_slider = float(the_plan.s_pulse[start_pulse % len(the_plan.s_pulse)])
 
-    nodes = NodeSet(run_dir)
     watcher = None
     interrupted = False
-    old_term = signal.getsignal(signal.SIGTERM)
-
-    def on_term(signum, frame):
-        raise KeyboardInterrupt
-
-    signal.signal(signal.SIGTERM, on_term)
     try:
-        # 3. bus
-        if spec.bus_args:
-            bus_args = list(spec.bus_args)
-            hub_port = None
-        else:
-            hub_port = _free_port_hub(nodes, run_dir, extra=spec.hub_args)
-            bus_args = _hub_bus_args(hub_port, spec.hub_client)
-        if spec.record:
-            from bus.mirror import open_mirror
-            watcher = _Watcher(_open_watch_bus(bus_args), run_dir / "bus.log", mirror=open_mirror(spec.mirror))
+        with ses.signals():
+            # 3. bus
+            bus_args = ses.open_bus(spec.bus_args, spec.hub_args, spec.hub_client)
+            if spec.record:
+                watcher = _Watcher(ses.client(), run_dir / "bus.log", ses.wiring.frame_id("SensorFrame"),
+                                   ses.heartbeat_ids, mirror=open_mirror(spec.mirror))
+                ses.listener = watcher
 
-        # 4. firmware, then plant
-        fw_argv = press_argv(
-            "firmware", "--config", str(controller_file), "--image", str(run_dir / image.name),
-            "--machine", str(spec.machine),
-            "--out", str(run_dir / "firmware"), "--auto-start",
-            *(["--lockstep"] if spec.mode == "lockstep" else []), *bus_args, *spec.firmware_args,
-            *inject_argv.get("firmware", []),
-        )
-        fw = nodes.start("firmware", fw_argv)
-        deadline = time.monotonic() + spec.startup_timeout_s
-        # without the recorder: the node prints its start line just before its loop sends the first heartbeat
-        while (0x701 not in watcher.first_heartbeat) if watcher is not None else ("real-time on" not in fw.tail(5)
-                                                                                and "lockstep on" not in fw.tail(5)):
-            if not fw.alive():
-                raise RunFailed(f"firmware exited at start-up (status {fw.returncode}):\n{fw.tail()}")
-            if time.monotonic() > deadline:
-                raise RunFailed(f"no controller heartbeat within {spec.startup_timeout_s:g} s of starting the firmware")
-            time.sleep(0.01)
-        plant_argv = press_argv(
-            "plant", "--machine", str(spec.machine), "--mode", spec.mode, "--cycles", f"{spec.cycles:g}",
-            "--seed", str(seed), "--slider-mm", f"{start_slider:.6f}", "--out", str(run_dir / "plant"),
-            "--deadline-ms", f"{spec.deadline_ms:g}", "--linger",
-            *(["--rpm", f"{spec.rpm:g}"] if spec.rpm else []), *bus_args, *spec.plant_args,
-            *inject_argv.get("plant", []),
-        )
-        plant = nodes.start("plant", plant_argv)
+            # 4. firmware (up when its heartbeat is on the bus), then plant
+            fw_argv = press_argv(
+                "firmware", "--config", str(controller_file), "--image", str(image),
+                "--machine", str(spec.machine),
+                "--out", str(run_dir / "firmware"), "--auto-start",
+                *(["--lockstep"] if spec.mode == "lockstep" else []), *bus_args, *spec.firmware_args,
+                *inject_argv.get("firmware", []),
+            )
+            ses.start_node("firmware", fw_argv, ["controller"], spec.startup_timeout_s)
+            plant_argv = press_argv(
+                "plant", "--machine", str(spec.machine), "--mode", spec.mode, "--cycles", f"{spec.cycles:g}",
+                "--seed", str(seed), "--slider-mm", f"{start_slider:.6f}", "--out", str(run_dir / "plant"),
+                "--deadline-ms", f"{spec.deadline_ms:g}", "--linger",
+                *(["--rpm", f"{spec.rpm:g}"] if spec.rpm else []), *bus_args, *spec.plant_args,
+                *inject_argv.get("plant", []),
+            )
+            plant = ses.start_node("plant", plant_argv)
 
-        total = int(round(spec.cycles * machine.crank_encoder.pulses_per_rev))
-        bar = None
-        if spec.progress:
-            from tqdm import tqdm
-
-            bar = tqdm(total=total, unit="pulse", desc="press run", file=sys.stderr, leave=False,
-                       mininterval=0.25, dynamic_ncols=True)
-        shown = 0
-        # The plant lingers after its last cycle: stop the controller first
-        # (as an operator would), then the press.
-        while "cycles done" not in plant.tail(3):
-            dead = nodes.dead()
-            if dead:
-                n = dead[0]
-                raise RunFailed(f"{n.name} died (status {n.returncode}) during the run:\n{n.tail()}")
-            if bar is not None and watcher is not None and watcher.sensor_frames > shown:
-                bar.update(min(watcher.sensor_frames, total) - shown)
-                shown = min(watcher.sensor_frames, total)
-            time.sleep(0.01)
-        if bar is not None:
-            bar.update(total - shown)
-            bar.close()
-        status = {"status": "completed", "reason": None}
+            total = int(round(spec.cycles * machine.crank_encoder.pulses_per_rev))
+            bar = None
+            if spec.progress:
+                bar = tqdm(total=total, unit="pulse", desc="press run", file=sys.stderr, leave=False,
+                           mininterval=0.25, dynamic_ncols=True)
+            shown = 0
+            # The plant lingers after its last cycle: stop the controller first
+            # (as an operator would), then the press.
+            while "cycles done" not in plant.tail(3):
+                dead = ses.nodes.dead()
+                if dead:
+                    n = dead[0]
+                    raise RunFailed(f"{n.name} died (status {n.returncode}) during the run:\n{n.tail()}")
+                if bar is not None and watcher is not None and watcher.sensor_frames > shown:
+                    bar.update(min(watcher.sensor_frames, total) - shown)
+                    shown = min(watcher.sensor_frames, total)
+                time.sleep(0.01)
+            if bar is not None:
+                bar.update(total - shown)
+                bar.close()
+            status = {"status": "completed", "reason": None}
     except KeyboardInterrupt:
         interrupted = True
         status = {"status": "interrupted", "reason": "interrupted by the operator (SIGINT/SIGTERM)"}
@@ -324,17 +239,12 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
         status = {"status": "failed", "reason": f"{type(exc).__name__}: {exc}"}
         log(f"run failed: {exc}")
     finally:
-        # 5. stop everything (plant first if still running, then firmware, then the hub)
-        exit_codes = {}
-        for name in ("firmware", "plant"):
-            for n in nodes.nodes:
-                if n.name == name:
-                    exit_codes[name] = nodes.stop(n, grace_s=spec.stop_grace_s)
+        # 5. stop everything (firmware first, then the plant, then the hub)
+        exit_codes = ses.stop(("firmware", "plant"), spec.stop_grace_s)
         if watcher is not None:
             time.sleep(0.2)  # let the last frames reach the recorder
             watcher.close()
-        exit_codes.update(nodes.stop_all())
-        signal.signal(signal.SIGTERM, old_term)
+        exit_codes.update(ses.stop_all())
         summary = {
             **status,
             "run_dir": str(run_dir),
@@ -346,7 +256,7 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
             "bus": "hub" if not spec.bus_args else " ".join(spec.bus_args),
             "exit_codes": exit_codes,
             "wall_time_s": time.time() - t_start,
-            "image": str(image),
+            "image": str(spec.image_dir / image.name),
         }
         if watcher is not None and watcher.mirror is not None:
             summary["mirror"] = watcher.mirror.stats()
@@ -356,13 +266,13 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
             summary.update(analyse(run_dir, the_plan))
         except Exception as exc:  # analysis must never cost the run its summary
             summary["analysis_error"] = f"{type(exc).__name__}: {exc}"
-        (run_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
+        atomic_write_json(run_dir / "summary.json", summary, trailing_newline=False)
     if spec.plots and "analysis_error" not in summary:
         try:
             write_plots(run_dir, the_plan)
         except Exception as exc:
             summary["plot_error"] = f"{type(exc).__name__}: {exc}"
-            (run_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
+            atomic_write_json(run_dir / "summary.json", summary, trailing_newline=False)
     print_table(summary, log)
     if interrupted:
         raise KeyboardInterrupt
@@ -405,7 +315,6 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("-c", "--channel", default=None, help="python-can channel")
     p.add_argument("-b", "--bitrate", type=int, default=None, help="bit rate")
     p.add_argument("--bus-kwargs", nargs="+", default=None, metavar="KEY=VALUE", help="extra bus arguments")
-    from bus.mirror import add_mirror_arguments
     add_mirror_arguments(p)
 
 
@@ -435,13 +344,8 @@ def spec_from_args(args) -> RunSpec:
         controller=Path(args.controller_config), mode=args.mode,
         controller_mode=getattr(args, "controller", None), cycles=args.cycles, rpm=args.rpm, seed=args.seed,
         bus_args=bus_args, plots=not args.no_plots, progress=not args.no_progress and sys.stderr.isatty(),
-        mirror=_mirror_from_args(args),
+        mirror=bus_args_from(args),
     )
-
-
-def _mirror_from_args(args) -> dict | None:
-    from bus.mirror import bus_args_from
-    return bus_args_from(args)
 
 
 def cmd_run(args) -> int:

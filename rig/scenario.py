@@ -49,12 +49,16 @@ from typing import Any
 
 import yaml
 
+from bus.dbc import load_database
+from bus.inject import load_plan
+from bus.wiring import Wiring
+from core.schema import Bool, ConfigError, Int, List, Map, Node, Num, Str, _Loader
 from firmware.faults import NAMES as FAULT_NAMES
 
-from core.schema import Bool, ConfigError, Int, List, Map, Node, Num, Str, _Loader
-
-CONTROLLER_MODES = ("open_loop", "p", "pd", "pid", "piecewise")
-STATES = ("INIT", "ARMED", "RUNNING", "FAULT")
+# the DBC's value tables: OperatorCommand.Mode (YAML spelling) and ControllerStatus.State
+_WIRING = Wiring(load_database())
+CONTROLLER_MODES = tuple(_WIRING.values("OperatorCommand", "Mode"))
+STATES = tuple(_WIRING.names("ControllerStatus", "State").values())
 
 _COMMON = {
     "name": Str(optional=True, default=None, doc="name to refer to the step by"),
@@ -197,7 +201,7 @@ class Expectation:
 
 
 @dataclass
-class Scenario:
+class RehearsalScenario:
     path: Path
     name: str
     description: str
@@ -260,7 +264,7 @@ def _split_path(key_path: str) -> tuple:
     return tuple(out)
 
 
-def load_scenario(path: str | Path) -> Scenario:
+def load_scenario(path: str | Path) -> RehearsalScenario:
     """Read and validate a scenario (see the module docstring)."""
     p = Path(path)
     file = str(path)
@@ -307,7 +311,7 @@ def load_scenario(path: str | Path) -> Scenario:
     def rel(v: str | None) -> Path | None:
         return None if v is None else (base / v if not Path(v).is_absolute() else Path(v))
 
-    sc = Scenario(path=p, name=top["name"] or p.stem, description=top["description"], mode=top["mode"],
+    sc = RehearsalScenario(path=p, name=top["name"] or p.stem, description=top["description"], mode=top["mode"],
                   profile=rel(top["profile"]), machine=rel(top["machine"]), controller=rel(top["controller"]),
                   rpm=top["rpm"], seed=top["seed"],
                   steps=[Step(i + 1, k, o, ln) for i, (k, o, ln) in enumerate(steps)],
@@ -322,10 +326,6 @@ def load_scenario(path: str | Path) -> Scenario:
             if not plan.is_file():
                 fail(("steps", st.index - 1, "inject", "plan"), f"{st.label}: plan",
                      f"{st.options['plan']!r}: file not found (relative to {base})")
-            try:
-                from bus.inject import load_plan
-            except ModuleNotFoundError:
-                fail(("steps", st.index - 1, "inject"), st.label, "fault injection (bus/inject.py) is not installed")
             load_plan(plan)          # a bad plan fails here too, naming its own file and key
             st.options["plan"] = plan
     _check_feasible(sc, lines, fail)
@@ -351,7 +351,7 @@ def _entry(value: Any, i: int, section: str, kinds: dict[str, Map], lines: _Line
     return kind, opts, lines.line(path) or 0
 
 
-def _check_feasible(sc: Scenario, lines: _Lines, fail) -> None:
+def _check_feasible(sc: RehearsalScenario, lines: _Lines, fail) -> None:
     """Cross-checks: rehearsals that cannot run or expectations that cannot hold."""
     def at(st) -> tuple:
         return ("steps", st.index - 1)

@@ -57,11 +57,15 @@ from pathlib import Path
 
 import numpy as np
 
+from bus.busload import BusloadError, analyse_database, frame_bits
+from bus.dbc import load_database
+from bus.transport import af_can_available
 from core.config import DEFAULT_MACHINE, DEFAULT_PROFILE, load_machine
 from core.schema import ConfigError
 from firmware.summary import FirmwareSummary
 from plant.summary import PlantSummary
 
+from .analysis import load_telemetry
 from .run import DEFAULT_CONTROLLER, RunSpec, execute
 
 DEFAULT_RPMS = (10.0, 20.0, 30.0, 40.0, 60.0)
@@ -195,7 +199,6 @@ def tick_figures(run_dir: Path, period_us: float) -> tuple[dict[str, np.ndarray]
 
 
 def _telemetry_k(run_dir: Path) -> np.ndarray | None:
-    from .analysis import load_telemetry
 
     rec = load_telemetry(run_dir / "firmware")
     return None if rec is None else rec["k"].astype(np.int64)
@@ -204,8 +207,6 @@ def _telemetry_k(run_dir: Path) -> np.ndarray | None:
 # -- step 4: the analysis beside the measurement ------------------------------------
 
 def analysis_rows(rpm: float, bitrate: int, ppr: int, isr_us: float) -> dict:
-    from bus.busload import BusloadError, analyse_database
-    from bus.dbc import load_database
 
     try:
         a = analyse_database(load_database(), bitrate=bitrate, crank_speed_rpm=rpm, pulses_per_rev=ppr,
@@ -220,7 +221,6 @@ def analysis_rows(rpm: float, bitrate: int, ppr: int, isr_us: float) -> dict:
 
 
 def measured_bus_load(run_dir: Path, bitrate: int, span_s: float) -> dict | None:
-    from bus.busload import frame_bits
 
     hub = _read_json(run_dir / "hub.json")
     if not hub or not span_s:
@@ -474,6 +474,7 @@ def format_report(doc: dict) -> str:
 
 
 def write_histograms(root: Path, arrays: dict[float, dict[str, np.ndarray]]) -> list[Path]:
+    # matplotlib is heavy and only for the plots: imported here, not at the top
     import matplotlib
 
     matplotlib.use("Agg")
@@ -561,8 +562,6 @@ def cmd_timing(args) -> int:
     if args.interface:
         bus_args += ["-i", args.interface]
         if args.interface == "socketcan":
-            from bus.transport import af_can_available
-
             ok, why = af_can_available()
             if not ok:
                 raise ConfigError("-i socketcan", "", f"SocketCAN is not available here: {why}")

@@ -14,7 +14,7 @@ import pytest
 
 from bus.hub import Hub
 from core.config import DEFAULT_MACHINE, DEFAULT_PROFILE, REPO_ROOT
-from rig.rehearse import Options, rehearse
+from rig.rehearsal import Options, rehearse
 from rig.replay import replay
 from rig.scenario import ScenarioError, load_scenario
 
@@ -199,7 +199,7 @@ def test_external_firmware_and_a_failing_expectation(tmp_path):
     the operator station.  The last two expectations are impossible for
     this press (0 counts in the dwell, 50 % torque): the rehearsal fails
     with a clear report and exit status 1, the first two pass."""
-    from rig.run import ensure_image
+    from rig.session import ensure_image
 
     image, _ = ensure_image(PROFILE, DEFAULT_MACHINE, REPO_ROOT / "out" / "plan", log=lambda s: None)
     f = tmp_path / "ext.yaml"

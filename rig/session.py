@@ -1,0 +1,223 @@
+"""A run session: what `press run`, `rehearse`, `timing`, `experiment` and `faults` set up and tear down alike.
+
+``RunSession.create(runs_dir, name)`` makes ``runs/<name>`` (a name of
+letters, digits, ``. _ -``; an existing non-empty directory is an error)
+with a ``config/`` directory; then, in the order a run uses them:
+
+* ``copy_config(*paths)``: copies of the configuration files used;
+* ``image(profile, machine, image_dir)``: the profile's table image, planned
+  again when missing, unreadable or stale (``ensure_image``: the image
+  header carries the SHA-256 of the profile and machine files), copied into
+  the run directory; returns (copy, plan);
+* ``open_bus(bus_args)``: the nodes' bus options; with none, a loopback hub
+  (``press hub --port 0``) is started and its port read from its start
+  line; ``client()`` opens one more connection for the rig itself;
+* ``start_node(name, argv, roles, timeout_s)``: starts a node process and
+  waits until the heartbeats of ``roles`` (``"controller"``, ``"amplifier"``,
+  ``"plant"``: the DBC's ``<Node>Heartbeat`` messages) are on the bus: seen
+  by the rig's listener (``listener.heartbeat_first``, the recorder or the
+  operator station), or, without one, by a probe connection opened for the
+  wait only; a node that exits first, or the timeout, raises ``RunFailed``;
+* ``signals()``: while inside, SIGTERM raises KeyboardInterrupt (the rig's
+  Ctrl-C path), restored on exit;
+* ``stop(names, grace_s)``: SIGTERM, then SIGKILL after the grace, per node
+  in the order given (each writes its telemetry and summary on the way
+  out); ``stop_all()`` whatever is left, the hub last.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import re
+import shutil
+import signal
+import time
+from pathlib import Path
+from typing import Iterable, Iterator
+
+import can
+
+from bus.dbc import load_database
+from bus.transport import add_bus_arguments, bus_from_args
+from bus.wiring import Wiring
+from core.config import file_sha256, load_machine, load_profile
+from core.schema import ConfigError
+from firmware.table_image import ImageError, TableImage
+
+from .procs import Node, NodeSet, press_argv
+
+HUB_START_TIMEOUT_S = 15.0
+
+
+class RunFailed(RuntimeError):
+    pass
+
+
+def ensure_image(profile_path: Path, machine_path: Path, image_dir: Path, log=print) -> tuple[Path, object]:
+    """Path of an up-to-date image for the profile, planning it if needed; and the Plan
+    (always computed: the rig needs the slider's start position)."""
+    # the planner pulls in scipy (about 2 s): imported where it is used, not by every `press` process
+    from planner.plan import plan
+
+    machine = load_machine(machine_path)
+    profile = load_profile(profile_path)
+    path = image_dir / f"{profile.name}.img"
+    p = plan(machine, profile)
+    reason = None
+    try:
+        img = TableImage.load(path)
+        if img.profile_sha256.hex() != file_sha256(profile_path):
+            reason = "profile changed"
+        elif img.machine_sha256.hex() != file_sha256(machine_path):
+            reason = "machine file changed"
+    except ImageError as exc:
+        reason = "missing" if not path.exists() else f"unreadable ({exc})"
+    if reason:
+        image_dir.mkdir(parents=True, exist_ok=True)
+        p.image(profile_path, machine_path).write(path)
+        log(f"planned {profile.name} ({reason}): {path}")
+    return path, p
+
+
+def check_run_name(name: str) -> str:
+    if not re.fullmatch(r"[A-Za-z0-9._-]+", name):
+        raise ConfigError("--name", "", f"{name!r} is not a valid run name (letters, digits, . _ -)")
+    return name
+
+
+def hub_bus_args(port: int, interface: str = "socketcand") -> list[str]:
+    return ["-i", interface, "-c", "can0", "--bus-kwargs", "host=127.0.0.1", f"port={port}"]
+
+
+def bus_namespace(bus_args: list[str]) -> argparse.Namespace:
+    ap = argparse.ArgumentParser()
+    add_bus_arguments(ap)
+    return ap.parse_args(bus_args)
+
+
+class RunSession:
+    """One run directory, its bus and its node processes (see the module docstring)."""
+
+    def __init__(self, run_dir: Path, log=print, db=None) -> None:
+        self.run_dir = run_dir
+        self.cfg_dir = run_dir / "config"
+        self.log = log
+        self.nodes = NodeSet(run_dir)
+        self.db = db if db is not None else load_database()
+        self.wiring = Wiring(self.db)
+        self.heartbeat_ids = self.wiring.heartbeats()       # "controller" -> 0x701 ...
+        self.bus_args: list[str] = []
+        self.hub_port: int | None = None
+        self.listener = None        # the rig's own client with .heartbeat_first {id: monotonic s}
+
+    @classmethod
+    def create(cls, runs_dir: Path, name: str, log=print, db=None) -> "RunSession":
+        run_dir = Path(runs_dir) / check_run_name(name)
+        if run_dir.exists() and any(run_dir.iterdir()):
+            raise ConfigError("--name", "", f"run directory {run_dir} already exists and is not empty")
+        run_dir.mkdir(parents=True, exist_ok=True)
+        s = cls(run_dir, log, db)
+        s.cfg_dir.mkdir()
+        return s
+
+    # -- configuration -------------------------------------------------------------
+    def copy_config(self, *paths: Path | str) -> list[Path]:
+        out = []
+        for src in paths:
+            dest = self.cfg_dir / Path(src).name
+            shutil.copy2(src, dest)
+            out.append(dest)
+        return out
+
+    def image(self, profile: Path, machine: Path, image_dir: Path) -> tuple[Path, object]:
+        """(the image copied into the run directory, the plan)."""
+        src, the_plan = ensure_image(Path(profile), Path(machine), image_dir, self.log)
+        dest = self.run_dir / src.name
+        shutil.copy2(src, dest)
+        return dest, the_plan
+
+    # -- the bus ------------------------------------------------------------------------
+    def open_bus(self, bus_args: list[str], hub_args: Iterable[str] = (), hub_client: str = "socketcand") -> list[str]:
+        if bus_args:
+            self.bus_args = list(bus_args)
+        else:
+            self.hub_port = self._start_hub(list(hub_args))
+            self.bus_args = hub_bus_args(self.hub_port, hub_client)
+        return self.bus_args
+
+    def _start_hub(self, extra: list[str]) -> int:
+        hub = self.nodes.start("hub", press_argv("hub", "--port", "0", "-q", "--stats-json",
+                                                 str(self.run_dir / "hub.json"), *extra))
+        deadline = time.monotonic() + HUB_START_TIMEOUT_S
+        while time.monotonic() < deadline:
+            m = re.search(r"listening on [\d.]+:(\d+)", hub.tail(50))
+            if m:
+                return int(m.group(1))
+            if not hub.alive():
+                raise RunFailed(f"the hub exited at start-up: {hub.tail()}")
+            time.sleep(0.02)
+        raise RunFailed(f"the hub did not report its port within {HUB_START_TIMEOUT_S:g} s")
+
+    def client(self) -> can.BusABC:
+        """One more connection to the session's bus (for the rig itself)."""
+        return bus_from_args(bus_namespace(self.bus_args))
+
+    # -- nodes ----------------------------------------------------------------------------
+    def start_node(self, name: str, argv: list[str], roles: Iterable[str] = (), timeout_s: float = 30.0) -> Node:
+        """Start ``press <argv>`` as node ``name``; wait for the heartbeats of ``roles``."""
+        roles = list(roles)
+        probe = self.client() if roles and self.listener is None else None
+        try:
+            node = self.nodes.start(name, argv)
+            if roles:
+                self.wait_heartbeats(roles, timeout_s, node, probe)
+        finally:
+            if probe is not None:
+                probe.shutdown()
+        return node
+
+    def wait_heartbeats(self, roles: Iterable[str], timeout_s: float, node: Node | None = None,
+                        probe: can.BusABC | None = None) -> None:
+        ids = {self.heartbeat_ids[r]: r for r in roles}
+        seen: dict[int, float] = {} if probe is not None else self.listener.heartbeat_first
+        deadline = time.monotonic() + timeout_s
+        while not all(i in seen for i in ids):
+            if node is not None and not node.alive():
+                raise RunFailed(f"{node.name} exited at start-up (status {node.returncode}):\n{node.tail()}")
+            if time.monotonic() > deadline:
+                missing = ", ".join(f"{r} 0x{i:03X}" for i, r in ids.items() if i not in seen)
+                raise RunFailed(f"no heartbeat ({missing}) within {timeout_s:g} s of starting the "
+                                f"{node.name if node is not None else 'nodes'}")
+            if probe is not None:
+                msg = probe.recv(0.01)
+                if msg is not None and msg.arbitration_id in ids:
+                    seen.setdefault(msg.arbitration_id, time.monotonic())
+            else:
+                time.sleep(0.01)
+
+    def node(self, name: str) -> Node | None:
+        return next((n for n in self.nodes.nodes if n.name == name), None)
+
+    def stop(self, names: Iterable[str], grace_s: float) -> dict[str, int | None]:
+        codes = {}
+        for name in names:
+            for n in self.nodes.nodes:
+                if n.name == name:
+                    codes[name] = self.nodes.stop(n, grace_s=grace_s)
+        return codes
+
+    def stop_all(self) -> dict[str, int | None]:
+        return self.nodes.stop_all()
+
+    # -- signals ----------------------------------------------------------------------------
+    @contextlib.contextmanager
+    def signals(self) -> Iterator[None]:
+        def on_term(signum, frame):  # noqa: ARG001
+            raise KeyboardInterrupt
+
+        old = signal.signal(signal.SIGTERM, on_term)
+        try:
+            yield
+        finally:
+            signal.signal(signal.SIGTERM, old)
