@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from .experiment import register as register_experiment
-from .faults import register as register_faults
+from .fault_table import register as register_faults
 from .rehearsal import register as register_rehearse
 from .replay import register as register_replay
 from .run import MODES, add_run_arguments, cmd_run, controller_mode
