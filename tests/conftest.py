@@ -36,6 +36,16 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(pytest.mark.slow)
 
 
+# matplotlib's font manager runs fontconfig's fc-list once, when it builds its
+# font cache on a fresh machine: a library's helper, not a node
+_ALLOWED_TOOLS = {"fc-list"}
+
+
+def _allowed(args) -> bool:
+    argv = [args] if isinstance(args, (str, bytes)) else list(args)
+    return bool(argv) and Path(str(argv[0])).name in _ALLOWED_TOOLS
+
+
 @pytest.fixture(autouse=True)
 def _no_child_processes_in_the_fast_tier(request, monkeypatch):
     if request.node.get_closest_marker("slow") is not None:
@@ -43,8 +53,9 @@ def _no_child_processes_in_the_fast_tier(request, monkeypatch):
     real = subprocess.Popen._execute_child
 
     def refuse(self, args, *a, **kw):
+        if _allowed(args):
+            return real(self, args, *a, **kw)
         raise AssertionError(f"the fast tier starts no child process ({args!r}): "
                              "move the test to tests/system/ or mark it slow")
 
     monkeypatch.setattr(subprocess.Popen, "_execute_child", refuse)
-    del real

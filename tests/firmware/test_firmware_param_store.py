@@ -146,7 +146,7 @@ def test_change_waits_for_the_open_loop_then_applies_and_acks():
         [(42, 1, PR.KP, 1)]
     assert b.node.params.segments[1].kp == 5 * Q16
     summ = b.close()
-    assert summ["parameters"]["applied"] == 1 and summ["parameters"]["gains"]["segments"][1]["kp"] == 5.0
+    assert summ.parameters["applied"] == 1 and summ.parameters["gains"]["segments"][1]["kp"] == 5.0
 
 
 def test_new_gain_is_what_the_pid_uses_in_the_next_window():
@@ -171,7 +171,7 @@ def test_new_gain_is_what_the_pid_uses_in_the_next_window():
     assert (seg1["i"] == 0).all()                          # Ki 0 in segment 1
     de = np.diff(seg1["e"].astype(np.int64))
     assert np.array_equal(seg1["p"][1:], 7 * Q16 * de)     # Kp 7 exactly
-    assert summ["state"] == "RUNNING"
+    assert summ.state == "RUNNING"
 
 
 def test_rejections_are_answered_and_counted_and_bad_e2e_is_ignored():
@@ -188,7 +188,7 @@ def test_rejections_are_answered_and_counted_and_bad_e2e_is_ignored():
     assert len(b.acks) == 2            # no answer to a frame that failed E2E
     b.tick(2)
     summ = b.close()
-    assert summ["parameters"]["rejected"] == 2 and summ["parameters"]["e2e_rejected"] == 1
+    assert summ.parameters["rejected"] == 2 and summ.parameters["e2e_rejected"] == 1
     assert b.node.isr.gains[0][0] == PARAMS.segments[0].kp
 
 
