@@ -39,7 +39,7 @@ from pathlib import Path
 
 from . import faults as F
 from . import telemetry as T
-from .config import MODES, ControllerParams
+from .params import MODES, ControllerParams
 
 ROOT = Path(__file__).resolve().parent.parent
 SRC = ROOT / "firmware" / "c"

@@ -39,6 +39,9 @@ from firmware.table_image import ImageError, TableImage
 from firmware.vectors import export
 
 ROOT = Path(__file__).resolve().parents[2]
+# the library is built by make and the sanitizer run is a child process: not
+# the fast tier (make sil runs this file, make test-all too)
+pytestmark = pytest.mark.slow
 ASAN_CHILD = os.environ.get("FW_C_VARIANT") == "asan"
 
 
