@@ -59,15 +59,16 @@ endif
 # Software in the loop: the C port of the ISR (firmware/c/, fw_isr.h is the
 # contract) built for the host (gcc -O2, and -fsanitize=address,undefined)
 # and compared bit for bit with the Python firmware: vectors, golden trace,
-# full-state lockstep on hypothesis sequences, bad input, and a lockstep
-# `press run --impl c` whose bus.log matches the Python firmware's.
+# full-state lockstep on hypothesis sequences (also in the sanitizer build),
+# bad input, and a lockstep `press run --impl c` whose bus.log matches the
+# Python firmware's.  FW_C_IMPL=DIR runs the same checks (and `make pil`)
+# on your own implementation of fw_isr.h (README: "The controller in C").
 SIL_PKGS := gcc libc6-dev make
 PIL_PKGS := gcc-arm-none-eabi libnewlib-arm-none-eabi qemu-system-arm valgrind
 
 sil: $(STAMP)
 	@$(MAKE) --no-print-directory vm-packages VM_PKGS="$(SIL_PKGS)"
-	$(MAKE) --no-print-directory -C firmware/c host asan PYTHON=$(abspath $(BIN)/python)
-	$(BIN)/python -m pytest -q tests/firmware/test_c_isr.py tests/system/test_c_run.py
+	$(BIN)/python -m pytest -q -p no:cacheprovider tests/firmware/test_c_isr.py tests/system/test_c_run.py
 
 # Processor in the loop: the same C for a Cortex-M4 (arm-none-eabi-gcc), run
 # under qemu-system-arm -M mps2-an386 over the vectors (bit-exact), with the

@@ -34,6 +34,7 @@ from __future__ import annotations
 import ctypes
 import os
 import subprocess
+import sys
 import threading
 from pathlib import Path
 
@@ -43,7 +44,11 @@ from .params import MODES, ControllerParams
 
 ROOT = Path(__file__).resolve().parent.parent
 SRC = ROOT / "firmware" / "c"
-BUILD = ROOT / "build" / "c"
+#: the controller's C sources: this repository's port, or a firmware
+#: engineer's own implementation of fw_isr.h (``FW_C_IMPL=DIR``, every *.c
+#: in DIR; the runner and the board files stay firmware/c's), built apart
+IMPL = Path(os.environ.get("FW_C_IMPL") or SRC).resolve()
+BUILD = ROOT / "build" / ("c" if IMPL == SRC else "c-impl/" + "_".join(IMPL.parts[1:]))
 LIBS = {"host": BUILD / "host" / "libfw.so", "asan": BUILD / "asan" / "libfw.so"}
 INT32_MIN, INT32_MAX = -(1 << 31), (1 << 31) - 1
 MODE_PIECEWISE = MODES["piecewise"]
@@ -60,13 +65,20 @@ def build(variant: str = "host") -> Path:
     """Build the library variant (make is incremental) and return its path."""
     if variant not in LIBS:
         raise ValueError(f"unknown C build variant {variant!r} (allowed: {', '.join(LIBS)})")
-    import sys
+    make(variant)
+    return LIBS[variant]
+
+
+def make(target: str) -> None:
+    """``make -C firmware/c TARGET`` for IMPL into BUILD (incremental)."""
+    if not IMPL.is_dir() or not any(IMPL.glob("*.c")):
+        raise BuildError(f"FW_C_IMPL={IMPL}: not a directory with C sources (allowed: a directory of *.c "
+                         "implementing firmware/c/fw_isr.h)")
     py = os.environ.get("FW_C_PYTHON", sys.executable)
-    r = subprocess.run(["make", "-s", "-C", str(SRC), variant, f"PYTHON={py}", f"BUILD={BUILD}"],
+    r = subprocess.run(["make", "-s", "-C", str(SRC), target, f"PYTHON={py}", f"BUILD={BUILD}", f"IMPL={IMPL}"],
                        capture_output=True, text=True)
     if r.returncode != 0:
-        raise BuildError(f"make -C {SRC} {variant} failed:\n{r.stdout}{r.stderr}")
-    return LIBS[variant]
+        raise BuildError(f"make -C {SRC} {target} IMPL={IMPL} failed:\n{r.stdout}{r.stderr}")
 
 
 class _Field(ctypes.Structure):

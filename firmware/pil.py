@@ -44,6 +44,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from core.config import DEFAULT_MACHINE, load_machine
+
 from . import c_isr, sil
 
 ROOT = c_isr.ROOT
@@ -52,21 +54,25 @@ ELF = ARM / "fw_run.elf"
 HOST_RUN = c_isr.BUILD / "host" / "fw_run"
 QEMU = ["qemu-system-arm", "-M", "mps2-an386", "-nographic", "-semihosting-config", "enable=on,target=native",
         "-icount", "shift=6"]
-FW_OBJECTS = ("fw_pid.o", "fw_e2e.o", "fw_sup.o", "fw_isr.o", "fw_layout.o", "press.o")
+RUNNER_OBJECTS = ("fw_run.o", "startup.o")      # the vector runner and the board, not the firmware
 CLOCK_HZ = 168_000_000
 BUDGET_INSNS = 2000
+PULSES_PER_REV = 10_000            # config/machine.yaml crank_encoder (press timing passes the machine's)
 
 
-def build() -> None:
-    py = sys.executable
-    for target in ("host", "arm"):
-        r = subprocess.run(["make", "-s", "-C", str(c_isr.SRC), target, f"PYTHON={py}", f"BUILD={c_isr.BUILD}"],
-                           capture_output=True, text=True)
-        if r.returncode != 0:
-            raise SystemExit(f"make {target} failed:\n{r.stdout}{r.stderr}")
+def build(targets=("host", "arm")) -> None:
+    for target in targets:
+        c_isr.make(target)
 
 
 # -- vector sets ----------------------------------------------------------------
+
+def golden_set() -> dict:
+    """The golden scenario (``press firmware-golden``) as a vector set."""
+    image, params, _ring, events = sil.golden_events()
+    return {"name": "golden", "image": image, "params": params, "events": events,
+            "expected": sil.expected_rows(image, params, events)}
+
 
 def vector_sets(seed: int = 1, count: int = 400) -> list[dict]:
     """[{name, image, params, events, expected}] (expected: the Python
@@ -76,9 +82,8 @@ def vector_sets(seed: int = 1, count: int = 400) -> list[dict]:
 
     ops = {"sat32": 0, "wrap32": 1, "add_sat": 2, "sub_sat": 3, "add_wrap": 4, "sub_wrap": 5, "neg_sat": 6,
            "abs_sat": 7, "shr_sat": 8, "shl_sat": 9, "mul_q": 10, "corr": 11}
-    image, params, ring, events = sil.golden_events()
-    sets = [{"name": "golden", "image": image, "params": params, "events": events,
-             "expected": sil.expected_rows(image, params, events)}]
+    sets = [golden_set()]
+    params = sets[0]["params"]
     fev, fexp = [], []
     for op, a, b, s, want in fixed_rows(seed, count):
         fev.append(("fixed", ops[op], a, b, s))
@@ -176,7 +181,7 @@ def sizes() -> dict:
         sec = m.group(1) or cur
         cur = None
         obj = m.group(4).rsplit("/", 1)[-1]
-        if sec is None or obj not in FW_OBJECTS:
+        if sec is None or obj in RUNNER_OBJECTS or not (ARM / obj).exists():
             continue
         n = int(m.group(3), 16)
         if sec.startswith((".text", ".rodata")):
@@ -248,16 +253,39 @@ def float_helpers() -> list[str]:
     return sorted({ln.split()[-1] for ln in r.stdout.splitlines() if re.search(r"__aeabi_[df]|__(add|mul|div|sub)[sd]f3", ln)})
 
 
-def budget(insns: float) -> dict:
+def budget(insns: float, rpms=(20, 60), pulses_per_rev: int = PULSES_PER_REV) -> dict:
     """The ISR's share of the crank-pulse period on a 168 MHz Cortex-M4,
     ASSUMING one instruction per cycle (no wait states or stalls counted)."""
     us = insns / CLOCK_HZ * 1e6
-    out = {"insns": insns, "us_at_168MHz": us}
-    for rpm in (20, 60):
-        period = 60e6 / (rpm * 10000)
-        out[f"period_us_{rpm}rpm"] = period
-        out[f"share_{rpm}rpm"] = us / period
+    out = {"insns": insns, "us_at_168MHz": us, "clock_hz": CLOCK_HZ, "pulses_per_rev": pulses_per_rev}
+    for rpm in rpms:
+        period = 60e6 / (rpm * pulses_per_rev)
+        out[f"period_us_{rpm:g}rpm"] = period
+        out[f"share_{rpm:g}rpm"] = us / period
     return out
+
+
+def missing_tools() -> list[str]:
+    """The target tools not on PATH (make pil installs their packages)."""
+    return [t for t in ("arm-none-eabi-gcc", "arm-none-eabi-size", "qemu-system-arm") if shutil.which(t) is None]
+
+
+def measure_target(out_dir: Path | None = None) -> dict:
+    """Build the target ELF, run the golden scenario on QEMU and return the
+    instructions per ISR call (``insn_stats``) with ``bit_exact`` (every
+    output equal to the Python firmware's).  For ``press timing`` and
+    ``make bench``; ``run`` is the full report."""
+    build(("arm",))
+    out_dir = out_dir or c_isr.BUILD / "pil"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    vs = golden_set()
+    ev = sil.write_events(out_dir / "golden.ev", vs["image"], vs["params"], vs["events"], ring_records=8)
+    out = out_dir / "golden.target.out"
+    run_target(ev, out)
+    got = sil.read_outputs(out, len(vs["events"]))
+    stats = insn_stats(got["rows"], got["calibration"])
+    stats["bit_exact"] = not compare(vs, got)
+    return stats
 
 
 # -- the report -----------------------------------------------------------------------------
@@ -288,7 +316,7 @@ def run(out_dir: Path) -> int:
     report["stack"] = stack()
     report["float_helpers"] = float_helpers()
     t = report["sets"]["golden"]["target_insns"]
-    report["budget"] = budget(t["max"])
+    report["budget"] = budget(t["max"], pulses_per_rev=load_machine(DEFAULT_MACHINE).crank_encoder.pulses_per_rev)
     report["within_budget"] = t["max"] <= BUDGET_INSNS
     ok &= not report["float_helpers"] and report["within_budget"]
     text = render(report)
@@ -319,7 +347,7 @@ def render(r: dict) -> str:
              f"(target <= {BUDGET_INSNS} instructions: {'met' if r['within_budget'] else 'MISSED'})")
     s = r["sizes"]
     f = s["firmware"]
-    L.append(f"  firmware sections (fw_*.o + generated press.o, after --gc-sections): .text {f['text']} B, "
+    L.append(f"  firmware sections (the controller's objects + generated press.o, after --gc-sections): .text {f['text']} B, "
              f".data {f['data']} B, .bss {f['bss']} B; controller state struct fw_isr {s['state_bytes']} B "
              "(the caller's static)")
     L.append("      .text per object: " + ", ".join(f"{k} {v}" for k, v in sorted(f["text_per_object"].items()))
@@ -339,12 +367,16 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m firmware.pil", description=__doc__.splitlines()[0])
     ap.add_argument("--out", default=str(c_isr.BUILD / "pil"), help="report directory (default: %(default)s)")
     args = ap.parse_args(argv)
-    for tool in ("arm-none-eabi-gcc", "qemu-system-arm", "arm-none-eabi-size"):
-        if shutil.which(tool) is None:
-            print(f"firmware.pil: {tool} not found (make pil installs gcc-arm-none-eabi, libnewlib-arm-none-eabi, "
-                  "qemu-system-arm, valgrind)", file=sys.stderr)
-            return 2
-    return run(Path(args.out))
+    missing = missing_tools()
+    if missing:
+        print(f"firmware.pil: {', '.join(missing)} not found (make pil installs gcc-arm-none-eabi, "
+              "libnewlib-arm-none-eabi, qemu-system-arm, valgrind)", file=sys.stderr)
+        return 2
+    try:
+        return run(Path(args.out))
+    except c_isr.BuildError as exc:
+        print(f"firmware.pil: {exc}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -49,6 +49,7 @@ Steps of ``run_bench``, in order:
 
 from __future__ import annotations
 
+import contextvars
 import dataclasses
 import functools
 import math
@@ -76,6 +77,9 @@ LOCKSTEP, REALTIME = "lockstep", "realtime"
 QUICK_STOP = 2
 #: |servo speed| below this (r/min) at the end of a run counts as at rest
 REST_RPM = 1.0
+#: the firmware's ISR in every bench (and separate-process run) of this
+#: context: "python" or "c" (`press faults --impl c` sets it for its scenarios)
+FIRMWARE_IMPL: contextvars.ContextVar[str] = contextvars.ContextVar("firmware_impl", default="python")
 
 
 @dataclass
@@ -181,6 +185,7 @@ class Bench:
         if spec.image_edit is not None:
             fw_image, self.image_error = verify_image(spec.image_edit(image), machine)
         self.fw = FirmwareNode(self.fw_bus, fw_image, params, db, lockstep=not self.realtime, measure=False,
+                               impl=FIRMWARE_IMPL.get(),
                                image_error=self.image_error)
         self.pn = PlantNode(self.pl_bus, self.plant, db, mode=PL_RT if self.realtime else PL_LOCK,
                             deadline_s=spec.deadline_s, clock=lambda: self.t_wall)

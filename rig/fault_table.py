@@ -31,6 +31,7 @@ import sys
 import time
 from pathlib import Path
 
+from .bench import FIRMWARE_IMPL
 from .fault_scenarios import SCENARIOS, FaultScenario, Result
 
 
@@ -114,6 +115,8 @@ def register(sub) -> None:
     p.add_argument("--list", action="store_true", help="list the scenarios and exit")
     p.add_argument("--json", default=None, metavar="FILE", help="write every row with its details as JSON")
     p.add_argument("--markdown", action="store_true", help="print the table as Markdown")
+    p.add_argument("--impl", choices=("python", "c"), default="python",
+                   help="the firmware's ISR in every scenario: Python or its C port (default %(default)s)")
     p.set_defaults(func=cmd_faults)
 
 
@@ -126,7 +129,8 @@ def cmd_faults(args) -> int:
     if not chosen:
         print("press faults: no scenario matches", file=sys.stderr)
         return 2
-    print(f"press faults: {len(chosen)} scenarios, seed {args.seed}", file=sys.stderr, flush=True)
+    print(f"press faults: {len(chosen)} scenarios, seed {args.seed}, firmware {args.impl}", file=sys.stderr, flush=True)
+    FIRMWARE_IMPL.set(args.impl)
     rows = run(chosen, seed=args.seed, log=lambda s: print("  " + s, file=sys.stderr, flush=True))
     print(format_table(rows, markdown=args.markdown))
     print()

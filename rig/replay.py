@@ -147,7 +147,7 @@ def _defaults(log: Path, config: str | None, image: str | None) -> tuple[Path, P
 
 
 def replay(log: str | Path, *, config: str | Path | None = None, image: str | Path | None = None,
-           max_differences: int = 10) -> ReplayResult:
+           max_differences: int = 10, impl: str = "python") -> ReplayResult:
     from bus.codec import Codec
     from bus.dbc import load_database
     from firmware.cli import load_image
@@ -170,7 +170,7 @@ def replay(log: str | Path, *, config: str | Path | None = None, image: str | Pa
     status = codec.packer("ControllerStatus")
     sensor = codec.packer("SensorFrame")
     cap = _CaptureBus()
-    node = FirmwareNode(cap, img, params, db, lockstep=True, out_dir=None)
+    node = FirmwareNode(cap, img, params, db, lockstep=True, out_dir=None, impl=impl)
     node.timers(node.now_us())
     res = ReplayResult(log=str(log), config=str(cfg_path), image=str(img_path))
     logged_cmds: list[tuple[int, bytes]] = []
@@ -240,13 +240,16 @@ def register(sub) -> None:
     p.add_argument("--image", default=None, help="table image (default: the run directory's *.img)")
     p.add_argument("--max-differences", type=int, default=10, help="differences listed (default: %(default)s)")
     p.add_argument("--json", default=None, help="also write the result as JSON to this file")
+    p.add_argument("--impl", choices=("python", "c"), default="python",
+                   help="the firmware's ISR: Python or its C port (default %(default)s)")
     p.set_defaults(func=cmd_replay)
 
 
 def cmd_replay(args) -> int:
     if not 1 <= args.max_differences <= 100000:
         raise ConfigError("--max-differences", "", f"{args.max_differences} is out of range (allowed 1 .. 100000)")
-    res = replay(args.log, config=args.config, image=args.image, max_differences=args.max_differences)
+    res = replay(args.log, config=args.config, image=args.image, max_differences=args.max_differences,
+                 impl=args.impl)
     print(res.report())
     if len(res.differences) > 1:
         print("  differences:")

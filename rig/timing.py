@@ -32,10 +32,16 @@ Steps, in the order ``run_timing`` runs them:
      against the bit rate (and, with wire emulation, the wire's busy share),
      beside the analysis' utilisation;
    * dwell accuracy per cycle (rig/analysis.py).
-4. Beside the measured response times: ``press busload``'s analysis
+4. The C port's budget on the target: the golden scenario on the Cortex-M4
+   build under QEMU (firmware/pil.py: instructions per ISR call, median and
+   worst), as time on a 168 MHz Cortex-M4 (one instruction per cycle
+   assumed) and as a share of each speed's period; skipped with a note when
+   arm-none-eabi-gcc or qemu-system-arm is missing (``make pil``).
+   ``--impl c`` runs the sweep itself with the C ISR in the firmware node.
+5. Beside the measured response times: ``press busload``'s analysis
    (bus/busload.py) at the same speed and bit rate, with the measured worst
    ISR time as the loop chain's ISR time.
-5. Write ``runs/<name>/timing.json`` (everything, for tooling),
+6. Write ``runs/<name>/timing.json`` (everything, for tooling),
    ``timing.txt`` (a table per speed: median, p99, p99.9, max; misses as a
    count and a rate; the response-time comparison; the highest speed with
    zero misses) and histograms ``hist_*.png``.
@@ -62,6 +68,7 @@ from bus.dbc import load_database
 from bus.transport import af_can_available
 from core.config import DEFAULT_MACHINE, DEFAULT_PROFILE, load_machine
 from core.schema import ConfigError
+from firmware import pil
 from firmware.summary import FirmwareSummary
 from plant.summary import PlantSummary
 
@@ -98,6 +105,8 @@ class TimingSpec:
     controller: Path = DEFAULT_CONTROLLER
     seed: int | None = None
     analysis_bitrate: int = 1_000_000
+    impl: str = "python"                  # the firmware node's ISR: python or c
+    target: bool = True                   # measure the C ISR on the Cortex-M4 build (QEMU)
 
 
 # -- step 1: conditions ----------------------------------------------------------
@@ -243,6 +252,31 @@ def _read_json(p: Path) -> dict | None:
         return None
 
 
+def target_budget(rpms, ppr: int) -> dict:
+    """The C ISR's instructions per call on the Cortex-M4 build (QEMU) and
+    their share of each speed's period at 168 MHz (firmware/pil.py)."""
+    missing = pil.missing_tools()
+    if missing:
+        return {"skipped": f"{', '.join(missing)} missing (make pil installs them)"}
+    t = pil.measure_target()
+    return {"insns": t, "worst": pil.budget(t["max"], rpms, ppr), "median": pil.budget(t["median"], rpms, ppr)}
+
+
+def format_budget(b: dict, rpms) -> list[str]:
+    if "skipped" in b:
+        return [f"C ISR on a 168 MHz Cortex-M4: not measured ({b['skipped']})"]
+    t, w, m = b["insns"], b["worst"], b["median"]
+    rows = [f"C ISR on a 168 MHz Cortex-M4 (qemu mps2-an386 -icount, golden scenario, {t['calls']} calls, "
+            f"{'bit-exact' if t['bit_exact'] else 'NOT bit-exact'}; 1 instruction/cycle assumed): "
+            f"median {t['median']:.0f} instructions = {m['us_at_168MHz']:.2f} us, worst {t['max']:.0f} = "
+            f"{w['us_at_168MHz']:.2f} us (target <= {pil.BUDGET_INSNS} instructions)",
+            f"{'r/min':>6} {'period us':>9} {'median share':>12} {'worst share':>11}"]
+    for rpm in rpms:
+        rows.append(f"{rpm:>6g} {w[f'period_us_{rpm:g}rpm']:>9.1f} {100 * m[f'share_{rpm:g}rpm']:>11.2f}% "
+                    f"{100 * w[f'share_{rpm:g}rpm']:>10.2f}%")
+    return rows
+
+
 # -- the sweep ------------------------------------------------------------------
 
 def run_timing(spec: TimingSpec, log=print) -> tuple[Path, dict]:
@@ -262,11 +296,15 @@ def run_timing(spec: TimingSpec, log=print) -> tuple[Path, dict]:
     settings = {"bus": bus, "cycles": spec.cycles, "rpms": list(spec.rpms), "gc": spec.gc,
                 "timer_slack_ns": spec.timer_slack_ns, "affinity": spec.affinity, "affinity_plan": plan,
                 "fifo": spec.fifo, "recorder": spec.record, "analysis_bitrate": spec.analysis_bitrate,
+                "impl": spec.impl,
                 "latency_from": "the transport's receive stamp of the sensor frame",
                 "logging": "no per-frame logging in the nodes; python-can's socketcand logger at ERROR"}
-    doc = {"settings": settings, "conditions_start": conditions(), "speeds": []}
+    doc = {"settings": settings, "conditions_start": conditions(), "speeds": [],
+           "target_budget": target_budget(spec.rpms, ppr) if spec.target else {"skipped": "--no-target"}}
     log(f"press timing: {root} ({bus}; {spec.cycles:g} cycles per speed; gc {spec.gc}, timer slack "
         f"{spec.timer_slack_ns} ns, affinity {plan or 'none'}, load {doc['conditions_start']['loadavg']})")
+    for line in format_budget(doc["target_budget"], spec.rpms):
+        log(line)
     arrays: dict[float, dict[str, np.ndarray]] = {}
     for rpm in spec.rpms:
         period_us = 60e6 / (rpm * ppr)
@@ -275,7 +313,7 @@ def run_timing(spec: TimingSpec, log=print) -> tuple[Path, dict]:
                      controller=spec.controller, mode="realtime", cycles=spec.cycles, rpm=rpm, seed=spec.seed,
                      bus_args=list(spec.bus_args), plots=False, progress=False,
                      firmware_args=_node_args(spec, "firmware", plan), plant_args=_node_args(spec, "plant", plan),
-                     hub_args=hub_args, record=spec.record, hub_client=spec.client)
+                     hub_args=hub_args, record=spec.record, hub_client=spec.client, impl=spec.impl)
         log(f"--- {rpm:g} r/min (period {period_us:.1f} us), load {cond['loadavg']}")
         run_dir, summ = execute(rs, log=lambda s: None)
         arr, facts = tick_figures(run_dir, period_us)
@@ -448,7 +486,7 @@ def format_summary(doc: dict) -> str:
     s = doc["settings"]
     rows = [f"bus {s['bus']}; {s['cycles']:g} cycles per speed; gc {s['gc']}, timer slack {s['timer_slack_ns']} ns, "
             f"affinity {s['affinity_plan'] or 'none'}, SCHED_FIFO {s['fifo'] or 'off'}, recorder "
-            f"{'on' if s['recorder'] else 'off'}",
+            f"{'on' if s['recorder'] else 'off'}, firmware ISR {s.get('impl', 'python')}",
             f"load average at start {doc['conditions_start']['loadavg']}, at end {doc['conditions_end']['loadavg']} "
             f"({doc['conditions_start']['cpus']} CPUs)",
             f"{'r/min':>6} {'period us':>9} {'plant missed':>13} {'rate':>9} {'fw late':>8} {'latency p99.9':>13} "
@@ -463,6 +501,8 @@ def format_summary(doc: dict) -> str:
                     f"{max(d) if d else '-':>9}  {e['status']}{' clean' if e['clean'] else ''}")
     hc = doc.get("highest_clean_rpm")
     rows.append(f"highest speed with zero misses: {f'{hc:g} r/min' if hc is not None else 'none of the speeds run'}")
+    if doc.get("target_budget") is not None:
+        rows += format_budget(doc["target_budget"], s["rpms"])
     return "\n".join(rows)
 
 
@@ -551,6 +591,10 @@ def register(sub) -> None:
     p.add_argument("--runs-dir", default="runs")
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--no-plots", action="store_true")
+    p.add_argument("--impl", choices=("python", "c"), default="python",
+                   help="the firmware node's ISR: Python or its C port (default %(default)s)")
+    p.add_argument("--no-target", action="store_true",
+                   help="skip the C ISR's Cortex-M4 budget (the QEMU run of firmware/pil.py)")
     p.add_argument("-i", "--interface", default=None, help="python-can interface instead of the loopback hub")
     p.add_argument("-c", "--channel", default=None)
     p.add_argument("--bus-kwargs", nargs="+", default=None, metavar="KEY=VALUE")
@@ -576,7 +620,8 @@ def cmd_timing(args) -> int:
     spec = TimingSpec(name=args.name, runs_dir=Path(args.runs_dir), rpms=_rpm_list(args.rpms), cycles=args.cycles,
                       wire_bitrate=args.wire_bitrate, bus_args=bus_args, gc=args.gc,
                       timer_slack_ns=args.timer_slack_ns, affinity=args.affinity, fifo=args.fifo,
-                      record=args.record, plots=not args.no_plots, seed=args.seed, client=args.client)
+                      record=args.record, plots=not args.no_plots, seed=args.seed, client=args.client,
+                      impl=args.impl, target=not args.no_target)
     affinity_plan(spec.affinity, 2)   # validate early
     root, doc = run_timing(spec, log=lambda s: print(s, file=sys.stderr, flush=True))
     print(f"press timing: wrote {root / 'timing.txt'}, {root / 'timing.json'}", file=sys.stderr)

@@ -13,13 +13,21 @@
 # cantools' unused double range helpers, which the linker drops on the target
 # (--gc-sections; fw_run.elf is checked for soft-float helpers).
 
+# IMPL: the directory of the controller's sources, by default this one.  A
+# firmware engineer's own implementation of the contract is every *.c in
+# IMPL (its own fw_isr.h / fw_fixed.h there take precedence over these);
+# fw_run.c and pil/ (the runner and the board) always come from here.
 ROOT    := $(abspath ../..)
+HERE    := $(abspath .)
+IMPL    ?= $(HERE)
+override IMPL := $(abspath $(IMPL))
 BUILD   ?= $(ROOT)/build/c
 PYTHON  ?= $(ROOT)/.venv/bin/python
 DBC     ?= $(ROOT)/config/press.dbc
 GEN     := $(BUILD)/gen
-SRCS    := fw_pid.c fw_e2e.c fw_sup.c fw_isr.c fw_layout.c
-HDRS    := fw_isr.h fw_fixed.h
+SRCS    := $(notdir $(filter-out %/fw_run.c,$(wildcard $(IMPL)/*.c)))
+HDRS    := $(wildcard $(IMPL)/*.h) $(wildcard $(HERE)/*.h)
+INC     := -I$(IMPL) -I$(HERE) -I$(GEN)
 HOSTCC  ?= gcc
 CSTD    := -std=c99 -Wall -Wextra -Werror -O2
 HOSTFP  := -mgeneral-regs-only
@@ -38,35 +46,35 @@ $(GEN)/press.c $(GEN)/press.h: $(DBC)
 	@mkdir -p $(GEN)
 	$(PYTHON) -m cantools generate_c_source --no-floating-point-numbers --node Controller $(DBC) -o $(GEN) >/dev/null
 
-$(BUILD)/host/%.o: %.c $(HDRS) $(GEN)/press.h
+$(BUILD)/host/%.o: $(IMPL)/%.c $(HDRS) $(GEN)/press.h
 	@mkdir -p $(@D)
-	$(HOSTCC) $(CSTD) $(HOSTFP) -fPIC -I$(GEN) -c $< -o $@
+	$(HOSTCC) $(CSTD) $(HOSTFP) -fPIC $(INC) -c $< -o $@
 $(BUILD)/host/press.o: $(GEN)/press.c
 	@mkdir -p $(@D)
 	$(HOSTCC) $(CSTD) -fPIC -c $< -o $@
 $(BUILD)/host/libfw.so: $(SRCS:%.c=$(BUILD)/host/%.o) $(BUILD)/host/press.o
 	$(HOSTCC) -shared -o $@ $^
-$(BUILD)/host/fw_run: fw_run.c $(SRCS:%.c=$(BUILD)/host/%.o) $(BUILD)/host/press.o
-	$(HOSTCC) $(CSTD) -g -I$(GEN) -o $@ $^
+$(BUILD)/host/fw_run: $(HERE)/fw_run.c $(SRCS:%.c=$(BUILD)/host/%.o) $(BUILD)/host/press.o
+	$(HOSTCC) $(CSTD) -g $(INC) -o $@ $^
 
-$(BUILD)/asan/%.o: %.c $(HDRS) $(GEN)/press.h
+$(BUILD)/asan/%.o: $(IMPL)/%.c $(HDRS) $(GEN)/press.h
 	@mkdir -p $(@D)
-	$(HOSTCC) $(CSTD) $(SAN) -fPIC -I$(GEN) -c $< -o $@
+	$(HOSTCC) $(CSTD) $(SAN) -fPIC $(INC) -c $< -o $@
 $(BUILD)/asan/press.o: $(GEN)/press.c
 	@mkdir -p $(@D)
 	$(HOSTCC) $(CSTD) $(SAN) -fPIC -c $< -o $@
 $(BUILD)/asan/libfw.so: $(SRCS:%.c=$(BUILD)/asan/%.o) $(BUILD)/asan/press.o
 	$(HOSTCC) $(SAN) -shared -o $@ $^
 
-$(BUILD)/arm/%.o: %.c $(HDRS) $(GEN)/press.h
+$(BUILD)/arm/%.o: $(IMPL)/%.c $(HDRS) $(GEN)/press.h
 	@mkdir -p $(@D)
-	$(ARMCC) $(ARMFLAGS) -I$(GEN) -c $< -o $@
+	$(ARMCC) $(ARMFLAGS) $(INC) -c $< -o $@
 $(BUILD)/arm/press.o: $(GEN)/press.c
 	@mkdir -p $(@D)
 	$(ARMCC) $(ARMFLAGS) -c $< -o $@
-$(BUILD)/arm/fw_run.o: fw_run.c $(HDRS) $(GEN)/press.h
+$(BUILD)/arm/fw_run.o: $(HERE)/fw_run.c $(HDRS) $(GEN)/press.h
 	@mkdir -p $(@D)
-	$(ARMCC) $(ARMFLAGS) -DFW_TARGET -I$(GEN) -c $< -o $@
+	$(ARMCC) $(ARMFLAGS) -DFW_TARGET $(INC) -c $< -o $@
 $(BUILD)/arm/startup.o: pil/startup.c
 	@mkdir -p $(@D)
 	$(ARMCC) $(ARMFLAGS) -c $< -o $@

@@ -12,7 +12,7 @@ import yaml
 from bus.inject import Rule
 from core.units import crank_angle_rad, crank_delta
 
-from ..bench import BenchSpec, run_bench, setup
+from ..bench import FIRMWARE_IMPL, BenchSpec, run_bench, setup
 from .common import Result, _cu, period_us
 
 
@@ -26,7 +26,8 @@ def _process_run(name: str, seed: int, cycles: float, plans: dict, deadline_ms: 
         p.write_text(yaml.safe_dump({"seed": seed, "rules": rules}, sort_keys=False))
         paths[node] = p
     spec = RunSpec(name=name, runs_dir=tmp, cycles=cycles, progress=False, plots=False, deadline_ms=deadline_ms,
-                   inject_firmware=paths.get("firmware"), inject_plant=paths.get("plant"), inject_seed=seed)
+                   inject_firmware=paths.get("firmware"), inject_plant=paths.get("plant"), inject_seed=seed,
+                   impl=FIRMWARE_IMPL.get())
     run_dir, s = execute(spec, log=lambda *_: None)
     return run_dir, s
 

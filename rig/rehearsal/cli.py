@@ -26,6 +26,8 @@ def register(sub) -> None:
     p.add_argument("--name", default=None, help="run directory name (default: scenario name + timestamp)")
     p.add_argument("--junit", default=None, help="JUnit XML report path (default: RUN_DIR/report.xml)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument("--impl", choices=("python", "c"), default="python",
+                   help="the emulated controller's ISR: Python or its C port (default %(default)s)")
     p.add_argument("--check", action="store_true", help="only validate the scenario file and exit")
     p.add_argument("-i", "--interface", default=None, help="python-can interface (default: start a loopback hub)")
     p.add_argument("-c", "--channel", default=None, help="python-can channel")
@@ -45,6 +47,7 @@ def cmd_rehearse(args) -> int:
         raise ConfigError("--external-timeout", "", f"{args.external_timeout} is out of range (allowed 0.1 .. 3600 s)")
     opts = Options(runs_dir=Path(args.runs_dir), name=args.name, external=args.external, bus_args=bus_args,
                    mode=args.mode, external_timeout_s=args.external_timeout, mirror=bus_args_from(args),
-                   plots=not args.no_plots, junit=Path(args.junit) if args.junit else None)
+                   plots=not args.no_plots, junit=Path(args.junit) if args.junit else None,
+                   impl=args.impl)
     _, summary = rehearse(sc, opts, log=lambda s: print(s, flush=True))
     return 0 if summary["rehearsal"]["passed"] else 1

@@ -56,6 +56,7 @@ class Options:
     junit: Path | None = None             # default: run_dir/report.xml
     image_dir: Path = REPO_ROOT / "out" / "plan"
     deadline_ms: float = 1000.0
+    impl: str = "python"                  # the emulated controller's ISR: python or c (firmware/c)
 
 
 @dataclass
@@ -166,7 +167,7 @@ class Rehearsal:
 
     def _firmware_argv(self) -> list[str]:
         return press_argv("firmware", "--config", str(self.controller_file), "--image", str(self.image_path),
-                          "--out", str(self.run_dir / "firmware"),
+                          "--out", str(self.run_dir / "firmware"), "--impl", self.opts.impl,
                           *(["--lockstep"] if self.mode == "lockstep" else []), *self.bus_args,
                           *self._inject_args("firmware"))
 

@@ -24,6 +24,7 @@ from pathlib import Path
 import pytest
 
 from bus.dbc import load_database
+from firmware import c_isr
 
 ROOT = Path(__file__).resolve().parents[2]
 CYCLES = "0.4"
@@ -70,7 +71,6 @@ def _views(frames):
 
 @pytest.fixture(scope="module")
 def logs(tmp_path_factory):
-    from firmware import c_isr
     c_isr.build("host")
     tmp = tmp_path_factory.mktemp("c_run")
     return {"python": _run(tmp, "py", "python"), "c": _run(tmp, "c", "c"), "python2": _run(tmp, "py2", "python"),
