@@ -1,4 +1,4 @@
-/* fw_run.c -- the vector runner: replays an event file (firmware/c_vectors.py
+/* fw_run.c -- the vector runner: replays an event file (firmware/sil.py
  * writes it from a run of the Python firmware) through the C controller and
  * writes every output, for the host (SIL, callgrind) and the Cortex-M4
  * target under QEMU (PIL, files over semihosting).
