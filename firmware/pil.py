@@ -208,17 +208,19 @@ def _symbol_size(name: str) -> int:
     raise SystemExit(f"symbol {name} not in {ELF}")
 
 
-def stack() -> dict:
+def stack(obj_dir: Path = ARM) -> dict:
     """Deepest stack use from the -fcallgraph-info=su graphs (sum of the
     frames along the deepest path from each entry point)."""
     frames: dict[str, int] = {}
     edges: dict[str, set[str]] = {}
-    for ci in ARM.glob("*.ci"):
+    for ci in obj_dir.glob("*.ci"):
         for line in ci.read_text().splitlines():
             m = re.match(r'node: \{ title: "([^"]+)" label: "([^"]*)"', line)
             if m:
                 b = re.search(r"(\d+) bytes \((static|dynamic[^)]*)\)", m.group(2))
                 if b:
+                    if b.group(2) == "dynamic":          # alloca / VLA without a bound
+                        raise SystemExit(f"{m.group(1)}: unbounded dynamic stack frame")
                     frames[m.group(1)] = int(b.group(1))
                 continue
             m = re.match(r'edge: \{ sourcename: "([^"]+)" targetname: "([^"]+)"', line)
