@@ -16,6 +16,10 @@ module is the part they share:
 * ``signal_hooks({signum: fn(name)})``: a context manager that installs the
   handlers (main thread only; elsewhere the caller handles signals and the
   hooks are skipped) and restores the previous ones on exit.
+* ``NodeBase``: the state and the two helpers every node has: ``bus``,
+  ``meta``, ``rx`` / ``tx`` counts per message name, ``ignored``,
+  ``stop_requested``, ``closed``; ``_send(packer, data)`` (a standard frame,
+  counted) and ``_count(table, name)``.
 * ``run_node(node, loop, hooks)``: SIGINT/SIGTERM call ``node.request_stop(
   name)``, the extra hooks (SIGUSR1, SIGUSR2, ...) their own function; the
   loop runs, and whatever happens (return, exception, signal) ``node.close()``
@@ -35,6 +39,7 @@ from array import array
 from pathlib import Path
 from typing import Any, Callable, Iterator, Mapping
 
+import can
 import numpy as np
 
 
@@ -127,6 +132,34 @@ class TimingLog:
 
     def save(self, path: str | Path, **extra: Any) -> Path:
         return atomic_savez(path, **self.arrays(), **extra)
+
+
+# -- the node's common state ------------------------------------------------------------
+
+class NodeBase:
+    """Common state and helpers of a CAN node (see the module docstring)."""
+
+    def __init__(self, bus: can.BusABC, meta: dict | None = None) -> None:
+        self.bus = bus
+        self.meta: dict[str, Any] = dict(meta or {})
+        self.rx: dict[str, int] = {}
+        self.tx: dict[str, int] = {}
+        self.ignored = 0
+        self.stop_requested = False
+        self.closed = False
+
+    @staticmethod
+    def _count(table: dict, name: str) -> None:
+        table[name] = table.get(name, 0) + 1
+
+    def _send(self, packer, data: bytes) -> None:
+        self.bus.send(can.Message(arbitration_id=packer.frame_id, is_extended_id=False, data=data))
+        self._count(self.tx, packer.name)
+
+    def request_stop(self, why: str) -> None:
+        """End the node's run loop at its next turn (SIGINT/SIGTERM, or a caller)."""
+        self.stop_requested = True
+        self.meta["stopped_by"] = why
 
 
 # -- signals and the end ----------------------------------------------------------------

@@ -75,7 +75,7 @@ import can
 import numpy as np
 
 from bus import e2e
-from bus.node_runner import TimingLog, atomic_savez, atomic_write_json, monotonic_us, run_node
+from bus.node_runner import NodeBase, TimingLog, atomic_savez, atomic_write_json, monotonic_us, run_node
 from bus.wiring import Wiring
 
 from . import faults as F
@@ -118,7 +118,7 @@ class _Stats:
             self.worst = v
 
 
-class FirmwareNode:
+class FirmwareNode(NodeBase):
     """The controller node around an Isr (see the module docstring)."""
 
     def __init__(self, bus: can.BusABC, image, params: ControllerParams, db, *, lockstep: bool = False,
@@ -126,7 +126,7 @@ class FirmwareNode:
                  image_error: str | None = None, meta: dict | None = None,
                  clock_us: Callable[[], int] | None = None, perf_ns: Callable[[], int] = time.perf_counter_ns,
                  wall_s: Callable[[], float] = time.time) -> None:
-        self.bus = bus
+        super().__init__(bus, meta)
         self.db = db
         w = self.wiring = Wiring(db)
         self.codec = w.codec
@@ -135,7 +135,6 @@ class FirmwareNode:
         self.image_error = image_error
         self.lockstep = lockstep
         self.measure = (not lockstep) if measure is None else measure
-        self.meta = dict(meta or {})
         self.isr: Isr = make_controller(image, params, sensor_ports(db, self.codec,
                                                                     max_delta_counter=params.e2e_max_delta))
         self.sup = self.isr.sup
@@ -199,15 +198,10 @@ class FirmwareNode:
         self.stamp_fallbacks = 0    # ticks whose latency was measured from the pick-up (no usable stamp)
         # per tick: receive stamp, pick-up and send (wall s), ISR time (ns)
         self.timing = TimingLog(TIMING_LIMIT, rx_s="d", pick_s="d", tx_s="d", isr_ns="q") if self.measure else None
-        self.rx: dict[str, int] = {}
-        self.tx: dict[str, int] = {}
-        self.ignored = 0
         self.operator_rejected_e2e = 0
         self.servo_status_rejected_e2e = 0
         self.plant_nmt: int | None = None
         self.servo_fault_codes: set[int] = set()
-        self.stop_requested = False
-        self.closed = False
         # telemetry on disk
         self.out_dir = Path(out_dir) if out_dir else None
         self._bin = None
@@ -234,9 +228,6 @@ class FirmwareNode:
             self._count(self.rejected_dlc, want[0])
             return
         fn(msg, now_us)
-
-    def _count(self, table: dict, name: str) -> None:
-        table[name] = table.get(name, 0) + 1
 
     def _on_sensor(self, msg: can.Message, now_us: int | None) -> None:
         perf_ns = self._perf_ns
@@ -421,10 +412,6 @@ class FirmwareNode:
             nxt = wrap32(now + period)
         return nxt
 
-    def _send(self, packer, data: bytes) -> None:
-        self.bus.send(can.Message(arbitration_id=packer.frame_id, is_extended_id=False, data=data))
-        self._count(self.tx, packer.name)
-
     @property
     def crank_stop_request(self) -> int:
         """1 in FAULT with a fault of ``supervisor.crank_stop_faults`` latched:
@@ -469,11 +456,6 @@ class FirmwareNode:
             n += 1
         self.timers(self.now_us() if now_us is None else now_us)
         return n
-
-    def request_stop(self, why: str) -> None:
-        """End ``run()`` at its next turn (SIGINT/SIGTERM, or a caller)."""
-        self.stop_requested = True
-        self.meta["stopped_by"] = why
 
     def run(self, duration_s: float | None = None, max_ticks: int | None = None,
             hooks: Mapping[int, Callable[[str], None]] | None = None) -> int:

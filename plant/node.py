@@ -72,7 +72,7 @@ import can
 import numpy as np
 
 from bus import e2e
-from bus.node_runner import TimingLog, atomic_write_json, run_node, wrap32
+from bus.node_runner import NodeBase, TimingLog, atomic_write_json, run_node, wrap32
 from bus.wiring import Wiring
 
 from .amplifier import ENABLED, FAULT_COMMAND_REJECTED, QUICK_STOP
@@ -94,7 +94,7 @@ def _sat(v: int, lo: int, hi: int) -> int:
     return lo if v < lo else hi if v > hi else v
 
 
-class PlantNode:
+class PlantNode(NodeBase):
     """The Plant and Amplifier nodes around a PressPlant (see the module docstring)."""
 
     def __init__(self, bus: can.BusABC, plant: PressPlant, db, *, mode: str = LOCKSTEP,
@@ -103,12 +103,12 @@ class PlantNode:
                  clock: Callable[[], float] = time.monotonic, wall_s: Callable[[], float] = time.time) -> None:
         if mode not in (LOCKSTEP, REALTIME):
             raise ValueError(f"mode {mode!r} (allowed: {LOCKSTEP}, {REALTIME})")
-        self.bus, self.plant, self.db, self.mode = bus, plant, db, mode
+        super().__init__(bus, meta)
+        self.plant, self.db, self.mode = plant, db, mode
         self.lockstep = mode == LOCKSTEP
         self.deadline_s = deadline_s
         self.max_pulses = None if cycles is None else int(round(cycles * plant.N))
         self.out_dir = Path(out_dir) if out_dir else None
-        self.meta = dict(meta or {})
         self.clock = clock
         w = self.wiring = Wiring(db)
         self.codec = w.codec
@@ -138,8 +138,6 @@ class PlantNode:
         # state of the exchange
         self.started = False
         self.done = False
-        self.closed = False
-        self.stop_requested = False
         self.finish_requested = False   # SIGUSR1 (run): end the cycles now
         self._answered = False          # the published pulse got its command
         self._row_cmd = CMD_NONE
@@ -160,9 +158,6 @@ class PlantNode:
         self._conflict_mask = (1 << plant.amp.p.conflict_window) - 1
         self._last_taken = b""          # bytes of the last command that passed E2E
         self.rejected = {s.name: 0 for s in e2e.E2EStatus if s > e2e.E2EStatus.OK_SOME_LOST}
-        self.rx: dict[str, int] = {}
-        self.tx: dict[str, int] = {}
-        self.ignored = 0
         self.wall_start = None
         self.wall_end = None
         # flywheel statistics over the run
@@ -180,9 +175,6 @@ class PlantNode:
     def rejected_total(self) -> int:
         return sum(self.rejected.values()) + self.stale + self.rejected_range
 
-    def _count(self, table: dict, name: str) -> None:
-        table[name] = table.get(name, 0) + 1
-
     # -- sending ----------------------------------------------------------------
     def _publish(self) -> None:
         rd = self.plant.reading
@@ -197,10 +189,6 @@ class PlantNode:
         if not self.lockstep:
             self.timing.append(rd.crank_count, self._t0_wall + self.plant.t, self._wait_since, math.nan, math.nan)
         self._count(self.tx, "SensorFrame")
-
-    def _send(self, packer, data: bytes) -> None:
-        self.bus.send(can.Message(arbitration_id=packer.frame_id, is_extended_id=False, data=data))
-        self._count(self.tx, packer.name)
 
     def _send_status(self) -> None:
         p, a = self.plant, self.plant.amp
