@@ -97,7 +97,7 @@ STEPS: dict[str, Map] = {
     "inject": Map(fields={
         **_COMMON,
         "node": Str(choices=("firmware", "plant")),
-        "plan": Str(doc="injection plan (bus/inject.py), relative to the scenario file"),
+        "plan": Str(doc="injection plan (bus/inject/), relative to the scenario file"),
         "timeout_s": _timeout(10.0),
     }, doc="switch on the fault-injection plan of an emulated node"),
     "wait_crank_stop": Map(fields={
@@ -219,9 +219,6 @@ class RehearsalScenario:
             if s.name == name:
                 return s
         return None
-
-    def run_cycles(self) -> int:
-        return sum(s.options["cycles"] for s in self.steps if s.kind == "run")
 
 
 # -- line-aware YAML ------------------------------------------------------------
