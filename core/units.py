@@ -11,12 +11,16 @@ function                    contract
                             (units per motor revolution, ballscrew lead)
 ``mm_to_cu(mm, upr, lead)`` ``round(mm * upr / lead_mm)``, half to even
 ``cu_to_mm(cu, upr, lead)`` ``cu * lead_mm / upr`` (float)
-``counts_to_mm(c, res)``    linear-encoder counts -> mm: ``c * res_mm``
-``mm_to_counts(mm, res)``   ``round(mm / res_mm)``
+``count_from_mm(y,z,res)``  linear-encoder count of punch height y (the plant's
+                            encoder rule): ``floor((y - zero_mm) / res_mm + 0.5)``,
+                            round half up, int
+``counts_from_mm(y,z,res)`` the same rule over an array, int64
+``mm_from_counts(c,z,res)`` ``zero_mm + c * res_mm``
 ``crank_angle_rad(k, n)``   crank count -> angle, ``2 pi k / n`` (k need not be
                             reduced)
-``crank_angle_deg(k, n)``   ``360 k / n``
-``crank_count(deg, n)``     angle in degrees -> nearest count, ``round(n deg/360)``
+``crank_angle_deg(k, n)``   ``k (360 / n)``
+``crank_count(deg, n)``     angle in degrees -> nearest count, ``round(deg/360 n)``
+                            (not reduced mod n)
 ``crank_delta(a, b, n)``    ``(a - b) mod n`` in ``0 .. n-1``: pulses from count b
                             forward to count a
 ``pulse_period_us(mrpm,n)`` nominal crank-pulse period at ``mrpm`` 1/1000 r/min,
@@ -30,7 +34,9 @@ from __future__ import annotations
 
 import math
 
-__all__ = ["INT32_MIN", "INT32_MAX", "cu_per_mm", "mm_to_cu", "cu_to_mm", "counts_to_mm", "mm_to_counts",
+import numpy as np
+
+__all__ = ["INT32_MIN", "INT32_MAX", "cu_per_mm", "mm_to_cu", "cu_to_mm", "count_from_mm", "counts_from_mm", "mm_from_counts",
            "crank_angle_rad", "crank_angle_deg", "crank_count", "crank_delta", "pulse_period_us", "wrap32", "sat32"]
 
 INT32_MIN, INT32_MAX = -(1 << 31), (1 << 31) - 1
@@ -48,12 +54,16 @@ def cu_to_mm(cu: float, units_per_motor_rev: float, lead_mm: float) -> float:
     return cu * lead_mm / units_per_motor_rev
 
 
-def counts_to_mm(counts, resolution_mm: float):
-    return counts * resolution_mm
+def count_from_mm(y_mm: float, zero_mm: float, resolution_mm: float) -> int:
+    return math.floor((y_mm - zero_mm) / resolution_mm + 0.5)
 
 
-def mm_to_counts(mm: float, resolution_mm: float) -> int:
-    return int(round(mm / resolution_mm))
+def counts_from_mm(y_mm, zero_mm: float, resolution_mm: float) -> np.ndarray:
+    return np.floor((np.asarray(y_mm, float) - zero_mm) / resolution_mm + 0.5).astype(np.int64)
+
+
+def mm_from_counts(counts, zero_mm: float, resolution_mm: float):
+    return zero_mm + counts * resolution_mm
 
 
 def crank_angle_rad(k, n: int):
@@ -61,11 +71,11 @@ def crank_angle_rad(k, n: int):
 
 
 def crank_angle_deg(k, n: int):
-    return k * 360.0 / n
+    return k * (360.0 / n)
 
 
 def crank_count(deg: float, n: int) -> int:
-    return int(round(n * deg / 360.0))
+    return int(round(deg / 360.0 * n))
 
 
 def crank_delta(a: int, b: int, n: int) -> int:

@@ -77,6 +77,7 @@ import numpy as np
 from bus import e2e
 from bus.node_runner import NodeBase, TimingLog, atomic_savez, atomic_write_json, monotonic_us, run_node
 from bus.wiring import Wiring
+from core.units import pulse_period_us
 
 from . import faults as F
 from . import telemetry as T
@@ -98,7 +99,7 @@ def nominal_period_us(image) -> int:
     """Crank-pulse period at the image's planned speed, µs (integer)."""
     if image is None or image.crank_speed_mrpm <= 0:
         return 300
-    return max(1, (60_000_000 * 1000) // (image.crank_speed_mrpm * image.n))
+    return pulse_period_us(image.crank_speed_mrpm, image.n)
 
 
 class _Stats:

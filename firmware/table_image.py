@@ -58,6 +58,8 @@ from pathlib import Path
 
 import numpy as np
 
+from core.units import cu_per_mm
+
 MAGIC = b"HPTI"
 FORMAT_VERSION = 1
 HEADER_SIZE = 128
@@ -166,7 +168,7 @@ class TableImage:
         """Header fields that disagree with a machine file (empty: it fits)."""
         import math
         sc = machine.servo_command
-        units_per_mm = sc.units_per_motor_rev / machine.ballscrew.lead_mm
+        units_per_mm = cu_per_mm(sc.units_per_motor_rev, machine.ballscrew.lead_mm)
         want = {
             "n (crank_encoder.pulses_per_rev)": (self.n, machine.crank_encoder.pulses_per_rev),
             "index_offset_pulses (crank_encoder.index_offset_pulses)":

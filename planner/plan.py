@@ -32,17 +32,12 @@ from scipy.interpolate import CubicSpline
 from firmware.table_image import TableImage
 from plant.mechanism import Mechanism, nominal_mechanism
 from core.config import file_sha256
+from core.units import counts_from_mm, crank_count, cu_per_mm
 
 from .criterion import BoxResult, Revision, criterion_box, revise
 from .punch import PunchPath
 from .servo import RAD, SliderTrajectory, timing
 from .torque import forming_force_n, servo_torque
-
-
-def counts_from_mm(y_mm, zero_mm: float, mm_per_count: float) -> np.ndarray:
-    """Linear-encoder count of punch height y: round half up of
-    (y - zero) / resolution (the same rule as the plant's encoder)."""
-    return np.floor((np.asarray(y_mm, float) - zero_mm) / mm_per_count + 0.5).astype(np.int64)
 
 
 @dataclass
@@ -93,7 +88,7 @@ class Plan:
         m = self.machine
         le = m.linear_encoder
         lead = m.servo_command.lead_pulses
-        units_per_mm = m.servo_command.units_per_motor_rev / m.ballscrew.lead_mm
+        units_per_mm = cu_per_mm(m.servo_command.units_per_motor_rev, m.ballscrew.lead_mm)
         r = counts_from_mm(self.y_ref_pulse, le.zero_position_mm, le.mm_per_count)
         uc = np.round(np.roll(self.s_pulse, -lead) * units_per_mm).astype(np.int64)
         g = np.round(np.roll(1.0 / self.dy_ds_pulse, -lead) * le.mm_per_count * units_per_mm * 65536.0)
@@ -102,9 +97,9 @@ class Plan:
     def image(self, profile_path, machine_path) -> TableImage:
         m = self.machine
         r, uc, g = self.table_arrays()
-        units_per_mm = m.servo_command.units_per_motor_rev / m.ballscrew.lead_mm
+        units_per_mm = cu_per_mm(m.servo_command.units_per_motor_rev, m.ballscrew.lead_mm)
         n = m.crank_encoder.pulses_per_rev
-        pulse = lambda deg: int(round(deg / 360.0 * n)) % n  # noqa: E731
+        pulse = lambda deg: crank_count(deg, n) % n  # noqa: E731
         (d0, d1, _), = self.punch.dwell_ranges()[:1] or [(0.0, 0.0, 0.0)]
         return TableImage(
             n=n,

@@ -51,6 +51,8 @@ import math
 from collections import deque
 from dataclasses import dataclass
 
+from core.units import cu_per_mm
+
 DISABLED, ENABLED, QUICK_STOP = 0, 1, 2
 
 # ServoStatus.FaultCode values (config/press.dbc, VAL_ 386 FaultCode)
@@ -66,7 +68,7 @@ MAX_RAMP_S = 0.010
 
 def _units_per_mm(machine) -> float:
     """Servo command units per mm of slider (planner/plan.py's conversion)."""
-    return machine.servo_command.units_per_motor_rev / machine.ballscrew.lead_mm
+    return cu_per_mm(machine.servo_command.units_per_motor_rev, machine.ballscrew.lead_mm)
 
 
 @dataclass(frozen=True)

@@ -50,6 +50,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from core.units import crank_angle_deg
+
 ENGAGED, RESPONDING, BRAKING, STOPPED = 0, 1, 2, 3
 STATE_NAMES = ("engaged", "responding", "braking", "stopped")
 
@@ -136,5 +138,5 @@ class ClutchBrake:
             turned = self.stopped_pulse - self.requested_pulse + self.stop_fraction
             s.update(stopped_at_s=self.stopped_at_s, stopped_pulse=self.stopped_pulse,
                      stopping_time_ms=(self.stopped_at_s - self.requested_at_s) * 1e3,
-                     stopping_angle_deg=turned * 360.0 / pulses_per_rev)
+                     stopping_angle_deg=crank_angle_deg(turned, pulses_per_rev))
         return s

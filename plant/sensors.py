@@ -30,10 +30,11 @@ depends only on the seed and the number of readings.
 
 from __future__ import annotations
 
-import math
 from typing import NamedTuple
 
 import numpy as np
+
+from core.units import count_from_mm
 
 REV_COUNTER_MODULO = 4096
 _NOISE_BLOCK = 4096
@@ -86,4 +87,4 @@ class LinearEncoder:
     def count(self, y_mm: float) -> int:
         if self.noise_rms > 0.0:
             y_mm += self._noise()
-        return math.floor((y_mm - self.zero) / self.res + 0.5)
+        return count_from_mm(y_mm, self.zero, self.res)

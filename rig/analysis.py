@@ -22,6 +22,7 @@ import numpy as np
 
 from bus.busload import analyse_database
 from bus.dbc import load_database
+from core.units import mm_from_counts
 from firmware import telemetry as T
 from firmware.summary import FirmwareSummary
 from firmware.table_image import TableImage
@@ -135,7 +136,7 @@ def analyse(run_dir: Path, plan) -> dict:
         # Truth against the reference, per cycle, in counts of 0.02 mm.
         if img is not None:
             kk = trace["k"].astype(np.int64)
-            ref_mm = np.array(img.ref, dtype=float)[kk] * le.mm_per_count + le.zero_position_mm
+            ref_mm = mm_from_counts(np.array(img.ref, dtype=float)[kk], le.zero_position_mm, le.mm_per_count)
             err = (ref_mm - trace["punch_y_mm"]) / le.mm_per_count
             cyc = cycles_of(kk)
             dw = (kk >= img.dwell_start_k) & (kk <= img.dwell_end_k)

@@ -51,7 +51,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 import uuid
 from dataclasses import dataclass, field
 from typing import Any, Callable
@@ -62,6 +61,7 @@ import numpy as np
 from bus.dbc import load_database
 from bus.inject import FaultyBus, InjectPlan, Rule
 from core.config import DEFAULT_MACHINE, DEFAULT_PROFILE, load_machine
+from core.units import crank_angle_rad, mm_from_counts
 from firmware import faults as F
 from firmware.config import load_params
 from firmware.node import FirmwareNode
@@ -357,7 +357,7 @@ def invariant(b: Bench, trace: dict) -> dict:
     if safe and len(s):
         rpm = abs(b.plant.servo_speed_rpm)
         s_end = float(b.plant.slider_mm)
-        th = np.arange(0, m.crank_encoder.pulses_per_rev, 5) * (2 * math.pi / m.crank_encoder.pulses_per_rev)
+        th = crank_angle_rad(np.arange(0, m.crank_encoder.pulses_per_rev, 5), m.crank_encoder.pulses_per_rev)
         y_next = float(b.mech.forward(th, np.full(len(th), s_end)).min())
         stopped = b.plant.crank_stopped
         out.update(rest={"slider_mm": s_end, "servo_rpm": rpm, "at_rest": rpm < REST_RPM,
@@ -420,6 +420,6 @@ def _truth_passages(image, trace, machine, n_dwell) -> list[float]:
     for g in np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1):
         if not _whole(tk[g], image.dwell_start_k, image.dwell_end_k):
             continue
-        err = (ref[tk[g]] * le.mm_per_count + le.zero_position_mm - trace["punch_y_mm"][g]) / le.mm_per_count
+        err = (mm_from_counts(ref[tk[g]], le.zero_position_mm, le.mm_per_count) - trace["punch_y_mm"][g]) / le.mm_per_count
         out.append(float(np.abs(err).max()))
     return out

@@ -19,6 +19,7 @@ import time
 
 import numpy as np
 
+from core.units import crank_angle_deg
 from firmware.faults import NAMES, decode
 
 from .. import junit
@@ -128,7 +129,7 @@ def _x_crank_stop(e, o, rh, ev, analysis, cycles, by_name, period_s):
     if stood is None or stood.status != junit.PASSED:
         return False, "the crank was not seen to stand (wait_crank_stop did not pass)"
     pulses = int((ev.sensor_pos >= r.pos_action).sum())
-    deg = pulses * 360.0 / rh.image.n
+    deg = crank_angle_deg(pulses, rh.image.n)
     ok = deg <= o["within_deg"]
     cb = (analysis.get("plant") or {}).get("clutch_brake") or {} if "plant" in rh.emulates else {}
     by = f"; the plant's clutch-brake, asked by {', '.join(cb['requests'])}" if cb.get("requests") else ""

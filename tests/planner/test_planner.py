@@ -10,7 +10,8 @@ from scipy.interpolate import CubicSpline
 
 from firmware.table_image import FORMAT_VERSION, ImageError, TableImage
 from planner.criterion import RevisionError, criterion_box, revise
-from planner.plan import counts_from_mm, plan
+from core.units import counts_from_mm
+from planner.plan import plan
 from planner.punch import PunchPath
 from planner.servo import RAD, timing
 from planner.spline import CubicHermiteSpline, EndCondition
