@@ -31,6 +31,10 @@ import time
 import uuid
 from pathlib import Path
 
+import can
+
+from benchmarks.bench_hub import _Server, round_trip
+
 REPO = Path(__file__).resolve().parent.parent
 WARMUP = 200
 
@@ -51,8 +55,6 @@ def _child(*args: str) -> subprocess.Popen:
 
 
 def ipc_round_trip(n: int) -> list[float]:
-    import can
-
     channel = f"bench-{uuid.uuid4().hex[:10]}"
     echo = _child("echo", channel, str(n + WARMUP))
     bus = can.Bus(interface="press_ipc", channel=channel)
@@ -108,8 +110,6 @@ def dgram_round_trip(n: int) -> list[float]:
 
 
 def hub_round_trip(n: int) -> list[float]:
-    from benchmarks.bench_hub import _Server, round_trip
-
     srv = _Server("press hub")
     try:
         return round_trip(srv.port, n)
@@ -167,7 +167,6 @@ def _main(argv=None) -> int:
             s.close()
             os.unlink(args.path)
         return 0
-    import can
 
     with can.Bus(interface="press_ipc", channel=args.channel) as bus:
         print(json.dumps({"ready": True}), flush=True)

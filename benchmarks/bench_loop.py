@@ -32,6 +32,10 @@ import time
 from pathlib import Path
 
 import numpy as np
+import can
+
+from rig.run import RunSpec, execute
+from bus.transport import open_bus
 
 REPO = Path(__file__).resolve().parent.parent
 REAL_TIME_PULSES_S = 10000 * 20.0 / 60.0
@@ -78,7 +82,6 @@ def floor_rate(n: int, interface: str = "socketcand") -> float:
 
 def lockstep_rate(cycles: float, interface: str = "socketcand") -> tuple[float, dict]:
     """Pulses per second of the cross-process lockstep loop (steady part)."""
-    from rig.run import RunSpec, execute
 
     with tempfile.TemporaryDirectory(prefix="bench-loop-") as tmp:
         spec = RunSpec(name="loop", runs_dir=Path(tmp), mode="lockstep", cycles=cycles, plots=False, progress=False,
@@ -124,10 +127,6 @@ def run(quick: bool = False) -> list[dict]:
 # -- the two ends of the ping-pong (run as processes) ------------------------------
 
 def _main(argv=None) -> int:
-    import can
-
-    from bus.transport import open_bus
-
     ap = argparse.ArgumentParser(prog="python -m benchmarks.bench_loop")
     ap.add_argument("role", choices=("ping", "pong"))
     ap.add_argument("--port", type=int, required=True)

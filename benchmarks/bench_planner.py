@@ -22,6 +22,10 @@ import time
 import numpy as np
 from scipy.interpolate import CubicSpline
 
+from planner.plan import plan
+from planner.spline import CubicHermiteSpline, EndCondition
+from core.config import load_machine, load_profile
+
 
 def _median_ms(fn, repeats: int) -> float:
     ts = []
@@ -33,10 +37,6 @@ def _median_ms(fn, repeats: int) -> float:
 
 
 def run(quick: bool = False) -> list[dict]:
-    from planner.plan import plan
-    from planner.spline import CubicHermiteSpline, EndCondition
-    from core.config import load_machine, load_profile
-
     machine, profile = load_machine(), load_profile()
     reps = 5 if quick else 30
     plan(machine, profile)                                   # warm caches and imports

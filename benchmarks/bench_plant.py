@@ -18,13 +18,23 @@ from __future__ import annotations
 
 import time
 import uuid
+import dataclasses
+
+import can
+
+from planner.plan import plan
+from core.config import load_machine, load_profile, DEFAULT_MACHINE, DEFAULT_PROFILE
+from plant.press import PressPlant
+from bus.dbc import load_database
+from firmware.config import DEFAULT_CONTROLLER, build_params, load_controller
+from firmware.node import FirmwareNode
+from plant.node import PlantNode
+from bus.inproc import InProcBus
 
 REAL_TIME_PULSES_S = 10000 * 20.0 / 60.0
 
 
 def _tables():
-    from planner.plan import plan
-    from core.config import load_machine, load_profile
     m = load_machine()
     p = plan(m, load_profile())
     _, uc, _ = p.table_arrays()
@@ -32,7 +42,6 @@ def _tables():
 
 
 def _plant_rate(machine, uc, pulses: int, fast: bool) -> float:
-    from plant.press import PressPlant
     # start at 150 deg so the measured stretch includes the forming stroke
     p0 = 150 * 10000 // 360
     k0 = (p0 - machine.crank_encoder.index_offset_pulses) % 10000
@@ -47,24 +56,12 @@ def _plant_rate(machine, uc, pulses: int, fast: bool) -> float:
 
 
 def _lockstep_rate(machine, plan_, pulses: int, transport: str = "virtual") -> tuple[float, dict]:
-    import dataclasses
-
-    import can
-
-    from bus.dbc import load_database
-    from firmware.config import DEFAULT_CONTROLLER, build_params, load_controller
-    from firmware.node import FirmwareNode
-    from plant.node import PlantNode
-    from plant.press import PressPlant
-    from core.config import DEFAULT_MACHINE, DEFAULT_PROFILE
-
     img = plan_.image(DEFAULT_PROFILE, DEFAULT_MACHINE)
     params = dataclasses.replace(build_params(load_controller(DEFAULT_CONTROLLER), source=str(DEFAULT_CONTROLLER)),
                                  auto_start=True)
     db = load_database()
     ch = f"bench-plant-{uuid.uuid4().hex}"
     if transport == "inproc":
-        from bus.inproc import InProcBus
         b1, b2 = InProcBus(ch), InProcBus(ch)
     else:
         b1, b2 = can.Bus(interface="virtual", channel=ch), can.Bus(interface="virtual", channel=ch)

@@ -23,11 +23,18 @@ import signal
 import sys
 import threading
 from pathlib import Path
+import json
 
 from core.schema import ConfigError
+from core import rtsetup
+from core.config import DEFAULT_MACHINE, load_machine
 
 from .config import DEFAULT_BUS_CONFIG, load_bus_config
 from .transport import add_bus_arguments, bus_from_args
+from .hub import Hub
+from .busload import BusloadError, check_loop_deadlines, divider_table, format_analysis, format_divider_table
+from .dbc import load_database
+from .recorder import default_log_path, record, stop_signals, decode_log
 
 
 def _pick(option, configured):
@@ -52,8 +59,6 @@ def _log_to_stderr(name: str, level: int) -> None:
 # -- press hub ---------------------------------------------------------------
 
 def _cmd_hub(args: argparse.Namespace) -> int:
-    from .hub import Hub
-
     cfg = _cfg(args).hub
     host = _pick(args.host, cfg.host)
     port = _pick(args.port, cfg.port)
@@ -74,7 +79,6 @@ def _cmd_hub(args: argparse.Namespace) -> int:
         else:
             print(f"press hub: error: cannot listen on {host}:{port}: {exc.strerror or exc}", file=sys.stderr)
         return 2
-    from core import rtsetup
     setup = rtsetup.apply_from_args(args)   # before the loop thread starts: it inherits affinity and policy
     if setup:
         print(f"press hub: timing set-up {setup}", file=sys.stderr, flush=True)
@@ -102,8 +106,6 @@ def _cmd_hub(args: argparse.Namespace) -> int:
     st = hub.stats()
     print(f"press hub: stopped; {st.summary()}", file=sys.stderr, flush=True)
     if args.stats_json:
-        import json
-
         doc = {"frames_in": st.frames_in, "frames_out": st.frames_out, "dropped": st.dropped,
                "clients_total": st.clients_total, "bitrate": args.bitrate, "wire": hub.wire_stats()}
         Path(args.stats_json).write_text(json.dumps(doc, indent=2) + "\n")
@@ -130,17 +132,12 @@ def _int_list(text: str) -> list[int]:
 
 
 def _cmd_busload(args: argparse.Namespace) -> int:
-    from .busload import BusloadError, check_loop_deadlines, divider_table, format_analysis, format_divider_table
-    from .dbc import load_database
-
     cfg = _cfg(args)
     b = cfg.busload
     db = load_database(args.dbc or cfg.dbc)
     if args.pulses_per_rev is not None:
         ppr = args.pulses_per_rev
     else:
-        from core.config import DEFAULT_MACHINE, load_machine
-
         ppr = load_machine(args.machine or DEFAULT_MACHINE).crank_encoder.pulses_per_rev
     divider = _pick(args.divider, b.control_divider)
     dividers = _pick(args.dividers, list(b.dividers))
@@ -172,8 +169,6 @@ def _cmd_busload(args: argparse.Namespace) -> int:
 # -- press record / decode --------------------------------------------------------
 
 def _cmd_record(args: argparse.Namespace) -> int:
-    from .recorder import default_log_path, record, stop_signals
-
     cfg = _cfg(args)
     path = Path(args.output) if args.output else default_log_path()
     flush = _pick(args.flush_interval, cfg.record.flush_interval_s)
@@ -190,9 +185,6 @@ def _cmd_record(args: argparse.Namespace) -> int:
 
 
 def _cmd_decode(args: argparse.Namespace) -> int:
-    from .dbc import load_database
-    from .recorder import decode_log
-
     cfg = _cfg(args)
     db = load_database(args.dbc or cfg.dbc)
     e2e = cfg.e2e.to_dict()
@@ -233,7 +225,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "stuffed transmission time, pending frames arbitrated by identifier (default: off)")
     p.add_argument("--stats-json", default=None, metavar="FILE",
                    help="at exit write the counters and the wire's response times per identifier to FILE")
-    from core import rtsetup
     rtsetup.add_arguments(p)
     p.set_defaults(func=_cmd_hub)
 

@@ -56,6 +56,7 @@ from typing import Callable
 
 from .socketcand_protocol import (DEFAULT_HOST, DEFAULT_PORT, ECHO, HI, MAX_LINE, OK, ProtocolError, format_frame,
                                   parse_send, split_messages, valid_channel)
+from .wire import WireEmulator
 
 __all__ = ["Hub", "HubStats", "ClientStats", "DEFAULT_HOST", "DEFAULT_PORT", "MAX_LINE"]
 
@@ -152,8 +153,6 @@ class Hub:
         self.bitrate = bitrate
         self._wire = None
         if bitrate is not None:
-            from .wire import WireEmulator
-
             self._wire = WireEmulator(bitrate, queue_frames, self._wire_done)
             self._deliver = self._wire_enqueue      # step 3 becomes the emulated wire
         self.host = host

@@ -24,6 +24,10 @@ from typing import Any
 import can
 import can.util
 
+from core.schema import ConfigError
+
+from .transport import open_bus
+
 
 class Mirror(can.Listener):
     def __init__(self, bus: can.BusABC, *, timeout: float = 0.0) -> None:
@@ -80,7 +84,6 @@ def add_mirror_arguments(parser) -> None:
 
 def bus_args_from(args) -> dict[str, Any] | None:
     """open_bus keyword arguments of the mirror options (None: no mirror)."""
-    from core.schema import ConfigError
 
     iface = getattr(args, "mirror_interface", None)
     if not iface:
@@ -103,6 +106,5 @@ def bus_args_from(args) -> dict[str, Any] | None:
 def open_mirror(kw: dict[str, Any] | None) -> Mirror | None:
     if not kw:
         return None
-    from .transport import open_bus
 
     return Mirror(open_bus(**kw))

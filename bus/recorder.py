@@ -46,6 +46,8 @@ import can
 from cantools.database.can import Database
 
 from .transport import peer_closed
+from .dbc import e2e_data_id
+from .e2e import checker_for
 
 __all__ = ["BusLog", "RecordSummary", "record", "stop_signals", "decode_log", "DecodeSummary", "default_log_path"]
 
@@ -239,8 +241,6 @@ def decode_log(log_path: str | Path, db: Database, out: IO[str], *, scaling: boo
     ``e2e_options``: keyword arguments of the E2E checkers (max_delta_counter,
     n_valid, m_errors, window), e.g. config/bus.yaml's ``e2e`` section.
     """
-    from .dbc import e2e_data_id
-    from .e2e import checker_for
 
     checkers = {(m.frame_id, bool(m.is_extended_frame)): checker_for(m, **(e2e_options or {}))
                 for m in db.messages if e2e_data_id(m) is not None}

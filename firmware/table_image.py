@@ -55,6 +55,7 @@ import struct
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
+import math
 
 import numpy as np
 
@@ -166,7 +167,6 @@ class TableImage:
     # -- helpers ---------------------------------------------------------
     def machine_mismatches(self, machine) -> list[str]:
         """Header fields that disagree with a machine file (empty: it fits)."""
-        import math
         sc = machine.servo_command
         units_per_mm = cu_per_mm(sc.units_per_motor_rev, machine.ballscrew.lead_mm)
         want = {

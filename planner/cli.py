@@ -28,6 +28,7 @@ def image_path(out: Path, profile_name: str) -> Path:
 
 
 def run(args: argparse.Namespace) -> int:
+    # the planner pulls in scipy (about 2 s): imported here, not by every `press` process
     from .criterion import RevisionError
     from .plan import plan_files
     from .report import text_report, write_plots, write_summary

@@ -31,7 +31,7 @@ from scipy.interpolate import CubicSpline
 
 from firmware.table_image import TableImage
 from plant.mechanism import Mechanism, nominal_mechanism
-from core.config import file_sha256
+from core.config import file_sha256, load_machine, load_profile
 from core.units import counts_from_mm, crank_count, cu_per_mm
 
 from .criterion import BoxResult, Revision, criterion_box, revise
@@ -241,8 +241,6 @@ def _figures(p: Plan, spline: CubicSpline) -> dict:
 
 
 def plan_files(machine_path: str | Path, profile_path: str | Path):
-    from core.config import load_machine, load_profile
-
     machine = load_machine(machine_path)
     profile = load_profile(profile_path)
     return plan(machine, profile)

@@ -66,6 +66,7 @@ def write_summary(p: Plan, path: Path, extra: dict) -> None:
 
 
 def write_plots(p: Plan, out: Path) -> list[Path]:
+    # matplotlib is heavy and only for the plots: imported here, not at the top
     import matplotlib
 
     matplotlib.use("Agg")

@@ -33,6 +33,10 @@ from typing import Any
 import yaml
 
 from core.schema import Bool, Check, ConfigError, List, Map, Num, Str
+from firmware.config import CONTROLLER_SCHEMA, DEFAULT_CONTROLLER, build_params, load_controller
+from core.config import (
+    DEFAULT_MACHINE, DEFAULT_PROFILE, MACHINE_SCHEMA_CHECKED, PROFILE_SCHEMA, load_machine, load_profile,
+)
 
 KINDS = ("machine", "profile", "controller")
 
@@ -49,9 +53,6 @@ RULE_KEYS = {
 
 
 def _kind(kind: str):
-    from firmware.config import CONTROLLER_SCHEMA, DEFAULT_CONTROLLER, build_params, load_controller
-    from core.config import DEFAULT_MACHINE, DEFAULT_PROFILE, MACHINE_SCHEMA_CHECKED, PROFILE_SCHEMA, load_machine, load_profile
-
     if kind == "machine":
         return DEFAULT_MACHINE, MACHINE_SCHEMA_CHECKED, load_machine
     if kind == "profile":

@@ -43,6 +43,12 @@ from pathlib import Path
 import can
 
 from core.schema import ConfigError
+from firmware.config import DEFAULT_CONTROLLER, build_params, check_against_image, load_controller
+from firmware.cli import DEFAULT_IMAGE, load_image
+from core.config import REPO_ROOT
+from bus.codec import Codec
+from bus.dbc import load_database
+from firmware.node import FirmwareNode
 
 
 class _CaptureBus:
@@ -129,8 +135,6 @@ class ReplayResult:
 
 
 def _defaults(log: Path, config: str | None, image: str | None) -> tuple[Path, Path]:
-    from firmware.config import DEFAULT_CONTROLLER
-
     run_dir = log.parent
     if config is None:
         c = run_dir / "config" / "controller.yaml"
@@ -140,20 +144,12 @@ def _defaults(log: Path, config: str | None, image: str | None) -> tuple[Path, P
         if imgs:
             image = imgs[0]
         else:
-            from firmware.cli import DEFAULT_IMAGE
-            from core.config import REPO_ROOT
             image = REPO_ROOT / DEFAULT_IMAGE
     return Path(config), Path(image)
 
 
 def replay(log: str | Path, *, config: str | Path | None = None, image: str | Path | None = None,
            max_differences: int = 10) -> ReplayResult:
-    from bus.codec import Codec
-    from bus.dbc import load_database
-    from firmware.cli import load_image
-    from firmware.config import build_params, check_against_image, load_controller
-    from firmware.node import FirmwareNode
-
     log = Path(log)
     if not log.is_file():
         raise ConfigError(log, "", "log file not found")

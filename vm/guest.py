@@ -51,6 +51,9 @@ import sys
 import threading
 import time
 from pathlib import Path
+import gzip
+import struct
+import zlib
 
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
@@ -125,7 +128,6 @@ def _unpack_module(path: Path) -> bytes:
     if path.name.endswith(".ko.zst"):
         return subprocess.run(["zstd", "-dc", str(path)], check=True, capture_output=True).stdout
     if path.name.endswith(".ko.gz"):
-        import gzip
         return gzip.decompress(data)
     return data
 
@@ -146,7 +148,6 @@ XEN_ELFNOTE_PHYS32_ENTRY = 18
 
 def _has_pvh_note(elf: bytes) -> bool:
     """Whether an ELF64 vmlinux has the PVH entry note QEMU needs to boot it directly."""
-    import struct
     if elf[:4] != b"\x7fELF" or elf[4] != 2:
         return False
     phoff, = struct.unpack_from("<Q", elf, 0x20)
@@ -183,7 +184,6 @@ def uncompressed_kernel(vmlinuz: Path, cache: Path, log=print) -> Path:
             if kind == "xz":
                 elf = lzma.LZMADecompressor(format=lzma.FORMAT_XZ).decompress(data[at:])
             elif kind == "gzip":
-                import zlib
                 elf = zlib.decompressobj(31).decompress(data[at:])
             else:
                 elf = subprocess.run(["zstd", "-dcq"], input=data[at:], capture_output=True).stdout

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 from typing import Any
+import signal
 
 import can
 
@@ -49,7 +50,6 @@ def plan_from_args(args: argparse.Namespace, db=None) -> InjectPlan | None:
 
 def install_trigger_signal(bus: "FaultyBus") -> None:
     """SIGUSR2 -> ``bus.trigger()`` (main thread only; elsewhere a no-op)."""
-    import signal
     try:
         signal.signal(signal.SIGUSR2, lambda signum, frame: bus.trigger())
     except (ValueError, AttributeError):      # not the main thread, or no SIGUSR2 here

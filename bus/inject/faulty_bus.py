@@ -22,6 +22,10 @@ import can
 
 from .plan import InjectPlan, Rule, _resolve_names
 from .schema import RX, TX
+from ..dbc import load_database, e2e_data_id
+from ..codec import Codec
+from ..busload import frame_bits
+from .. import e2e
 
 #: Frames a rate-based rule may emit in one call (a clock that jumps far
 #: must not flood memory; the excess is counted as ``rate_capped``).
@@ -102,14 +106,12 @@ class FaultyBus(can.BusABC):
     # -- set-up --------------------------------------------------------------
     def _dbase(self):
         if self._db is None:
-            from ..dbc import load_database
             self._db = load_database()
         return self._db
 
     @property
     def codec(self):
         if self._codec is None:
-            from ..codec import Codec
             self._codec = Codec(self._dbase())
         return self._codec
 
@@ -119,13 +121,10 @@ class FaultyBus(can.BusABC):
             lo, hi = o["frame_id"]
             a.emit_ids = (lo, hi)
             if o["flood"]:
-                from ..busload import frame_bits
                 a.rate = o["bitrate"] / frame_bits(o["dlc"])
             else:
                 a.rate = o["rate_hz"]
         elif r.action == "spoof":
-            from .. import e2e
-            from ..dbc import e2e_data_id
             p = self.codec.packer(o["message"])
             a.packer = p
             did = e2e_data_id(p.message)
@@ -383,8 +382,6 @@ class FaultyBus(can.BusABC):
 
     # -- frame surgery -------------------------------------------------------------
     def _crc_fixer(self, frame_id: int):
-        from .. import e2e
-        from ..dbc import e2e_data_id
         try:
             p = self.codec.packer_for_id(frame_id)
         except Exception:

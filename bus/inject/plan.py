@@ -18,6 +18,7 @@ import yaml
 from core.schema import ConfigError, read_yaml
 
 from .schema import _COMMON, INJECT_SCHEMA, RX, _RuleNode
+from ..dbc import load_database
 
 @dataclass
 class Rule:
@@ -123,7 +124,6 @@ def _resolve_names(plan: InjectPlan, db, source: str) -> None:
     if not need:
         return
     if db is None:
-        from ..dbc import load_database
         db = load_database()
     names = {m.name: m for m in db.messages}
     for i, r in enumerate(plan.rules):

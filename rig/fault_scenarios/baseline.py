@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from firmware.config import load_params
+
 from ..bench import REALTIME, BenchSpec, run_bench
 from .common import DWELL_END, Result, START_K, _dwell_ok, _dwell_text, _result, _used, revolution
 
@@ -12,7 +14,6 @@ from .common import DWELL_END, Result, START_K, _dwell_ok, _dwell_text, _result,
 def clean(seed: int) -> Result:
     """No injection, one revolution: no fault, the dwell held, and the
     encoder-jump margin (largest |dy| between used frames vs the threshold)."""
-    from firmware.config import load_params
     o = run_bench(BenchSpec(name="clean", start_k=0, pulses=revolution(), seed=seed, settle_pulses=None))
     rec = o.telemetry
     used = _used(o)

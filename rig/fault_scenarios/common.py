@@ -21,8 +21,9 @@ from typing import Callable
 import numpy as np
 
 from core.units import mm_to_cu, pulse_period_us
+from firmware.telemetry import F_USED
 
-from ..bench import LOCKSTEP, Outcome, pulse_of_time, setup
+from ..bench import LOCKSTEP, Outcome, pulse_of_time, setup, first_injection
 
 START_K = 5000
 AT_DWELL = 1200          # pulses after the start: crank count 6200, inside the dwell
@@ -131,7 +132,6 @@ def _events(o: Outcome, side: str, fid: int | None = None) -> list[dict]:
 
 
 def _used(o: Outcome) -> np.ndarray:
-    from firmware.telemetry import F_USED
     return (o.telemetry["flags"] & F_USED).astype(bool)
 
 
@@ -141,7 +141,6 @@ def _loss_anchor(o: Outcome) -> tuple[int, float] | None:
     det = o.detected_at or o.quick_stop_at
     ev = [e for e in _events(o, "plant", 0x010) + _events(o, "firmware", 0x010) if det is None or e["t"] <= det[1]]
     if not ev or det is None:
-        from ..bench import first_injection
         return first_injection(o)
     pulses = sorted({pulse_of_time(o.trace, e["t"]) for e in ev})
     run_start = pulses[-1]
@@ -162,7 +161,6 @@ def _window_anchor(o: Outcome, window: int = 31) -> tuple[int, float] | None:
     det = [d for d in (o.detected_at, o.quick_stop_at) if d is not None]
     ev = [e for side in o.inject.values() for e in side["events"]]
     if not det or not ev:
-        from ..bench import first_injection
         return first_injection(o)
     d = min(det)
     near = [(pulse_of_time(o.trace, e["t"]), e["t"]) for e in ev if e["t"] <= d[1]]

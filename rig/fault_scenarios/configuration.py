@@ -3,14 +3,15 @@
 from __future__ import annotations
 
 from typing import Callable
+import dataclasses
 
 from ..bench import BenchSpec, run_bench
 from .common import Result, START_K
+from ..badconfig import run_campaign
 
 
 
 def bad_configuration(seed: int) -> Result:
-    from ..badconfig import run_campaign
     rep = run_campaign(seed=seed, per_file=30)
     checks = {"invalid_rejected_with_file_key_range": rep["invalid_ok"] == rep["invalid"],
               "valid_accepted": rep["valid_ok"] == rep["valid"]}
@@ -26,7 +27,6 @@ def bad_image(kind: str) -> Callable[[int], Result]:
     another machine (the index offset of a different encoder mounting, CRC
     valid): refused, the controller stays in INIT and never enables."""
     def edit(img) -> bytes:
-        import dataclasses
         if kind == "corrupted":
             blob = bytearray(img.to_bytes())
             blob[len(blob) // 3] ^= 0x10

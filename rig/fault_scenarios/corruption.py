@@ -5,6 +5,7 @@ from __future__ import annotations
 import itertools
 
 from bus.inject import Rule
+from bus.e2e import CRC_ERROR
 
 from ..bench import BenchSpec, run_bench
 from .common import DWELL_END, Result, START_K, _applied, _dwell_text, _result, _used, _window_anchor
@@ -33,7 +34,6 @@ def flips_sensor(seed: int) -> Result:
                             settle_pulses=None, **NO_CRANK_STOP,   # see EXHAUSTIVE_NOTE
                             firmware_rules=[Rule.make("corrupt", ids=["SensorFrame"], start=start, count=len(pats),
                                                       patterns=pats)]))
-    from bus.e2e import CRC_ERROR
     rec = o.telemetry
     crc = rec["e2e"] == int(CRC_ERROR)
     used = _used(o)

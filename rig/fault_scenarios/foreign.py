@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import tracemalloc
+
 from bus.inject import Rule
 
 from ..bench import BenchSpec, run_bench
@@ -34,7 +36,6 @@ def flood(seed: int) -> Result:
     """A full-bus flood of lower-priority unknown frames (0x7E0..0x7EF, DLC 0:
     the most frames a 1 Mbit/s bus carries, 18,181/s) into both nodes, with
     the queue depths and the nodes' memory watched."""
-    import tracemalloc
 
     depth = {"firmware": 0, "plant": 0, "injector": 0}
     marks = {}

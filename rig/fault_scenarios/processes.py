@@ -11,14 +11,17 @@ import yaml
 
 from bus.inject import Rule
 from core.units import crank_angle_rad, crank_delta
+from bus.codec import Codec
+from bus.dbc import load_database
 
-from ..bench import BenchSpec, run_bench, setup
+from ..bench import BenchSpec, run_bench, setup, dwell_errors
 from .common import Result, _cu, period_us
+from ..run import RunSpec, execute
+from ..analysis import load_trace, load_telemetry
 
 
 
 def _process_run(name: str, seed: int, cycles: float, plans: dict, deadline_ms: float = 50.0):
-    from ..run import RunSpec, execute
     tmp = Path(tempfile.mkdtemp(prefix=f"faults-{name}-"))
     paths = {}
     for node, rules in plans.items():
@@ -33,7 +36,6 @@ def _process_run(name: str, seed: int, cycles: float, plans: dict, deadline_ms: 
 
 def process_invariant(run_dir: Path) -> dict:
     """The bench's invariant from a run directory's files."""
-    from ..analysis import load_trace
     _, img, m, mech = setup()
     fw = json.loads((run_dir / "firmware" / "summary.json").read_text())
     pl = json.loads((run_dir / "plant" / "summary.json").read_text())
@@ -69,8 +71,6 @@ def process_drops(seed: int) -> Result:
     inv = process_invariant(run_dir)
     inj = s.get("inject", {})
     lost = sum(r["applied"] for side in ("firmware", "plant") for r in inj.get(side, {}).get("rules", []))
-    from ..analysis import load_telemetry
-    from ..bench import dwell_errors
     _, img, m, _ = setup()
     dwell = dwell_errors(img, load_telemetry(run_dir / "firmware"), {}, m)
     dw = [d["max_abs_error_counts"] for d in dwell if d["running"]]
@@ -114,8 +114,6 @@ def process_spoof(seed: int) -> Result:
     ev = (s.get("inject", {}).get("firmware", {}).get("first_events") or [{}])[0]
     lat_pulses = lat_ms = None
     if first and ev.get("data"):
-        from bus.codec import Codec
-        from bus.dbc import load_database
         k_inj = Codec(load_database()).packer("SensorFrame").unpack(bytes.fromhex(ev["data"]))[4]
         lat_pulses = crank_delta(first["k"], k_inj, img.n)
         # lockstep: the controller's clock is its tick count (an injector event

@@ -5,6 +5,8 @@ from __future__ import annotations
 from typing import Callable
 
 from bus.inject import Rule
+from firmware.config import load_params
+from firmware.telemetry import F_LOOP
 
 from ..bench import REALTIME, BenchSpec, run_bench
 from .common import AT_DWELL, DWELL_END, Result, SETTLE, START_K, _dwell_text, _result, _used, period_us
@@ -14,7 +16,6 @@ from .common import AT_DWELL, DWELL_END, Result, SETTLE, START_K, _dwell_text, _
 def encoder_loss(seed: int) -> Result:
     """Crank-encoder loss (simulated real time: the controller's timeout runs
     on time): the SensorFrame silenced for good from inside the dwell."""
-    from firmware.config import load_params
     prm = load_params()
     period_ms = period_us() / 1000
     t0 = AT_DWELL * (period_us() / 1e6)
@@ -35,13 +36,11 @@ def encoder_loss(seed: int) -> Result:
 
 def linear_jump(counts: int) -> Callable[[int], Result]:
     def fn(seed: int) -> Result:
-        from firmware.config import load_params
         thr = load_params().jump_counts
         rules = [Rule.make("offset", direction="tx", ids=["SensorFrame"], signal="LinearCount", add=counts,
                            start=AT_DWELL)]
         o = run_bench(BenchSpec(name=f"jump-{counts}", start_k=START_K, seed=seed, plant_rules=rules,
                                 pulses=AT_DWELL + SETTLE if abs(counts) > thr else DWELL_END + 100))
-        from firmware.telemetry import F_LOOP
         rec = o.telemetry
         used = _used(o)
         inj = o.injected_at[0] if o.injected_at else len(rec)

@@ -6,6 +6,7 @@ import math
 from typing import Callable
 
 from bus.inject import Rule
+from firmware.config import load_params
 
 from ..bench import BenchSpec, Outcome, run_bench, setup
 from .common import AT_DWELL, Result, SETTLE, START_K, _cu, _result, period_us
@@ -71,7 +72,6 @@ def _crank_stop_text(o: Outcome) -> str:
 
 
 def heartbeat_loss(seed: int) -> Result:
-    from firmware.config import load_params
     hb_ms = load_params().servo_hb_timeout_us / 1000
     o = run_bench(BenchSpec(name="heartbeat-loss", start_k=START_K, seed=seed, pulses=4000,
                             firmware_rules=[Rule.make("silence", ids=["AmplifierHeartbeat"], start=3, count=1 << 40)]))
