@@ -2,7 +2,8 @@
 
 Layout of every protected frame (messages with an ``E2EDataID`` attribute
 in config/press.dbc: SensorFrame, ServoCommand, OperatorCommand,
-ControllerParameter, ControllerParameterAck, ControllerStatus, ServoStatus):
+ControllerParameter, ControllerParameterAck, ControllerStatus, ServoStatus,
+ServoPosition):
 
 * byte 0          CRC8 SAE-J1850 (poly 0x1D, init 0xFF, xorout 0xFF, not
                   reflected) over the message's 16-bit data id as two bytes,

@@ -21,6 +21,9 @@ from .fixed import INT32_MAX, Q16
 from .params import MODE_NAMES, MODES, ControllerParams, Gains  # noqa: F401 (re-exported for the loaders' users)
 
 DEFAULT_CONTROLLER = CONFIG_DIR / "controller.yaml"
+#: supervisor.servo_position defaults (a file without the section; see config/controller.yaml)
+SERVO_POS_WINDOW_CU = 200000
+SERVO_POS_MAX_AGE_MS = 50
 
 
 _GAINS = {
@@ -90,6 +93,13 @@ CONTROLLER_SCHEMA = Map(fields={
             "time_ms": Int(lo=0, hi=100000, unit="ms"),
         }),
         "servo_heartbeat_timeout_ms": Int(lo=10, hi=100000, unit="ms"),
+        "servo_position": Map(optional=True, default={"window_cu": SERVO_POS_WINDOW_CU,
+                                                       "max_age_ms": SERVO_POS_MAX_AGE_MS}, fields={
+            "window_cu": Int(lo=1, hi=1 << 24, unit="cu", optional=True, default=SERVO_POS_WINDOW_CU,
+                             doc="|ActualPosition - commanded target| accepted while the controller commands"),
+            "max_age_ms": Int(lo=1, hi=10000, unit="ms", optional=True, default=SERVO_POS_MAX_AGE_MS,
+                              doc="arming needs an accepted ServoPosition at most this old"),
+        }),
         "crank_stop_faults": List(item=Str(choices=F.NAMES), max_len=F.N_FAULTS),
     }),
     "node": Map(fields={
@@ -158,6 +168,8 @@ def build_params(cfg: Section, *, source: str | None = None) -> ControllerParams
         ferr_limit=sup.following_error.limit_counts,
         ferr_time_us=sup.following_error.time_ms * 1000,
         servo_hb_timeout_us=sup.servo_heartbeat_timeout_ms * 1000,
+        servo_pos_window_cu=sup.servo_position.window_cu,
+        servo_pos_max_age_us=sup.servo_position.max_age_ms * 1000,
         crank_stop_mask=sum(1 << F.NAMES.index(n) for n in set(sup.crank_stop_faults)),
         status_period_us=node.status_period_ms * 1000,
         timing_period_us=node.timing_period_ms * 1000,

@@ -5,7 +5,9 @@ The recorded input is generated deterministically (firmware/synthetic.py:
 synthetic image, punch path with offset, dither, a step; seed below) and
 protected by bus.e2e like the plant's frames, with scripted events: arm,
 start, CRC corruptions, a repeated and two lost frames, a mode change, a
-stop and restart, an encoder jump into FAULT and a fault reset.  The time
+stop and restart, an encoder jump into FAULT and a fault reset (which
+re-arms: the servo reports its position every 10 ms, where it was last
+commanded).  The time
 stamps start just below the int32 wrap so the wrapped-time arithmetic is
 exercised.  The controller settings come from the fixture's own
 ``golden_controller.yaml``, so tuning config/controller.yaml does not touch
@@ -41,6 +43,7 @@ START_K = 5400
 PERIOD_US = 300
 T0_US = (1 << 31) - 300_000          # wraps after 1000 ticks
 HEARTBEAT_EVERY = 333                 # ticks (100 ms)
+POSITION_EVERY = 33                   # ticks (10 ms): ServoPosition of a servo at its last target
 
 #: tick -> operator command (cmd, mode) applied before that tick's frame
 OPERATOR = {10: (CMD_ARM, 0), 100: (CMD_START, 0), 1600: (CMD_SETMODE, 3), 2000: (CMD_SETMODE, 4),
@@ -72,7 +75,7 @@ def scenario_rows() -> tuple[list[str], list[list]]:
                        drop_at=DROP, jump_at=JUMP)
     pack = codec.packer("SensorFrame").pack
     protect = e2e.protector_for(db, "SensorFrame").seal
-    isr.on_servo_position(image.uc[START_K] - 2000)
+    isr.on_servo_position(image.uc[START_K] - 2000, wrap32(T0_US))
     rows = []
     prev_payload = b""
     rev = 0
@@ -80,6 +83,8 @@ def scenario_rows() -> tuple[list[str], list[list]]:
         now = wrap32(T0_US + tick.t_us)
         if i % HEARTBEAT_EVERY == 0:
             sup.on_servo_heartbeat(5, now)
+        if i and i % POSITION_EVERY == 0:
+            isr.on_servo_position(isr.up_prev, now)
         if i in OPERATOR:
             cmd, mode = OPERATOR[i]
             sup.on_operator(cmd, mode, now)

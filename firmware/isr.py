@@ -26,9 +26,12 @@ returns the ServoCommand payload that answers it.  Steps, in code order:
    SoftLimit).  The clamp direction is fed back to the PID's anti-windup.
    Following error |e| > limit for longer than the time latches a fault
    (RUNNING only).
-5. Pack and E2E-protect the ServoCommand: Enable, QuickStop, CrankCountEcho
-   = the frame's CrankCount (every frame is answered; the plant's lockstep
-   waits for the echo), TargetPosition = u_p(k).
+5. Pack and E2E-protect the ServoCommand (``Isr.command``, the only place
+   one is built, also for ``safe_command``): Enable, QuickStop,
+   CrankCountEcho = the frame's CrankCount (every frame is answered; the
+   plant's lockstep waits for the echo), TargetPosition = u_p(k).  By
+   construction an enabled command's target is inside the soft limits: one
+   outside is clamped to the limit and latches SoftLimit (FAULT).
 6. One telemetry record (telemetry.py) with one ``pack_into``.
 
 Parameter changes (firmware/param_store.py): the node stages a ``Shadow``
@@ -36,6 +39,11 @@ Parameter changes (firmware/param_store.py): the node stages a ``Shadow``
 ``stage``; step 3 swaps it in at the first tick whose loop is open, before
 a pending mode change, by reference assignments only, and counts the swap
 in ``param_swaps``.
+
+ServoPosition (``on_servo_position``, after the node's E2E check) seeds the
+target: it is used only when inside the soft limits and, while the last
+command sent was enabled, within ``servo_pos_window_cu`` of that command's
+target; the supervisor arms only on a fresh accepted one.
 
 Output per state: INIT Enable 0 (target: the servo's reported position, so
 the first enable is bumpless); ARMED Enable, feed-forward or hold; RUNNING
@@ -76,6 +84,9 @@ RECORD_SIZE = T.SIZE
 F_USED, F_LOOP, F_SLIDER_RATE = T.F_USED, T.F_LOOP, T.F_SLIDER_RATE
 F_SOFT_MAX, F_SOFT_MIN, F_ENABLE, F_QUICKSTOP = T.F_SOFT_MAX, T.F_SOFT_MIN, T.F_ENABLE, T.F_QUICKSTOP
 F_E2E, F_PLAUS, F_JUMP, F_FERR, F_SOFT = F.E2E, F.SENSOR_PLAUSIBILITY, F.ENCODER_JUMP, F.FOLLOWING_ERROR, F.SOFT_LIMIT
+
+#: on_servo_position results: used, outside the soft limits, away from the commanded target
+POS_OK, POS_RANGE, POS_DISAGREE = 0, 1, 2
 
 
 class Ports:
@@ -152,7 +163,7 @@ class Isr:
         # state
         "mode", "seq", "k_prev", "y_prev", "ky_prev", "have_prev", "up_prev", "up_valid", "loop_was_on",
         "ext_sat", "e2e_hist", "ferr_on", "ferr_t0", "servo_actual", "servo_actual_valid",
-        "last_e", "last_arrival", "image_ok",
+        "last_e", "last_arrival", "image_ok", "cmd_enabled", "pos_window",
         # parameter changes (firmware/param_store.py): staged shadow, swaps done
         "shadow", "param_swaps",
     )
@@ -213,6 +224,8 @@ class Isr:
         self.ferr_t0 = 0
         self.servo_actual = 0
         self.servo_actual_valid = False
+        self.cmd_enabled = 0          # the last ServoCommand sent had Enable = 1
+        self.pos_window = params.servo_pos_window_cu
         self.last_e = 0
         self.last_arrival = 0
         self.shadow = None
@@ -247,7 +260,8 @@ class Isr:
     def retract_step(self, up: int, steps: int) -> int:
         """The FAULT retract: from ``up`` towards ``retract_cu`` by at most
         ``steps`` slider-rate steps (int32: both ends are inside the soft
-        limits, so no sum leaves them)."""
+        limits -- ``up`` is a target ``command`` sent or a servo position
+        ``on_servo_position`` range-checked -- so no sum leaves them)."""
         goal = self.retract_cu
         lim = self.rate * steps
         if goal - up > lim:
@@ -256,7 +270,7 @@ class Isr:
             return up - lim
         return goal
 
-    def safe_command(self, steps: int):
+    def safe_command(self, steps: int, now_us: int):
         """The FAULT safe state without a sensor frame (the node's timer when
         frames stop): the target moves ``steps`` slider-rate steps towards
         ``retract_cu`` (retract) or holds, with the configured QuickStop,
@@ -264,17 +278,53 @@ class Isr:
         (the mailbox, as on_sensor_frame); no telemetry record (no tick)."""
         up = self.up_prev if self.up_valid else (self.servo_actual if self.servo_actual_valid else self.retract_cu)
         target = self.retract_step(up, steps) if self.retract else up
+        self.command(1, self.quick_stop, self.k_prev, target, now_us)
+        return self.tx
+
+    def command(self, enable: int, qs: int, k: int, target: int, now_us: int) -> int:
+        """Build the ServoCommand in the mailbox ``tx`` -- the one place a
+        command is built -- and return the target it carries.
+
+        Invariant, by construction: an enabled command's target is inside
+        the image's soft limits.  A target outside them is clamped to the
+        limit it crossed and latches SoftLimit (ARMED/RUNNING -> FAULT, with
+        the configured QuickStop from this command on).  The tick's own
+        clamp (step 4) keeps every planned target inside and every held
+        target was sent, so this fires only for a target seeded from outside
+        that slipped past its checks.  The target sent becomes ``up_prev``,
+        where the next rate limit, hold or retract starts."""
+        if enable and (target > self.smax or target < self.smin):
+            target = self.smax if target > self.smax else self.smin
+            self.sup.latch(F_SOFT, k, now_us)
+            if self.sup.state == FAULT:
+                qs = self.quick_stop
         self.up_prev = target
         self.up_valid = True
+        self.cmd_enabled = enable
         out = self.tx
-        out[:] = self.pack(0, 0, 1, self.quick_stop, self.k_prev, target)
+        out[:] = self.pack(0, 0, enable, qs, k, target)
         self.protect(out)
-        return out
+        return target
 
-    def on_servo_position(self, actual_cu: int) -> None:
-        """ServoPosition (0x282) ActualPosition: where INIT holds the target."""
+    def on_servo_position(self, actual_cu: int, now_us: int) -> int:
+        """A ServoPosition (0x282) ActualPosition that passed its E2E check
+        (the node's), arriving at now_us: where INIT holds the target and
+        where the first enabled command starts.  Plausible: inside the
+        image's soft limits and, while the last command sent was enabled,
+        within ``servo_pos_window_cu`` of its target (the servo follows what
+        it is commanded).  Accepted, it becomes the servo position and the
+        supervisor's freshness stamp (arming needs a fresh one); rejected,
+        nothing changes.  Returns POS_OK, POS_RANGE or POS_DISAGREE."""
+        if actual_cu > self.smax or actual_cu < self.smin:
+            return POS_RANGE
+        if self.cmd_enabled:
+            d = actual_cu - self.up_prev
+            if d > self.pos_window or -d > self.pos_window:
+                return POS_DISAGREE
         self.servo_actual = actual_cu
         self.servo_actual_valid = True
+        self.sup.on_servo_position(now_us)
+        return POS_OK
 
     # -- the interrupt -------------------------------------------------------------
     def on_sensor_frame(self, data, now_us: int):
@@ -437,8 +487,9 @@ class Isr:
                 qs = self.quick_stop
                 ext = 0
         elif state == ARMED or state == FAULT:
-            # ARMED hold, or the FAULT safe state: the last target sent, which
-            # was inside the soft limits (every target passes the clamp above)
+            # ARMED hold, or the FAULT safe state: the last target sent, inside
+            # the soft limits (an enabled one by Isr.command, the INIT one a
+            # range-checked servo position)
             target = up_prev
             if state == FAULT:
                 qs = self.quick_stop
@@ -458,16 +509,17 @@ class Isr:
             sup.go_running()
         # anti-windup feedback in PID direction: g < 0 flips it
         self.ext_sat = -ext if g < 0 else ext
-        self.up_prev = target
-        self.up_valid = True
         if enable:
             flags |= F_ENABLE
         if qs:
             flags |= F_QUICKSTOP
-        # 5. the answer, echoing the frame's crank count
+        # 5. the answer, echoing the frame's crank count (Isr.command: the
+        # soft limits hold by construction)
+        sent = self.command(enable, qs, k, target, now_us)
+        if sent != target:
+            flags |= (F_SOFT_MAX if target > sent else F_SOFT_MIN) | (F_QUICKSTOP if self.quick_stop else 0)
+            target = sent
         out = self.tx
-        out[:] = self.pack(0, 0, enable, qs, k, target)
-        self.protect(out)
         # 6. telemetry
         ring = self.ring
         head = ring.head

@@ -17,8 +17,12 @@ Per received frame (``handle(msg, now_us)``):
   pick-up and send times (wall clock, s) and the ISR time in
   ``timing.npz`` (``rx_s``, ``pick_s``, ``tx_s``, ``isr_ns``) for
   ``press timing``.
-* ServoStatus 0x182 (E2E checked), ServoPosition 0x282, AmplifierHeartbeat
-  0x702, OperatorCommand 0x030 (E2E checked) -> the supervisor / ISR.
+* ServoStatus 0x182 (E2E checked), ServoPosition 0x282 (E2E checked, then
+  ``Isr.on_servo_position``'s plausibility check: soft limits, agreement
+  with the commanded target; every rejection counted by reason, and the
+  largest deviation from the commanded target, in the summary's
+  ``servo_position``), AmplifierHeartbeat 0x702, OperatorCommand
+  0x030 (E2E checked) -> the supervisor / ISR.
 * ControllerParameter 0x040 (E2E checked) -> firmware/param_store.py: validated
   and staged at once, answered by ControllerParameterAck 0x041 (Accepted or
   the rejection); when the ISR has swapped the change in (loop open), a
@@ -79,7 +83,7 @@ from . import telemetry as T
 from .params import MODE_NAMES, ControllerParams
 from .fixed import sat16, satu, wrap32
 from . import param_store as PR
-from .isr import Isr, make_controller
+from .isr import POS_DISAGREE, POS_RANGE, Isr, make_controller
 from .ports import sensor_ports
 from .supervisor import ARMED, FAULT, INIT, RUNNING, STATE_NAMES
 
@@ -145,6 +149,8 @@ class FirmwareNode:
         self._plant_hb_id = c.packer("PlantHeartbeat").frame_id
         self._status_prot = e2e.protector_for(db, "ControllerStatus")
         self._servo_check = e2e.checker_for(db, "ServoStatus")
+        self._pos_check = e2e.checker_for(db, "ServoPosition")
+        self._pos_actual = self._servo_pos.index["ActualPosition"]
         self._op_check = e2e.checker_for(db, "OperatorCommand")
         self._param = c.packer("ControllerParameter")
         self._param_ack = c.packer("ControllerParameterAck")
@@ -193,6 +199,8 @@ class FirmwareNode:
         self.ignored = 0
         self.operator_rejected_e2e = 0
         self.servo_status_rejected_e2e = 0
+        self.servo_position_rejected = {"e2e": 0, "range": 0, "disagree": 0}
+        self.servo_position_max_dev_cu = 0      # largest |ActualPosition - commanded target| seen while enabled
         self.plant_nmt: int | None = None
         self.servo_fault_codes: set[int] = set()
         self.stop_requested = False
@@ -291,9 +299,20 @@ class FirmwareNode:
                                  v[ix["QuickStopActive"]])
 
     def _on_servo_position(self, msg, now_us):
+        now_us = self.now_us() if now_us is None else now_us
         self._count(self.rx, "ServoPosition")
-        v = self._servo_pos.unpack(msg.data)
-        self.isr.on_servo_position(v[self._servo_pos.index["ActualPosition"]])
+        if self._pos_check.check(msg.data) > e2e.OK_SOME_LOST:
+            self.servo_position_rejected["e2e"] += 1
+            return
+        isr = self.isr
+        actual = self._servo_pos.unpack(msg.data)[self._pos_actual]
+        if isr.cmd_enabled and abs(actual - isr.up_prev) > self.servo_position_max_dev_cu:
+            self.servo_position_max_dev_cu = abs(actual - isr.up_prev)
+        res = isr.on_servo_position(actual, now_us)
+        if res == POS_RANGE:
+            self.servo_position_rejected["range"] += 1
+        elif res == POS_DISAGREE:
+            self.servo_position_rejected["disagree"] += 1
 
     def _on_amp_heartbeat(self, msg, now_us):
         now_us = self.now_us() if now_us is None else now_us
@@ -374,7 +393,7 @@ class FirmwareNode:
         el = wrap32(now_us - self._last_cmd_us)
         if el < 2 * self.period_us:
             return
-        out = isr.safe_command(min(el // self.period_us, 1000))
+        out = isr.safe_command(min(el // self.period_us, 1000), now_us)
         m = self._cmd_msg
         m.data = bytearray(out)
         m.timestamp = 0.0
@@ -555,6 +574,9 @@ class FirmwareNode:
             "operator_commands_rejected": self.sup.rejected,
             "operator_e2e_rejected": self.operator_rejected_e2e,
             "servo_status_e2e_rejected": self.servo_status_rejected_e2e,
+            "servo_position": {"rejected": dict(self.servo_position_rejected),
+                               "max_deviation_cu": self.servo_position_max_dev_cu,
+                               "window_cu": self.params.servo_pos_window_cu},
             "parameters": {**self.parameters.summary(), "e2e_rejected": self.param_rejected_e2e},
             "sensor_e2e_counts": dict(zip([s.name for s in e2e.E2EStatus], self._sensor_counts())),
             "telemetry": {"records": int(len(recs)), "dropped": self.isr.ring.dropped,

@@ -10,7 +10,10 @@ States (DBC ControllerState):
 
 * INIT: the ISR answers every sensor frame with Enable = 0.  Arm is accepted
   when the table image verified (no BadImage), an amplifier heartbeat is
-  alive and no fault flag is set.
+  alive, a ServoPosition the ISR accepted (E2E-valid and plausible:
+  ``Isr.on_servo_position``) is at most ``servo_pos_max_age_us`` old -- the
+  held target starts there -- and no fault flag is set.  The same conditions
+  decide whether a FaultReset re-arms.
 * ARMED: Enable with the open-loop feed-forward u_c(k) and zero correction
   (``armed_output: feedforward``), or hold the last target (``hold``).  A
   hybrid press's crank keeps turning while armed, so the slider follows the
@@ -70,7 +73,7 @@ class Supervisor:
 
     __slots__ = (
         "state", "faults", "image_ok", "auto_pending", "start_pending", "mode_request",
-        "hb_seen", "hb_last_us", "hb_nmt", "hb_timeout_us",
+        "hb_seen", "hb_last_us", "hb_nmt", "hb_timeout_us", "pos_seen", "pos_last_us", "pos_max_age_us",
         "servo_fault_code", "servo_ready", "servo_enabled_seen",
         "timeout_pulses", "timeout_max_us",
         "sensor_seen", "sensor_last_us", "period_us", "last_k",
@@ -88,6 +91,9 @@ class Supervisor:
         self.hb_last_us = 0
         self.hb_nmt = -1
         self.hb_timeout_us = params.servo_hb_timeout_us
+        self.pos_seen = False             # an accepted ServoPosition (the ISR's check) ...
+        self.pos_last_us = 0              # ... and when it arrived
+        self.pos_max_age_us = params.servo_pos_max_age_us
         self.servo_fault_code = 0
         self.servo_ready = False
         self.servo_enabled_seen = False   # ServoStatus Enabled seen since arming
@@ -114,7 +120,8 @@ class Supervisor:
     def can_arm(self, now_us: int) -> bool:
         return (self.image_ok and self.faults.flags == 0 and self.hb_seen
                 and _wrapdiff(now_us, self.hb_last_us) <= self.hb_timeout_us
-                and self.hb_nmt != NMT_STOPPED)
+                and self.hb_nmt != NMT_STOPPED
+                and self.pos_seen and _wrapdiff(now_us, self.pos_last_us) <= self.pos_max_age_us)
 
     # -- inputs -------------------------------------------------------------
     def on_servo_heartbeat(self, nmt: int, now_us: int) -> None:
@@ -125,6 +132,12 @@ class Supervisor:
         self.hb_nmt = nmt
         if (nmt == NMT_BOOTUP or nmt == NMT_STOPPED) and (self.state == ARMED or self.state == RUNNING):
             self.latch(F.SERVO_HEARTBEAT, self.last_k, now_us)
+
+    def on_servo_position(self, now_us: int) -> None:
+        """A ServoPosition passed the ISR's checks at now_us (arming needs a
+        fresh one)."""
+        self.pos_seen = True
+        self.pos_last_us = now_us
 
     def on_servo_status(self, ready: int, fault: int, fault_code: int, now_us: int,
                         enabled: int = 1, quick_stop: int = 0) -> None:

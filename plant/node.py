@@ -4,8 +4,8 @@ Two CAN nodes live in this process (config/press.dbc): the Plant (node 3:
 SensorFrame 0x010, PlantHeartbeat 0x703; consumes ControllerStatus 0x181
 for its CrankStopRequest, the controller's input to the clutch-brake's
 safety relay, plant/clutch_brake.py) and the Amplifier (node 2:
-consumes ServoCommand 0x020; sends ServoStatus 0x182 and ServoPosition 0x282
-every 10 ms, AmplifierHeartbeat 0x702 every 100 ms).  The physics is
+consumes ServoCommand 0x020; sends ServoStatus 0x182 and ServoPosition 0x282,
+both E2E protected, every 10 ms, AmplifierHeartbeat 0x702 every 100 ms).  The physics is
 ``plant.press.PressPlant``; this module only moves frames and keeps time.
 
 Per received frame (``handle(msg, now)``): a ServoCommand is E2E checked
@@ -118,6 +118,7 @@ class PlantNode:
         self._amp_hb = c.packer("AmplifierHeartbeat")
         self._sensor_prot = e2e.protector_for(db, "SensorFrame")
         self._status_prot = e2e.protector_for(db, "ServoStatus")
+        self._pos_prot = e2e.protector_for(db, "ServoPosition")
         self._cmd_check = e2e.checker_for(db, "ServoCommand")
         self._ctl_status = c.packer("ControllerStatus")
         self._ctl_check = e2e.checker_for(db, "ControllerStatus")
@@ -213,7 +214,8 @@ class PlantNode:
             _sat(self.rejected_total, 0, 255),
         )
         self._send(self._status, self._status_prot.seal(raw))
-        self._send(self._pos, self._pos.pack(_wrap32(p.servo_position_cu), _wrap32(p.position_error_cu)))
+        raw = self._pos.pack(0, 0, _wrap32(p.servo_position_cu), _sat(p.position_error_cu, -32768, 32767))
+        self._send(self._pos, self._pos_prot.seal(raw))
 
     def _send_heartbeats(self, nmt: int | None = None) -> None:
         if nmt is None:

@@ -292,7 +292,7 @@ def evaluate(b: Bench) -> Outcome:
     fs = fw.summary()
     out.firmware = {k: fs[k] for k in ("state", "faults", "rejected_dlc", "ignored", "safe_commands",
                                         "command_target_cu", "sensor_e2e_counts", "servo_fault_codes", "ticks",
-                                        "rx", "tx")}
+                                        "rx", "tx", "servo_position")}
     ps = pn.summary()
     out.plant = {k: ps[k] for k in ("pulses", "commands", "missed_deadlines", "amplifier", "ignored", "rx")}
     out.inject = {"firmware": b.fw_bus.stats(), "plant": b.pl_bus.stats()}

@@ -35,7 +35,7 @@ def bitwise_crc8(data: bytes, poly: int, init: int, xorout: int) -> int:
 def test_protected_message_set_is_the_documented_one():
     assert sorted(PROTECTED) == sorted(
         ["SensorFrame", "ServoCommand", "OperatorCommand", "ControllerStatus", "ServoStatus",
-         "ControllerParameter", "ControllerParameterAck"])
+         "ControllerParameter", "ControllerParameterAck", "ServoPosition"])
     ids = [e2e_data_id(DB.get_message_by_name(n)) for n in PROTECTED]
     assert len(set(ids)) == len(ids), "E2E data ids must be unique"
 
@@ -248,7 +248,7 @@ def test_checker_state_follows_the_stream():
 
 def test_unprotected_message_is_refused():
     with pytest.raises(ValueError, match="not protected"):
-        checker_for(DB, "ServoPosition")
+        checker_for(DB, "AmplifierHeartbeat")
     with pytest.raises(ValueError, match="not protected"):
         protector_for(DB, "ControllerTiming")
 

@@ -67,7 +67,12 @@ class Driver:
         return out
 
     def heartbeat(self):
-        self.isr.sup.on_servo_heartbeat(5, self.t)
+        """AmplifierHeartbeat and a ServoPosition of a servo standing where
+        it was last commanded (or reported, or on the plan): both fresh."""
+        isr = self.isr
+        isr.sup.on_servo_heartbeat(5, self.t)
+        pos = isr.up_prev if isr.up_valid else (isr.servo_actual if isr.servo_actual_valid else IMAGE.uc[self.k])
+        isr.on_servo_position(pos, self.t)
 
     def run_state(self, state):
         sup = self.isr.sup
@@ -86,7 +91,7 @@ def last_record(isr):
 def test_init_answers_disabled_and_echoes():
     isr, check = controller()
     d = Driver(isr, check, 100)
-    isr.on_servo_position(400000)
+    isr.on_servo_position(400000, d.t)
     c = d.tick()
     assert c["Enable"] == 0 and c["CrankCountEcho"] == 100 and c["TargetPosition"] == 400000
     assert isr.sup.state == INIT
@@ -97,7 +102,7 @@ def test_init_answers_disabled_and_echoes():
 def test_armed_feedforward_ramps_from_servo_position_then_follows_uc():
     isr, check = controller()
     d = Driver(isr, check, 100)
-    isr.on_servo_position(IMAGE.uc[100] - 5000)
+    isr.on_servo_position(IMAGE.uc[100] - 5000, d.t)
     d.tick()
     d.run_state(ARMED)
     c = d.tick()
@@ -190,8 +195,8 @@ def test_soft_limit_clamps_and_faults():
     params = dataclasses.replace(load_params(), safe_retract=False)     # safe_state: hold
     ports = Ports(ScriptedCheck(), SENSOR.unpack, COMMAND.pack, lambda d: None, int(OK), int(SOME_LOST))
     isr = make_controller(img, params, ports, ring_records=64)
-    isr.on_servo_position(img.uc[k0])
     d = Driver(isr, ports.check, k0)
+    isr.on_servo_position(img.uc[k0], d.t)
     d.tick()
     d.run_state(ARMED)
     for _ in range(400):
@@ -271,7 +276,7 @@ def test_fault_reset_rearms_and_ramps_back():
 def test_start_waits_for_the_slider_on_plan_and_the_error_in_limit():
     isr, check = controller()
     d = Driver(isr, check, 100)
-    isr.on_servo_position(IMAGE.uc[100] - 8000)          # slider 8000 cu off the cam
+    isr.on_servo_position(IMAGE.uc[100] - 8000, d.t)          # slider 8000 cu off the cam
     d.tick()
     d.run_state(ARMED)
     assert isr.sup.on_operator(CMD_START, 0, d.t) and isr.sup.state == ARMED
@@ -298,7 +303,7 @@ def test_start_waits_for_the_slider_on_plan_and_the_error_in_limit():
 def test_armed_hold_holds_until_start_then_ramps_to_the_cam():
     isr, check = controller(armed_hold=True)
     d = Driver(isr, check, 100)
-    isr.on_servo_position(IMAGE.uc[100] - 3000)
+    isr.on_servo_position(IMAGE.uc[100] - 3000, d.t)
     d.tick()
     d.run_state(ARMED)
     held = [d.tick()["TargetPosition"] for _ in range(3)]

@@ -112,7 +112,7 @@ def test_run_through_every_state_stays_int32_and_allocates_nothing():
 
     isr_obj, check = controller()
     d = Driver(isr_obj, check, 5000)
-    isr_obj.on_servo_position(IMAGE.uc[5000])
+    isr_obj.on_servo_position(IMAGE.uc[5000], d.t)
     seen = set()
 
     def run(ticks, offset):

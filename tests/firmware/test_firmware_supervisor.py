@@ -15,22 +15,42 @@ def sup(image_ok=True, **kw):
     return Supervisor(dataclasses.replace(P, **kw), F.FaultRegistry(), image_ok)
 
 
+def alive(s, t):
+    """An amplifier heartbeat and an accepted ServoPosition at t."""
+    s.on_servo_heartbeat(5, t)
+    s.on_servo_position(t)
+
+
 def test_arming_needs_image_heartbeat_and_no_flags():
     s = sup()
     assert not s.on_operator(CMD_ARM, 0, 0) and s.state == INIT
-    s.on_servo_heartbeat(5, 0)
+    alive(s, 0)
     assert s.on_operator(CMD_ARM, 0, 1000) and s.state == ARMED
     s2 = sup(image_ok=False)
-    s2.on_servo_heartbeat(5, 0)
+    alive(s2, 0)
     assert not s2.on_operator(CMD_ARM, 0, 0) and s2.faults.active(F.BAD_IMAGE)
     s3 = sup()
-    s3.on_servo_heartbeat(5, 0)
+    alive(s3, 0)
     assert not s3.on_operator(CMD_ARM, 0, P.servo_hb_timeout_us + 1)     # heartbeat too old
+
+
+def test_arming_needs_a_fresh_accepted_servo_position():
+    s = sup()
+    s.on_servo_heartbeat(5, 0)
+    assert not s.on_operator(CMD_ARM, 0, 0) and s.state == INIT          # never seen one
+    s.on_servo_position(0)
+    assert not s.on_operator(CMD_ARM, 0, P.servo_pos_max_age_us + 1)      # too old
+    s.on_servo_heartbeat(5, 10)
+    s.on_servo_position(10)
+    assert s.on_operator(CMD_ARM, 0, 10 + P.servo_pos_max_age_us) and s.state == ARMED
+    s.latch(F.ENCODER_JUMP, 1, 20)
+    s.on_servo_heartbeat(5, 2 * P.servo_pos_max_age_us)
+    assert s.on_operator(CMD_RESET, 0, 2 * P.servo_pos_max_age_us) and s.state == INIT   # reset, no re-arm
 
 
 def test_start_stop_reset_and_rejections():
     s = sup()
-    s.on_servo_heartbeat(5, 0)
+    alive(s, 0)
     assert not s.on_operator(CMD_START, 0, 0) and s.rejected == 1        # not armed
     s.on_operator(CMD_ARM, 0, 0)
     assert s.on_operator(CMD_START, 0, 0) and s.state == ARMED and s.start_pending
@@ -48,7 +68,7 @@ def test_start_stop_reset_and_rejections():
 
 def test_reset_without_heartbeat_goes_to_init():
     s = sup()
-    s.on_servo_heartbeat(5, 0)
+    alive(s, 0)
     s.on_operator(CMD_ARM, 0, 0)
     s.latch(F.SERVO_FAULT, 1, 0)
     assert s.state == FAULT
@@ -58,7 +78,7 @@ def test_reset_without_heartbeat_goes_to_init():
 
 def test_sensor_timeout_follows_the_measured_speed_with_a_ms_cap():
     s = sup()
-    s.on_servo_heartbeat(5, 0)
+    alive(s, 0)
     s.on_operator(CMD_ARM, 0, 0)
     s.sensor_last_us = 0
     s.period_us = 300                    # 20 r/min: 30 pulses = 9 ms < 50 ms
@@ -75,7 +95,7 @@ def test_sensor_timeout_follows_the_measured_speed_with_a_ms_cap():
 
 def test_timeout_armed_without_any_sensor_frame():
     s = sup()
-    s.on_servo_heartbeat(5, 1000)
+    alive(s, 1000)
     s.on_operator(CMD_ARM, 0, 1000)
     s.on_servo_heartbeat(5, 40_000)
     s.poll(40_000)
@@ -86,13 +106,13 @@ def test_timeout_armed_without_any_sensor_frame():
 
 def test_servo_heartbeat_loss_reboot_and_fault():
     s = sup()
-    s.on_servo_heartbeat(5, 0)
+    alive(s, 0)
     s.on_operator(CMD_ARM, 0, 0)
     s.sensor_seen = False
     s.poll(P.servo_hb_timeout_us + 1)
     assert s.faults.active(F.SERVO_HEARTBEAT)
     s2 = sup()
-    s2.on_servo_heartbeat(5, 0)
+    alive(s2, 0)
     s2.on_operator(CMD_ARM, 0, 0)
     s2.on_servo_heartbeat(0, 10)         # BootUp: the amplifier rebooted
     assert s2.state == FAULT and s2.faults.active(F.SERVO_HEARTBEAT)
@@ -108,7 +128,7 @@ def test_amplifier_leaving_enabled_under_the_controller_is_a_servo_fault():
     may still say disabled) it does not."""
     for bad in ({"enabled": 0}, {"quick_stop": 1}):
         s = sup()
-        s.on_servo_heartbeat(5, 0)
+        alive(s, 0)
         s.on_operator(CMD_ARM, 0, 0)
         s.on_servo_status(1, 0, 0, 10, enabled=0)        # not yet enabled: no fault
         assert s.state == ARMED and not s.faults.flags
@@ -116,7 +136,7 @@ def test_amplifier_leaving_enabled_under_the_controller_is_a_servo_fault():
         s.on_servo_status(1, 0, 0, 30, **{"enabled": 1, **bad})
         assert s.state == FAULT and s.faults.active(F.SERVO_FAULT), bad
     s = sup()
-    s.on_servo_heartbeat(5, 0)
+    alive(s, 0)
     s.on_servo_status(1, 0, 0, 10, enabled=1)
     s.on_servo_status(1, 0, 0, 20, enabled=0)            # INIT: disabled is what it is told
     assert s.state == INIT and not s.faults.flags
@@ -126,7 +146,7 @@ def test_auto_start_once():
     s = sup(auto_start=True)
     s.poll(0)
     assert s.state == INIT               # no heartbeat yet
-    s.on_servo_heartbeat(5, 100)
+    alive(s, 100)
     s.poll(200)
     assert s.state == ARMED and s.start_pending
     s.go_running()

@@ -106,6 +106,8 @@ def test_lockstep_is_bit_for_bit_reproducible(machine, db):
     # ServoStatus/ServoPosition every 10 ms and heartbeats every 100 ms of simulated time
     sim = s["simulated_s"]
     assert ids.count(0x182) in (int(sim / 0.010), int(sim / 0.010) + 1) and ids.count(0x282) == ids.count(0x182)
+    pos_check = e2e.checker_for(db, "ServoPosition")       # the amplifier seals its ServoPosition too
+    assert all(pos_check.check(d) == e2e.OK for i, d in a if i == 0x282)
     assert ids.count(0x702) in (int(sim / 0.100) + 1, int(sim / 0.100) + 2)   # + the final Stopped
     assert a[-1] == (0x703, bytes([NMT_STOPPED])) and a[-2] == (0x702, bytes([NMT_STOPPED]))
 

@@ -42,7 +42,7 @@ def _isr(**over):
 def _run_to_fault(isr, k0=2000, ticks=30):
     sup = isr.sup
     t = 0
-    isr.on_servo_position(IMAGE.uc[k0])
+    isr.on_servo_position(IMAGE.uc[k0], t)
     sup.on_servo_heartbeat(5, t)
     assert sup.on_operator(CMD_ARM, 0, t) and sup.on_operator(CMD_START, 0, t)
     k = k0
@@ -98,13 +98,13 @@ def test_safe_command_steps_by_elapsed_periods_and_echoes_the_last_count():
     isr, params = _isr(safe_retract=True)
     k, t, before, first = _run_to_fault(isr)
     up = isr.up_prev
-    c = dict(zip(COMMAND.signals, COMMAND.unpack(isr.safe_command(3))))
+    c = dict(zip(COMMAND.signals, COMMAND.unpack(isr.safe_command(3, 0))))
     assert c["TargetPosition"] == up - 3 * params.slider_rate_cu and c["Enable"] == 1
     assert c["CrankCountEcho"] == isr.k_prev
     isr2, _ = _isr(safe_retract=False)
     _run_to_fault(isr2)
     held = isr2.up_prev
-    assert COMMAND.unpack(isr2.safe_command(5))[COMMAND.index["TargetPosition"]] == held
+    assert COMMAND.unpack(isr2.safe_command(5, 0))[COMMAND.index["TargetPosition"]] == held
 
 
 class _Peer:
@@ -136,7 +136,7 @@ def _node(lockstep, **over):
                         measure=False)
     peer = _Peer(ch)
     peer.send(0x702, bytes([5]))
-    node.isr.on_servo_position(IMAGE.uc[peer.k])
+    node.isr.on_servo_position(IMAGE.uc[peer.k], 0)
     return node, peer
 
 
