@@ -81,6 +81,7 @@ class Bench:
         self.sprot = e2e.protector_for(DB, "SensorFrame")
         self.oprot = e2e.protector_for(DB, "OperatorCommand")
         self.pprot = e2e.protector_for(DB, "ControllerParameter")
+        self.posprot = e2e.protector_for(DB, "ServoPosition")
         self.ack = CODEC.packer("ControllerParameterAck")
         self.ack_check = e2e.checker_for(DB, "ControllerParameterAck")
         self.k = 5000
@@ -92,8 +93,9 @@ class Bench:
 
     def tick(self, n=1, offset=-3):
         for _ in range(n):
-            if self.ticks % 300 == 0:
+            if self.ticks % 300 == 0:       # the amplifier's heartbeat and position (arming needs both)
                 self.send(0x702, bytes([5]))
+                self.send(0x282, self.posprot.seal(CODEC.packer("ServoPosition").pack(0, 0, IMAGE.uc[self.k], 0)))
             self.ticks += 1
             self.send(0x010, self.sprot.seal(self.sensor.pack(0, 0, 0, 0, self.k, 0, IMAGE.ref[self.k] + offset)))
             self.k = (self.k + 1) % IMAGE.n

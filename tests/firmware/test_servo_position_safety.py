@@ -227,7 +227,7 @@ def test_a_position_away_from_the_command_is_rejected_counted_and_never_a_target
     assert r.node.servo_position_rejected == {"e2e": 0, "range": 0, "disagree": 2}
     r.position(commanded + w)                       # at the window's edge: plausible
     assert r.isr.servo_actual == commanded + w
-    assert r.node.summary()["servo_position"]["rejected"]["disagree"] == 2
+    assert r.node.summary().servo_position.rejected["disagree"] == 2
     # in INIT (Enable 0 sent) the servo may be anywhere inside the limits
     r.sensor(offset=500)
     r.heartbeat()
