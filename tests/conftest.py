@@ -28,11 +28,13 @@ settings.register_profile("ci", max_examples=100)
 settings.load_profile("dev")
 
 SYSTEM = Path(__file__).resolve().parent / "system"
+VCAN = Path(__file__).resolve().parent / "vcan"         # real vcan0: processes too
 
 
 def pytest_collection_modifyitems(config, items):
     for item in items:
-        if SYSTEM in Path(str(item.fspath)).resolve().parents:
+        parents = Path(str(item.fspath)).resolve().parents
+        if SYSTEM in parents or VCAN in parents:
             item.add_marker(pytest.mark.slow)
 
 
