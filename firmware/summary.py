@@ -43,6 +43,16 @@ class CommandTarget(Record):
 
 
 @dataclass
+class ServoPositionInfo(Record):
+    """ServoPosition frames rejected (E2E, outside the soft limits, away from
+    the commanded target), the largest |ActualPosition - commanded target|
+    seen while the controller commanded, and the window it is held to, cu."""
+    rejected: dict[str, int] = field(default_factory=dict)
+    max_deviation_cu: int = 0
+    window_cu: int = 0
+
+
+@dataclass
 class TelemetryInfo(Record):
     records: int = 0
     dropped: int = 0
@@ -75,6 +85,7 @@ class FirmwareSummary(Record):
     operator_commands_rejected: int = 0
     operator_e2e_rejected: int = 0
     servo_status_e2e_rejected: int = 0
+    servo_position: ServoPositionInfo = field(default_factory=ServoPositionInfo)
     parameters: dict[str, Any] = field(default_factory=dict)
     sensor_e2e_counts: dict[str, int] = field(default_factory=dict)
     telemetry: TelemetryInfo = field(default_factory=TelemetryInfo)

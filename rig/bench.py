@@ -52,7 +52,6 @@ from __future__ import annotations
 import contextvars
 import dataclasses
 import functools
-import math
 import uuid
 from dataclasses import dataclass, field
 from typing import Any, Callable
@@ -63,6 +62,7 @@ import numpy as np
 from bus.dbc import load_database
 from bus.inject import FaultyBus, InjectPlan, Rule
 from core.config import DEFAULT_MACHINE, DEFAULT_PROFILE, load_machine
+from core.units import crank_angle_rad, mm_from_counts
 from firmware import faults as F
 from firmware.config import load_params
 from firmware.node import FirmwareNode
@@ -296,7 +296,7 @@ def evaluate(b: Bench) -> Outcome:
     fs = fw.summary().to_dict()
     out.firmware = {k: fs[k] for k in ("state", "faults", "rejected_dlc", "ignored", "safe_commands",
                                         "command_target_cu", "sensor_e2e_counts", "servo_fault_codes", "ticks",
-                                        "rx", "tx")}
+                                        "rx", "tx", "servo_position")}
     ps = pn.summary().to_dict()
     out.plant = {k: ps[k] for k in ("pulses", "commands", "missed_deadlines", "amplifier", "ignored", "rx")}
     out.inject = {"firmware": b.fw_bus.stats(), "plant": b.pl_bus.stats()}
@@ -362,7 +362,7 @@ def invariant(b: Bench, trace: dict) -> dict:
     if safe and len(s):
         rpm = abs(b.plant.servo_speed_rpm)
         s_end = float(b.plant.slider_mm)
-        th = np.arange(0, m.crank_encoder.pulses_per_rev, 5) * (2 * math.pi / m.crank_encoder.pulses_per_rev)
+        th = crank_angle_rad(np.arange(0, m.crank_encoder.pulses_per_rev, 5), m.crank_encoder.pulses_per_rev)
         y_next = float(b.mech.forward(th, np.full(len(th), s_end)).min())
         stopped = b.plant.crank_stopped
         out.update(rest={"slider_mm": s_end, "servo_rpm": rpm, "at_rest": rpm < REST_RPM,
@@ -425,6 +425,6 @@ def _truth_passages(image, trace, machine, n_dwell) -> list[float]:
     for g in np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1):
         if not _whole(tk[g], image.dwell_start_k, image.dwell_end_k):
             continue
-        err = (ref[tk[g]] * le.mm_per_count + le.zero_position_mm - trace["punch_y_mm"][g]) / le.mm_per_count
+        err = (mm_from_counts(ref[tk[g]], le.zero_position_mm, le.mm_per_count) - trace["punch_y_mm"][g]) / le.mm_per_count
         out.append(float(np.abs(err).max()))
     return out
