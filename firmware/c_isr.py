@@ -100,13 +100,16 @@ class Lib:
             "fw_image_check": ([u8p, i32], i32),
             "fw_init": ([vp, vp, i32, vp, vp, i32], i32),
             "fw_on_sensor_frame": ([vp, u8p, i32, i32], vp),
-            "fw_safe_command": ([vp, i32], vp),
-            "fw_on_servo_position": ([vp, i32], None),
+            "fw_safe_command": ([vp, i32, i32], vp),
+            "fw_command": ([vp, i32, i32, i32, i32, i32], i32),
+            "fw_on_servo_position": ([vp, i32, i32], i32),
             "fw_set_mode": ([vp, i32], None),
             "fw_stage": ([vp, vp], i32),
             "fw_retract_step": ([vp, i32, i32], i32),
             "fw_sup_latch": ([vp, i32, i32, i32], None),
             "fw_sup_can_arm": ([vp, i32], i32),
+            "fw_sup_arm_blocker": ([vp, i32], i32),
+            "fw_sup_on_servo_position": ([vp, i32], None),
             "fw_sup_on_servo_heartbeat": ([vp, i32, i32], None),
             "fw_sup_on_servo_status": ([vp, i32, i32, i32, i32, i32, i32], None),
             "fw_sup_on_operator": ([vp, i32, i32, i32], i32),
@@ -202,14 +205,15 @@ def _array(struct: str, name: str):
 
 
 SUP_BOOLS = ("image_ok", "auto_pending", "start_pending", "hb_seen", "servo_ready", "servo_enabled_seen",
-             "sensor_seen")
-SUP_INTS = ("state", "mode_request", "hb_last_us", "hb_nmt", "hb_timeout_us", "servo_fault_code",
+             "sensor_seen", "pos_seen")
+SUP_INTS = ("state", "mode_request", "hb_last_us", "hb_nmt", "hb_timeout_us", "pos_last_us", "pos_max_age_us",
+            "servo_fault_code",
             "timeout_pulses", "timeout_max_us", "sensor_last_us", "period_us", "last_k", "rejected", "transitions")
 PID_INTS = ("u_limit", "du_limit", "e1", "de1", "u", "p", "i", "d", "du", "flags")
 ISR_BOOLS = ("image_ok", "have_prev", "up_valid", "loop_was_on", "ferr_on", "servo_actual_valid")
 ISR_INTS = ("n", "smin", "smax", "rate", "shift", "jump", "ferr_limit", "ferr_time_us", "e2e_max", "armed_hold",
             "quick_stop", "retract", "retract_cu", "mode", "seq", "k_prev", "y_prev", "ky_prev", "up_prev",
-            "ext_sat", "ferr_t0", "servo_actual", "last_e", "last_arrival", "param_swaps")
+            "ext_sat", "ferr_t0", "servo_actual", "last_e", "last_arrival", "cmd_enabled", "pos_window", "param_swaps")
 ISR_UINTS = ("e2e_mask", "e2e_hist")
 
 
@@ -247,6 +251,12 @@ class CSup(_View):
 
     def can_arm(self, now_us: int) -> bool:
         return bool(self._L.sup_can_arm(self._isr, now_us))
+
+    def arm_blocker(self, now_us: int) -> int:
+        return self._L.sup_arm_blocker(self._isr, now_us)
+
+    def on_servo_position(self, now_us: int) -> None:
+        self._L.sup_on_servo_position(self._isr, now_us)
 
     def on_servo_heartbeat(self, nmt: int, now_us: int) -> None:
         self._L.sup_on_servo_heartbeat(self._isr, nmt, now_us)
@@ -362,6 +372,7 @@ def params_struct(L: Lib, params: ControllerParams, sensor_id: int, command_id: 
         "e2e_window": params.e2e_window, "e2e_max_errors": params.e2e_max_errors,
         "e2e_max_delta": params.e2e_max_delta, "jump_counts": params.jump_counts, "ferr_limit": params.ferr_limit,
         "ferr_time_us": params.ferr_time_us, "servo_hb_timeout_us": params.servo_hb_timeout_us,
+        "servo_pos_window_cu": params.servo_pos_window_cu, "servo_pos_max_age_us": params.servo_pos_max_age_us,
         "sensor_data_id": sensor_id, "command_data_id": command_id,
     }
     missing = set(lay) - set(vals) - {"fixed", "segments"}
@@ -487,13 +498,18 @@ class CIsr:
     def retract_step(self, up: int, steps: int) -> int:
         return self._L.retract_step(self._base, up, steps)
 
-    def safe_command(self, steps: int):
-        self._L.safe_command(self._base, steps)
+    def safe_command(self, steps: int, now_us: int):
+        self._L.safe_command(self._base, steps, now_us)
         self.tx[:] = bytes(self._tx)
         return self.tx
 
-    def on_servo_position(self, actual_cu: int) -> None:
-        self._L.on_servo_position(self._base, actual_cu)
+    def command(self, enable: int, qs: int, k: int, target: int, now_us: int) -> int:
+        sent = self._L.command(self._base, enable, qs, k, target, now_us)
+        self.tx[:] = bytes(self._tx)
+        return sent
+
+    def on_servo_position(self, actual_cu: int, now_us: int) -> int:
+        return self._L.on_servo_position(self._base, actual_cu, now_us)
 
     # -- the interrupt -----------------------------------------------------------
     def on_sensor_frame(self, data, now_us: int):

@@ -358,7 +358,8 @@ def render(r: dict) -> str:
     L.append(f"  whole fw_run.elf (runner, newlib, buffers): .text {e['text']} .data {e['data']} .bss {e['bss']}")
     st = r["stack"]
     for k in ("fw_on_sensor_frame", "fw_safe_command", "fw_sup_poll", "fw_init"):
-        L.append(f"  worst stack {k}: {st[k]['bytes']} B via {' > '.join(st[k]['path'])}")
+        path = [f.rsplit("/", 1)[-1] for f in st[k]["path"]]      # static functions: file:name
+        L.append(f"  worst stack {k}: {st[k]['bytes']} B via {' > '.join(path)}")
     if st["unknown_frames"]:
         L.append(f"  (no frame size for: {', '.join(st['unknown_frames'])} -- library or built-in, counted 0)")
     L.append(f"  soft-float helpers in the ELF: {', '.join(r['float_helpers']) or 'none'}")

@@ -7,9 +7,9 @@ golden scenario makes it (tuples, first item the kind):
     ("heartbeat", nmt, now_us)         sup.on_servo_heartbeat
     ("operator", cmd, mode, now_us)    sup.on_operator
     ("poll", now_us)                   sup.poll
-    ("servo_position", cu)             Isr.on_servo_position
+    ("servo_position", cu, now_us)     Isr.on_servo_position
     ("servo_status", ready, fault, code, now_us, enabled, quick_stop)
-    ("safe_command", steps)            Isr.safe_command
+    ("safe_command", steps, now_us)    Isr.safe_command
     ("stage", ControllerParams)        Isr.stage(Isr.build_shadow(params))
     ("set_mode", mode)                 Isr.set_mode
     ("missed",)                        the sensor checker's check(None)
@@ -66,11 +66,11 @@ def apply(isr, ev: tuple):
     if kind == "poll":
         return (isr.sup.poll(ev[1]), b"", ())
     if kind == "servo_position":
-        return (isr.on_servo_position(ev[1]), b"", ())
+        return (isr.on_servo_position(ev[1], ev[2]), b"", ())
     if kind == "servo_status":
         return (isr.sup.on_servo_status(*ev[1:]), b"", ())
     if kind == "safe_command":
-        return (1, bytes(isr.safe_command(ev[1])), ())
+        return (1, bytes(isr.safe_command(ev[1], ev[2])), ())
     if kind == "stage":
         return (isr.stage(isr.build_shadow(ev[1])), b"", ())
     if kind == "set_mode":
@@ -153,13 +153,13 @@ class _RecIsr:
         self._log.append(("sensor", bytes(data), now_us))
         return self._isr.on_sensor_frame(data, now_us)
 
-    def on_servo_position(self, cu):
-        self._log.append(("servo_position", cu))
-        return self._isr.on_servo_position(cu)
+    def on_servo_position(self, cu, now_us):
+        self._log.append(("servo_position", cu, now_us))
+        return self._isr.on_servo_position(cu, now_us)
 
-    def safe_command(self, steps):
-        self._log.append(("safe_command", steps))
-        return self._isr.safe_command(steps)
+    def safe_command(self, steps, now_us):
+        self._log.append(("safe_command", steps, now_us))
+        return self._isr.safe_command(steps, now_us)
 
 
 def golden_events():
@@ -212,7 +212,9 @@ def write_events(path: str | Path, image, params, events, *, ring_records: int =
             a[0], a[1], now = ev[1], ev[2], ev[3]
         elif kind == "poll":
             now = ev[1]
-        elif kind in ("servo_position", "safe_command", "set_mode"):
+        elif kind in ("servo_position", "safe_command"):
+            a[0], now = ev[1], ev[2]
+        elif kind == "set_mode":
             a[0] = ev[1]
         elif kind == "servo_status":
             a[0], a[1], a[2], now, a[3], a[4] = ev[1:7]

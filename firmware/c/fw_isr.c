@@ -217,6 +217,7 @@ int32_t fw_init(struct fw_isr *isr, const uint8_t *image, int32_t image_len, con
     s->mode_request = -1;
     s->hb_nmt = -1;
     s->hb_timeout_us = p->servo_hb_timeout_us;
+    s->pos_max_age_us = p->servo_pos_max_age_us;
     s->timeout_pulses = p->timeout_pulses;
     s->timeout_max_us = p->timeout_max_us;
     s->last_k = -1;
@@ -237,6 +238,7 @@ int32_t fw_init(struct fw_isr *isr, const uint8_t *image, int32_t image_len, con
     isr->quick_stop = p->safe_quick_stop ? 1 : 0;
     isr->retract = (p->safe_retract && isr->image_ok) ? 1 : 0;
     isr->retract_cu = isr->image_ok ? retract_target(isr) : 0;
+    isr->pos_window = p->servo_pos_window_cu;
     fw_pid_init(&isr->pid, p->u_limit, p->du_limit);
     fw_set_mode(isr, p->mode);
     fw_e2e_rx_init(&isr->rx, p->sensor_data_id, PRESS_SENSOR_FRAME_LENGTH, p->e2e_max_delta);
@@ -271,7 +273,22 @@ static const uint8_t *send(struct fw_isr *isr, int32_t enable, int32_t qs, int32
     return isr->tx;
 }
 
-const uint8_t *fw_safe_command(struct fw_isr *isr, int32_t steps)
+int32_t fw_command(struct fw_isr *isr, int32_t enable, int32_t qs, int32_t k, int32_t target, int32_t now_us)
+{
+    if (enable && (target > isr->smax || target < isr->smin)) {
+        target = target > isr->smax ? isr->smax : isr->smin;
+        fw_sup_latch(isr, FW_F_SOFT_LIMIT, k, now_us);
+        if (isr->sup.state == FW_FAULT)
+            qs = isr->quick_stop;
+    }
+    isr->up_prev = target;
+    isr->up_valid = 1;
+    isr->cmd_enabled = enable;
+    send(isr, enable, qs, k, target);
+    return target;
+}
+
+const uint8_t *fw_safe_command(struct fw_isr *isr, int32_t steps, int32_t now_us)
 {
     int32_t up, target;
     if (isr->up_valid)
@@ -279,15 +296,23 @@ const uint8_t *fw_safe_command(struct fw_isr *isr, int32_t steps)
     else
         up = isr->servo_actual_valid ? isr->servo_actual : isr->retract_cu;
     target = isr->retract ? fw_retract_step(isr, up, steps) : up;
-    isr->up_prev = target;
-    isr->up_valid = 1;
-    return send(isr, 1, isr->quick_stop, isr->k_prev, target);
+    (void)fw_command(isr, 1, isr->quick_stop, isr->k_prev, target, now_us);
+    return isr->tx;
 }
 
-void fw_on_servo_position(struct fw_isr *isr, int32_t actual_cu)
+int32_t fw_on_servo_position(struct fw_isr *isr, int32_t actual_cu, int32_t now_us)
 {
+    if (actual_cu > isr->smax || actual_cu < isr->smin)
+        return FW_POS_RANGE;
+    if (isr->cmd_enabled) {
+        int64_t d = (int64_t)actual_cu - isr->up_prev;     /* int64: no overflow */
+        if (d > isr->pos_window || -d > isr->pos_window)
+            return FW_POS_DISAGREE;
+    }
     isr->servo_actual = actual_cu;
     isr->servo_actual_valid = 1;
+    fw_sup_on_servo_position(isr, now_us);
+    return FW_POS_OK;
 }
 
 const uint8_t *fw_on_sensor_frame(struct fw_isr *isr, const uint8_t *data, int32_t len, int32_t now_us)
@@ -296,7 +321,7 @@ const uint8_t *fw_on_sensor_frame(struct fw_isr *isr, const uint8_t *data, int32
     struct fw_pid *pid = &isr->pid;
     struct press_sensor_frame_t sf;
     int32_t status, enc_fault, k, y, used, dk, flags, state, up_prev;
-    int32_t r, uc, g, e, corr, seg, u, enable, qs, ext, target;
+    int32_t r, uc, g, e, corr, seg, u, enable, qs, ext, target, sent;
     int32_t *rec;
     uint32_t hist;
 
@@ -481,14 +506,17 @@ const uint8_t *fw_on_sensor_frame(struct fw_isr *isr, const uint8_t *data, int32
         && (int64_t)-isr->ferr_limit <= e && e <= isr->ferr_limit)
         fw_sup_go_running(isr);
     isr->ext_sat = g < 0 ? -ext : ext;
-    isr->up_prev = target;
-    isr->up_valid = 1;
     if (enable)
         flags |= F_ENABLE;
     if (qs)
         flags |= F_QUICKSTOP;
-    /* 5. the answer */
-    send(isr, enable, qs, k, target);
+    /* 5. the answer, echoing the frame's crank count (fw_command: the soft
+     * limits hold by construction) */
+    sent = fw_command(isr, enable, qs, k, target, now_us);
+    if (sent != target) {
+        flags |= (target > sent ? F_SOFT_MAX : F_SOFT_MIN) | (isr->quick_stop ? F_QUICKSTOP : 0);
+        target = sent;
+    }
     /* 6. telemetry */
     if (isr->ring.buf != NULL && isr->ring.capacity > 0) {
         rec = isr->ring.buf + (size_t)isr->ring.head * FW_RECORD_FIELDS;

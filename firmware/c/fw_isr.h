@@ -43,6 +43,11 @@ enum { FW_F_SENSOR_TIMEOUT = 0, FW_F_E2E = 1, FW_F_ENCODER_JUMP = 2, FW_F_FOLLOW
        FW_F_SOFT_LIMIT = 4, FW_F_SERVO_HEARTBEAT = 5, FW_F_SERVO_FAULT = 6, FW_F_BAD_IMAGE = 7,
        FW_F_COMMAND_SPOOF = 8, FW_F_SENSOR_PLAUSIBILITY = 9, FW_F_OPERATOR_STOP = 10 };
 
+/* why arming is refused (fw_sup_arm_blocker), in supervisor.py can_arm's order */
+enum { FW_ARM_OK = 0, FW_ARM_BAD_IMAGE = 1, FW_ARM_FAULTS = 2, FW_ARM_HEARTBEAT = 3, FW_ARM_SERVO_POSITION = 4 };
+/* fw_on_servo_position results (isr.py POS_*) */
+enum { FW_POS_OK = 0, FW_POS_RANGE = 1, FW_POS_DISAGREE = 2 };
+
 /* image load results (fw_image_check): 0 ok, else the check that failed,
  * in table_image.py's order */
 enum { FW_IMG_OK = 0, FW_IMG_SHORT = 1, FW_IMG_CRC = 2, FW_IMG_MAGIC = 3, FW_IMG_VERSION = 4,
@@ -65,7 +70,8 @@ struct fw_gains { FW_GAINS_FIELDS(FW_DECLARE) };
     X(int32_t, u_limit, ) X(int32_t, du_limit, ) X(int32_t, slider_rate_cu, ) X(int32_t, timeout_pulses, ) \
     X(int32_t, timeout_max_us, ) X(int32_t, e2e_window, ) X(int32_t, e2e_max_errors, ) \
     X(int32_t, e2e_max_delta, ) X(int32_t, jump_counts, ) X(int32_t, ferr_limit, ) X(int32_t, ferr_time_us, ) \
-    X(int32_t, servo_hb_timeout_us, ) X(int32_t, sensor_data_id, ) X(int32_t, command_data_id, )
+    X(int32_t, servo_hb_timeout_us, ) X(int32_t, servo_pos_window_cu, ) X(int32_t, servo_pos_max_age_us, ) \
+    X(int32_t, sensor_data_id, ) X(int32_t, command_data_id, )
 struct fw_params { FW_PARAMS_FIELDS(FW_DECLARE) };
 
 /* The fault registry (faults.py FaultRegistry). */
@@ -78,7 +84,8 @@ struct fw_faults { FW_FAULTS_FIELDS(FW_DECLARE) };
 #define FW_SUP_FIELDS(X) \
     X(int32_t, state, ) X(int32_t, image_ok, ) X(int32_t, auto_pending, ) X(int32_t, start_pending, ) \
     X(int32_t, mode_request, ) X(int32_t, hb_seen, ) X(int32_t, hb_last_us, ) X(int32_t, hb_nmt, ) \
-    X(int32_t, hb_timeout_us, ) X(int32_t, servo_fault_code, ) X(int32_t, servo_ready, ) \
+    X(int32_t, hb_timeout_us, ) X(int32_t, pos_seen, ) X(int32_t, pos_last_us, ) X(int32_t, pos_max_age_us, ) \
+    X(int32_t, servo_fault_code, ) X(int32_t, servo_ready, ) \
     X(int32_t, servo_enabled_seen, ) X(int32_t, timeout_pulses, ) X(int32_t, timeout_max_us, ) \
     X(int32_t, sensor_seen, ) X(int32_t, sensor_last_us, ) X(int32_t, period_us, ) X(int32_t, last_k, ) \
     X(int32_t, rejected, ) X(int32_t, transitions, )
@@ -124,7 +131,7 @@ struct fw_bank {
     X(int32_t, have_prev, ) X(int32_t, up_prev, ) X(int32_t, up_valid, ) X(int32_t, loop_was_on, ) \
     X(int32_t, ext_sat, ) X(uint32_t, e2e_hist, ) X(int32_t, ferr_on, ) X(int32_t, ferr_t0, ) \
     X(int32_t, servo_actual, ) X(int32_t, servo_actual_valid, ) X(int32_t, last_e, ) \
-    X(int32_t, last_arrival, ) X(int32_t, param_swaps, ) X(int32_t, shadow_pending, ) X(int32_t, bank, ) \
+    X(int32_t, last_arrival, ) X(int32_t, cmd_enabled, ) X(int32_t, pos_window, ) X(int32_t, param_swaps, ) X(int32_t, shadow_pending, ) X(int32_t, bank, ) \
     X(struct fw_sup, sup, ) X(struct fw_faults, faults, ) X(struct fw_pid, pid, ) \
     X(struct fw_e2e_rx, rx, ) X(struct fw_e2e_tx, txp, ) X(uint8_t, tx, [8])
 struct fw_isr {
@@ -163,11 +170,22 @@ int32_t fw_init(struct fw_isr *isr, const uint8_t *image, int32_t image_len, con
  * ValueError at the same point). */
 const uint8_t *fw_on_sensor_frame(struct fw_isr *isr, const uint8_t *data, int32_t len, int32_t now_us);
 
-/* FAULT safe state without a sensor frame (Isr.safe_command). */
-const uint8_t *fw_safe_command(struct fw_isr *isr, int32_t steps);
+/* FAULT safe state without a sensor frame at now_us (Isr.safe_command):
+ * built by fw_command like every command. */
+const uint8_t *fw_safe_command(struct fw_isr *isr, int32_t steps, int32_t now_us);
 
-/* ServoPosition ActualPosition (Isr.on_servo_position). */
-void fw_on_servo_position(struct fw_isr *isr, int32_t actual_cu);
+/* Build the ServoCommand in isr->tx (Isr.command, the one place a command
+ * is built) and return the target it carries: an enabled target outside
+ * the soft limits is clamped to the limit and latches SoftLimit (with the
+ * configured QuickStop once in FAULT).  The target sent becomes up_prev. */
+int32_t fw_command(struct fw_isr *isr, int32_t enable, int32_t qs, int32_t k, int32_t target, int32_t now_us);
+
+/* A ServoPosition ActualPosition that passed the node's E2E check, at now_us
+ * (Isr.on_servo_position): accepted (FW_POS_OK) when inside the soft limits
+ * and, while the last command was enabled, within pos_window of its target;
+ * then the servo position and the supervisor's freshness stamp.  Rejected
+ * (FW_POS_RANGE, FW_POS_DISAGREE): nothing changes. */
+int32_t fw_on_servo_position(struct fw_isr *isr, int32_t actual_cu, int32_t now_us);
 
 /* Switch the closed-loop mode (Isr.set_mode; loop open only). */
 void fw_set_mode(struct fw_isr *isr, int32_t mode);
@@ -182,7 +200,9 @@ int32_t fw_retract_step(const struct fw_isr *isr, int32_t up, int32_t steps);
 
 /* -- supervisor (supervisor.py) ---------------------------------------------- */
 void fw_sup_latch(struct fw_isr *isr, int32_t bit, int32_t k, int32_t now_us);
+int32_t fw_sup_arm_blocker(const struct fw_isr *isr, int32_t now_us);
 int32_t fw_sup_can_arm(const struct fw_isr *isr, int32_t now_us);
+void fw_sup_on_servo_position(struct fw_isr *isr, int32_t now_us);
 void fw_sup_on_servo_heartbeat(struct fw_isr *isr, int32_t nmt, int32_t now_us);
 void fw_sup_on_servo_status(struct fw_isr *isr, int32_t ready, int32_t fault, int32_t fault_code, int32_t now_us,
                             int32_t enabled, int32_t quick_stop);

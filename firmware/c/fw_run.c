@@ -164,9 +164,9 @@ int main(int argc, char **argv)
         case EV_HEARTBEAT: fw_sup_on_servo_heartbeat(&isr, w[2], w[1]); break;
         case EV_OPERATOR: ret = fw_sup_on_operator(&isr, w[2], w[3], w[1]); break;
         case EV_POLL: fw_sup_poll(&isr, w[1]); break;
-        case EV_SERVO_POSITION: fw_on_servo_position(&isr, w[2]); break;
+        case EV_SERVO_POSITION: ret = fw_on_servo_position(&isr, w[2], w[1]); break;
         case EV_SAFE_COMMAND:
-            o = fw_safe_command(&isr, w[2]);
+            o = fw_safe_command(&isr, w[2], w[1]);
             ret = 1;
             break;
         case EV_SERVO_STATUS: fw_sup_on_servo_status(&isr, w[2], w[3], w[4], w[1], w[5], w[6]); break;

@@ -53,11 +53,33 @@ void fw_sup_latch(struct fw_isr *isr, int32_t bit, int32_t k, int32_t now_us)
     }
 }
 
-int32_t fw_sup_can_arm(const struct fw_isr *isr, int32_t now_us)
+/* What keeps the controller from arming at now_us (FW_ARM_OK: nothing), in
+ * supervisor.py's order: image, fault flags, amplifier heartbeat (none, too
+ * old, Stopped), no accepted ServoPosition at most pos_max_age_us old. */
+int32_t fw_sup_arm_blocker(const struct fw_isr *isr, int32_t now_us)
 {
     const struct fw_sup *s = &isr->sup;
-    return s->image_ok && isr->faults.flags == 0 && s->hb_seen
-           && fw_sub_wrap(now_us, s->hb_last_us) <= s->hb_timeout_us && s->hb_nmt != NMT_STOPPED;
+    if (!s->image_ok)
+        return FW_ARM_BAD_IMAGE;
+    if (isr->faults.flags != 0)
+        return FW_ARM_FAULTS;
+    if (!s->hb_seen || fw_sub_wrap(now_us, s->hb_last_us) > s->hb_timeout_us || s->hb_nmt == NMT_STOPPED)
+        return FW_ARM_HEARTBEAT;
+    if (!s->pos_seen || fw_sub_wrap(now_us, s->pos_last_us) > s->pos_max_age_us)
+        return FW_ARM_SERVO_POSITION;
+    return FW_ARM_OK;
+}
+
+int32_t fw_sup_can_arm(const struct fw_isr *isr, int32_t now_us)
+{
+    return fw_sup_arm_blocker(isr, now_us) == FW_ARM_OK;
+}
+
+/* A ServoPosition passed the ISR's checks at now_us. */
+void fw_sup_on_servo_position(struct fw_isr *isr, int32_t now_us)
+{
+    isr->sup.pos_seen = 1;
+    isr->sup.pos_last_us = now_us;
 }
 
 /* AmplifierHeartbeat: BootUp or Stopped while ARMED/RUNNING is a fault. */

@@ -33,6 +33,7 @@ from firmware import c_isr, golden, sil
 from firmware import isr as pyisr
 from firmware.config import build_params, load_controller
 from firmware.fixed import INT32_MAX, wrap32
+from firmware import supervisor as S
 from firmware.supervisor import ARMED, FAULT, INIT, RUNNING
 from firmware.synthetic import synthetic_image
 from firmware.table_image import ImageError, TableImage
@@ -122,6 +123,25 @@ def test_golden_scenario_full_state(clib):
                         ring_records=ring) is None
 
 
+# what the snapshot leaves out of the Python classes' slots, and why
+NOT_STATE = {
+    # Isr: the image's tables and the gain tables (compared as tab.w / gains), the bus
+    # ports and collaborators (their state: the sup., faults., pid., e2e. and ring. keys)
+    "params", "ref", "uc", "gain", "win", "seg", "tab", "tables", "gains", "half", "ports", "check", "unpack",
+    "pack", "protect", "ok", "some_lost", "tx", "sup", "faults", "pid", "ring", "rec", "shadow",
+}
+
+
+@pytest.mark.parametrize("cls", [pyisr.Isr, S.Supervisor])
+def test_snapshot_covers_every_state_slot(clib, cls):
+    """A state field added to the Python firmware without its C port fails here."""
+    prefix = "isr." if cls is pyisr.Isr else "sup."
+    isr = pyisr.make_controller(IMAGE, GOLDEN_PARAMS, sil.ports(DB, GOLDEN_PARAMS), ring_records=8)
+    keys = c_isr.snapshot(isr)
+    missing = [n for n in cls.__slots__ if n not in NOT_STATE and prefix + n not in keys]
+    assert not missing, f"{cls.__name__} slots not compared with the C controller: {missing}"
+
+
 def test_lockstep_detects_a_difference(clib):
     """The comparison can fail: a C controller with another slider rate
     differs in its state at once and in its commands at a rate-limited tick."""
@@ -175,7 +195,7 @@ class SensorNode:
 def events_for(actions, image, params, k0, t0):
     s = SensorNode(image, k0, t0, 2)
     uc0 = image.uc[k0] if image is not None else 0
-    evs = [("heartbeat", 5, s.t), ("servo_position", uc0), ("operator", 5, 0, s.t), ("operator", 1, 0, s.t)]
+    evs = [("heartbeat", 5, s.t), ("servo_position", uc0, s.t), ("operator", 5, 0, s.t), ("operator", 1, 0, s.t)]
     for act, v in actions:
         t = s.t
         if act == "good":
@@ -229,11 +249,15 @@ def events_for(actions, image, params, k0, t0):
         elif act == "poll":
             evs.append(("poll", t))
         elif act == "servo_position":
-            evs.append(("servo_position", uc0 + (v % 40001) - 20000 if v % 5 else INT32_MAX - v % 3))
+            # where a following servo is (near u_c(k)), far from it (disagrees while enabled), out of range
+            uc = image.uc[s.k % image.n] if image is not None else 0
+            far = params.servo_pos_window_cu + 1 + v % 1000
+            evs.append(("servo_position", [INT32_MAX - v % 3, uc + far if v & 32 else uc - far,
+                                           uc + (v % 4001) - 2000, uc + (v % 4001) - 2000, uc0][v % 5], t))
         elif act == "servo_status":
             evs.append(("servo_status", v & 1, (v >> 1) % 5 == 0, (v >> 4) % 7, t, (v >> 8) & 1, (v >> 9) % 3 == 0))
         elif act == "safe_command":
-            evs.append(("safe_command", 1 + v % 1000))
+            evs.append(("safe_command", 1 + v % 1000, t))
         elif act == "stage":
             segs = list(params.segments)
             j = v % len(segs)
@@ -267,7 +291,9 @@ def params_variant(v: int):
         jump_counts=[p.jump_counts, 1, 100000][(v >> 14) % 3], ferr_limit=[p.ferr_limit, 2, 32767][(v >> 16) % 3],
         ferr_time_us=[p.ferr_time_us, 0][(v >> 18) % 2], e2e_max_errors=[p.e2e_max_errors, 0, 30][(v >> 19) % 3],
         e2e_window=[31, 5][(v >> 21) % 2] if [p.e2e_max_errors, 0, 30][(v >> 19) % 3] < 5 else 31,
-        timeout_max_us=[p.timeout_max_us, 1000][(v >> 22) % 2], e2e_max_delta=1 + (v >> 23) % 14)
+        timeout_max_us=[p.timeout_max_us, 1000][(v >> 22) % 2], e2e_max_delta=1 + (v >> 23) % 14,
+        servo_pos_window_cu=[p.servo_pos_window_cu, 1, 1 << 24][(v >> 27) % 3],
+        servo_pos_max_age_us=[p.servo_pos_max_age_us, 1000, 10_000_000][(v >> 29) % 3])
 
 
 IMAGES = {"synthetic": IMAGE, "narrow": narrow(IMAGE), "none": None}
@@ -295,14 +321,17 @@ def test_sequences_reach_every_status_and_state(clib):
     rng = random.Random(5)
     acts = []
     for i in range(3000):
-        if i % 500 == 450:
-            acts += [("operator", 3), ("operator", 1)]     # FaultReset (to ARMED), Start
+        if i % 500 == 450:     # a fresh servo position, FaultReset, Arm (from INIT), Start
+            acts += [("servo_position", 2), ("operator", 3), ("operator", 5), ("operator", 1)]
         a = "good" if rng.random() < 0.75 else rng.choice(ACTIONS)
         acts.append((a, rng.randrange(2**31)))
     params = dataclasses.replace(GOLDEN_PARAMS, pid_always=True, u_limit=3 << 16, ferr_limit=32767,
                                  jump_counts=100000, e2e_max_errors=30)
-    states, statuses, flags = set(), set(), 0
-    for image in (IMAGE, narrow(IMAGE)):     # narrow soft limits: the clamps
+    states, statuses, flags, positions = set(), set(), 0, set()
+    span = max(IMAGE.uc) - min(IMAGE.uc)
+    uc0 = IMAGE.uc[IMAGE.window_start_k]
+    around = dataclasses.replace(IMAGE, slider_min_cu=uc0 - span // 64, slider_max_cu=uc0 + span // 64)
+    for image in (IMAGE, around):     # soft limits around the start: it arms, then the plan leaves them
         events = events_for(acts, image, params, IMAGE.window_start_k, INT32_MAX - 30_000)
         isr = c_isr.make_controller(image, params, sil.ports(DB, params), ring_records=64)
         for ev in events:
@@ -313,11 +342,14 @@ def test_sequences_reach_every_status_and_state(clib):
                 flags |= out[2][13]
             elif ev[0] == "missed":
                 statuses.add(out[0])
+            elif ev[0] == "servo_position":
+                positions.add(out[0])
         assert sil.lockstep(pyisr.make_controller, c_isr.make_controller, image, params, events) is None
     assert states == {INIT, ARMED, RUNNING, FAULT}
     assert statuses == set(range(6))
     assert flags & (1 << 3) or flags & (1 << 4)              # PID output saturated
     assert flags & (1 << 7) or flags & (1 << 8)              # soft limit clamp
+    assert positions == {pyisr.POS_OK, pyisr.POS_RANGE, pyisr.POS_DISAGREE}
 
 
 # -- bad input ----------------------------------------------------------------------------
