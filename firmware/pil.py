@@ -47,6 +47,8 @@ from pathlib import Path
 from core.config import DEFAULT_MACHINE, load_machine
 
 from . import c_isr, sil
+from .synthetic import synthetic_image
+from .vectors import fixed_rows, pid_rows
 
 ROOT = c_isr.ROOT
 ARM = c_isr.BUILD / "arm"
@@ -77,8 +79,6 @@ def golden_set() -> dict:
 def vector_sets(seed: int = 1, count: int = 400) -> list[dict]:
     """[{name, image, params, events, expected}] (expected: the Python
     firmware's answer per event in fw_run's row format)."""
-    from .synthetic import synthetic_image
-    from .vectors import fixed_rows, pid_rows
 
     ops = {"sat32": 0, "wrap32": 1, "add_sat": 2, "sub_sat": 3, "add_wrap": 4, "sub_wrap": 5, "neg_sat": 6,
            "abs_sat": 7, "shr_sat": 8, "shl_sat": 9, "mul_q": 10, "corr": 11}

@@ -27,14 +27,16 @@ runner of the host and Cortex-M4 builds (docs in fw_run.c).
 
 from __future__ import annotations
 
+import ctypes
 import struct
 from pathlib import Path
 
 from bus.codec import Codec
 from bus.dbc import load_database
 
-from . import c_isr
+from . import c_isr, golden
 from . import telemetry as T
+from .isr import make_controller
 from .ports import sensor_ports
 
 KINDS = {"sensor": 1, "heartbeat": 2, "operator": 3, "poll": 4, "servo_position": 5, "safe_command": 6,
@@ -165,8 +167,6 @@ class _RecIsr:
 def golden_events():
     """(image, params, ring_records, events) of the golden scenario, recorded
     from firmware/golden.py run on the Python controller."""
-    from . import golden
-    from .isr import make_controller
 
     log: list = []
     got: dict = {}
@@ -257,7 +257,6 @@ def expected_rows(image, params, events, *, db=None, ring_records: int = 64):
     """What fw_run must write, from the Python controller: per event (kind,
     result, tx, record) with the runner's conventions (0 for None / no
     output, ValueError as result 0)."""
-    from .isr import make_controller
     db = db or load_database()
     isr = make_controller(image, params, ports(db, params), ring_records=ring_records)
     rows = []
@@ -272,7 +271,6 @@ def expected_rows(image, params, events, *, db=None, ring_records: int = 64):
 
 def region_of(cisr) -> bytes:
     """The pointer-free state region fw_run dumps (image_ok .. tx) of a CIsr."""
-    import ctypes
     L = cisr._L
     a = L.off("isr", "image_ok")
     b = L.off("isr", "tx") + 8
