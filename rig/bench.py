@@ -89,6 +89,12 @@ class BenchSpec:
     hook: Callable[["Bench"], None] | None = None    # called after every pass
     # the amplifier's ALM output in the safety chain (clutch_brake.stop_on_amplifier_alarm)
     amplifier_alarm_stops_crank: bool = True
+    # the files (None: config/press.yaml, the default profile, config/controller.yaml)
+    # and the plant's idle crank speed (None: the machine's); `press sweep` sets them
+    machine_path: str | None = None
+    profile_path: str | None = None
+    controller_path: str | None = None
+    rpm: float | None = None
 
 
 @dataclass
@@ -148,18 +154,18 @@ class Bench:
     """The two nodes, their injectors and the observations of one run."""
 
     def __init__(self, spec: BenchSpec):
-        from firmware.config import load_params
+        from firmware.config import DEFAULT_CONTROLLER, check_against_image, load_params
         from firmware.node import FirmwareNode
         from plant.node import LOCKSTEP as PL_LOCK, REALTIME as PL_RT, PlantNode
         from plant.press import PressPlant
 
         self.spec = spec
-        plan, image, machine, mech = setup()
+        plan, image, machine, mech = setup(spec.machine_path, spec.profile_path)
         self.plan, self.image, self.machine, self.mech = plan, image, machine, mech
         db = _db()
         n = machine.crank_encoder.pulses_per_rev
         start_pulse = (spec.start_k + machine.crank_encoder.index_offset_pulses) % n
-        self.plant = PressPlant.from_machine(machine, start_pulse=start_pulse, seed=spec.noise_seed,
+        self.plant = PressPlant.from_machine(machine, start_pulse=start_pulse, seed=spec.noise_seed, rpm=spec.rpm,
                                              # as `press run` passes it (--slider-mm, 6 decimals)
                                              slider_mm=float(f"{float(plan.s_pulse[start_pulse]):.6f}"))
         if not spec.amplifier_alarm_stops_crank:
@@ -173,7 +179,9 @@ class Bench:
         self.pl_bus = FaultyBus(can.Bus(interface="virtual", channel=ch),
                                 InjectPlan(rules=list(spec.plant_rules)), spec.seed, clock=clock, db=db,
                                 name="plant")
-        params = dataclasses.replace(load_params(), auto_start=True, **spec.controller)
+        params = dataclasses.replace(load_params(spec.controller_path or DEFAULT_CONTROLLER), auto_start=True,
+                                     **spec.controller)
+        check_against_image(params, image.n)       # as `press firmware` does
         self.realtime = spec.mode == REALTIME
         fw_image, self.image_error = image, None
         if spec.image_edit is not None:

@@ -1,8 +1,9 @@
-"""The rig's subcommands: `press run`, `press experiment`, `press timing`, `press rehearse`, `press replay`, `press faults`."""
+"""The rig's subcommands: `press run`, `press experiment`, `press timing`, `press rehearse`, `press replay`, `press faults`,
+`press sweep`."""
 
 from __future__ import annotations
 
-from .run import MODES, add_run_arguments, cmd_run
+from .run import MODES, add_override_arguments, add_run_arguments, cmd_run
 
 
 def register(sub) -> None:
@@ -16,6 +17,7 @@ def register(sub) -> None:
     add_run_arguments(p)
     p.add_argument("--controller", choices=MODES, default=None,
                    help="controller mode (default: the controller file's, piecewise)")
+    add_override_arguments(p)
     p.set_defaults(func=cmd_run)
 
     try:
@@ -37,3 +39,6 @@ def register(sub) -> None:
 
     from .faults import register as register_faults
     register_faults(sub)
+
+    from .sweep.cli import register as register_sweep
+    register_sweep(sub)

@@ -81,6 +81,10 @@ class RunSpec:
     inject_firmware: Path | None = None
     inject_plant: Path | None = None
     inject_seed: int | None = None
+    # --set KEY=VALUE overrides of the machine, profile and controller files
+    # (rig/sweep/overrides.py: validated (target, value) pairs); the overridden
+    # files are written into the run directory and the image is planned there
+    overrides: list = field(default_factory=list)
 
 
 class RunFailed(RuntimeError):
@@ -222,6 +226,13 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
     # 1. configuration copies
     cfg_dir = run_dir / "config"
     cfg_dir.mkdir()
+    if spec.overrides:
+        import dataclasses
+
+        from .sweep.overrides import write_overridden
+        files = {"machine": spec.machine, "profile": spec.profile, "controller": spec.controller}
+        spec = dataclasses.replace(spec, **write_overridden(spec.overrides, files, run_dir / "set"),
+                                   image_dir=run_dir / "plan")
     for src in (spec.profile, spec.machine):
         shutil.copy2(src, cfg_dir / Path(src).name)
     controller_file = _write_controller(spec, cfg_dir)
@@ -409,6 +420,20 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     add_mirror_arguments(p)
 
 
+def add_override_arguments(p: argparse.ArgumentParser) -> None:
+    """`press run`'s --set and fault-plan options (the rerun of a `press sweep` case)."""
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one value of the machine, profile or controller file by its key path, e.g. "
+                        "machine.ballscrew.backlash_mm=0.012 or controller.pid.segments[0].kp=2.5 (repeatable; "
+                        "validated by the file's schema)")
+    p.add_argument("--inject-firmware", default=None, metavar="PLAN.yaml",
+                   help="fault-injection plan (bus/inject.py) for the firmware's bus")
+    p.add_argument("--inject-plant", default=None, metavar="PLAN.yaml",
+                   help="fault-injection plan (bus/inject.py) for the plant's bus")
+    p.add_argument("--inject-seed", type=int, default=None, metavar="N",
+                   help="the injectors' seed (default: the plans')")
+
+
 def node_bus_args(args) -> list[str]:
     """The nodes' bus options from the rig's -i/-c/-b/--bus-kwargs (empty:
     the rig starts a hub)."""
@@ -430,12 +455,25 @@ def spec_from_args(args) -> RunSpec:
     bus_args = node_bus_args(args)
     if not args.cycles > 0 or args.cycles > 1000:
         raise ConfigError("--cycles", "", f"{args.cycles} is out of range (allowed 0 .. 1000)")
+    overrides = []
+    if getattr(args, "set", None):
+        from .sweep.overrides import parse_sets
+        overrides = parse_sets(args.set, {"machine": Path(args.machine), "profile": Path(args.profile),
+                                          "controller": Path(args.controller_config)})
+    inject = {}
+    for node in ("firmware", "plant"):
+        plan = getattr(args, f"inject_{node}", None)
+        if plan is not None:
+            from bus.inject import load_plan
+            load_plan(plan)              # validate before anything starts
+            inject[f"inject_{node}"] = Path(plan)
     return RunSpec(
         name=args.name, runs_dir=Path(args.runs_dir), profile=Path(args.profile), machine=Path(args.machine),
         controller=Path(args.controller_config), mode=args.mode,
         controller_mode=getattr(args, "controller", None), cycles=args.cycles, rpm=args.rpm, seed=args.seed,
         bus_args=bus_args, plots=not args.no_plots, progress=not args.no_progress and sys.stderr.isatty(),
-        mirror=_mirror_from_args(args),
+        mirror=_mirror_from_args(args), overrides=overrides, inject_seed=getattr(args, "inject_seed", None),
+        **inject,
     )
 
 
