@@ -88,9 +88,14 @@ def _run_dask(cases, scheduler, workers, take, res: EngineRun, log) -> None:
     t0 = time.perf_counter()
     cluster = None
     if scheduler is None:
+        import dask
+
         n = workers or default_workers()
-        cluster = LocalCluster(n_workers=n, processes=True, threads_per_worker=1,
-                               dashboard_address="127.0.0.1:0", silence_logs=logging.ERROR)
+        # the statistical profiler samples the worker's stack every 10 ms: a
+        # cost on a pure-Python task, and nothing a sweep reads
+        with dask.config.set({"distributed.worker.profile.enabled": False}):
+            cluster = LocalCluster(n_workers=n, processes=True, threads_per_worker=1,
+                                   dashboard_address="127.0.0.1:0", silence_logs=logging.ERROR)
         client = Client(cluster)
         res.where = f"LocalCluster {n} worker processes x 1 thread"
     else:

@@ -1,0 +1,147 @@
+"""Sweep files: validation before anything runs, expansion, seeds, case hashes,
+the rerun command, and `press run --set`."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from rig.schema import ConfigError
+from rig.sweep.report import rerun_command
+from rig.sweep.spec import case_seed, load_sweep
+
+REPO = Path(__file__).resolve().parents[2]
+SWEEPS = REPO / "config" / "sweeps"
+
+
+def _write(tmp_path, text: str, name: str = "s.yaml") -> Path:
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+def test_shipped_sweeps_expand():
+    smoke = load_sweep(SWEEPS / "smoke.yaml")
+    assert 1 <= len(smoke.cases) <= 8
+    tol = load_sweep(SWEEPS / "tolerance.yaml")
+    assert 400 <= len(tol.cases) <= 600
+    gains = load_sweep(SWEEPS / "gains.yaml")
+    kp, ki = (p for p in gains.grid_params)
+    assert kp.key.endswith(".kp") and ki.key.endswith(".ki")
+    # around the paper's gains of the first segment (Kp 2, Ki 1)
+    assert min(kp.axis) < 2.0 < max(kp.axis) and min(ki.axis) < 1.0 < max(ki.axis)
+    assert len(gains.cases) == len(kp.axis) * len(ki.axis) * gains.samples
+
+
+def test_grid_list_and_draws(tmp_path):
+    p = _write(tmp_path, """
+seed: 3
+cycles: 2
+skip_cycles: 1
+samples: 3
+parameters:
+  controller.pid.segments[0].kp: {grid: {from: 1.0, to: 3.0, steps: 5}}
+  rpm: {values: [18, 20]}
+  machine.as_built.crank_radius_mm: {uniform: {low: -0.02, high: 0.02}}
+  machine.linear_encoder.noise_rms_mm: {normal: {mean: 0.0005, sd: 0.0002, clip: [0.0, 0.002]}}
+""")
+    sw = load_sweep(p)
+    assert len(sw.cases) == 5 * 2 * 3
+    kps = sorted({c["values"]["controller.pid.segments[0].kp"] for c in sw.cases})
+    assert kps == [1.0, 1.5, 2.0, 2.5, 3.0]
+    for c in sw.cases:
+        assert c["seed"] == case_seed(3, c["index"]) and c["noise_seed"] == c["seed"]
+        v = c["values"]
+        assert -0.02 <= v["machine.as_built.crank_radius_mm"] <= 0.02
+        assert 0.0 <= v["machine.linear_encoder.noise_rms_mm"] <= 0.002
+        # the values are in the merged files the worker gets
+        assert c["machine"]["as_built"]["crank_radius_mm"] == v["machine.as_built.crank_radius_mm"]
+        assert c["controller"]["pid"]["segments"][0]["kp"] == v["controller.pid.segments[0].kp"]
+        assert c["profile"]["crank_speed_rpm"] == c["rpm"] == float(v["rpm"])
+    assert len({c["hash"] for c in sw.cases}) == len(sw.cases)
+    assert len({c["seed"] for c in sw.cases}) == len(sw.cases)
+    # a pure function of the file: the same cases, draws and hashes again
+    again = load_sweep(p)
+    assert [c["hash"] for c in again.cases] == [c["hash"] for c in sw.cases]
+    # another sweep seed draws other values
+    other = load_sweep(_write(tmp_path, p.read_text().replace("seed: 3", "seed: 4"), "o.yaml"))
+    assert other.cases[0]["values"] != sw.cases[0]["values"]
+
+
+def test_rerun_command_carries_every_override(tmp_path):
+    p = _write(tmp_path, """
+seed: 1
+cycles: 3
+parameters:
+  rpm: {values: [18]}
+  load.peak_kn: {values: [45.0]}
+  controller.pid.segments[1].from_count: {values: [6400]}
+  faults: {values: [{plant: %s}]}
+""" % (SWEEPS / "inject" / "encoder_loss_cycle2.yaml"))
+    sw = load_sweep(p)
+    cmd = rerun_command(sw, sw.cases[0])
+    c = sw.cases[0]
+    for part in ("press run", "--cycles 3", f"--seed {c['noise_seed']}", "--set machine.workpiece.peak_force_kn=45.0",
+                 "--set controller.pid.segments[1].from_count=6400", "--rpm 18.0",
+                 "--set profile.crank_speed_rpm=18.0", "--inject-plant", f"--inject-seed {c['inject_seed']}"):
+        assert part in cmd.replace("'", ""), (part, cmd)
+
+
+BAD = [
+    ("unknown parameter", "  machine.ballscrew.backlash_um: {values: [0.01]}\n",
+     "parameters.machine.ballscrew.backlash_um", "allowed keys here"),
+    ("outside the schema's range", "  machine.as_built.crank_radius_mm: {grid: {from: 0.0, to: 3.0, steps: 4}}\n",
+     "parameters.machine.as_built.crank_radius_mm.grid.to", "allowed number -2 .. 2 mm"),
+    ("empty list", "  controller.pid.segments[0].kp: {values: []}\n",
+     "parameters.controller.pid.segments[0].kp.values", "allowed 1 .."),
+    ("empty grid", "  controller.pid.segments[0].ki: {grid: {from: 0.5, to: 1.5, steps: 0}}\n",
+     "parameters.controller.pid.segments[0].ki.grid.steps", "allowed integer 1 .. 10000"),
+    ("not a key path", "  speed: {values: [20]}\n", "parameters.speed", "allowed: rpm"),
+    ("rpm out of range", "  rpm: {values: [20, 200]}\n", "parameters.rpm.values[1]", "allowed number 1 .. 120 r/min"),
+    ("normal past the range", "  machine.ballscrew.backlash_mm: {normal: {mean: 0.01, sd: 0.01}}\n",
+     "parameters.machine.ballscrew.backlash_mm.normal", "give a clip"),
+    ("list index", "  controller.pid.segments[2].kp: {values: [1.0]}\n", "parameters.controller.pid.segments[2].kp",
+     "allowed index 0 .. 1"),
+]
+
+
+@pytest.mark.parametrize("what,line,key,allowed", BAD, ids=[b[0] for b in BAD])
+def test_bad_sweep_file_rejected_before_any_case(tmp_path, what, line, key, allowed):
+    p = _write(tmp_path, "seed: 1\ncycles: 1\nparameters:\n" + line)
+    with pytest.raises(ConfigError) as exc:
+        load_sweep(p)
+    assert exc.value.key_path == key and allowed in str(exc.value), str(exc.value)
+
+
+def test_bad_sweep_file_exits_2_one_line(tmp_path):
+    p = _write(tmp_path, "seed: 1\ncycles: 1\nparameters:\n"
+               "  machine.as_built.crank_radius_mm: {grid: {from: 0.0, to: 3.0, steps: 4}}\n")
+    r = subprocess.run([sys.executable, "-m", "rig.cli", "sweep", str(p), "--runs-dir", str(tmp_path / "runs")],
+                       capture_output=True, text=True, cwd=REPO)
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
+    assert str(p) in lines[0] and "parameters.machine.as_built.crank_radius_mm.grid.to" in lines[0]
+    assert "allowed number -2 .. 2 mm" in lines[0]
+    assert not (tmp_path / "runs").exists()          # nothing started
+
+
+def test_case_that_breaks_a_cross_field_rule_is_rejected(tmp_path):
+    # the blank's top must stay above its full depth (-784.0): machine schema's own rule
+    p = _write(tmp_path, "seed: 1\ncycles: 1\nparameters:\n  load.onset_mm: {values: [-783.1, -784.5]}\n")
+    with pytest.raises(ConfigError) as exc:
+        load_sweep(p)
+    assert "case 1" in str(exc.value) and "full_depth_mm" in str(exc.value)
+
+
+def test_press_run_set_is_validated(tmp_path):
+    for bad, key in (("machine.servo.max_torque_nm=5000", "allowed number 0.1 .. 3000 N*m"),
+                     ("machine.servo.max_torque=50", "allowed keys here"),
+                     ("controller.pid.segments[0].kp=-1", "allowed number 0 .. 1000")):
+        r = subprocess.run([sys.executable, "-m", "rig.cli", "run", "--set", bad, "--runs-dir", str(tmp_path),
+                            "--no-progress"], capture_output=True, text=True, cwd=REPO)
+        assert r.returncode == 2, r.stderr
+        assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
+        assert "--set" in r.stderr and key in r.stderr, r.stderr
+    assert not any(tmp_path.iterdir())
