@@ -42,6 +42,15 @@ import yaml
 
 #: columns that are measurements of the run, not results of the case
 MEASURED = ("wall_s", "worker")
+#: the columns of each output (every row has them all, None where not computed)
+OUTPUT_COLUMNS = {
+    "dwell_max": ("dwell_max_counts", "dwell_max_per_cycle"),
+    "truth_error": ("truth_max_counts", "truth_max_per_cycle"),
+    "peak_torque": ("peak_torque_nm", "peak_torque_pct_rated"),
+    "torque_clamp": ("torque_clamp_ms",),
+    "flywheel_drop": ("flywheel_drop_pct",),
+    "faults": ("faults_latched", "state", "amp_fault", "crank_stopped", "invariant_ok"),
+}
 
 
 def cache_dir() -> Path:
@@ -66,6 +75,9 @@ def base_row(case: dict) -> dict:
     row = {"case": case["id"], "index": case["index"], "hash": case["hash"], "seed": case["seed"],
            "noise_seed": case["noise_seed"], "status": "running", "error": None}
     row.update(case["values"])
+    for name in case["outputs"]:
+        row.update(dict.fromkeys(OUTPUT_COLUMNS[name]))
+    row["within"] = None
     return row
 
 

@@ -8,8 +8,8 @@ or serially), appending each row to the journal as it comes; write
 results.parquet / results.csv (every case of the sweep, in case order),
 report.txt and report.png (rig/sweep/report.py) and sweep.json (seed, cluster,
 timings, yield).  Exit status 0 when every case has a row (failed cases are
-results), 1 when a task was lost, 2 bad input, 130 interrupted (the journal
-and the tables keep what finished).
+results), 1 when a task was lost, 2 bad input, 130 interrupted (Ctrl-C or SIGTERM: the
+journal, the tables and the report keep what finished).
 """
 
 from __future__ import annotations
@@ -68,8 +68,17 @@ def cmd_sweep(args) -> int:
     if run_dir.exists() and any(run_dir.iterdir()) and not args.resume:
         raise ConfigError("--name", "", f"run directory {run_dir} already exists and is not empty "
                                         "(--resume continues it, or give another --name)")
-    return execute(sweep, run_dir, scheduler=args.scheduler, workers=args.workers, resume=args.resume,
-                   progress=not args.no_progress and sys.stderr.isatty(), quiet=args.quiet, log=log)
+    import signal
+
+    def on_term(signum, frame):
+        raise KeyboardInterrupt
+
+    old = signal.signal(signal.SIGTERM, on_term)     # SIGTERM as Ctrl-C: the tables and the report are written
+    try:
+        return execute(sweep, run_dir, scheduler=args.scheduler, workers=args.workers, resume=args.resume,
+                       progress=not args.no_progress and sys.stderr.isatty(), quiet=args.quiet, log=log)
+    finally:
+        signal.signal(signal.SIGTERM, old)
 
 
 def execute(sweep, run_dir: Path, *, scheduler=None, workers=None, resume=False, progress=False, quiet=False,
