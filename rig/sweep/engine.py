@@ -104,7 +104,7 @@ def _run_dask(cases, scheduler, workers, take, res: EngineRun, log) -> None:
             client.wait_for_workers(workers, timeout=120)
         res.where = f"scheduler {scheduler}"
     try:
-        res.workers = len(client.scheduler_info(n_workers=-1)["workers"]) if scheduler else n
+        res.workers = len(client.nthreads()) if scheduler else n
         res.dashboard = client.dashboard_link
         res.start_s = time.perf_counter() - t0
         log(f"dask: {res.where}, {res.workers} workers; dashboard {res.dashboard}")

@@ -145,6 +145,8 @@ def plot(sweep, rows: list[dict], path: Path) -> Path:
         ax.axhline(sweep.yield_max, color="grey", lw=0.8, ls="--")
         ax.set_xlabel(p.key, fontsize=8)
         ax.set_ylabel(metric)
+        if top > 20:
+            ax.set_yscale("symlog", linthresh=2.0)
     for p in cat:
         ax = axes[i]
         i += 1
@@ -159,6 +161,8 @@ def plot(sweep, rows: list[dict], path: Path) -> Path:
         ax.axhline(sweep.yield_max, color="grey", lw=0.8, ls="--")
         ax.set_xlabel(p.key, fontsize=8)
         ax.set_ylabel(metric)
+        if top > 20:
+            ax.set_yscale("symlog", linthresh=2.0)
     if heat:
         ax = axes[i]
         i += 1
@@ -174,8 +178,9 @@ def plot(sweep, rows: list[dict], path: Path) -> Path:
         for jy in range(m.shape[0]):
             for jx in range(m.shape[1]):
                 v = m[jy, jx]
-                ax.text(jx, jy, "fail" if np.isinf(v) else ("" if np.isnan(v) else f"{v:g}"), ha="center",
-                        va="center", fontsize=7, color="w")
+                light = np.isfinite(v) and im.norm(v) > 0.5      # viridis_r: high values are dark
+                ax.text(jx, jy, "fail" if np.isinf(v) else ("" if np.isnan(v) else f"{v:.3g}"), ha="center",
+                        va="center", fontsize=7, color="w" if light or np.isinf(v) else "k")
         ax.set_xticks(range(len(px.axis)), [f"{v:g}" for v in px.axis], fontsize=7)
         ax.set_yticks(range(len(py.axis)), [f"{v:g}" for v in py.axis], fontsize=7)
         ax.set_xlabel(px.key, fontsize=8)

@@ -91,3 +91,71 @@ def test_resume_runs_only_what_is_missing(tmp_path):
     assert info["ran_now"] == 2 and info["resumed"] == 2 and info["rows"] == 4
     rows = read_parquet(runs / "t" / "results.parquet")
     assert _results(rows) == _results(sorted(full, key=lambda x: x["index"]))
+
+
+def _poll(pred, timeout_s: float, what: str):
+    import time
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        v = pred()
+        if v:
+            return v
+        time.sleep(0.2)
+    raise AssertionError(f"no {what} within {timeout_s} s")
+
+
+def test_existing_cluster_via_scheduler_gives_the_same_rows(tmp_path):
+    """`dask scheduler` + `dask worker` (2 processes) on loopback; the same sweep
+    file with --scheduler gives the serial run's rows."""
+    dask_cli = str(Path(sys.executable).parent / "dask")
+    sched_file = tmp_path / "scheduler.json"
+    procs = []
+    try:
+        procs.append(subprocess.Popen([dask_cli, "scheduler", "--host", "127.0.0.1", "--port", "0",
+                                       "--dashboard-address", "127.0.0.1:0", "--scheduler-file", str(sched_file)],
+                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=REPO))
+        address = _poll(lambda: sched_file.exists() and json.loads(sched_file.read_text() or "{}").get("address"),
+                        120, "scheduler file")
+        procs.append(subprocess.Popen([dask_cli, "worker", address, "--nworkers", "2", "--nthreads", "1",
+                                       "--no-dashboard"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                      cwd=tmp_path))           # the workers need no files of the sweep
+        sw = _sweep(tmp_path)
+        assert execute(sw, tmp_path / "cluster", scheduler=address, workers=2) == 0
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+        for p in reversed(procs):
+            try:
+                p.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+    assert execute(sw, tmp_path / "serial", workers=0) == 0
+    cluster = read_parquet(tmp_path / "cluster" / "results.parquet")
+    assert _results(cluster) == _results(read_parquet(tmp_path / "serial" / "results.parquet"))
+    info = json.loads((tmp_path / "cluster" / "sweep.json").read_text())
+    assert info["engine"] == f"scheduler {address}" and info["workers"] == 2
+
+
+def test_rerun_command_reproduces_the_case_as_press_run(tmp_path):
+    """The report's rerun of a case (press run: hub, firmware and plant as
+    processes) gives the case's dwell and true punch figures bit for bit."""
+    p = tmp_path / "one.yaml"
+    p.write_text("name: one\nseed: 9\ncycles: 1\nparameters:\n"
+                 "  controller.pid.segments[1].kp: {uniform: {low: 2.5, high: 3.5}}\n"
+                 "  machine.ballscrew.backlash_mm: {values: [0.012]}\n  rpm: {values: [19]}\n")
+    sw = load_sweep(p)
+    assert execute(sw, tmp_path / "one", workers=0) == 0
+    row = read_parquet(tmp_path / "one" / "results.parquet")[0]
+    assert row["status"] == "ok"
+    from rig.sweep.report import rerun_command
+    import shlex
+    argv = shlex.split(rerun_command(sw, sw.cases[0]))
+    assert argv[:2] == ["press", "run"]
+    r = subprocess.run([sys.executable, "-m", "rig.cli", *argv[2:], "--runs-dir", str(tmp_path / "runs"),
+                        "--no-progress"], capture_output=True, text=True, cwd=REPO, timeout=600)
+    assert r.returncode == 0, r.stderr
+    s = json.loads((tmp_path / "runs" / f"one-{row['case']}" / "summary.json").read_text())
+    assert [d["max_abs_error_counts"] for d in s["dwell"]] == row["dwell_max_per_cycle"]
+    assert [d["max_abs_error_counts"] for d in s["dwell_truth"]] == row["truth_max_per_cycle"]
+    assert s["plant"]["flywheel_drop_percent"] == row["flywheel_drop_pct"]
+    assert s["servo_peak_torque_nm"] == row["peak_torque_nm"]
