@@ -14,7 +14,8 @@ from rig.sweep.cli import execute
 from rig.sweep.spec import load_sweep
 from rig.sweep.store import read_parquet
 
-pytestmark = pytest.mark.slow
+# the machine is shared: generous per-test limits (pytest-timeout), no wall-time asserts
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(1500)]
 REPO = Path(__file__).resolve().parents[2]
 
 # 4 cases of 1 cycle: rpm 24 cannot be planned (the criterion box fails:
@@ -40,11 +41,19 @@ def _results(rows):
     return [{k: v for k, v in r.items() if k not in MEASURED} for r in rows]
 
 
-def test_serial_and_two_workers_give_identical_rows(tmp_path):
+@pytest.fixture(scope="module")
+def serial(tmp_path_factory):
+    """The reference: the sweep run case after case in this process (no Dask)."""
+    d = tmp_path_factory.mktemp("serial")
+    sw = _sweep(d)
+    assert execute(sw, d / "serial", workers=0) == 0
+    return d / "serial", read_parquet(d / "serial" / "results.parquet")
+
+
+def test_serial_and_two_workers_give_identical_rows(tmp_path, serial):
     sw = _sweep(tmp_path)
-    assert execute(sw, tmp_path / "serial", workers=0) == 0
     assert execute(sw, tmp_path / "dask", workers=2) == 0
-    serial = read_parquet(tmp_path / "serial" / "results.parquet")
+    serial = serial[1]
     dask_rows = read_parquet(tmp_path / "dask" / "results.parquet")
     assert len(serial) == 4 and _results(serial) == _results(dask_rows)
     # the two workers both took cases (other processes than this one)
@@ -67,16 +76,15 @@ def test_serial_and_two_workers_give_identical_rows(tmp_path):
     assert (tmp_path / "dask" / "results.csv").read_text().count("\n") == 5
 
 
-def test_resume_runs_only_what_is_missing(tmp_path):
+def test_resume_runs_only_what_is_missing(tmp_path, serial):
     p = tmp_path / "t.yaml"
     p.write_text(SWEEP)
     runs = tmp_path / "runs"
     cmd = [sys.executable, "-m", "rig.cli", "sweep", str(p), "--runs-dir", str(runs), "--workers", "0"]
-    r = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO)
-    assert r.returncode == 0, r.stderr
-    journal = runs / "t" / "cases.jsonl"
-    full = [json.loads(x) for x in journal.read_text().splitlines()]
+    full = [json.loads(x) for x in (serial[0] / "cases.jsonl").read_text().splitlines()]
     assert len(full) == 4
+    (runs / "t").mkdir(parents=True)
+    journal = runs / "t" / "cases.jsonl"
     # keep two cases (as if interrupted), one of them cut mid-line
     journal.write_text(json.dumps(full[0]) + "\n" + json.dumps(full[2]) + "\n" + json.dumps(full[3])[:40])
     # a second run without --resume refuses the directory
@@ -104,7 +112,7 @@ def _poll(pred, timeout_s: float, what: str):
     raise AssertionError(f"no {what} within {timeout_s} s")
 
 
-def test_existing_cluster_via_scheduler_gives_the_same_rows(tmp_path):
+def test_existing_cluster_via_scheduler_gives_the_same_rows(tmp_path, serial):
     """`dask scheduler` + `dask worker` (2 processes) on loopback; the same sweep
     file with --scheduler gives the serial run's rows."""
     dask_cli = str(Path(sys.executable).parent / "dask")
@@ -129,9 +137,8 @@ def test_existing_cluster_via_scheduler_gives_the_same_rows(tmp_path):
                 p.wait(timeout=30)
             except subprocess.TimeoutExpired:
                 p.kill()
-    assert execute(sw, tmp_path / "serial", workers=0) == 0
     cluster = read_parquet(tmp_path / "cluster" / "results.parquet")
-    assert _results(cluster) == _results(read_parquet(tmp_path / "serial" / "results.parquet"))
+    assert _results(cluster) == _results(serial[1])
     info = json.loads((tmp_path / "cluster" / "sweep.json").read_text())
     assert info["engine"] == f"scheduler {address}" and info["workers"] == 2
 
