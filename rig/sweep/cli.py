@@ -87,6 +87,7 @@ def execute(sweep, run_dir: Path, *, scheduler=None, workers=None, resume=False,
     from .report import plot, text_report, yield_of
     from .store import Store
 
+    created = not run_dir.exists()
     run_dir.mkdir(parents=True, exist_ok=True)
     store = Store(run_dir)
     done = store.done() if resume else {}
@@ -102,17 +103,13 @@ def execute(sweep, run_dir: Path, *, scheduler=None, workers=None, resume=False,
     t0 = time.time()
     status, eng = "interrupted", None
     new: list[dict] = []
+    abandoned = False
 
     def on_row(row: dict) -> None:
         new.append(row)
         store.append(row)
 
-    try:
-        eng = run_cases(todo, scheduler=scheduler, workers=workers, on_row=on_row, log=None if quiet else log,
-                        progress=progress)
-        status = "completed"
-    finally:
-        store.close()
+    def finish() -> dict:
         by_hash = {**kept, **{r["hash"]: r for r in new}}
         rows = [by_hash[c["hash"]] for c in sweep.cases if c["hash"] in by_hash]
         pq_path, csv_path = store.write_tables(rows)
@@ -145,4 +142,24 @@ def execute(sweep, run_dir: Path, *, scheduler=None, workers=None, resume=False,
         log(f"yield {ok}/{total} = {100.0 * ok / max(total, 1):.1f} % ({sweep.yield_metric} <= {sweep.yield_max:g}); "
             f"{info['failed']} failed, {info['lost']} lost")
         log(f"results: {pq_path}, {csv_path}; report: {run_dir / 'report.txt'}, {run_dir / 'report.png'}")
+        return info
+
+    try:
+        eng = run_cases(todo, scheduler=scheduler, workers=workers, on_row=on_row, log=None if quiet else log,
+                        progress=progress)
+        status = "completed"
+    except ConfigError:
+        # bad input found before any case ran (an unreachable scheduler): leave no run behind
+        store.close()
+        if not new:
+            abandoned = True
+            if created:
+                shutil.rmtree(run_dir, ignore_errors=True)
+            raise
+        status = "failed"
+        raise
+    finally:
+        store.close()
+        if not abandoned:
+            info = finish()
     return 1 if info["lost"] else 0

@@ -99,9 +99,21 @@ def _run_dask(cases, scheduler, workers, take, res: EngineRun, log) -> None:
         client = Client(cluster)
         res.where = f"LocalCluster {n} worker processes x 1 thread"
     else:
-        client = Client(scheduler, timeout="30s")
+        from rig.schema import ConfigError
+        try:
+            client = Client(scheduler, timeout="30s")
+        except (OSError, TimeoutError, ValueError) as exc:
+            raise ConfigError("--scheduler", "", f"cannot connect to {scheduler!r}: {' '.join(str(exc).split())[:200]} "
+                                                 "(allowed: the address of a running dask scheduler, "
+                                                 "tcp://HOST:8786)") from None
         if workers:
-            client.wait_for_workers(workers, timeout=120)
+            try:
+                client.wait_for_workers(workers, timeout=120)
+            except TimeoutError:
+                joined = len(client.nthreads())
+                client.close()
+                raise ConfigError("--workers", "", f"{workers} workers did not join {scheduler} within 120 s "
+                                                   f"({joined} did)") from None
         res.where = f"scheduler {scheduler}"
     try:
         res.workers = len(client.nthreads()) if scheduler else n
