@@ -90,6 +90,13 @@ def text_report(sweep, rows: list[dict], run_info: dict, n_worst: int = 10) -> s
             b = math.ceil(v) if isinstance(v, float) else v
             counts[b] = counts.get(b, 0) + 1
         lines.append(f"{metric} (rounded up) histogram: " + ", ".join(f"{k}: {counts[k]}" for k in sorted(counts)))
+    sens = sensitivity(sweep, rows)
+    if sens:
+        lines.append("")
+        lines.append("what limits it: correlation of each swept number with the metrics over the completed cases "
+                     "(Pearson r; |r| largest first)")
+        for key, r_dwell, r_truth in sens:
+            lines.append(f"  {key:48s} {metric} r {_r(r_dwell)}   truth_max_counts r {_r(r_truth)}")
     lines.append("")
     lines.append(f"worst {min(n_worst, total)} cases:")
     by_index = {c["index"]: c for c in sweep.cases}
@@ -104,6 +111,34 @@ def text_report(sweep, rows: list[dict], run_info: dict, n_worst: int = 10) -> s
         lines.append(f"  {r['case']} (seed {r['seed']}) {vals_s}: {what}")
         lines.append(f"    {rerun_command(sweep, by_index[r['index']])}")
     return "\n".join(lines) + "\n"
+
+
+def sensitivity(sweep, rows: list[dict]) -> list[tuple[str, float | None, float | None]]:
+    """(parameter, r with the yield metric, r with the true punch error), by |r| with the true error."""
+    import numpy as np
+
+    ok = [r for r in rows if r.get("status") == "ok"]
+    out = []
+    for p in sweep.params:
+        xs = [r.get(p.key) for r in ok]
+        if len(ok) < 3 or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in xs):
+            continue
+        x = np.asarray(xs, float)
+        if np.ptp(x) == 0:
+            continue
+
+        def corr(col):
+            y = np.asarray([r.get(col) if r.get(col) is not None else np.nan for r in ok], float)
+            m = np.isfinite(y)
+            if m.sum() < 3 or np.ptp(y[m]) == 0:
+                return None
+            return float(np.corrcoef(x[m], y[m])[0, 1])
+        out.append((p.key, corr(sweep.yield_metric), corr("truth_max_counts")))
+    return sorted(out, key=lambda t: -abs(t[2] if t[2] is not None else (t[1] or 0.0)))
+
+
+def _r(v) -> str:
+    return "   -" if v is None else f"{v:+.2f}"
 
 
 def _short(v) -> str:
