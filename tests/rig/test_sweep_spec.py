@@ -145,3 +145,33 @@ def test_press_run_set_is_validated(tmp_path):
         assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
         assert "--set" in r.stderr and key in r.stderr, r.stderr
     assert not any(tmp_path.iterdir())
+
+
+def test_report_yield_worst_and_sensitivity(tmp_path):
+    from rig.sweep.report import sensitivity, text_report, worst, yield_of
+
+    p = _write(tmp_path, """
+name: r
+seed: 2
+cycles: 1
+samples: 6
+parameters:
+  machine.amplifier.position_gain_rad_s: {uniform: {low: 50.0, high: 90.0}}
+  machine.ballscrew.backlash_mm: {uniform: {low: 0.005, high: 0.015}}
+""")
+    sw = load_sweep(p)
+    rows = []
+    for c in sw.cases:          # synthetic outcomes: the error falls with the position gain
+        g = c["values"]["machine.amplifier.position_gain_rad_s"]
+        rows.append({"case": c["id"], "index": c["index"], "hash": c["hash"], "seed": c["seed"], "status": "ok",
+                     "error": None, **c["values"], "dwell_max_counts": 2 if g < 60 else 1,
+                     "truth_max_counts": 100.0 / g, "within": g >= 60})
+    rows[-1].update(status="failed", error="RevisionError: x", dwell_max_counts=None, truth_max_counts=None,
+                    within=False)
+    ok, total = yield_of(rows)
+    assert total == 6 and ok == sum(1 for r in rows if r["within"])
+    assert worst(rows, "dwell_max_counts")[0]["status"] == "failed"
+    sens = sensitivity(sw, rows)
+    assert sens[0][0] == "machine.amplifier.position_gain_rad_s" and sens[0][2] < -0.9
+    text = text_report(sw, rows, {})
+    assert f"yield: {ok}/6" in text and "FAILED: RevisionError" in text and "press run --name r-c0005" in text
