@@ -23,10 +23,11 @@ import os
 import tempfile
 from pathlib import Path
 
+from rig.sweep.engine import run_cases
+from rig.sweep.spec import load_sweep
+
 
 def _cases(n: int):
-    from rig.sweep.spec import load_sweep
-
     kps = [round(1.5 + 0.1 * i, 3) for i in range(n)]
     d = Path(tempfile.mkdtemp(prefix="bench-sweep-"))
     p = d / "bench.yaml"
@@ -36,8 +37,6 @@ def _cases(n: int):
 
 
 def _run(cases, workers: int):
-    from rig.sweep.engine import run_cases
-
     load0 = os.getloadavg()[0]
     res = run_cases(cases, workers=workers, log=None)
     bad = [r for r in res.rows if r["status"] != "ok"]

@@ -57,9 +57,16 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import DEFAULT_MACHINE, DEFAULT_PROFILE, load_machine
+from bus.busload import BusloadError, analyse_database, frame_bits
+from bus.dbc import load_database
+from bus.transport import af_can_available
+from core.config import DEFAULT_MACHINE, DEFAULT_PROFILE, load_machine
+from core.schema import ConfigError
+from firmware.summary import FirmwareSummary
+from plant.summary import PlantSummary
+
+from .analysis import load_telemetry
 from .run import DEFAULT_CONTROLLER, RunSpec, execute
-from .schema import ConfigError
 
 DEFAULT_RPMS = (10.0, 20.0, 30.0, 40.0, 60.0)
 FIGURES = (
@@ -192,7 +199,6 @@ def tick_figures(run_dir: Path, period_us: float) -> tuple[dict[str, np.ndarray]
 
 
 def _telemetry_k(run_dir: Path) -> np.ndarray | None:
-    from .analysis import load_telemetry
 
     rec = load_telemetry(run_dir / "firmware")
     return None if rec is None else rec["k"].astype(np.int64)
@@ -201,8 +207,6 @@ def _telemetry_k(run_dir: Path) -> np.ndarray | None:
 # -- step 4: the analysis beside the measurement ------------------------------------
 
 def analysis_rows(rpm: float, bitrate: int, ppr: int, isr_us: float) -> dict:
-    from bus.busload import BusloadError, analyse_database
-    from bus.dbc import load_database
 
     try:
         a = analyse_database(load_database(), bitrate=bitrate, crank_speed_rpm=rpm, pulses_per_rev=ppr,
@@ -217,7 +221,6 @@ def analysis_rows(rpm: float, bitrate: int, ppr: int, isr_us: float) -> dict:
 
 
 def measured_bus_load(run_dir: Path, bitrate: int, span_s: float) -> dict | None:
-    from bus.busload import frame_bits
 
     hub = _read_json(run_dir / "hub.json")
     if not hub or not span_s:
@@ -326,12 +329,11 @@ def _speed_entry(rpm, period_us, run_dir, summ, arr, facts, spec, ppr, cond) -> 
                 "loop chain": stats(facts.get("_chain", []))}
     dwell = [d["max_abs_error_counts"] for d in summ.get("dwell", [])]
     truth = [d["max_abs_error_counts"] for d in summ.get("dwell_truth", [])]
-    setups = {}
-    for who in ("firmware", "plant"):
-        s = _read_json(run_dir / who / "summary.json") or {}
-        setups[who] = (s.get("meta") or {}).get("timing_setup")
-    pl_sum = _read_json(run_dir / "plant" / "summary.json") or {}
-    cb = pl_sum.get("clutch_brake") or {}
+    fw_sum = FirmwareSummary.load(run_dir / "firmware" / "summary.json")
+    pl_sum = PlantSummary.load(run_dir / "plant" / "summary.json")
+    setups = {who: s.meta.get("timing_setup") if s is not None else None
+              for who, s in (("firmware", fw_sum), ("plant", pl_sum))}
+    cb = (pl_sum.clutch_brake if pl_sum is not None else None) or {}
     stopped = cb.get("state") == "stopped"
     clean = (summ.get("status") == "completed" and fw_late == 0 and pl_missed == 0 and pulses > 0 and not stopped)
     return {
@@ -342,7 +344,7 @@ def _speed_entry(rpm, period_us, run_dir, summ, arr, facts, spec, ppr, cond) -> 
                    is not None else None, "firmware_late": fw_late,
                    "firmware_late_rate": (fw_late / ticks) if ticks and fw_late is not None else None,
                    "plant_late_by_timing": facts.get("plant_late_by_timing"),
-                   "plant_missed_while_catching_up": pl_sum.get("missed_while_catching_up"),
+                   "plant_missed_while_catching_up": pl_sum.missed_while_catching_up if pl_sum is not None else None,
                    "plant_commands_late": (pl.get("commands") or {}).get("late")},
         "plant_send_lag": facts.get("plant_send_lag"), "joined_ticks": facts.get("joined_ticks"),
         "stamp_fallbacks": facts.get("stamp_fallbacks"),
@@ -472,6 +474,7 @@ def format_report(doc: dict) -> str:
 
 
 def write_histograms(root: Path, arrays: dict[float, dict[str, np.ndarray]]) -> list[Path]:
+    # matplotlib is heavy and only for the plots: imported here, not at the top
     import matplotlib
 
     matplotlib.use("Agg")
@@ -559,8 +562,6 @@ def cmd_timing(args) -> int:
     if args.interface:
         bus_args += ["-i", args.interface]
         if args.interface == "socketcan":
-            from bus.transport import af_can_available
-
             ok, why = af_can_available()
             if not ok:
                 raise ConfigError("-i socketcan", "", f"SocketCAN is not available here: {why}")

@@ -29,6 +29,7 @@ not a result: it is not compared between runs).
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import math
 import os
@@ -39,6 +40,10 @@ from pathlib import Path
 
 import numpy as np
 import yaml
+
+from bus.dbc import load_database
+from bus.inject import plan_from_data
+from rig.bench import BenchSpec, run_bench
 
 #: columns that are measurements of the run, not results of the case
 MEASURED = ("wall_s", "worker")
@@ -51,6 +56,12 @@ OUTPUT_COLUMNS = {
     "flywheel_drop": ("flywheel_drop_pct",),
     "faults": ("faults_latched", "state", "amp_fault", "crank_stopped", "invariant_ok"),
 }
+
+
+@functools.lru_cache(maxsize=1)
+def dbc():
+    """The CAN database the fault plans are resolved with (loaded once per process)."""
+    return load_database()
 
 
 def cache_dir() -> Path:
@@ -96,16 +107,13 @@ def run_case(case: dict) -> dict:
 
 
 def _run(case: dict):
-    from bus.inject import plan_from_data
-    from rig.bench import BenchSpec, _db, run_bench
-
     m = case["machine"]
     n = m["crank_encoder"]["pulses_per_rev"]
     start_k = (m["simulation"]["start_crank_pulse"] - m["crank_encoder"]["index_offset_pulses"]) % n
     rules = {"firmware": [], "plant": []}
     for node, plan in (case["faults"] or {}).items():
         if node in rules:
-            rules[node] = plan_from_data({"rules": plan["rules"]}, plan["path"], _db()).rules
+            rules[node] = plan_from_data({"rules": plan["rules"]}, plan["path"], dbc()).rules
     spec = BenchSpec(
         name=case["id"], start_k=start_k, pulses=case["cycles"] * n, settle_pulses=None,
         firmware_rules=rules["firmware"], plant_rules=rules["plant"], seed=case["inject_seed"],

@@ -17,11 +17,17 @@ from __future__ import annotations
 import json
 import re
 import shutil
+import signal
 import sys
 import time
 from pathlib import Path
 
-from rig.schema import ConfigError
+from core.schema import ConfigError
+
+from .engine import run_cases
+from .report import plot, text_report, yield_of
+from .spec import load_sweep
+from .store import Store
 
 
 def register(sub) -> None:
@@ -46,8 +52,6 @@ def register(sub) -> None:
 
 
 def cmd_sweep(args) -> int:
-    from .spec import load_sweep
-
     log = lambda s: print(s, file=sys.stderr, flush=True)   # noqa: E731
     if args.workers is not None and args.workers < 0:
         raise ConfigError("--workers", "", f"{args.workers} is out of range (allowed integer >= 0)")
@@ -68,8 +72,6 @@ def cmd_sweep(args) -> int:
     if run_dir.exists() and any(run_dir.iterdir()) and not args.resume:
         raise ConfigError("--name", "", f"run directory {run_dir} already exists and is not empty "
                                         "(--resume continues it, or give another --name)")
-    import signal
-
     def on_term(signum, frame):
         raise KeyboardInterrupt
 
@@ -83,10 +85,6 @@ def cmd_sweep(args) -> int:
 
 def execute(sweep, run_dir: Path, *, scheduler=None, workers=None, resume=False, progress=False, quiet=False,
             log=print) -> int:
-    from .engine import run_cases
-    from .report import plot, text_report, yield_of
-    from .store import Store
-
     created = not run_dir.exists()
     run_dir.mkdir(parents=True, exist_ok=True)
     store = Store(run_dir)

@@ -31,6 +31,10 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable
 
+from tqdm import tqdm
+
+from core.schema import ConfigError
+
 from .case import base_row, run_case
 
 
@@ -53,7 +57,6 @@ def run_cases(cases: list[dict], *, scheduler: str | None = None, workers: int |
     res = EngineRun()
     bar = None
     if progress and cases:
-        from tqdm import tqdm
         bar = tqdm(total=len(cases), unit="case", desc="press sweep", file=sys.stderr, dynamic_ncols=True)
 
     def take(row: dict) -> None:
@@ -83,13 +86,14 @@ def run_cases(cases: list[dict], *, scheduler: str | None = None, workers: int |
 
 
 def _run_dask(cases, scheduler, workers, take, res: EngineRun, log) -> None:
+    # dask and distributed take 1-2 s to import: only when a sweep runs on Dask,
+    # not in every `press` process (rig/commands.py registers `press sweep`)
+    import dask
     from distributed import Client, LocalCluster, as_completed
 
     t0 = time.perf_counter()
     cluster = None
     if scheduler is None:
-        import dask
-
         n = workers or default_workers()
         # the statistical profiler samples the worker's stack every 10 ms: a
         # cost on a pure-Python task, and nothing a sweep reads
@@ -99,7 +103,6 @@ def _run_dask(cases, scheduler, workers, take, res: EngineRun, log) -> None:
         client = Client(cluster)
         res.where = f"LocalCluster {n} worker processes x 1 thread"
     else:
-        from rig.schema import ConfigError
         try:
             client = Client(scheduler, timeout="30s")
         except (OSError, TimeoutError, ValueError) as exc:

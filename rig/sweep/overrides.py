@@ -3,7 +3,7 @@
 A key path names one leaf of the machine, profile or controller file:
 ``machine.as_built.crank_radius_mm``, ``controller.pid.segments[1].from_count``,
 ``profile.crank_speed_rpm``.  ``resolve(path)`` walks the file's schema
-(rig.schema nodes: ``Check`` -> its inner node, ``Map`` -> the field, ``List``
+(core.schema nodes: ``Check`` -> its inner node, ``Map`` -> the field, ``List``
 -> the item, whose index must exist in the base file) to the leaf node, so a
 value is checked exactly as the loader would check it, and an error names the
 key path and the allowed range.  ``apply(raw, sets)`` writes values into a deep
@@ -24,15 +24,15 @@ from typing import Any
 
 import yaml
 
-from rig.config import DEFAULT_MACHINE, DEFAULT_PROFILE, MACHINE_SCHEMA_CHECKED, PROFILE_SCHEMA
-from rig.schema import Bool, Check, ConfigError, List, Map, Node, Num, Str, read_yaml
+from core.config import DEFAULT_MACHINE, DEFAULT_PROFILE, MACHINE_SCHEMA_CHECKED, PROFILE_SCHEMA
+from core.schema import Bool, Check, ConfigError, List, Map, Node, Num, Str, read_yaml
+from firmware.config import CONTROLLER_SCHEMA, DEFAULT_CONTROLLER
 
 KINDS = ("machine", "profile", "controller")
 _TOKEN = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)((?:\[\d+\])*)")
 
 
 def default_files() -> dict[str, Path]:
-    from firmware.config import DEFAULT_CONTROLLER
     return {"machine": Path(DEFAULT_MACHINE), "profile": Path(DEFAULT_PROFILE), "controller": Path(DEFAULT_CONTROLLER)}
 
 
@@ -41,7 +41,6 @@ def schema_of(kind: str) -> Node:
         return MACHINE_SCHEMA_CHECKED
     if kind == "profile":
         return PROFILE_SCHEMA
-    from firmware.config import CONTROLLER_SCHEMA
     return CONTROLLER_SCHEMA
 
 

@@ -23,6 +23,8 @@ import math
 import shlex
 from pathlib import Path
 
+import numpy as np
+
 from .overrides import default_files
 
 
@@ -115,8 +117,6 @@ def text_report(sweep, rows: list[dict], run_info: dict, n_worst: int = 10) -> s
 
 def sensitivity(sweep, rows: list[dict]) -> list[tuple[str, float | None, float | None]]:
     """(parameter, r with the yield metric, r with the true punch error), by |r| with the true error."""
-    import numpy as np
-
     ok = [r for r in rows if r.get("status") == "ok"]
     out = []
     for p in sweep.params:
@@ -146,10 +146,10 @@ def _short(v) -> str:
 
 
 def plot(sweep, rows: list[dict], path: Path) -> Path:
+    # matplotlib takes 1-2 s to import: only when a report is drawn
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import numpy as np
 
     metric = sweep.yield_metric
     numeric = [p for p in sweep.params if p.key != "faults" and all(isinstance(r.get(p.key), (int, float))

@@ -17,7 +17,7 @@ and names what it changes: a key path into one of the files
 planned for it and the plant runs at it), ``load.peak_kn`` / ``load.onset_mm``
 (the forming load: machine.workpiece.peak_force_kn / top_surface_mm) or
 ``faults`` (values only: ``none`` or ``{firmware: PLAN, plant: PLAN}``,
-bus/inject.py plans).  Every value -- grid ends, list entries, distribution
+bus/inject/ plans).  Every value -- grid ends, list entries, distribution
 bounds -- is checked by the target file's own schema node (the error names the
 sweep file, the key path and the allowed range), and every expanded case's
 files pass their whole schemas, before any case runs.
@@ -44,9 +44,13 @@ from typing import Any
 
 import numpy as np
 
-from rig.schema import ConfigError, Int, List, Map, Node, Num, Str, load, read_yaml
+from bus.inject import plan_from_data
+from core.config import load_machine, load_profile
+from core.schema import ConfigError, Int, List, Map, Node, Num, Str, load, read_yaml
+from firmware.config import load_controller
 
 from . import overrides as ov
+from .case import dbc
 
 OUTPUTS = ("dwell_max", "truth_error", "peak_torque", "torque_clamp", "flywheel_drop", "faults")
 YIELD_METRICS = ("dwell_max_counts", "truth_max_counts")
@@ -228,9 +232,6 @@ def _check_param(p: Param, file: str, base: dict, sweep_dir: Path) -> None:
 
 
 def _fault_value(v: Any, file: str, where: str, sweep_dir: Path) -> tuple[str, dict]:
-    from bus.inject import plan_from_data
-    from rig.bench import _db
-
     if v is None or v == "none":
         return "none", {}
     if not isinstance(v, dict) or not v or set(v) - {"firmware", "plant"}:
@@ -242,7 +243,7 @@ def _fault_value(v: Any, file: str, where: str, sweep_dir: Path) -> tuple[str, d
         path = (sweep_dir / str(v[node_name])).resolve() if not Path(str(v[node_name])).is_absolute() \
             else Path(str(v[node_name]))
         raw = read_yaml(path)
-        plan = plan_from_data(raw, str(path), _db())
+        plan = plan_from_data(raw, str(path), dbc())
         for i, r in enumerate(plan.rules):
             if r.after_trigger is not None:
                 raise ConfigError(path, f"rules[{i}].after_trigger", "nothing triggers a rule in a sweep (allowed: "
@@ -264,8 +265,6 @@ def load_sweep(path: str | Path, name: str | None = None) -> Sweep:
         if s[kind] is not None:
             files[kind] = (here / s[kind]) if not Path(s[kind]).is_absolute() else Path(s[kind])
     # the base files must load as they are
-    from firmware.config import load_controller
-    from rig.config import load_machine, load_profile
     load_machine(files["machine"]), load_profile(files["profile"]), load_controller(files["controller"])
     base = ov.load_bases(files)
     if s["skip_cycles"] >= s["cycles"]:

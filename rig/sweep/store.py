@@ -54,6 +54,7 @@ class Store:
             self._fh = None
 
     def write_tables(self, rows: list[dict]) -> tuple[Path, Path]:
+        # pyarrow takes about 1 s to import: only when the tables are written
         import pyarrow as pa
         import pyarrow.parquet as pq
 
@@ -81,7 +82,7 @@ def columns(rows: list[dict]) -> list[str]:
 
 
 def read_parquet(path: Path) -> list[dict]:
-    import pyarrow.parquet as pq
+    import pyarrow.parquet as pq     # heavy: see write_tables
     return pq.read_table(path).to_pylist()
 
 

@@ -1,14 +1,13 @@
 """Sweep files: validation before anything runs, expansion, seeds, case hashes,
 the rerun command, and `press run --set`."""
 
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
-from rig.schema import ConfigError
-from rig.sweep.report import rerun_command
+from core.schema import ConfigError
+from rig.cli import main
+from rig.sweep.report import rerun_command, sensitivity, text_report, worst, yield_of
 from rig.sweep.spec import case_seed, load_sweep
 
 REPO = Path(__file__).resolve().parents[2]
@@ -114,17 +113,20 @@ def test_bad_sweep_file_rejected_before_any_case(tmp_path, what, line, key, allo
     assert exc.value.key_path == key and allowed in str(exc.value), str(exc.value)
 
 
-def test_bad_sweep_file_exits_2_one_line(tmp_path):
-    p = _write(tmp_path, "seed: 1\ncycles: 1\nparameters:\n"
-               "  machine.as_built.crank_radius_mm: {grid: {from: 0.0, to: 3.0, steps: 4}}\n")
-    r = subprocess.run([sys.executable, "-m", "rig.cli", "sweep", str(p), "--runs-dir", str(tmp_path / "runs")],
-                       capture_output=True, text=True, cwd=REPO)
-    assert r.returncode == 2, r.stderr
-    lines = r.stderr.strip().splitlines()
-    assert len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
-    assert str(p) in lines[0] and "parameters.machine.as_built.crank_radius_mm.grid.to" in lines[0]
-    assert "allowed number -2 .. 2 mm" in lines[0]
-    assert not (tmp_path / "runs").exists()          # nothing started
+CLI_BAD = [b for b in BAD if b[0] in ("unknown parameter", "outside the schema's range", "empty grid")]
+
+
+@pytest.mark.parametrize("what,line,key,allowed", CLI_BAD, ids=[b[0] for b in CLI_BAD])
+def test_bad_sweep_file_exits_2_one_line(tmp_path, capsys, what, line, key, allowed):
+    p = _write(tmp_path, "seed: 1\ncycles: 1\nparameters:\n" + line)
+    runs = tmp_path / "runs"
+    assert main(["sweep", str(p), "--runs-dir", str(runs), "--workers", "0"]) == 2
+    err = capsys.readouterr().err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in err, err
+    assert lines[0].startswith("press sweep: error: ") and str(p) in lines[0], lines[0]
+    assert key in lines[0] and allowed in lines[0], lines[0]
+    assert not runs.exists()          # nothing started, no run directory
 
 
 def test_case_that_breaks_a_cross_field_rule_is_rejected(tmp_path):
@@ -135,21 +137,18 @@ def test_case_that_breaks_a_cross_field_rule_is_rejected(tmp_path):
     assert "case 1" in str(exc.value) and "full_depth_mm" in str(exc.value)
 
 
-def test_press_run_set_is_validated(tmp_path):
+def test_press_run_set_is_validated(tmp_path, capsys):
     for bad, key in (("machine.servo.max_torque_nm=5000", "allowed number 0.1 .. 3000 N*m"),
                      ("machine.servo.max_torque=50", "allowed keys here"),
                      ("controller.pid.segments[0].kp=-1", "allowed number 0 .. 1000")):
-        r = subprocess.run([sys.executable, "-m", "rig.cli", "run", "--set", bad, "--runs-dir", str(tmp_path),
-                            "--no-progress"], capture_output=True, text=True, cwd=REPO)
-        assert r.returncode == 2, r.stderr
-        assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
-        assert "--set" in r.stderr and key in r.stderr, r.stderr
+        assert main(["run", "--set", bad, "--runs-dir", str(tmp_path), "--no-progress"]) == 2
+        err = capsys.readouterr().err
+        assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+        assert "--set" in err and key in err, err
     assert not any(tmp_path.iterdir())
 
 
 def test_report_yield_worst_and_sensitivity(tmp_path):
-    from rig.sweep.report import sensitivity, text_report, worst, yield_of
-
     p = _write(tmp_path, """
 name: r
 seed: 2
