@@ -63,7 +63,7 @@ from bus.inject import FaultyBus, InjectPlan, Rule
 from core.config import DEFAULT_MACHINE, DEFAULT_PROFILE, load_machine
 from core.units import crank_angle_rad, mm_from_counts
 from firmware import faults as F
-from firmware.config import load_params
+from firmware.config import DEFAULT_CONTROLLER, check_against_image, load_params
 from firmware.node import FirmwareNode
 from firmware.supervisor import STATE_NAMES
 from firmware.table_image import ImageError, TableImage
@@ -99,6 +99,12 @@ class BenchSpec:
     hook: Callable[["Bench"], None] | None = None    # called after every pass
     # the amplifier's ALM output in the safety chain (clutch_brake.stop_on_amplifier_alarm)
     amplifier_alarm_stops_crank: bool = True
+    # the files (None: config/press.yaml, the default profile, config/controller.yaml)
+    # and the plant's idle crank speed (None: the machine's); `press sweep` sets them
+    machine_path: str | None = None
+    profile_path: str | None = None
+    controller_path: str | None = None
+    rpm: float | None = None
 
 
 @dataclass
@@ -156,12 +162,12 @@ class Bench:
 
     def __init__(self, spec: BenchSpec):
         self.spec = spec
-        plan, image, machine, mech = setup()
+        plan, image, machine, mech = setup(spec.machine_path, spec.profile_path)
         self.plan, self.image, self.machine, self.mech = plan, image, machine, mech
         db = _db()
         n = machine.crank_encoder.pulses_per_rev
         start_pulse = (spec.start_k + machine.crank_encoder.index_offset_pulses) % n
-        self.plant = PressPlant.from_machine(machine, start_pulse=start_pulse, seed=spec.noise_seed,
+        self.plant = PressPlant.from_machine(machine, start_pulse=start_pulse, seed=spec.noise_seed, rpm=spec.rpm,
                                              # as `press run` passes it (--slider-mm, 6 decimals)
                                              slider_mm=float(f"{float(plan.s_pulse[start_pulse]):.6f}"))
         if not spec.amplifier_alarm_stops_crank:
@@ -175,7 +181,9 @@ class Bench:
         self.pl_bus = FaultyBus(can.Bus(interface="virtual", channel=ch),
                                 InjectPlan(rules=list(spec.plant_rules)), spec.seed, clock=clock, db=db,
                                 name="plant")
-        params = dataclasses.replace(load_params(), auto_start=True, **spec.controller)
+        params = dataclasses.replace(load_params(spec.controller_path or DEFAULT_CONTROLLER), auto_start=True,
+                                     **spec.controller)
+        check_against_image(params, image.n)       # as `press firmware` does
         self.realtime = spec.mode == REALTIME
         fw_image, self.image_error = image, None
         if spec.image_edit is not None:
