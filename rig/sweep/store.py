@@ -82,7 +82,8 @@ def columns(rows: list[dict]) -> list[str]:
 
 
 def read_parquet(path: Path) -> list[dict]:
-    import pyarrow.parquet as pq     # heavy: see write_tables
+    # pyarrow is heavy to import: see write_tables
+    import pyarrow.parquet as pq
     return pq.read_table(path).to_pylist()
 
 

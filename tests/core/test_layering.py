@@ -37,7 +37,7 @@ def imports(pkg: str):
 
 
 #: what may be imported inside a function (heavy, and off the common path)
-HEAVY = ("matplotlib", "planner.plan", "planner.criterion", "planner.report")
+HEAVY = ("matplotlib", "planner.plan", "planner.criterion", "planner.report", "dask", "distributed", "pyarrow")
 
 
 def function_level(pkg: str) -> list[str]:
