@@ -59,6 +59,16 @@ supervisor:
   encoder_jump: {max_counts_per_tick: 20}
   following_error: {limit_counts: 50, time_ms: 20}
   servo_heartbeat_timeout_ms: 300
+  # ServoPosition (0x282, E2E protected) seeds the slider target: INIT holds
+  # it and the first enabled command ramps from it.  Accepted only inside the
+  # image's soft limits and, while the controller commands (Enable = 1), within
+  # window_cu of the commanded target: the servo's following-error window.
+  # 400000 cu (3.05 motor rev, 30.5 mm of slider) is about twice the largest
+  # droop on the fault bench (218,000 cu, the full-rate FAULT retract at
+  # 20 r/min; 12,700 cu in a clean run); the amplifier's own alarm is at
+  # 10 rev.  Arming (and a FaultReset's re-arm) needs an accepted one at most
+  # max_age_ms old (the amplifier sends it every 10 ms).
+  servo_position: {window_cu: 400000, max_age_ms: 50}
   # Faults whose safe state also asks the press to stop the crank
   # (ControllerStatus CrankStopRequest -> the safety relay of the
   # clutch-brake, plant/clutch_brake.py): those where the slider may not obey

@@ -22,7 +22,7 @@ from .params import MODE_NAMES, MODES, ControllerParams, Gains  # noqa: F401 (re
 
 DEFAULT_CONTROLLER = CONFIG_DIR / "controller.yaml"
 #: supervisor.servo_position defaults (a file without the section; see config/controller.yaml)
-SERVO_POS_WINDOW_CU = 200000
+SERVO_POS_WINDOW_CU = 400000
 SERVO_POS_MAX_AGE_MS = 50
 
 

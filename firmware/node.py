@@ -90,7 +90,7 @@ from . import param_store as PR
 from .isr import POS_DISAGREE, POS_RANGE, Isr, make_controller
 from .ports import sensor_ports
 from .summary import CommandTarget, FirmwareSummary, InterArrival, ServoPositionInfo, TelemetryInfo, TimeStats
-from .supervisor import ARMED, FAULT, RUNNING, STATE_NAMES
+from .supervisor import ARM_BLOCKERS, ARMED, FAULT, RUNNING, STATE_NAMES
 
 NMT_BOOTUP, NMT_OPERATIONAL, NMT_PREOP = 0, 5, 127
 DRAIN_EVERY = 4096          # records between telemetry drains to disk
@@ -574,6 +574,8 @@ class FirmwareNode:
                                             soft_limits=[isr.smin, isr.smax] if self.image is not None else None,
                                             retract=isr.retract_cu if isr.retract else None),
             operator_commands_rejected=self.sup.rejected,
+            arm_refused={n: c for n, c in zip(ARM_BLOCKERS[1:], self.sup.arm_refused[1:])},
+            arm_blocker=ARM_BLOCKERS[self.sup.arm_blocker(self.now_us())],
             operator_e2e_rejected=self.operator_rejected_e2e,
             servo_status_e2e_rejected=self.servo_status_rejected_e2e,
             servo_position=ServoPositionInfo(rejected=dict(self.servo_position_rejected),

@@ -82,6 +82,10 @@ class FirmwareSummary(Record):
     safe_commands: int = 0
     command_target_cu: CommandTarget = field(default_factory=CommandTarget)
     operator_commands_rejected: int = 0
+    #: refused Arm commands and FaultReset re-arms by reason (supervisor.ARM_BLOCKERS),
+    #: and what would refuse one at the end of the run ("ok": nothing)
+    arm_refused: dict[str, int] = field(default_factory=dict)
+    arm_blocker: str = "ok"
     operator_e2e_rejected: int = 0
     servo_status_e2e_rejected: int = 0
     servo_position: ServoPositionInfo = field(default_factory=ServoPositionInfo)

@@ -59,6 +59,10 @@ INIT, ARMED, RUNNING, FAULT = 0, 1, 2, 3
 STATE_NAMES = ("INIT", "ARMED", "RUNNING", "FAULT")
 
 CMD_NONE, CMD_START, CMD_STOP, CMD_RESET, CMD_SETMODE, CMD_ARM = 0, 1, 2, 3, 4, 5
+#: why arming is refused (``arm_blocker``), in the order checked; the node's
+#: summary counts refused Arm commands and re-arms by these names
+ARM_OK, ARM_BAD_IMAGE, ARM_FAULTS, ARM_HEARTBEAT, ARM_SERVO_POSITION = 0, 1, 2, 3, 4
+ARM_BLOCKERS = ("ok", "bad_image", "faults", "heartbeat", "servo_position")
 NMT_BOOTUP, NMT_STOPPED, NMT_OPERATIONAL, NMT_PREOP = 0, 4, 5, 127
 
 
@@ -77,7 +81,7 @@ class Supervisor:
         "servo_fault_code", "servo_ready", "servo_enabled_seen",
         "timeout_pulses", "timeout_max_us",
         "sensor_seen", "sensor_last_us", "period_us", "last_k",
-        "rejected", "transitions",
+        "rejected", "transitions", "arm_refused",
     )
 
     def __init__(self, params, registry: F.FaultRegistry, image_ok: bool) -> None:
@@ -105,6 +109,7 @@ class Supervisor:
         self.last_k = -1
         self.rejected = 0
         self.transitions = 0
+        self.arm_refused = [0] * len(ARM_BLOCKERS)   # refused Arm / re-arm, by ARM_BLOCKERS reason
         if not image_ok:
             registry.latch(F.BAD_IMAGE, -1, 0)
 
@@ -117,11 +122,28 @@ class Supervisor:
             self.start_pending = False
             self.transitions += 1
 
+    def arm_blocker(self, now_us: int) -> int:
+        """What keeps the controller from arming now (ARM_OK: nothing): the
+        image, a fault flag, the amplifier's heartbeat (none, too old or
+        Stopped), or no accepted ServoPosition at most ``pos_max_age_us`` old."""
+        if not self.image_ok:
+            return ARM_BAD_IMAGE
+        if self.faults.flags != 0:
+            return ARM_FAULTS
+        if (not self.hb_seen or _wrapdiff(now_us, self.hb_last_us) > self.hb_timeout_us
+                or self.hb_nmt == NMT_STOPPED):
+            return ARM_HEARTBEAT
+        if not self.pos_seen or _wrapdiff(now_us, self.pos_last_us) > self.pos_max_age_us:
+            return ARM_SERVO_POSITION
+        return ARM_OK
+
     def can_arm(self, now_us: int) -> bool:
-        return (self.image_ok and self.faults.flags == 0 and self.hb_seen
-                and _wrapdiff(now_us, self.hb_last_us) <= self.hb_timeout_us
-                and self.hb_nmt != NMT_STOPPED
-                and self.pos_seen and _wrapdiff(now_us, self.pos_last_us) <= self.pos_max_age_us)
+        return self.arm_blocker(now_us) == ARM_OK
+
+    def _refuse_arm(self, now_us: int) -> None:
+        why = self.arm_blocker(now_us)
+        if self.arm_refused[why] < INT32_MAX:
+            self.arm_refused[why] += 1
 
     # -- inputs -------------------------------------------------------------
     def on_servo_heartbeat(self, nmt: int, now_us: int) -> None:
@@ -175,6 +197,11 @@ class Supervisor:
             return True
         elif cmd == CMD_ARM and st == INIT and self.can_arm(now_us):
             self._arm(now_us)
+        elif cmd == CMD_ARM and st == INIT:
+            self._refuse_arm(now_us)
+            if self.rejected < INT32_MAX:
+                self.rejected += 1
+            return False
         elif cmd == CMD_RESET and (st == FAULT or st == INIT):
             self.faults.clear()
             if not self.image_ok:
@@ -182,6 +209,8 @@ class Supervisor:
             if st == FAULT and self.can_arm(now_us):
                 self._arm(now_us)
             else:
+                if st == FAULT:
+                    self._refuse_arm(now_us)
                 self.state = INIT
         elif cmd == CMD_SETMODE and 0 <= mode <= 4:
             self.mode_request = mode

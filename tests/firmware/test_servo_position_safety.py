@@ -81,7 +81,8 @@ class Rig:
     def __init__(self, **over) -> None:
         params = dataclasses.replace(load_params(), **over)
         self.bus = RecordingBus()
-        self.node = FirmwareNode(self.bus, IMAGE, params, DB, lockstep=False, measure=False)
+        self.node = FirmwareNode(self.bus, IMAGE, params, DB, lockstep=False, measure=False,
+                                 clock_us=lambda: self.t)
         self.isr = self.node.isr
         self.sup = self.node.sup
         self.prot = {fid: e2e.protector_for(DB, name) for fid, name in PROTECTED.items()}
@@ -144,6 +145,9 @@ def test_garbage_servo_position_in_init_then_arm_then_fault_sends_nothing_outsid
     rejected = r.sup.rejected
     r.operator(CMD_ARM)
     assert r.sup.state == INIT and r.sup.rejected == rejected + 1     # no plausible, fresh position: no arming
+    summ = r.node.summary()
+    assert summ.arm_refused == {"bad_image": 0, "faults": 0, "heartbeat": 0, "servo_position": 1}
+    assert summ.arm_blocker == "servo_position"                         # the reason, in the summary
     r.sensor(offset=500)                            # a jump (would trip the fault)
     r.sensor(enc_fault=1)
     for _ in range(50):
@@ -214,7 +218,7 @@ def test_isr_command_clamps_a_target_that_bypassed_the_checks_and_latches_soft_l
 
 
 def test_a_position_away_from_the_command_is_rejected_counted_and_never_a_target():
-    r = Rig()
+    r = Rig(servo_pos_window_cu=20_000)           # both sides of the window inside the soft limits
     r.heartbeat()
     r.position(IMAGE.uc[K0])
     r.operator(CMD_ARM)
@@ -255,6 +259,7 @@ def test_arming_and_rearming_need_a_fresh_accepted_position():
     r.heartbeat()
     r.operator(CMD_RESET)
     assert r.sup.state == INIT and r.isr.faults.flags == 0           # no fresh position: no re-arm
+    assert r.node.summary().arm_refused["servo_position"] == 2       # the stale Arm and the re-arm
     assert r.sensor()[ENABLE] == 0
 
 
