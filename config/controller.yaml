@@ -66,9 +66,12 @@ supervisor:
   # 400000 cu (3.05 motor rev, 30.5 mm of slider) is about twice the largest
   # droop on the fault bench (218,000 cu, the full-rate FAULT retract at
   # 20 r/min; 12,700 cu in a clean run); the amplifier's own alarm is at
-  # 10 rev.  Arming (and a FaultReset's re-arm) needs an accepted one at most
-  # max_age_ms old (the amplifier sends it every 10 ms).
-  servo_position: {window_cu: 400000, max_age_ms: 50}
+  # 10 rev.  While the servo is disabled (on its brake) a position is
+  # confirmed only within still_cu (13107 cu: 1 mm) of the previous one, so
+  # one corrupted or spoofed frame cannot arm the controller.  Arming (and a
+  # FaultReset's re-arm) needs a confirmed one at most max_age_ms old (the
+  # amplifier sends it every 10 ms).
+  servo_position: {window_cu: 400000, still_cu: 13107, max_age_ms: 50}
   # Faults whose safe state also asks the press to stop the crank
   # (ControllerStatus CrankStopRequest -> the safety relay of the
   # clutch-brake, plant/clutch_brake.py): those where the slider may not obey

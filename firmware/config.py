@@ -24,6 +24,7 @@ DEFAULT_CONTROLLER = CONFIG_DIR / "controller.yaml"
 #: supervisor.servo_position defaults (a file without the section; see config/controller.yaml)
 SERVO_POS_WINDOW_CU = 400000
 SERVO_POS_MAX_AGE_MS = 50
+SERVO_POS_STILL_CU = 13107
 
 
 _GAINS = {
@@ -94,9 +95,12 @@ CONTROLLER_SCHEMA = Map(fields={
         }),
         "servo_heartbeat_timeout_ms": Int(lo=10, hi=100000, unit="ms"),
         "servo_position": Map(optional=True, default={"window_cu": SERVO_POS_WINDOW_CU,
+                                                       "still_cu": SERVO_POS_STILL_CU,
                                                        "max_age_ms": SERVO_POS_MAX_AGE_MS}, fields={
             "window_cu": Int(lo=1, hi=1 << 24, unit="cu", optional=True, default=SERVO_POS_WINDOW_CU,
                              doc="|ActualPosition - commanded target| accepted while the controller commands"),
+            "still_cu": Int(lo=0, hi=1 << 24, unit="cu", optional=True, default=SERVO_POS_STILL_CU,
+                            doc="|ActualPosition - the previous one| that confirms it while the servo is disabled"),
             "max_age_ms": Int(lo=1, hi=10000, unit="ms", optional=True, default=SERVO_POS_MAX_AGE_MS,
                               doc="arming needs an accepted ServoPosition at most this old"),
         }),
@@ -169,6 +173,7 @@ def build_params(cfg: Section, *, source: str | None = None) -> ControllerParams
         ferr_time_us=sup.following_error.time_ms * 1000,
         servo_hb_timeout_us=sup.servo_heartbeat_timeout_ms * 1000,
         servo_pos_window_cu=sup.servo_position.window_cu,
+        servo_pos_still_cu=sup.servo_position.still_cu,
         servo_pos_max_age_us=sup.servo_position.max_age_ms * 1000,
         crank_stop_mask=sum(1 << F.NAMES.index(n) for n in set(sup.crank_stop_faults)),
         status_period_us=node.status_period_ms * 1000,

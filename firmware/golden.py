@@ -75,7 +75,8 @@ def scenario_rows() -> tuple[list[str], list[list]]:
                        drop_at=DROP, jump_at=JUMP)
     pack = codec.packer("SensorFrame").pack
     protect = e2e.protector_for(db, "SensorFrame").seal
-    isr.on_servo_position(image.uc[START_K] - 2000, wrap32(T0_US))
+    for _ in range(2):      # the disabled servo reports the same position twice: confirmed
+        isr.on_servo_position(image.uc[START_K] - 2000, wrap32(T0_US))
     rows = []
     prev_payload = b""
     rev = 0

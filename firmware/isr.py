@@ -43,7 +43,9 @@ in ``param_swaps``.
 ServoPosition (``on_servo_position``, after the node's E2E check) seeds the
 target: it is used only when inside the soft limits and, while the last
 command sent was enabled, within ``servo_pos_window_cu`` of that command's
-target; the supervisor arms only on a fresh accepted one.
+target; while disabled (the servo held by its brake) it counts as confirmed
+only within ``servo_pos_still_cu`` of the one before.  The supervisor arms
+only on a fresh confirmed one.
 
 Output per state: INIT Enable 0 (target: the servo's reported position, so
 the first enable is bumpless); ARMED Enable, feed-forward or hold; RUNNING
@@ -85,8 +87,9 @@ F_USED, F_LOOP, F_SLIDER_RATE = T.F_USED, T.F_LOOP, T.F_SLIDER_RATE
 F_SOFT_MAX, F_SOFT_MIN, F_ENABLE, F_QUICKSTOP = T.F_SOFT_MAX, T.F_SOFT_MIN, T.F_ENABLE, T.F_QUICKSTOP
 F_E2E, F_PLAUS, F_JUMP, F_FERR, F_SOFT = F.E2E, F.SENSOR_PLAUSIBILITY, F.ENCODER_JUMP, F.FOLLOWING_ERROR, F.SOFT_LIMIT
 
-#: on_servo_position results: used, outside the soft limits, away from the commanded target
-POS_OK, POS_RANGE, POS_DISAGREE = 0, 1, 2
+#: on_servo_position results: used and confirmed, outside the soft limits, away from the
+#: commanded target, used but not confirmed (disabled: moved from the previous one)
+POS_OK, POS_RANGE, POS_DISAGREE, POS_UNCONFIRMED = 0, 1, 2, 3
 
 
 class Ports:
@@ -163,7 +166,7 @@ class Isr:
         # state
         "mode", "seq", "k_prev", "y_prev", "ky_prev", "have_prev", "up_prev", "up_valid", "loop_was_on",
         "ext_sat", "e2e_hist", "ferr_on", "ferr_t0", "servo_actual", "servo_actual_valid",
-        "last_e", "last_arrival", "image_ok", "cmd_enabled", "pos_window",
+        "last_e", "last_arrival", "image_ok", "cmd_enabled", "pos_window", "pos_still",
         # parameter changes (firmware/param_store.py): staged shadow, swaps done
         "shadow", "param_swaps",
     )
@@ -226,6 +229,7 @@ class Isr:
         self.servo_actual_valid = False
         self.cmd_enabled = 0          # the last ServoCommand sent had Enable = 1
         self.pos_window = params.servo_pos_window_cu
+        self.pos_still = params.servo_pos_still_cu
         self.last_e = 0
         self.last_arrival = 0
         self.shadow = None
@@ -291,15 +295,17 @@ class Isr:
         the configured QuickStop from this command on).  The tick's own
         clamp (step 4) keeps every planned target inside and every held
         target was sent, so this fires only for a target seeded from outside
-        that slipped past its checks.  The target sent becomes ``up_prev``,
-        where the next rate limit, hold or retract starts."""
+        that slipped past its checks.  The target sent becomes ``up_prev``;
+        an enabled one is where the next rate limit, hold or retract starts,
+        after a disabled one (INIT) the next enabled command starts from the
+        servo position confirmed last (``up_valid`` False: bumpless)."""
         if enable and (target > self.smax or target < self.smin):
             target = self.smax if target > self.smax else self.smin
             self.sup.latch(F_SOFT, k, now_us)
             if self.sup.state == FAULT:
                 qs = self.quick_stop
         self.up_prev = target
-        self.up_valid = True
+        self.up_valid = enable == 1
         self.cmd_enabled = enable
         out = self.tx
         out[:] = self.pack(0, 0, enable, qs, k, target)
@@ -312,19 +318,31 @@ class Isr:
         where the first enabled command starts.  Plausible: inside the
         image's soft limits and, while the last command sent was enabled,
         within ``servo_pos_window_cu`` of its target (the servo follows what
-        it is commanded).  Accepted, it becomes the servo position and the
-        supervisor's freshness stamp (arming needs a fresh one); rejected,
-        nothing changes.  Returns POS_OK, POS_RANGE or POS_DISAGREE."""
+        it is commanded).  A plausible one becomes the servo position.  It
+        is confirmed -- the supervisor's freshness stamp, which arming needs
+        -- when the servo was commanded (the agreement above), or, disabled,
+        when it lies within ``servo_pos_still_cu`` of the previous one (a
+        servo on its brake stands still: one corrupted or spoofed frame
+        cannot arm the controller); an unconfirmed one withdraws the stamp.
+        Rejected, nothing changes.  Returns POS_OK, POS_RANGE, POS_DISAGREE
+        or POS_UNCONFIRMED."""
         if actual_cu > self.smax or actual_cu < self.smin:
             return POS_RANGE
         if self.cmd_enabled:
             d = actual_cu - self.up_prev
             if d > self.pos_window or -d > self.pos_window:
                 return POS_DISAGREE
+            confirmed = True
+        else:
+            d = actual_cu - self.servo_actual
+            confirmed = self.servo_actual_valid and -self.pos_still <= d <= self.pos_still
         self.servo_actual = actual_cu
         self.servo_actual_valid = True
-        self.sup.on_servo_position(now_us)
-        return POS_OK
+        if confirmed:
+            self.sup.on_servo_position(now_us)
+            return POS_OK
+        self.sup.withdraw_servo_position()
+        return POS_UNCONFIRMED
 
     # -- the interrupt -------------------------------------------------------------
     def on_sensor_frame(self, data, now_us: int):
@@ -449,8 +467,9 @@ class Isr:
                 self.ferr_on = False
         # 4. the slider target
         if not self.up_valid:
-            # Nothing sent yet (armed before the first tick): the rate limit
-            # starts where the servo is, else on the plan -- never at 0.
+            # Nothing enabled sent yet, or the last command was disabled
+            # (INIT): the rate limit starts where the servo is, else on the
+            # plan -- never at 0.
             up_prev = self.servo_actual if self.servo_actual_valid else uc
         enable = 1
         qs = 0

@@ -87,7 +87,7 @@ from . import telemetry as T
 from .params import MODE_NAMES, ControllerParams
 from .fixed import sat16, satu, wrap32
 from . import param_store as PR
-from .isr import POS_DISAGREE, POS_RANGE, Isr, make_controller
+from .isr import POS_DISAGREE, POS_RANGE, POS_UNCONFIRMED, Isr, make_controller
 from .ports import sensor_ports
 from .summary import CommandTarget, FirmwareSummary, InterArrival, ServoPositionInfo, TelemetryInfo, TimeStats
 from .supervisor import ARM_BLOCKERS, ARMED, FAULT, RUNNING, STATE_NAMES
@@ -211,6 +211,7 @@ class FirmwareNode:
         self.operator_rejected_e2e = 0
         self.servo_status_rejected_e2e = 0
         self.servo_position_rejected = {"e2e": 0, "range": 0, "disagree": 0}
+        self.servo_position_unconfirmed = 0     # used, not confirmed (disabled: moved from the previous one)
         self.servo_position_max_dev_cu = 0      # largest |ActualPosition - commanded target| seen while enabled
         self.plant_nmt: int | None = None
         self.servo_fault_codes: set[int] = set()
@@ -320,6 +321,8 @@ class FirmwareNode:
             self.servo_position_rejected["range"] += 1
         elif res == POS_DISAGREE:
             self.servo_position_rejected["disagree"] += 1
+        elif res == POS_UNCONFIRMED:
+            self.servo_position_unconfirmed += 1
 
     def _on_amp_heartbeat(self, msg, now_us):
         now_us = self.now_us() if now_us is None else now_us
@@ -579,6 +582,7 @@ class FirmwareNode:
             operator_e2e_rejected=self.operator_rejected_e2e,
             servo_status_e2e_rejected=self.servo_status_rejected_e2e,
             servo_position=ServoPositionInfo(rejected=dict(self.servo_position_rejected),
+                                             unconfirmed=self.servo_position_unconfirmed,
                                              max_deviation_cu=self.servo_position_max_dev_cu,
                                              window_cu=self.params.servo_pos_window_cu),
             parameters={**self.parameters.summary(), "e2e_rejected": self.param_rejected_e2e},

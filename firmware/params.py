@@ -52,6 +52,7 @@ class ControllerParams:
     ferr_time_us: int
     servo_hb_timeout_us: int
     servo_pos_window_cu: int    # |ServoPosition - commanded target| accepted while enabled
+    servo_pos_still_cu: int     # |ServoPosition - the previous one| that confirms it while disabled
     servo_pos_max_age_us: int   # arming needs an accepted ServoPosition at most this old
     status_period_us: int
     timing_period_us: int

@@ -45,9 +45,12 @@ class CommandTarget(Record):
 @dataclass
 class ServoPositionInfo(Record):
     """ServoPosition frames rejected (E2E, outside the soft limits, away from
-    the commanded target), the largest |ActualPosition - commanded target|
-    seen while the controller commanded, and the window it is held to, cu."""
+    the commanded target), those used but not confirmed (the servo disabled
+    and moved from the previous one), the largest |ActualPosition -
+    commanded target| seen while the controller commanded, and the window
+    it is held to, cu."""
     rejected: dict[str, int] = field(default_factory=dict)
+    unconfirmed: int = 0
     max_deviation_cu: int = 0
     window_cu: int = 0
 

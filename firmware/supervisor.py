@@ -10,8 +10,9 @@ States (DBC ControllerState):
 
 * INIT: the ISR answers every sensor frame with Enable = 0.  Arm is accepted
   when the table image verified (no BadImage), an amplifier heartbeat is
-  alive, a ServoPosition the ISR accepted (E2E-valid and plausible:
-  ``Isr.on_servo_position``) is at most ``servo_pos_max_age_us`` old -- the
+  alive, a ServoPosition the ISR accepted and confirmed (E2E-valid,
+  plausible and, the servo disabled, within ``servo_pos_still_cu`` of the one
+  before: ``Isr.on_servo_position``) is at most ``servo_pos_max_age_us`` old -- the
   held target starts there -- and no fault flag is set.  The same conditions
   decide whether a FaultReset re-arms.
 * ARMED: Enable with the open-loop feed-forward u_c(k) and zero correction
@@ -156,10 +157,15 @@ class Supervisor:
             self.latch(F.SERVO_HEARTBEAT, self.last_k, now_us)
 
     def on_servo_position(self, now_us: int) -> None:
-        """A ServoPosition passed the ISR's checks at now_us (arming needs a
-        fresh one)."""
+        """A ServoPosition passed the ISR's checks and was confirmed at now_us
+        (arming needs a fresh one)."""
         self.pos_seen = True
         self.pos_last_us = now_us
+
+    def withdraw_servo_position(self) -> None:
+        """A ServoPosition the ISR used but could not confirm (the disabled
+        servo moved from the previous one): arming waits for a confirmed one."""
+        self.pos_seen = False
 
     def on_servo_status(self, ready: int, fault: int, fault_code: int, now_us: int,
                         enabled: int = 1, quick_stop: int = 0) -> None:

@@ -291,7 +291,8 @@ def evaluate(b: Bench) -> Outcome:
     fs = fw.summary().to_dict()
     out.firmware = {k: fs[k] for k in ("state", "faults", "rejected_dlc", "ignored", "safe_commands",
                                         "command_target_cu", "sensor_e2e_counts", "servo_fault_codes", "ticks",
-                                        "rx", "tx", "servo_position")}
+                                        "rx", "tx", "servo_position", "arm_refused",
+                                        "arm_blocker")}
     ps = pn.summary().to_dict()
     out.plant = {k: ps[k] for k in ("pulses", "commands", "missed_deadlines", "amplifier", "ignored", "rx")}
     out.inject = {"firmware": b.fw_bus.stats(), "plant": b.pl_bus.stats()}

@@ -5,7 +5,7 @@ Each scenario runs the real nodes -- in process on the fault bench
 through ``rig.run.execute`` -- injects one kind of fault with bus.inject and
 returns a ``Result`` (rig/fault_scenarios/common.py).  Groups: baseline,
 loss, sequence, corruption, foreign, sensors, servo (spoofing, the servo,
-the crank stop, the safe state), configuration, processes.  Why each
+the crank stop, the safe state), servo position, configuration, processes.  Why each
 scenario exists and what it shows: docs/fault-scenarios.md.
 """
 
@@ -18,6 +18,7 @@ from .corruption import crc_miss_sensor, crc_miss_target, flips_command, flips_s
 from .foreign import dlc_and_unknown, flood
 from .loss import burst, drops
 from ..bench import REALTIME
+from .position import before_arming, while_running
 from .processes import process_drops, process_spoof
 from .sensors import encoder_loss, linear_jump
 from .sequence import duplicates, reorder
@@ -54,6 +55,10 @@ SCENARIOS: tuple[FaultScenario, ...] = (
     FaultScenario("servo-fault-late", servo_fault("late"), "servo"),
     FaultScenario("servo-fault-late-request-only", servo_fault("late", alarm=False), "servo"),
     FaultScenario("servo-fault-late-no-crank-stop", servo_fault("late", alarm=False, request=False), "servo"),
+    FaultScenario("position-garbage", before_arming("garbage"), "servo position"),
+    FaultScenario("position-corrupt", before_arming("corrupt"), "servo position"),
+    FaultScenario("position-garbage-running", while_running("garbage"), "servo position"),
+    FaultScenario("position-disagree-running", while_running("disagree"), "servo position"),
     FaultScenario("safe-hold", safe_state_design("hold"), "safe state"),
     FaultScenario("safe-retract", safe_state_design("retract"), "safe state"),
     FaultScenario("bad-config", bad_configuration, "configuration"),

@@ -67,12 +67,13 @@ class Driver:
         return out
 
     def heartbeat(self):
-        """AmplifierHeartbeat and a ServoPosition of a servo standing where
+        """AmplifierHeartbeat and ServoPositions of a servo standing where
         it was last commanded (or reported, or on the plan): both fresh."""
         isr = self.isr
         isr.sup.on_servo_heartbeat(5, self.t)
         pos = isr.up_prev if isr.up_valid else (isr.servo_actual if isr.servo_actual_valid else IMAGE.uc[self.k])
-        isr.on_servo_position(pos, self.t)
+        for _ in range(2):      # reported twice: a disabled servo's position is confirmed by the next
+            isr.on_servo_position(pos, self.t)
 
     def run_state(self, state):
         sup = self.isr.sup

@@ -42,10 +42,12 @@ class MiniPlant:
         self.k = (self.k + 1) % IMAGE.n
 
     def heartbeat(self, nmt=5):
-        """The amplifier's heartbeat and its ServoPosition (the slider on the plan): arming needs both."""
+        """The amplifier's heartbeat and two ServoPositions (the slider on the
+        plan; the second confirms the first): arming needs both."""
         self.bus.send(can.Message(arbitration_id=0x702, is_extended_id=False, data=bytes([nmt])))
-        data = self.pos_prot.seal(CODEC.packer("ServoPosition").pack(0, 0, IMAGE.uc[self.k], 0))
-        self.bus.send(can.Message(arbitration_id=0x282, is_extended_id=False, data=data))
+        for _ in range(2):
+            data = self.pos_prot.seal(CODEC.packer("ServoPosition").pack(0, 0, IMAGE.uc[self.k], 0))
+            self.bus.send(can.Message(arbitration_id=0x282, is_extended_id=False, data=data))
 
     def operator(self, cmd, mode=0):
         data = self.op_prot.seal(CODEC.packer("OperatorCommand").pack(0, 0, cmd, mode))

@@ -93,9 +93,10 @@ class Bench:
 
     def tick(self, n=1, offset=-3):
         for _ in range(n):
-            if self.ticks % 300 == 0:       # the amplifier's heartbeat and position (arming needs both)
+            if self.ticks % 300 == 0:       # the amplifier's heartbeat and position, twice (arming needs both)
                 self.send(0x702, bytes([5]))
-                self.send(0x282, self.posprot.seal(CODEC.packer("ServoPosition").pack(0, 0, IMAGE.uc[self.k], 0)))
+                for _ in range(2):
+                    self.send(0x282, self.posprot.seal(CODEC.packer("ServoPosition").pack(0, 0, IMAGE.uc[self.k], 0)))
             self.ticks += 1
             self.send(0x010, self.sprot.seal(self.sensor.pack(0, 0, 0, 0, self.k, 0, IMAGE.ref[self.k] + offset)))
             self.k = (self.k + 1) % IMAGE.n

@@ -101,12 +101,15 @@ class Rig:
     def heartbeat(self, nmt: int = 5) -> None:
         self.frame(0x702, bytes([nmt]))
 
-    def position(self, actual: int, seal: bool = True) -> None:
-        raw = POSITION.pack(0, 0, actual, 0)
-        if seal:
-            self.sealed(POSITION.frame_id, raw)
-        else:
-            self.frame(POSITION.frame_id, raw)
+    def position(self, actual: int, seal: bool = True, times: int = 1) -> None:
+        """ServoPosition frames reporting ``actual`` (a disabled servo's is
+        confirmed by the next one: ``times=2`` before an Arm)."""
+        for _ in range(times):
+            raw = POSITION.pack(0, 0, actual, 0)
+            if seal:
+                self.sealed(POSITION.frame_id, raw)
+            else:
+                self.frame(POSITION.frame_id, raw)
 
     def operator(self, cmd: int, mode: int = 0) -> None:
         self.sealed(OPERATOR.frame_id, OPERATOR.pack(0, 0, cmd, mode))
@@ -162,7 +165,7 @@ def test_the_same_sequence_with_an_honest_position_arms_and_retracts_inside():
     r = Rig()
     r.heartbeat()
     honest = IMAGE.uc[K0] - 3000
-    r.position(honest)
+    r.position(honest, times=2)
     r.sensor()
     r.position(GARBAGE_CU)
     r.position(SMAX + 1)                            # just outside: the range check is the soft limits
@@ -189,7 +192,7 @@ def test_isr_command_clamps_a_target_that_bypassed_the_checks_and_latches_soft_l
     and the FAULT retract starts at the limit."""
     r = Rig()
     r.heartbeat()
-    r.position(IMAGE.uc[K0])
+    r.position(IMAGE.uc[K0], times=2)
     r.sensor()
     r.isr.servo_actual = GARBAGE_CU                 # planted: no check ran
     r.sensor()                                      # INIT: Enable 0 at the planted value
@@ -206,7 +209,7 @@ def test_isr_command_clamps_a_target_that_bypassed_the_checks_and_latches_soft_l
     # and without a sensor frame (safe_command goes through the same builder)
     r2 = Rig()
     r2.heartbeat()
-    r2.position(IMAGE.uc[K0])
+    r2.position(IMAGE.uc[K0], times=2)
     r2.operator(CMD_ARM)
     r2.sensor()
     r2.sensor(offset=500)
@@ -220,7 +223,7 @@ def test_isr_command_clamps_a_target_that_bypassed_the_checks_and_latches_soft_l
 def test_a_position_away_from_the_command_is_rejected_counted_and_never_a_target():
     r = Rig(servo_pos_window_cu=20_000)           # both sides of the window inside the soft limits
     r.heartbeat()
-    r.position(IMAGE.uc[K0])
+    r.position(IMAGE.uc[K0], times=2)
     r.operator(CMD_ARM)
     for _ in range(5):
         r.sensor()
@@ -244,12 +247,12 @@ def test_a_position_away_from_the_command_is_rejected_counted_and_never_a_target
 def test_arming_and_rearming_need_a_fresh_accepted_position():
     r = Rig()
     r.heartbeat()
-    r.position(IMAGE.uc[K0])
+    r.position(IMAGE.uc[K0], times=2)
     r.wait(r.sup.pos_max_age_us + 1)
     r.heartbeat()
     r.operator(CMD_ARM)
     assert r.sup.state == INIT                      # stale
-    r.position(IMAGE.uc[K0])
+    r.position(IMAGE.uc[K0])                        # confirmed by the previous one (the servo stood still)
     r.operator(CMD_ARM)
     assert r.sup.state == ARMED
     r.sensor()
@@ -261,6 +264,37 @@ def test_arming_and_rearming_need_a_fresh_accepted_position():
     assert r.sup.state == INIT and r.isr.faults.flags == 0           # no fresh position: no re-arm
     assert r.node.summary().arm_refused["servo_position"] == 2       # the stale Arm and the re-arm
     assert r.sensor()[ENABLE] == 0
+
+
+def test_one_position_cannot_arm_a_disabled_servo_must_stand_still():
+    """A single E2E-valid ServoPosition inside the soft limits but wrong (a
+    corruption the CRC missed, a spoofed frame) cannot arm the controller:
+    while disabled, a position is confirmed only by a next one within
+    servo_pos_still_cu, and an unconfirmed one withdraws a confirmation."""
+    r = Rig()
+    r.heartbeat()
+    r.sensor()
+    plan = IMAGE.uc[K0]
+    r.position(plan - 150_000)                      # in range, CRC valid, wrong
+    r.operator(CMD_ARM)
+    assert r.sup.state == INIT and r.node.summary().arm_blocker == "servo_position"
+    r.position(plan)                                # the honest one: 150,000 cu from the last, unconfirmed too
+    r.operator(CMD_ARM)
+    assert r.sup.state == INIT and r.node.servo_position_unconfirmed == 2
+    r.position(plan + r.isr.pos_still)              # within still_cu of the previous: confirmed
+    r.operator(CMD_ARM)
+    assert r.sup.state == ARMED
+    first = r.sensor()
+    assert first[ENABLE] == 1 and abs(first[TARGET] - (plan + r.isr.pos_still)) <= r.isr.rate
+    # a confirmation is withdrawn by a wrong one before the Arm
+    r2 = Rig()
+    r2.heartbeat()
+    r2.sensor()
+    r2.position(plan, times=2)
+    r2.position(plan - 150_000)
+    r2.operator(CMD_ARM)
+    assert r2.sup.state == INIT and r2.node.summary().arm_refused["servo_position"] == 1
+    assert r2.enabled_outside() == [] and r.enabled_outside() == []
 
 
 def test_repeated_and_out_of_sequence_positions_fail_e2e():
@@ -296,7 +330,7 @@ _position = st.one_of(_near, _near, _garbage)
 _heartbeat = st.tuples(st.just("hb"), st.sampled_from([5] * 6 + [0, 4, 127]))
 _wait = st.tuples(st.just("wait"), st.integers(0, 60_000))
 EVENT = st.one_of(_sensor, _sensor, _sensor, _sensor, _raw, _raw, _operator, _position, _heartbeat, _wait)
-BRING_UP = [("hb", 5), ("pos", "plan", 0), ("sensor", 1, 0, 0), ("op", CMD_ARM, 0), ("sensor", 1, 0, 0),
+BRING_UP = [("hb", 5), ("pos", "plan", 0), ("pos", "plan", 0), ("sensor", 1, 0, 0), ("op", CMD_ARM, 0), ("sensor", 1, 0, 0),
             ("op", CMD_START, 0), ("sensor", 1, 0, 0), ("sensor", 1, 0, 0)]     # ends RUNNING
 #: BRING_UP with its servo position and sensor frames drawn: mostly RUNNING
 #: at the end, sometimes armed on a bad position or faulted right after Arm
@@ -304,7 +338,8 @@ BRING_UP = [("hb", 5), ("pos", "plan", 0), ("sensor", 1, 0, 0), ("op", CMD_ARM, 
 _bring_up = st.tuples(
     st.just(("hb", 5)),
     st.one_of(st.tuples(st.just("pos"), st.just("plan"), st.integers(-3000, 3000)), _near, _garbage),
-    _sensor, st.just(("op", CMD_ARM, 0)), _sensor, st.just(("op", CMD_START, 0)), _sensor, _sensor).map(list)
+    _sensor, st.just(("op", CMD_ARM, 0)), _sensor, st.just(("op", CMD_START, 0)), _sensor, _sensor,
+).map(lambda t: [t[0], t[1], t[1], *t[2:]])     # the position twice: a disabled servo's is confirmed by the next
 
 
 def run_events(events, r: Rig | None = None) -> Rig:

@@ -42,7 +42,8 @@ def _isr(**over):
 def _run_to_fault(isr, k0=2000, ticks=30):
     sup = isr.sup
     t = 0
-    isr.on_servo_position(IMAGE.uc[k0], t)
+    for _ in range(2):      # twice: a disabled servo's position is confirmed by the next
+        isr.on_servo_position(IMAGE.uc[k0], t)
     sup.on_servo_heartbeat(5, t)
     assert sup.on_operator(CMD_ARM, 0, t) and sup.on_operator(CMD_START, 0, t)
     k = k0
@@ -136,7 +137,8 @@ def _node(lockstep, **over):
                         measure=False)
     peer = _Peer(ch)
     peer.send(0x702, bytes([5]))
-    node.isr.on_servo_position(IMAGE.uc[peer.k], 0)
+    for _ in range(2):      # twice: a disabled servo's position is confirmed by the next
+        node.isr.on_servo_position(IMAGE.uc[peer.k], 0)
     return node, peer
 
 
