@@ -58,7 +58,8 @@ FAULTS: tuple[FaultInfo, ...] = (
               "supervisor.following_error.limit_counts, supervisor.following_error.time_ms"),
     FaultInfo(SOFT_LIMIT, "soft_limit", "FaultSoftLimit",
               "u_p(k) had to be clamped to the slider soft limits of the table image "
-              "(slider_min_cu / slider_max_cu)",
+              "(slider_min_cu / slider_max_cu), in the tick or, for any enabled ServoCommand "
+              "(hold, retract, frameless safe command), where it is built (Isr.command)",
               "table image header"),
     FaultInfo(SERVO_HEARTBEAT, "servo_heartbeat", "FaultServoHeartbeat",
               "no AmplifierHeartbeat (0x702) for more than `timeout_ms` after one was seen, "

@@ -43,9 +43,9 @@ in ``param_swaps``.
 ServoPosition (``on_servo_position``, after the node's E2E check) seeds the
 target: it is used only when inside the soft limits and, while the last
 command sent was enabled, within ``servo_pos_window_cu`` of that command's
-target; while disabled (the servo held by its brake) it counts as confirmed
-only within ``servo_pos_still_cu`` of the one before.  The supervisor arms
-only on a fresh confirmed one.
+target; while disabled (the servo held by its brake) it is confirmed, and
+used, only within ``servo_pos_still_cu`` of the plausible one before.  The
+supervisor arms only on a fresh confirmed one.
 
 Output per state: INIT Enable 0 (target: the servo's reported position, so
 the first enable is bumpless); ARMED Enable, feed-forward or hold; RUNNING
@@ -87,8 +87,8 @@ F_USED, F_LOOP, F_SLIDER_RATE = T.F_USED, T.F_LOOP, T.F_SLIDER_RATE
 F_SOFT_MAX, F_SOFT_MIN, F_ENABLE, F_QUICKSTOP = T.F_SOFT_MAX, T.F_SOFT_MIN, T.F_ENABLE, T.F_QUICKSTOP
 F_E2E, F_PLAUS, F_JUMP, F_FERR, F_SOFT = F.E2E, F.SENSOR_PLAUSIBILITY, F.ENCODER_JUMP, F.FOLLOWING_ERROR, F.SOFT_LIMIT
 
-#: on_servo_position results: used and confirmed, outside the soft limits, away from the
-#: commanded target, used but not confirmed (disabled: moved from the previous one)
+#: on_servo_position results: confirmed and used, outside the soft limits, away from the
+#: commanded target, not confirmed (disabled: moved from the previous one; not used)
 POS_OK, POS_RANGE, POS_DISAGREE, POS_UNCONFIRMED = 0, 1, 2, 3
 
 
@@ -167,6 +167,7 @@ class Isr:
         "mode", "seq", "k_prev", "y_prev", "ky_prev", "have_prev", "up_prev", "up_valid", "loop_was_on",
         "ext_sat", "e2e_hist", "ferr_on", "ferr_t0", "servo_actual", "servo_actual_valid",
         "last_e", "last_arrival", "image_ok", "cmd_enabled", "pos_window", "pos_still",
+        "pos_candidate", "pos_candidate_valid",
         # parameter changes (firmware/param_store.py): staged shadow, swaps done
         "shadow", "param_swaps",
     )
@@ -230,6 +231,8 @@ class Isr:
         self.cmd_enabled = 0          # the last ServoCommand sent had Enable = 1
         self.pos_window = params.servo_pos_window_cu
         self.pos_still = params.servo_pos_still_cu
+        self.pos_candidate = 0        # the last plausible ServoPosition (confirmed or not)
+        self.pos_candidate_valid = False
         self.last_e = 0
         self.last_arrival = 0
         self.shadow = None
@@ -314,18 +317,18 @@ class Isr:
 
     def on_servo_position(self, actual_cu: int, now_us: int) -> int:
         """A ServoPosition (0x282) ActualPosition that passed its E2E check
-        (the node's), arriving at now_us: where INIT holds the target and
-        where the first enabled command starts.  Plausible: inside the
-        image's soft limits and, while the last command sent was enabled,
-        within ``servo_pos_window_cu`` of its target (the servo follows what
-        it is commanded).  A plausible one becomes the servo position.  It
-        is confirmed -- the supervisor's freshness stamp, which arming needs
-        -- when the servo was commanded (the agreement above), or, disabled,
-        when it lies within ``servo_pos_still_cu`` of the previous one (a
-        servo on its brake stands still: one corrupted or spoofed frame
-        cannot arm the controller); an unconfirmed one withdraws the stamp.
-        Rejected, nothing changes.  Returns POS_OK, POS_RANGE, POS_DISAGREE
-        or POS_UNCONFIRMED."""
+        (the node's), arriving at now_us.  Plausible: inside the image's
+        soft limits and, while the last command sent was enabled, within
+        ``servo_pos_window_cu`` of its target (the servo follows what it is
+        commanded).  Confirmed: commanded and in agreement, or, the servo
+        disabled (on its brake: it stands still), within
+        ``servo_pos_still_cu`` of the plausible one before -- so one
+        corrupted or spoofed frame is never used.  A confirmed one becomes
+        the servo position (where INIT holds the target and the first enabled
+        command starts) and the supervisor's freshness stamp, which arming
+        needs; an unconfirmed one only withdraws the stamp; a rejected one
+        changes nothing.  Returns POS_OK, POS_RANGE, POS_DISAGREE or
+        POS_UNCONFIRMED."""
         if actual_cu > self.smax or actual_cu < self.smin:
             return POS_RANGE
         if self.cmd_enabled:
@@ -334,15 +337,17 @@ class Isr:
                 return POS_DISAGREE
             confirmed = True
         else:
-            d = actual_cu - self.servo_actual
-            confirmed = self.servo_actual_valid and -self.pos_still <= d <= self.pos_still
+            d = actual_cu - self.pos_candidate
+            confirmed = self.pos_candidate_valid and -self.pos_still <= d <= self.pos_still
+        self.pos_candidate = actual_cu
+        self.pos_candidate_valid = True
+        if not confirmed:
+            self.sup.withdraw_servo_position()
+            return POS_UNCONFIRMED
         self.servo_actual = actual_cu
         self.servo_actual_valid = True
-        if confirmed:
-            self.sup.on_servo_position(now_us)
-            return POS_OK
-        self.sup.withdraw_servo_position()
-        return POS_UNCONFIRMED
+        self.sup.on_servo_position(now_us)
+        return POS_OK
 
     # -- the interrupt -------------------------------------------------------------
     def on_sensor_frame(self, data, now_us: int):

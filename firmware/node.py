@@ -211,7 +211,7 @@ class FirmwareNode:
         self.operator_rejected_e2e = 0
         self.servo_status_rejected_e2e = 0
         self.servo_position_rejected = {"e2e": 0, "range": 0, "disagree": 0}
-        self.servo_position_unconfirmed = 0     # used, not confirmed (disabled: moved from the previous one)
+        self.servo_position_unconfirmed = 0     # plausible, not confirmed (disabled: moved from the previous one)
         self.servo_position_max_dev_cu = 0      # largest |ActualPosition - commanded target| seen while enabled
         self.plant_nmt: int | None = None
         self.servo_fault_codes: set[int] = set()

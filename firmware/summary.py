@@ -45,8 +45,8 @@ class CommandTarget(Record):
 @dataclass
 class ServoPositionInfo(Record):
     """ServoPosition frames rejected (E2E, outside the soft limits, away from
-    the commanded target), those used but not confirmed (the servo disabled
-    and moved from the previous one), the largest |ActualPosition -
+    the commanded target), those plausible but not confirmed (the servo
+    disabled and moved from the previous one: not used), the largest |ActualPosition -
     commanded target| seen while the controller commanded, and the window
     it is held to, cu."""
     rejected: dict[str, int] = field(default_factory=dict)

@@ -163,7 +163,7 @@ class Supervisor:
         self.pos_last_us = now_us
 
     def withdraw_servo_position(self) -> None:
-        """A ServoPosition the ISR used but could not confirm (the disabled
+        """A plausible ServoPosition the ISR could not confirm (the disabled
         servo moved from the previous one): arming waits for a confirmed one."""
         self.pos_seen = False
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 from typing import Callable
 
 from bus.inject import Rule
+from firmware.telemetry import F_ENABLE
 
 from ..bench import BenchSpec, run_bench
 from .common import DWELL_END, Result, START_K, _applied, _dwell_text, _result
@@ -54,6 +55,7 @@ def before_arming(kind: str) -> Callable[[int], Result]:
         counted = rej["range"] if kind == "garbage" else rej["e2e"] + _pos(o)["unconfirmed"]
         checks = {"altered_frames_seen": n > 10, "every_one_rejected_or_unconfirmed": counted == n,
                   "never_armed": o.state == "INIT" and o.pulses == 600 and not o.faults,
+                  "enable_0_throughout": len(o.telemetry) >= 600 and not (o.telemetry["flags"] & F_ENABLE).any(),
                   "reason_in_summary": o.firmware["arm_blocker"] == "servo_position",
                   "invariant": o.ok}
         return _result(f"ServoPosition {kind} before arming", injected, o, checks,

@@ -92,7 +92,8 @@ def last_record(isr):
 def test_init_answers_disabled_and_echoes():
     isr, check = controller()
     d = Driver(isr, check, 100)
-    isr.on_servo_position(400000, d.t)
+    for _ in range(2):      # a disabled servo's position is confirmed by the next
+        isr.on_servo_position(400000, d.t)
     c = d.tick()
     assert c["Enable"] == 0 and c["CrankCountEcho"] == 100 and c["TargetPosition"] == 400000
     assert isr.sup.state == INIT
@@ -103,7 +104,8 @@ def test_init_answers_disabled_and_echoes():
 def test_armed_feedforward_ramps_from_servo_position_then_follows_uc():
     isr, check = controller()
     d = Driver(isr, check, 100)
-    isr.on_servo_position(IMAGE.uc[100] - 5000, d.t)
+    for _ in range(2):      # a disabled servo's position is confirmed by the next
+        isr.on_servo_position(IMAGE.uc[100] - 5000, d.t)
     d.tick()
     d.run_state(ARMED)
     c = d.tick()
@@ -197,7 +199,8 @@ def test_soft_limit_clamps_and_faults():
     ports = Ports(ScriptedCheck(), SENSOR.unpack, COMMAND.pack, lambda d: None, int(OK), int(SOME_LOST))
     isr = make_controller(img, params, ports, ring_records=64)
     d = Driver(isr, ports.check, k0)
-    isr.on_servo_position(img.uc[k0], d.t)
+    for _ in range(2):      # a disabled servo's position is confirmed by the next
+        isr.on_servo_position(img.uc[k0], d.t)
     d.tick()
     d.run_state(ARMED)
     for _ in range(400):
@@ -277,7 +280,8 @@ def test_fault_reset_rearms_and_ramps_back():
 def test_start_waits_for_the_slider_on_plan_and_the_error_in_limit():
     isr, check = controller()
     d = Driver(isr, check, 100)
-    isr.on_servo_position(IMAGE.uc[100] - 8000, d.t)          # slider 8000 cu off the cam
+    for _ in range(2):      # a disabled servo's position is confirmed by the next
+        isr.on_servo_position(IMAGE.uc[100] - 8000, d.t)          # slider 8000 cu off the cam
     d.tick()
     d.run_state(ARMED)
     assert isr.sup.on_operator(CMD_START, 0, d.t) and isr.sup.state == ARMED
@@ -304,7 +308,8 @@ def test_start_waits_for_the_slider_on_plan_and_the_error_in_limit():
 def test_armed_hold_holds_until_start_then_ramps_to_the_cam():
     isr, check = controller(armed_hold=True)
     d = Driver(isr, check, 100)
-    isr.on_servo_position(IMAGE.uc[100] - 3000, d.t)
+    for _ in range(2):      # a disabled servo's position is confirmed by the next
+        isr.on_servo_position(IMAGE.uc[100] - 3000, d.t)
     d.tick()
     d.run_state(ARMED)
     held = [d.tick()["TargetPosition"] for _ in range(3)]

@@ -294,7 +294,18 @@ def test_one_position_cannot_arm_a_disabled_servo_must_stand_still():
     r2.position(plan - 150_000)
     r2.operator(CMD_ARM)
     assert r2.sup.state == INIT and r2.node.summary().arm_refused["servo_position"] == 1
-    assert r2.enabled_outside() == [] and r.enabled_outside() == []
+    assert r2.isr.servo_actual == plan                  # the unconfirmed one is not used
+    # armed on a confirmed one, a wrong one before the first enabled tick: not where it starts
+    r3 = Rig()
+    r3.heartbeat()
+    r3.sensor()
+    r3.position(plan, times=2)
+    r3.operator(CMD_ARM)
+    assert r3.sup.state == ARMED
+    r3.position(plan - 150_000)
+    first = r3.sensor()
+    assert first[ENABLE] == 1 and abs(first[TARGET] - plan) <= r3.isr.rate
+    assert r2.enabled_outside() == [] and r.enabled_outside() == [] and r3.enabled_outside() == []
 
 
 def test_repeated_and_out_of_sequence_positions_fail_e2e():
