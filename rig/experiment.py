@@ -31,7 +31,7 @@ from .analysis import cycles_of, load_telemetry
 from .run import RunSpec, add_run_arguments, execute, spec_from_args
 
 CASES = (
-    ("open-loop", "open_loop", None),
+    ("open loop", "open_loop", None),
     ("P", "p", {"kp": 3.0, "ki": 0.0, "kd": 0.0}),
     ("PD", "pd", {"kp": 3.0, "ki": 0.0, "kd": 1.0}),
     ("piecewise PID", "piecewise", None),

@@ -4,17 +4,24 @@ expectation, one role external (a firmware process the test starts itself),
 the external side's heartbeat timeout, and a replay of a rehearsal log."""
 
 import json
+import re
 import subprocess
 import sys
+import uuid
 import xml.etree.ElementTree as ET
 
+import can
 import pytest
 
+from bus import e2e
+from bus.dbc import load_database
 from bus.hub import Hub
 from core.config import DEFAULT_MACHINE, DEFAULT_PROFILE, REPO_ROOT
+from rig.operator import OperatorStation
 from rig.rehearsal import Options, rehearse
 from rig.replay import replay
 from rig.scenario import ScenarioError, load_scenario
+from rig.session import ensure_image
 
 SCENARIOS = sorted((REPO_ROOT / "config" / "scenarios").glob("*.yaml"))
 PROFILE = DEFAULT_PROFILE
@@ -72,7 +79,6 @@ def test_bad_scenario_names_file_and_line(tmp_path, text, pattern):
         load_scenario(f)
     msg = str(info.value)
     assert msg.startswith(str(f) + ":"), msg
-    import re
     assert re.search(pattern, msg), msg
 
 
@@ -98,21 +104,27 @@ def test_four_scenarios_are_shipped():
 
 # -- the shipped scenarios against the emulated nodes -----------------------------------
 
-@pytest.fixture(scope="module")
-def shipped(tmp_path_factory):
-    root = tmp_path_factory.mktemp("rehearse")
-    out = {}
-    for path in SCENARIOS:
+_REHEARSED: dict[str, tuple] = {}
+
+
+@pytest.fixture
+def shipped(request, tmp_path_factory):
+    """One shipped scenario rehearsed (``request.param``: its file's stem).
+    Each runs once, in the first test that names it, so it counts against
+    that test's timeout alone; later tests read the same run."""
+    stem = request.param
+    if stem not in _REHEARSED:
         lines = []
-        run_dir, summary = rehearse(path, Options(runs_dir=root, name=path.stem, plots=False), log=lines.append)
-        out[path.stem] = (run_dir, summary, lines)
-    return out
+        run_dir, summary = rehearse(REPO_ROOT / "config" / "scenarios" / f"{stem}.yaml",
+                                    Options(runs_dir=tmp_path_factory.mktemp(f"rehearse-{stem}"), name=stem,
+                                            plots=False), log=lines.append)
+        _REHEARSED[stem] = (stem, run_dir, summary, lines)
+    return _REHEARSED[stem]
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("stem", [p.stem for p in SCENARIOS])
-def test_shipped_scenario_passes(shipped, stem):
-    run_dir, s, lines = shipped[stem]
+@pytest.mark.parametrize("shipped", [p.stem for p in SCENARIOS], indirect=True)
+def test_shipped_scenario_passes(shipped):
+    stem, run_dir, s, lines = shipped
     assert s["rehearsal"]["passed"], "\n".join(lines)
     assert s["status"] == "completed"
     sc = load_scenario(REPO_ROOT / "config" / "scenarios" / f"{stem}.yaml")
@@ -126,9 +138,9 @@ def test_shipped_scenario_passes(shipped, stem):
     assert sum(1 for x in lines if x.lstrip().startswith("PASSED")) == len(sc.steps) + len(sc.expect)
 
 
-@pytest.mark.slow
+@pytest.mark.parametrize("shipped", ["gain_change"], indirect=True)
 def test_gain_change_reaches_the_controller(shipped):
-    run_dir, s, _ = shipped["gain_change"]
+    _, run_dir, s, _ = shipped
     fw = json.loads((run_dir / "firmware" / "summary.json").read_text())
     seg1 = fw["parameters"]["gains"]["segments"][1]
     assert seg1["kp"] == 4.0 and abs(seg1["ki"] - 0.4) < 1e-4
@@ -136,9 +148,9 @@ def test_gain_change_reaches_the_controller(shipped):
     assert fw["mode"] == "pid"
 
 
-@pytest.mark.slow
+@pytest.mark.parametrize("shipped", ["encoder_loss_drill"], indirect=True)
 def test_encoder_loss_drill_injected_in_the_plant(shipped):
-    run_dir, s, _ = shipped["encoder_loss_drill"]
+    _, run_dir, s, _ = shipped
     inj = json.loads((run_dir / "plant" / "inject.json").read_text())
     assert [r["applied"] for r in inj["rules"]] == [50]          # 50 SensorFrames with EncoderFault
     assert s["rehearsal"]["injections"][0]["node"] == "plant"
@@ -146,10 +158,10 @@ def test_encoder_loss_drill_injected_in_the_plant(shipped):
     assert fw["faults"]["latch_counts"] == {"sensor_plausibility": 1}   # one latch, recovered by FaultReset
 
 
-@pytest.mark.slow
+@pytest.mark.parametrize("shipped", ["spoof_drill"], indirect=True)
 def test_spoof_drill_stops_the_crank(shipped):
     """Both channels drop the clutch-brake; the crank stands, the run ends there."""
-    run_dir, s, _ = shipped["spoof_drill"]
+    _, run_dir, s, _ = shipped
     pl = json.loads((run_dir / "plant" / "summary.json").read_text())
     cb = pl["clutch_brake"]
     assert cb["state"] == "stopped" and cb["stopping_angle_deg"] < 10.0
@@ -159,11 +171,11 @@ def test_spoof_drill_stops_the_crank(shipped):
     assert fw["state"] == "FAULT" and "command_spoof" in fw["faults"]["active"]
 
 
-@pytest.mark.slow
+@pytest.mark.parametrize("shipped", ["gain_change"], indirect=True)
 def test_rehearsal_log_replays_bit_for_bit(shipped):
     """Operator commands and parameter changes are inputs too: the replay
     of the gain-change rehearsal gives the same commands, frame by frame."""
-    run_dir, _, _ = shipped["gain_change"]
+    _, run_dir, _, _ = shipped
     res = replay(run_dir / "bus.log")
     assert res.identical, res.report()
     assert res.commands_logged > 29_000 and res.status_differing == 0
@@ -188,15 +200,12 @@ expect:
 """
 
 
-@pytest.mark.slow
 def test_external_firmware_and_a_failing_expectation(tmp_path):
     """The test plays the real controller: `press firmware` on a hub, started
     by hand; `press rehearse --external firmware` starts only the plant and
     the operator station.  The last two expectations are impossible for
     this press (0 counts in the dwell, 50 % torque): the rehearsal fails
     with a clear report and exit status 1, the first two pass."""
-    from rig.session import ensure_image
-
     image, _ = ensure_image(PROFILE, DEFAULT_MACHINE, REPO_ROOT / "out" / "plan", log=lambda s: None)
     f = tmp_path / "ext.yaml"
     f.write_text(EXTERNAL)
@@ -272,14 +281,6 @@ def test_a_gain_the_controller_rejects_fails_the_step(tmp_path):
 def test_station_protects_and_paces_its_frames():
     """Operator frames pass the controller's E2E check and keep the DBC's
     minimum interval (GenMsgDelayTime: 100 ms for ControllerParameter)."""
-    import uuid
-
-    import can
-
-    from bus import e2e
-    from bus.dbc import load_database
-    from rig.operator import OperatorStation
-
     db = load_database()
     ch = f"op-{uuid.uuid4()}"
     peer = can.Bus(interface="virtual", channel=ch)
