@@ -14,6 +14,7 @@ import can
 import pytest
 
 from bus import ipc
+from tests.helpers import wait_until
 
 
 @pytest.fixture
@@ -35,10 +36,7 @@ def _pair(channel, **kw):
 
 
 def _wait(cond, timeout=10.0):
-    deadline = time.monotonic() + timeout
-    while not cond():
-        assert time.monotonic() < deadline, "condition not reached before the deadline"
-        time.sleep(0.002)
+    wait_until(cond, timeout, "the condition")
 
 
 def _drain(bus, timeout=0.2):

@@ -7,7 +7,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 import uuid
 from pathlib import Path
 
@@ -15,6 +14,7 @@ import can
 import pytest
 
 from bus import ipc
+from tests.helpers import wait_until
 
 REPO = Path(__file__).resolve().parents[2]
 NODE = Path(__file__).resolve().parent / "ipc_node.py"
@@ -41,10 +41,7 @@ def _line(p: subprocess.Popen) -> dict:
 
 
 def _wait(cond, timeout=20.0):
-    deadline = time.monotonic() + timeout
-    while not cond():
-        assert time.monotonic() < deadline, "condition not reached before the deadline"
-        time.sleep(0.005)
+    wait_until(cond, timeout, "the condition")
 
 
 def test_fan_out_three_processes(channel):

@@ -15,7 +15,6 @@ import subprocess
 import sys
 import termios
 import threading
-import time
 import uuid
 
 import can
@@ -25,6 +24,7 @@ import pytest
 from bus.dbc import DEFAULT_DBC
 from bus.hub import Hub
 from rig.run import RunSpec, execute
+from tests.helpers import hub_ready, poll
 
 pytestmark = pytest.mark.slow
 CANTOOLS = os.path.join(os.path.dirname(sys.executable), "cantools")
@@ -96,12 +96,15 @@ def monitored_run(tmp_path_factory):
         viewer = Screen([sys.executable, "-m", "can.viewer", "-i", "socketcand", "-c", "can0", *hub_args])
         t.start()
         try:
-            time.sleep(1.0)          # both connected before the run starts
+            hub_ready(hub, 2, "can0", timeout=60)     # both connected before the run starts
             run_dir, summary = execute(RunSpec(name="mon", runs_dir=root, cycles=0.3, progress=False, plots=False,
                                                bus_args=["-i", "socketcand", "-c", "can0", *hub_args],
                                                mirror={"interface": "virtual", "channel": channel}),
                                        log=lambda s: None)
-            time.sleep(0.5)
+            # both screens redrawn with the run's traffic
+            poll(lambda: all(x in mon.text() for x in ("SensorFrame", "ServoCommand", "ControllerStatus",
+                                                       "ServoStatus", "CrankCount", "TargetPosition"))
+                 and all(x in viewer.text() for x in ("0x010", "0x020", "0x181")), timeout=10)
             screens = (mon.text(), viewer.text())
         finally:
             stop.set()

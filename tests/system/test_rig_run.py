@@ -5,7 +5,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import can
@@ -14,6 +13,7 @@ import pytest
 
 from bus.dbc import DEFAULT_DBC
 from rig.run import RunSpec, execute
+from tests.helpers import poll
 
 pytestmark = pytest.mark.slow
 
@@ -102,11 +102,7 @@ def test_sigint_mid_cycle_leaves_a_readable_run(tmp_path):
     )
     run_dir = tmp_path / "cut"
     log = run_dir / "bus.log"
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        if log.exists() and log.stat().st_size > 200_000:   # well into the first cycle
-            break
-        time.sleep(0.05)
+    poll(lambda: log.exists() and log.stat().st_size > 200_000, timeout=60)   # well into the first cycle
     children = _children_of(proc.pid)
     assert children, "the rig should have started its nodes"
     proc.send_signal(signal.SIGINT)
@@ -118,7 +114,14 @@ def test_sigint_mid_cycle_leaves_a_readable_run(tmp_path):
     assert len(got) > 1000
     assert (run_dir / "firmware" / "summary.json").exists()
     assert (run_dir / "plant" / "trace.npz").exists()
-    time.sleep(0.5)
-    alive = [c for c in children if Path(f"/proc/{c}").exists()
-             and "Z" not in Path(f"/proc/{c}/stat").read_text().split(")")[-1].split()[0]]
-    assert alive == [], f"orphan processes {alive}"
+    def alive():
+        out = []
+        for c in children:
+            try:
+                if "Z" not in Path(f"/proc/{c}/stat").read_text().split(")")[-1].split()[0]:
+                    out.append(c)
+            except FileNotFoundError:
+                pass
+        return out
+
+    assert poll(lambda: not alive(), timeout=10), f"orphan processes {alive()}"
