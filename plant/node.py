@@ -4,8 +4,8 @@ Two CAN nodes live in this process (config/press.dbc): the Plant (node 3:
 SensorFrame 0x010, PlantHeartbeat 0x703; consumes ControllerStatus 0x181
 for its CrankStopRequest, the controller's input to the clutch-brake's
 safety relay, plant/clutch_brake.py) and the Amplifier (node 2:
-consumes ServoCommand 0x020; sends ServoStatus 0x182 and ServoPosition 0x282
-every 10 ms, AmplifierHeartbeat 0x702 every 100 ms).  The physics is
+consumes ServoCommand 0x020; sends ServoStatus 0x182 and ServoPosition 0x282,
+both E2E protected, every 10 ms, AmplifierHeartbeat 0x702 every 100 ms).  The physics is
 ``plant.press.PressPlant``; this module only moves frames and keeps time.
 
 Per received frame (``handle(msg, now)``): a ServoCommand is E2E checked
@@ -120,6 +120,7 @@ class PlantNode(NodeBase):
         self._amp_hb = w.packer("AmplifierHeartbeat")
         self._sensor_prot = w.protector("SensorFrame")
         self._status_prot = w.protector("ServoStatus")
+        self._pos_prot = w.protector("ServoPosition")
         self._cmd_check = w.checker("ServoCommand")
         self._ctl_status = w.packer("ControllerStatus")
         self._ctl_check = w.checker("ControllerStatus")
@@ -201,7 +202,8 @@ class PlantNode(NodeBase):
             _sat(self.rejected_total, 0, 255),
         )
         self._send(self._status, self._status_prot.seal(raw))
-        self._send(self._pos, self._pos.pack(wrap32(p.servo_position_cu), wrap32(p.position_error_cu)))
+        raw = self._pos.pack(0, 0, wrap32(p.servo_position_cu), _sat(p.position_error_cu, -32768, 32767))
+        self._send(self._pos, self._pos_prot.seal(raw))
 
     def _send_heartbeats(self, nmt: int | None = None) -> None:
         if nmt is None:
