@@ -89,10 +89,10 @@ from .params import MODE_NAMES, ControllerParams
 from .fixed import sat16, satu, wrap32
 from . import param_store as PR
 from .c_isr import make_controller as c_make_controller
-from .isr import POS_DISAGREE, POS_RANGE, Isr, make_controller
+from .isr import POS_DISAGREE, POS_RANGE, POS_UNCONFIRMED, Isr, make_controller
 from .ports import sensor_ports
 from .summary import CommandTarget, FirmwareSummary, InterArrival, ServoPositionInfo, TelemetryInfo, TimeStats
-from .supervisor import ARMED, FAULT, RUNNING, STATE_NAMES
+from .supervisor import ARM_BLOCKERS, ARMED, FAULT, RUNNING, STATE_NAMES
 
 NMT_BOOTUP, NMT_OPERATIONAL, NMT_PREOP = 0, 5, 127
 DRAIN_EVERY = 4096          # records between telemetry drains to disk
@@ -214,6 +214,7 @@ class FirmwareNode(NodeBase):
         self.operator_rejected_e2e = 0
         self.servo_status_rejected_e2e = 0
         self.servo_position_rejected = {"e2e": 0, "range": 0, "disagree": 0}
+        self.servo_position_unconfirmed = 0     # plausible, not confirmed (disabled: moved from the previous one)
         self.servo_position_max_dev_cu = 0      # largest |ActualPosition - commanded target| seen while enabled
         self.plant_nmt: int | None = None
         self.servo_fault_codes: set[int] = set()
@@ -318,6 +319,8 @@ class FirmwareNode(NodeBase):
             self.servo_position_rejected["range"] += 1
         elif res == POS_DISAGREE:
             self.servo_position_rejected["disagree"] += 1
+        elif res == POS_UNCONFIRMED:
+            self.servo_position_unconfirmed += 1
 
     def _on_amp_heartbeat(self, msg, now_us):
         now_us = self.now_us() if now_us is None else now_us
@@ -564,9 +567,12 @@ class FirmwareNode(NodeBase):
                                             soft_limits=[isr.smin, isr.smax] if self.image is not None else None,
                                             retract=isr.retract_cu if isr.retract else None),
             operator_commands_rejected=self.sup.rejected,
+            arm_refused={n: c for n, c in zip(ARM_BLOCKERS[1:], self.sup.arm_refused[1:])},
+            arm_blocker=ARM_BLOCKERS[self.sup.arm_blocker(self.now_us())],
             operator_e2e_rejected=self.operator_rejected_e2e,
             servo_status_e2e_rejected=self.servo_status_rejected_e2e,
             servo_position=ServoPositionInfo(rejected=dict(self.servo_position_rejected),
+                                             unconfirmed=self.servo_position_unconfirmed,
                                              max_deviation_cu=self.servo_position_max_dev_cu,
                                              window_cu=self.params.servo_pos_window_cu),
             parameters={**self.parameters.summary(), "e2e_rejected": self.param_rejected_e2e},

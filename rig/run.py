@@ -25,6 +25,7 @@ the run ended (``completed``, ``failed`` with the reason, ``interrupted``).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import shutil
 import sys
@@ -48,6 +49,7 @@ from .analysis import analyse, print_table, write_plots
 from .procs import press_argv
 from .scenario import CONTROLLER_MODES
 from .session import RunFailed, RunSession, ensure_image  # noqa: F401 (ensure_image, RunFailed: re-exported)
+from .sweep.overrides import parse_sets, write_overridden
 
 DEFAULT_CONTROLLER = REPO_ROOT / "config" / "controller.yaml"
 #: controller modes, the DBC's OperatorCommand.Mode value table in the YAML spelling (open_loop, p, ...)
@@ -95,6 +97,10 @@ class RunSpec:
     inject_plant: Path | None = None
     inject_seed: int | None = None
     impl: str = "python"                  # the firmware's ISR: python, or c (firmware/c, via firmware/c_isr.py)
+    # --set KEY=VALUE overrides of the machine, profile and controller files
+    # (rig/sweep/overrides.py: validated (target, value) pairs); the overridden
+    # files are written into the run directory and the image is planned there
+    overrides: list = field(default_factory=list)
 
 
 # -- helpers ---------------------------------------------------------------------
@@ -162,6 +168,10 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
     log(f"run {run_dir} (seed {seed}, {spec.mode}, {spec.cycles:g} cycles, firmware {spec.impl})")
 
     # 1. configuration copies
+    if spec.overrides:
+        files = {"machine": spec.machine, "profile": spec.profile, "controller": spec.controller}
+        spec = dataclasses.replace(spec, **write_overridden(spec.overrides, files, run_dir / "set"),
+                                   image_dir=run_dir / "plan")
     ses.copy_config(spec.profile, spec.machine)
     controller_file = _write_controller(spec, ses.cfg_dir)
     inject_argv = {}
@@ -321,6 +331,20 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     add_mirror_arguments(p)
 
 
+def add_override_arguments(p: argparse.ArgumentParser) -> None:
+    """`press run`'s --set and fault-plan options (the rerun of a `press sweep` case)."""
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one value of the machine, profile or controller file by its key path, e.g. "
+                        "machine.ballscrew.backlash_mm=0.012 or controller.pid.segments[0].kp=2.5 (repeatable; "
+                        "validated by the file's schema)")
+    p.add_argument("--inject-firmware", default=None, metavar="PLAN.yaml",
+                   help="fault-injection plan (bus/inject/) for the firmware's bus")
+    p.add_argument("--inject-plant", default=None, metavar="PLAN.yaml",
+                   help="fault-injection plan (bus/inject/) for the plant's bus")
+    p.add_argument("--inject-seed", type=int, default=None, metavar="N",
+                   help="the injectors' seed (default: the plans')")
+
+
 def node_bus_args(args) -> list[str]:
     """The nodes' bus options from the rig's -i/-c/-b/--bus-kwargs (empty:
     the rig starts a hub)."""
@@ -342,12 +366,23 @@ def spec_from_args(args) -> RunSpec:
     bus_args = node_bus_args(args)
     if not args.cycles > 0 or args.cycles > 1000:
         raise ConfigError("--cycles", "", f"{args.cycles} is out of range (allowed 0 .. 1000)")
+    overrides = []
+    if getattr(args, "set", None):
+        overrides = parse_sets(args.set, {"machine": Path(args.machine), "profile": Path(args.profile),
+                                          "controller": Path(args.controller_config)})
+    inject = {}
+    for node in ("firmware", "plant"):
+        plan = getattr(args, f"inject_{node}", None)
+        if plan is not None:
+            load_plan(plan)              # validate before anything starts
+            inject[f"inject_{node}"] = Path(plan)
     return RunSpec(
         name=args.name, runs_dir=Path(args.runs_dir), profile=Path(args.profile), machine=Path(args.machine),
         controller=Path(args.controller_config), mode=args.mode,
         controller_mode=getattr(args, "controller", None), cycles=args.cycles, rpm=args.rpm, seed=args.seed,
         bus_args=bus_args, plots=not args.no_plots, progress=not args.no_progress and sys.stderr.isatty(),
-        mirror=bus_args_from(args), impl=getattr(args, "impl", "python"),
+        mirror=bus_args_from(args), impl=getattr(args, "impl", "python"), overrides=overrides, inject_seed=getattr(args, "inject_seed", None),
+        **inject,
     )
 
 
