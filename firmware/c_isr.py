@@ -110,6 +110,7 @@ class Lib:
             "fw_sup_can_arm": ([vp, i32], i32),
             "fw_sup_arm_blocker": ([vp, i32], i32),
             "fw_sup_on_servo_position": ([vp, i32], None),
+            "fw_sup_withdraw_servo_position": ([vp], None),
             "fw_sup_on_servo_heartbeat": ([vp, i32, i32], None),
             "fw_sup_on_servo_status": ([vp, i32, i32, i32, i32, i32, i32], None),
             "fw_sup_on_operator": ([vp, i32, i32, i32], i32),
@@ -210,10 +211,12 @@ SUP_INTS = ("state", "mode_request", "hb_last_us", "hb_nmt", "hb_timeout_us", "p
             "servo_fault_code",
             "timeout_pulses", "timeout_max_us", "sensor_last_us", "period_us", "last_k", "rejected", "transitions")
 PID_INTS = ("u_limit", "du_limit", "e1", "de1", "u", "p", "i", "d", "du", "flags")
-ISR_BOOLS = ("image_ok", "have_prev", "up_valid", "loop_was_on", "ferr_on", "servo_actual_valid")
+ISR_BOOLS = ("image_ok", "have_prev", "up_valid", "loop_was_on", "ferr_on", "servo_actual_valid",
+             "pos_candidate_valid")
 ISR_INTS = ("n", "smin", "smax", "rate", "shift", "jump", "ferr_limit", "ferr_time_us", "e2e_max", "armed_hold",
             "quick_stop", "retract", "retract_cu", "mode", "seq", "k_prev", "y_prev", "ky_prev", "up_prev",
-            "ext_sat", "ferr_t0", "servo_actual", "last_e", "last_arrival", "cmd_enabled", "pos_window", "param_swaps")
+            "ext_sat", "ferr_t0", "servo_actual", "last_e", "last_arrival", "cmd_enabled", "pos_window", "pos_still",
+            "pos_candidate", "param_swaps")
 ISR_UINTS = ("e2e_mask", "e2e_hist")
 
 
@@ -240,6 +243,7 @@ class CSup(_View):
     """Supervisor view: the same attributes and methods, run in C."""
 
     _struct = "sup"
+    arm_refused = _array("sup", "arm_refused")
 
     def __init__(self, L: Lib, base: int, isr_base: int, faults: CFaults) -> None:
         super().__init__(L, base)
@@ -257,6 +261,9 @@ class CSup(_View):
 
     def on_servo_position(self, now_us: int) -> None:
         self._L.sup_on_servo_position(self._isr, now_us)
+
+    def withdraw_servo_position(self) -> None:
+        self._L.sup_withdraw_servo_position(self._isr)
 
     def on_servo_heartbeat(self, nmt: int, now_us: int) -> None:
         self._L.sup_on_servo_heartbeat(self._isr, nmt, now_us)
@@ -373,6 +380,7 @@ def params_struct(L: Lib, params: ControllerParams, sensor_id: int, command_id: 
         "e2e_max_delta": params.e2e_max_delta, "jump_counts": params.jump_counts, "ferr_limit": params.ferr_limit,
         "ferr_time_us": params.ferr_time_us, "servo_hb_timeout_us": params.servo_hb_timeout_us,
         "servo_pos_window_cu": params.servo_pos_window_cu, "servo_pos_max_age_us": params.servo_pos_max_age_us,
+        "servo_pos_still_cu": params.servo_pos_still_cu,
         "sensor_data_id": sensor_id, "command_data_id": command_id,
     }
     missing = set(lay) - set(vals) - {"fixed", "segments"}
@@ -562,6 +570,7 @@ def snapshot(isr, *, tables: bool = True) -> dict:
     sup = isr.sup
     for n in SUP_BOOLS + SUP_INTS:
         out[f"sup.{n}"] = iv(getattr(sup, n))
+    out["sup.arm_refused"] = list(sup.arm_refused)
     for n in PID_INTS:
         out[f"pid.{n}"] = iv(getattr(isr.pid, n))
     f = isr.faults

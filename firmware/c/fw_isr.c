@@ -239,6 +239,7 @@ int32_t fw_init(struct fw_isr *isr, const uint8_t *image, int32_t image_len, con
     isr->retract = (p->safe_retract && isr->image_ok) ? 1 : 0;
     isr->retract_cu = isr->image_ok ? retract_target(isr) : 0;
     isr->pos_window = p->servo_pos_window_cu;
+    isr->pos_still = p->servo_pos_still_cu;
     fw_pid_init(&isr->pid, p->u_limit, p->du_limit);
     fw_set_mode(isr, p->mode);
     fw_e2e_rx_init(&isr->rx, p->sensor_data_id, PRESS_SENSOR_FRAME_LENGTH, p->e2e_max_delta);
@@ -282,7 +283,7 @@ int32_t fw_command(struct fw_isr *isr, int32_t enable, int32_t qs, int32_t k, in
             qs = isr->quick_stop;
     }
     isr->up_prev = target;
-    isr->up_valid = 1;
+    isr->up_valid = enable == 1;     /* after a disabled one: start from the confirmed position */
     isr->cmd_enabled = enable;
     send(isr, enable, qs, k, target);
     return target;
@@ -302,12 +303,23 @@ const uint8_t *fw_safe_command(struct fw_isr *isr, int32_t steps, int32_t now_us
 
 int32_t fw_on_servo_position(struct fw_isr *isr, int32_t actual_cu, int32_t now_us)
 {
+    int32_t confirmed;
     if (actual_cu > isr->smax || actual_cu < isr->smin)
         return FW_POS_RANGE;
     if (isr->cmd_enabled) {
         int64_t d = (int64_t)actual_cu - isr->up_prev;     /* int64: no overflow */
         if (d > isr->pos_window || -d > isr->pos_window)
             return FW_POS_DISAGREE;
+        confirmed = 1;
+    } else {
+        int64_t d = (int64_t)actual_cu - isr->pos_candidate;
+        confirmed = isr->pos_candidate_valid && -(int64_t)isr->pos_still <= d && d <= isr->pos_still;
+    }
+    isr->pos_candidate = actual_cu;
+    isr->pos_candidate_valid = 1;
+    if (!confirmed) {
+        fw_sup_withdraw_servo_position(isr);
+        return FW_POS_UNCONFIRMED;
     }
     isr->servo_actual = actual_cu;
     isr->servo_actual_valid = 1;

@@ -32,6 +32,7 @@
 #define FW_SEG_TABLE 16384      /* CrankCount is 14 bits: k < 16384 */
 #define FW_N_E2E 6              /* bus.e2e statuses */
 #define FW_RECORD_FIELDS 20     /* firmware/telemetry.py FIELDS */
+#define FW_N_ARM_BLOCKERS 5     /* supervisor.py ARM_BLOCKERS */
 
 /* states, modes, commands, E2E statuses, fault bits (the Python values) */
 enum { FW_INIT = 0, FW_ARMED = 1, FW_RUNNING = 2, FW_FAULT = 3 };
@@ -43,10 +44,10 @@ enum { FW_F_SENSOR_TIMEOUT = 0, FW_F_E2E = 1, FW_F_ENCODER_JUMP = 2, FW_F_FOLLOW
        FW_F_SOFT_LIMIT = 4, FW_F_SERVO_HEARTBEAT = 5, FW_F_SERVO_FAULT = 6, FW_F_BAD_IMAGE = 7,
        FW_F_COMMAND_SPOOF = 8, FW_F_SENSOR_PLAUSIBILITY = 9, FW_F_OPERATOR_STOP = 10 };
 
-/* why arming is refused (fw_sup_arm_blocker), in supervisor.py can_arm's order */
+/* why arming is refused (supervisor.py ARM_*), in the order checked */
 enum { FW_ARM_OK = 0, FW_ARM_BAD_IMAGE = 1, FW_ARM_FAULTS = 2, FW_ARM_HEARTBEAT = 3, FW_ARM_SERVO_POSITION = 4 };
 /* fw_on_servo_position results (isr.py POS_*) */
-enum { FW_POS_OK = 0, FW_POS_RANGE = 1, FW_POS_DISAGREE = 2 };
+enum { FW_POS_OK = 0, FW_POS_RANGE = 1, FW_POS_DISAGREE = 2, FW_POS_UNCONFIRMED = 3 };
 
 /* image load results (fw_image_check): 0 ok, else the check that failed,
  * in table_image.py's order */
@@ -71,6 +72,7 @@ struct fw_gains { FW_GAINS_FIELDS(FW_DECLARE) };
     X(int32_t, timeout_max_us, ) X(int32_t, e2e_window, ) X(int32_t, e2e_max_errors, ) \
     X(int32_t, e2e_max_delta, ) X(int32_t, jump_counts, ) X(int32_t, ferr_limit, ) X(int32_t, ferr_time_us, ) \
     X(int32_t, servo_hb_timeout_us, ) X(int32_t, servo_pos_window_cu, ) X(int32_t, servo_pos_max_age_us, ) \
+    X(int32_t, servo_pos_still_cu, ) \
     X(int32_t, sensor_data_id, ) X(int32_t, command_data_id, )
 struct fw_params { FW_PARAMS_FIELDS(FW_DECLARE) };
 
@@ -88,7 +90,7 @@ struct fw_faults { FW_FAULTS_FIELDS(FW_DECLARE) };
     X(int32_t, servo_fault_code, ) X(int32_t, servo_ready, ) \
     X(int32_t, servo_enabled_seen, ) X(int32_t, timeout_pulses, ) X(int32_t, timeout_max_us, ) \
     X(int32_t, sensor_seen, ) X(int32_t, sensor_last_us, ) X(int32_t, period_us, ) X(int32_t, last_k, ) \
-    X(int32_t, rejected, ) X(int32_t, transitions, )
+    X(int32_t, rejected, ) X(int32_t, transitions, ) X(int32_t, arm_refused, [FW_N_ARM_BLOCKERS])
 struct fw_sup { FW_SUP_FIELDS(FW_DECLARE) };
 
 /* The incremental PID (pid.py Pid). */
@@ -131,7 +133,8 @@ struct fw_bank {
     X(int32_t, have_prev, ) X(int32_t, up_prev, ) X(int32_t, up_valid, ) X(int32_t, loop_was_on, ) \
     X(int32_t, ext_sat, ) X(uint32_t, e2e_hist, ) X(int32_t, ferr_on, ) X(int32_t, ferr_t0, ) \
     X(int32_t, servo_actual, ) X(int32_t, servo_actual_valid, ) X(int32_t, last_e, ) \
-    X(int32_t, last_arrival, ) X(int32_t, cmd_enabled, ) X(int32_t, pos_window, ) X(int32_t, param_swaps, ) X(int32_t, shadow_pending, ) X(int32_t, bank, ) \
+    X(int32_t, last_arrival, ) X(int32_t, cmd_enabled, ) X(int32_t, pos_window, ) \
+    X(int32_t, pos_still, ) X(int32_t, pos_candidate, ) X(int32_t, pos_candidate_valid, ) X(int32_t, param_swaps, ) X(int32_t, shadow_pending, ) X(int32_t, bank, ) \
     X(struct fw_sup, sup, ) X(struct fw_faults, faults, ) X(struct fw_pid, pid, ) \
     X(struct fw_e2e_rx, rx, ) X(struct fw_e2e_tx, txp, ) X(uint8_t, tx, [8])
 struct fw_isr {
@@ -181,10 +184,13 @@ const uint8_t *fw_safe_command(struct fw_isr *isr, int32_t steps, int32_t now_us
 int32_t fw_command(struct fw_isr *isr, int32_t enable, int32_t qs, int32_t k, int32_t target, int32_t now_us);
 
 /* A ServoPosition ActualPosition that passed the node's E2E check, at now_us
- * (Isr.on_servo_position): accepted (FW_POS_OK) when inside the soft limits
- * and, while the last command was enabled, within pos_window of its target;
- * then the servo position and the supervisor's freshness stamp.  Rejected
- * (FW_POS_RANGE, FW_POS_DISAGREE): nothing changes. */
+ * (Isr.on_servo_position).  Plausible: inside the soft limits and, while the
+ * last command was enabled, within pos_window of its target (else
+ * FW_POS_RANGE / FW_POS_DISAGREE: nothing changes).  Confirmed: commanded
+ * and in agreement, or, the servo disabled, within pos_still of the
+ * plausible one before; a confirmed one (FW_POS_OK) becomes the servo
+ * position and the supervisor's freshness stamp, an unconfirmed one
+ * (FW_POS_UNCONFIRMED) only withdraws the stamp. */
 int32_t fw_on_servo_position(struct fw_isr *isr, int32_t actual_cu, int32_t now_us);
 
 /* Switch the closed-loop mode (Isr.set_mode; loop open only). */
@@ -203,6 +209,7 @@ void fw_sup_latch(struct fw_isr *isr, int32_t bit, int32_t k, int32_t now_us);
 int32_t fw_sup_arm_blocker(const struct fw_isr *isr, int32_t now_us);
 int32_t fw_sup_can_arm(const struct fw_isr *isr, int32_t now_us);
 void fw_sup_on_servo_position(struct fw_isr *isr, int32_t now_us);
+void fw_sup_withdraw_servo_position(struct fw_isr *isr);
 void fw_sup_on_servo_heartbeat(struct fw_isr *isr, int32_t nmt, int32_t now_us);
 void fw_sup_on_servo_status(struct fw_isr *isr, int32_t ready, int32_t fault, int32_t fault_code, int32_t now_us,
                             int32_t enabled, int32_t quick_stop);

@@ -75,7 +75,21 @@ int32_t fw_sup_can_arm(const struct fw_isr *isr, int32_t now_us)
     return fw_sup_arm_blocker(isr, now_us) == FW_ARM_OK;
 }
 
-/* A ServoPosition passed the ISR's checks at now_us. */
+/* A refused Arm or re-arm, counted by its reason (saturating). */
+static void refuse_arm(struct fw_isr *isr, int32_t now_us)
+{
+    int32_t why = fw_sup_arm_blocker(isr, now_us);
+    if (isr->sup.arm_refused[why] < INT32_MAX)
+        isr->sup.arm_refused[why]++;
+}
+
+/* An unconfirmed ServoPosition: arming waits for a confirmed one. */
+void fw_sup_withdraw_servo_position(struct fw_isr *isr)
+{
+    isr->sup.pos_seen = 0;
+}
+
+/* A ServoPosition passed the ISR's checks and was confirmed at now_us. */
 void fw_sup_on_servo_position(struct fw_isr *isr, int32_t now_us)
 {
     isr->sup.pos_seen = 1;
@@ -143,14 +157,22 @@ int32_t fw_sup_on_operator(struct fw_isr *isr, int32_t cmd, int32_t mode, int32_
         return 1;
     } else if (cmd == FW_CMD_ARM && st == FW_INIT && fw_sup_can_arm(isr, now_us)) {
         arm(isr, now_us);
+    } else if (cmd == FW_CMD_ARM && st == FW_INIT) {
+        refuse_arm(isr, now_us);
+        if (s->rejected < INT32_MAX)
+            s->rejected++;
+        return 0;
     } else if (cmd == FW_CMD_RESET && (st == FW_FAULT || st == FW_INIT)) {
         fw_faults_clear(&isr->faults);
         if (!s->image_ok)
             faults_latch(&isr->faults, FW_F_BAD_IMAGE, -1, now_us);
-        if (st == FW_FAULT && fw_sup_can_arm(isr, now_us))
+        if (st == FW_FAULT && fw_sup_can_arm(isr, now_us)) {
             arm(isr, now_us);
-        else
+        } else {
+            if (st == FW_FAULT)
+                refuse_arm(isr, now_us);
             s->state = FW_INIT;
+        }
     } else if (cmd == FW_CMD_SETMODE && 0 <= mode && mode <= 4) {
         s->mode_request = mode;
         return 1;

@@ -195,7 +195,9 @@ class SensorNode:
 def events_for(actions, image, params, k0, t0):
     s = SensorNode(image, k0, t0, 2)
     uc0 = image.uc[k0] if image is not None else 0
-    evs = [("heartbeat", 5, s.t), ("servo_position", uc0, s.t), ("operator", 5, 0, s.t), ("operator", 1, 0, s.t)]
+    # a servo standing at u_c(k0), reported twice (a disabled servo's position is confirmed by the next)
+    evs = [("heartbeat", 5, s.t), ("servo_position", uc0, s.t), ("servo_position", uc0, s.t), ("operator", 5, 0, s.t),
+           ("operator", 1, 0, s.t)]
     for act, v in actions:
         t = s.t
         if act == "good":
@@ -293,7 +295,8 @@ def params_variant(v: int):
         e2e_window=[31, 5][(v >> 21) % 2] if [p.e2e_max_errors, 0, 30][(v >> 19) % 3] < 5 else 31,
         timeout_max_us=[p.timeout_max_us, 1000][(v >> 22) % 2], e2e_max_delta=1 + (v >> 23) % 14,
         servo_pos_window_cu=[p.servo_pos_window_cu, 1, 1 << 24][(v >> 27) % 3],
-        servo_pos_max_age_us=[p.servo_pos_max_age_us, 1000, 10_000_000][(v >> 29) % 3])
+        servo_pos_max_age_us=[p.servo_pos_max_age_us, 1000, 10_000_000][(v >> 29) % 3],
+        servo_pos_still_cu=[p.servo_pos_still_cu, 0, 1 << 24][(v >> 25) % 3])
 
 
 IMAGES = {"synthetic": IMAGE, "narrow": narrow(IMAGE), "none": None}
@@ -322,12 +325,12 @@ def test_sequences_reach_every_status_and_state(clib):
     acts = []
     for i in range(3000):
         if i % 500 == 450:     # a fresh servo position, FaultReset, Arm (from INIT), Start
-            acts += [("servo_position", 2), ("operator", 3), ("operator", 5), ("operator", 1)]
+            acts += [("servo_position", 2), ("servo_position", 2), ("operator", 3), ("operator", 5), ("operator", 1)]
         a = "good" if rng.random() < 0.75 else rng.choice(ACTIONS)
         acts.append((a, rng.randrange(2**31)))
     params = dataclasses.replace(GOLDEN_PARAMS, pid_always=True, u_limit=3 << 16, ferr_limit=32767,
                                  jump_counts=100000, e2e_max_errors=30)
-    states, statuses, flags, positions = set(), set(), 0, set()
+    states, statuses, flags, positions, refused = set(), set(), 0, set(), set()
     span = max(IMAGE.uc) - min(IMAGE.uc)
     uc0 = IMAGE.uc[IMAGE.window_start_k]
     around = dataclasses.replace(IMAGE, slider_min_cu=uc0 - span // 64, slider_max_cu=uc0 + span // 64)
@@ -344,12 +347,14 @@ def test_sequences_reach_every_status_and_state(clib):
                 statuses.add(out[0])
             elif ev[0] == "servo_position":
                 positions.add(out[0])
+        refused |= {j for j, c in enumerate(isr.sup.arm_refused) if c}
         assert sil.lockstep(pyisr.make_controller, c_isr.make_controller, image, params, events) is None
     assert states == {INIT, ARMED, RUNNING, FAULT}
     assert statuses == set(range(6))
     assert flags & (1 << 3) or flags & (1 << 4)              # PID output saturated
     assert flags & (1 << 7) or flags & (1 << 8)              # soft limit clamp
-    assert positions == {pyisr.POS_OK, pyisr.POS_RANGE, pyisr.POS_DISAGREE}
+    assert positions == {pyisr.POS_OK, pyisr.POS_RANGE, pyisr.POS_DISAGREE, pyisr.POS_UNCONFIRMED}
+    assert refused >= {S.ARM_FAULTS, S.ARM_SERVO_POSITION}    # arming refused, by reason
 
 
 # -- bad input ----------------------------------------------------------------------------
