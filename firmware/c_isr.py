@@ -61,6 +61,10 @@ class BuildError(RuntimeError):
     pass
 
 
+class ImplError(BuildError):
+    """FW_C_IMPL names no directory of C sources (bad input, not a failed build)."""
+
+
 def build(variant: str = "host") -> Path:
     """Build the library variant (make is incremental) and return its path."""
     if variant not in LIBS:
@@ -72,7 +76,7 @@ def build(variant: str = "host") -> Path:
 def make(target: str) -> None:
     """``make -C firmware/c TARGET`` for IMPL into BUILD (incremental)."""
     if not IMPL.is_dir() or not any(IMPL.glob("*.c")):
-        raise BuildError(f"FW_C_IMPL={IMPL}: not a directory with C sources (allowed: a directory of *.c "
+        raise ImplError(f"FW_C_IMPL={IMPL}: not a directory with C sources (allowed: a directory of *.c "
                          "implementing firmware/c/fw_isr.h)")
     py = os.environ.get("FW_C_PYTHON", sys.executable)
     r = subprocess.run(["make", "-s", "-C", str(SRC), target, f"PYTHON={py}", f"BUILD={BUILD}", f"IMPL={IMPL}"],

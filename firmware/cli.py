@@ -15,7 +15,7 @@ from core import rtsetup
 from core.config import REPO_ROOT, load_machine
 from core.schema import ConfigError
 
-from . import golden
+from . import c_isr, golden
 from .config import DEFAULT_CONTROLLER, build_params, check_against_image, load_controller
 from .node import FirmwareNode
 from .table_image import ImageError, TableImage
@@ -88,6 +88,13 @@ def cmd_firmware(args) -> int:
         print(f"press firmware: table image rejected, staying in INIT: {err}", file=sys.stderr)
     else:
         check_against_image(params, image.n)
+    if args.impl == "c":      # build (make is incremental) and load the C controller before the bus opens
+        try:
+            c_isr.lib()
+        except c_isr.BuildError as exc:
+            print(f"press firmware: --impl c: {str(exc).splitlines()[0]} (see make -C firmware/c host)",
+                  file=sys.stderr)
+            return 2 if isinstance(exc, c_isr.ImplError) else 1
     db = load_database(args.dbc or DEFAULT_DBC)
     plan = plan_from_args(args, db)
     bus = bus_from_args(args)

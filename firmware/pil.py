@@ -379,7 +379,7 @@ def main(argv: list[str] | None = None) -> int:
         return run(Path(args.out))
     except c_isr.BuildError as exc:
         print(f"firmware.pil: {exc}", file=sys.stderr)
-        return 1
+        return 2 if isinstance(exc, c_isr.ImplError) else 1
 
 
 if __name__ == "__main__":
