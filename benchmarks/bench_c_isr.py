@@ -37,6 +37,7 @@ from .bench_isr import START_K, _frames, _pct
 def _controller(make, db, codec, image, params):
     isr = make(image, params, sensor_ports(db, codec, max_delta_counter=params.e2e_max_delta), ring_records=1 << 16)
     isr.on_servo_position(image.uc[START_K], 0)
+    isr.on_servo_position(image.uc[START_K], 0)     # twice: a disabled servo's position is confirmed by the next
     isr.sup.on_servo_heartbeat(5, 0)
     isr.sup.on_operator(CMD_ARM, 0, 0)
     isr.sup.on_operator(CMD_START, 0, 0)
