@@ -68,7 +68,8 @@ PIL_PKGS := gcc-arm-none-eabi libnewlib-arm-none-eabi qemu-system-arm valgrind
 
 sil: $(STAMP)
 	@$(MAKE) --no-print-directory vm-packages VM_PKGS="$(SIL_PKGS)"
-	$(BIN)/python -m pytest -q -p no:cacheprovider tests/firmware/test_c_isr.py tests/system/test_c_run.py
+	$(BIN)/python -m pytest -q -p no:cacheprovider tests/firmware/test_c_isr.py tests/firmware/test_c_node_feed.py \
+	  tests/system/test_c_run.py
 
 # Processor in the loop: the same C for a Cortex-M4 (arm-none-eabi-gcc), run
 # under qemu-system-arm -M mps2-an386 over the vectors (bit-exact), with the
