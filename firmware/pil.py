@@ -7,8 +7,10 @@
    table at 0 and the board's memory map in firmware/c/pil/) and the host
    runner.
 2. Write the vector sets as event files (firmware/sil.py): the fixed-point
-   and PID vectors of ``press firmware-vectors`` and the golden scenario
-   (``press firmware-golden``), with what the Python firmware answers.
+   and PID vectors of ``press firmware-vectors``, the golden scenario
+   (``press firmware-golden``) and a seeded generated sequence (the SIL
+   tests' generator: bad frames of every kind, every supervisor state,
+   servo positions, parameter swaps), with what the Python firmware answers.
 3. Run each on ``qemu-system-arm -M mps2-an386 -icount shift=6`` (files over
    semihosting) and compare every output with the Python firmware's and the
    final state region with the host C build's: bit-exact or exit 1.
@@ -46,7 +48,8 @@ from pathlib import Path
 
 from core.config import DEFAULT_MACHINE, load_machine
 
-from . import c_isr, sil
+from . import c_isr, golden, sil
+from .config import build_params, load_controller
 from .synthetic import synthetic_image
 from .vectors import fixed_rows, pid_rows
 
@@ -59,6 +62,7 @@ QEMU = ["qemu-system-arm", "-M", "mps2-an386", "-nographic", "-semihosting-confi
 RUNNER_OBJECTS = ("fw_run.o", "startup.o")      # the vector runner and the board, not the firmware
 CLOCK_HZ = 168_000_000
 BUDGET_INSNS = 2000
+SEQUENCE_SEED = 1                   # the generated sequence set (printed in the report)
 PULSES_PER_REV = 10_000            # config/machine.yaml crank_encoder (press timing passes the machine's)
 
 
@@ -72,7 +76,19 @@ def build(targets=("host", "arm")) -> None:
 def golden_set() -> dict:
     """The golden scenario (``press firmware-golden``) as a vector set."""
     image, params, _ring, events = sil.golden_events()
-    return {"name": "golden", "image": image, "params": params, "events": events,
+    return {"name": "golden", "image": image, "params": params, "events": events, "controller": True,
+            "expected": sil.expected_rows(image, params, events)}
+
+
+def sequences_set(seed: int = SEQUENCE_SEED, n: int = 3000) -> dict:
+    """A seeded generated sequence (firmware/sil.py random_actions /
+    events_for: every E2E status, every supervisor state, bad frames, time
+    wraps, parameter swaps, servo positions) as a vector set."""
+    image = synthetic_image()
+    params = sil.sequence_params(build_params(load_controller(golden.CONTROLLER), source=str(golden.CONTROLLER)))
+    events = sil.events_for(sil.random_actions(seed, n, missed=False), image, params, image.window_start_k,
+                            (1 << 31) - 1 - 30_000)
+    return {"name": "sequences", "seed": seed, "image": image, "params": params, "events": events, "controller": True,
             "expected": sil.expected_rows(image, params, events)}
 
 
@@ -82,7 +98,7 @@ def vector_sets(seed: int = 1, count: int = 400) -> list[dict]:
 
     ops = {"sat32": 0, "wrap32": 1, "add_sat": 2, "sub_sat": 3, "add_wrap": 4, "sub_wrap": 5, "neg_sat": 6,
            "abs_sat": 7, "shr_sat": 8, "shl_sat": 9, "mul_q": 10, "corr": 11}
-    sets = [golden_set()]
+    sets = [golden_set(), sequences_set()]
     params = sets[0]["params"]
     fev, fexp = [], []
     for op, a, b, s, want in fixed_rows(seed, count):
@@ -113,7 +129,7 @@ def run_target(ev: Path, out: Path, timeout: float = 600) -> None:
 
 def host_region(vs: dict) -> bytes | None:
     """The host C build's state region after the same events (controller sets)."""
-    if vs["name"] != "golden":
+    if not vs.get("controller"):
         return None
     isr = c_isr.make_controller(vs["image"], vs["params"], sil.ports(None, vs["params"]), ring_records=8)
     for e in vs["events"]:
@@ -307,9 +323,11 @@ def run(out_dir: Path) -> int:
         region = host_region(vs)
         if region is not None and got["region"] != region:
             bad.append("final state region differs from the host C build")
-        entry = {"events": len(vs["events"]), "bit_exact": not bad, "differences": bad}
-        if vs["name"] == "golden":
+        entry = {"events": len(vs["events"]), "bit_exact": not bad, "differences": bad,
+                 **({"seed": vs["seed"]} if "seed" in vs else {})}
+        if vs.get("controller"):
             entry["target_insns"] = insn_stats(got["rows"], got["calibration"])
+        if vs["name"] == "golden":
             golden_ev = ev
         report["sets"][vs["name"]] = entry
         ok &= not bad
@@ -317,9 +335,9 @@ def run(out_dir: Path) -> int:
     report["sizes"] = sizes()
     report["stack"] = stack()
     report["float_helpers"] = float_helpers()
-    t = report["sets"]["golden"]["target_insns"]
-    report["budget"] = budget(t["max"], pulses_per_rev=load_machine(DEFAULT_MACHINE).crank_encoder.pulses_per_rev)
-    report["within_budget"] = t["max"] <= BUDGET_INSNS
+    worst = max(s["target_insns"]["max"] for s in report["sets"].values() if "target_insns" in s)
+    report["budget"] = budget(worst, pulses_per_rev=load_machine(DEFAULT_MACHINE).crank_encoder.pulses_per_rev)
+    report["within_budget"] = worst <= BUDGET_INSNS
     ok &= not report["float_helpers"] and report["within_budget"]
     text = render(report)
     (out_dir / "report.json").write_text(json.dumps(report, indent=2) + "\n")
@@ -331,13 +349,17 @@ def run(out_dir: Path) -> int:
 def render(r: dict) -> str:
     L = ["PIL: C controller on Cortex-M4 (qemu-system-arm -M mps2-an386 -icount shift=6)", ""]
     for name, s in r["sets"].items():
-        L.append(f"  {name:<10} {s['events']:>6} events  {'bit-exact' if s['bit_exact'] else 'DIFFERS'}")
+        seed = f" (seed {s['seed']})" if "seed" in s else ""
+        L.append(f"  {name:<10} {s['events']:>6} events  {'bit-exact' if s['bit_exact'] else 'DIFFERS'}{seed}")
         L += [f"      {d}" for d in s["differences"]]
-    t = r["sets"]["golden"]["target_insns"]
     L.append("")
-    L.append(f"  instructions per ISR call, target (golden, {t['calls']} calls): median {t['median']:.0f}, "
-             f"max {t['max']:.0f}, min {t['min']:.0f}  (SysTick {t['ticks_per_insn']:.3f} ticks/insn, "
-             f"empty measurement {t['empty_ticks']} ticks subtracted)")
+    for name, s in r["sets"].items():
+        if "target_insns" not in s:
+            continue
+        t = s["target_insns"]
+        L.append(f"  instructions per ISR call, target ({name}, {t['calls']} calls): median {t['median']:.0f}, "
+                 f"max {t['max']:.0f}, min {t['min']:.0f}  (SysTick {t['ticks_per_insn']:.3f} ticks/insn, "
+                 f"empty measurement {t['empty_ticks']} ticks subtracted)")
     h = r["host_callgrind"]
     if h:
         L.append(f"  instructions per ISR call, host x86-64 -O2 (callgrind Ir, {h['calls']} calls): "

@@ -28,14 +28,18 @@ runner of the host and Cortex-M4 builds (docs in fw_run.c).
 from __future__ import annotations
 
 import ctypes
+import dataclasses
+import random
 import struct
 from pathlib import Path
 
+from bus import e2e
 from bus.codec import Codec
 from bus.dbc import load_database
 
 from . import c_isr, golden
 from . import telemetry as T
+from .fixed import INT32_MAX, wrap32
 from .isr import make_controller
 from .ports import sensor_ports
 
@@ -182,6 +186,160 @@ def golden_events():
     finally:
         golden.make_controller = orig
     return got["image"], got["params"], got["ring_records"], log
+
+
+# -- generated event sequences (the SIL tests' and the PIL sequence set) -------------
+
+ACTIONS = ("good", "good", "good", "good", "good", "good", "lost", "repeat", "bad_crc", "counter15", "wrong_seq",
+           "wrong_len", "enc_fault", "k_jump", "y_jump", "y_extreme", "k_range", "time_jump", "heartbeat",
+           "operator", "poll", "servo_position", "servo_status", "safe_command", "stage", "set_mode", "missed",
+           "offset")
+
+
+class SensorNode:
+    """Frames as the plant sends them (E2E sealed with the DBC's data id),
+    with the faults an action asks for."""
+
+    def __init__(self, image, k0, t0, offset, db=None):
+        self.image, self.k, self.t, self.offset, self.counter, self.rev = image, k0, t0, offset, 0, 0
+        self.prev = None
+        db = db or load_database()
+        self._pack = Codec(db).packer("SensorFrame").pack
+        self._crc = e2e.frame_crc_function(e2e.lean_checker_for(db, "SensorFrame").data_id, 8)
+
+    def frame(self, *, k=None, y=None, fault=0, counter=None):
+        n = self.image.n if self.image is not None else 10000
+        kk = self.k if k is None else k
+        ref = self.image.ref[kk % n] if self.image is not None else 0
+        yy = ref + self.offset if y is None else y
+        raw = bytearray(self._pack(0, 0, 1 if kk == 0 else 0, fault, kk & 0x3FFF, self.rev & 0xFFF, yy))
+        c = self.counter if counter is None else counter
+        raw[1] = (raw[1] & 0xF0) | c
+        raw[0] = self._crc(raw)
+        self.prev = bytes(raw)
+        return bytes(raw)
+
+    def advance(self, pulses=1):
+        n = self.image.n if self.image is not None else 10000
+        self.k = (self.k + pulses) % n
+        self.counter = (self.counter + pulses) % 15
+        self.t = wrap32(self.t + 300 * pulses)
+
+
+def events_for(actions, image, params, k0, t0, db=None):
+    """The event sequence of a list of (action, value) pairs (ACTIONS): a
+    standing servo reported twice, arm and start, then per action frames
+    as the plant would send them (lost, repeated, corrupted, out of
+    sequence, wrong length, implausible, time jumps) or another interface
+    call (heartbeat, operator, poll, servo position, servo status, safe
+    command, parameter stage, mode change, missed frame)."""
+    s = SensorNode(image, k0, t0, 2, db)
+    uc0 = image.uc[k0] if image is not None else 0
+    # a servo standing at u_c(k0), reported twice (a disabled servo's position is confirmed by the next)
+    evs = [("heartbeat", 5, s.t), ("servo_position", uc0, s.t), ("servo_position", uc0, s.t), ("operator", 5, 0, s.t),
+           ("operator", 1, 0, s.t)]
+    for act, v in actions:
+        t = s.t
+        if act == "good":
+            evs.append(("sensor", s.frame(), t))
+            s.advance()
+        elif act == "lost":
+            s.advance(1 + v % 3)
+            evs.append(("sensor", s.frame(), s.t))
+            s.advance()
+        elif act == "repeat" and s.prev is not None:
+            evs.append(("sensor", s.prev, t))
+        elif act == "bad_crc":
+            f = bytearray(s.frame())
+            f[1 + v % 7] ^= 1 << (v % 8)
+            evs.append(("sensor", bytes(f), t))
+            s.advance()
+        elif act == "counter15":
+            evs.append(("sensor", s.frame(counter=15), t))
+        elif act == "wrong_seq":
+            s.counter = (s.counter + 4 + v % 10) % 15
+            evs.append(("sensor", s.frame(), t))
+            s.advance()
+        elif act == "wrong_len":
+            f = s.frame()
+            evs.append(("sensor", f[: v % 8] if v % 2 else f + bytes(1 + v % 3), t))
+        elif act == "enc_fault":
+            evs.append(("sensor", s.frame(fault=1), t))
+            s.advance()
+        elif act == "k_jump":
+            s.k = (s.k + 2 + v % 40) % (image.n if image is not None else 10000)
+            evs.append(("sensor", s.frame(), t))
+            s.advance()
+        elif act == "y_jump":
+            evs.append(("sensor", s.frame(y=(image.ref[s.k] if image else 0) + 25 + v % 200), t))
+            s.advance()
+        elif act == "y_extreme":
+            evs.append(("sensor", s.frame(y=(1 << 21) - 1 if v % 2 else -(1 << 21)), t))
+            s.advance()
+        elif act == "k_range":
+            evs.append(("sensor", s.frame(k=10000 + v % 6384), t))
+            s.advance()
+        elif act == "time_jump":
+            s.t = wrap32(s.t + [30_000, 60_000, 400_000, 1 << 31, (1 << 32) - 7][v % 5])
+            evs.append(("poll", s.t))
+        elif act == "offset":
+            s.offset = [0, 1, -3, 12, 60, -200][v % 6]
+        elif act == "heartbeat":
+            evs.append(("heartbeat", (0, 4, 5, 127)[v % 4], t))
+        elif act == "operator":
+            evs.append(("operator", v % 7, (v >> 3) % 6, t))
+        elif act == "poll":
+            evs.append(("poll", t))
+        elif act == "servo_position":
+            # where a following servo is (near u_c(k)), far from it (disagrees while enabled), out of range
+            uc = image.uc[s.k % image.n] if image is not None else 0
+            far = params.servo_pos_window_cu + 1 + v % 1000
+            evs.append(("servo_position", [INT32_MAX - v % 3, uc + far if v & 32 else uc - far,
+                                           uc + (v % 4001) - 2000, uc + (v % 4001) - 2000, uc0][v % 5], t))
+        elif act == "servo_status":
+            evs.append(("servo_status", v & 1, (v >> 1) % 5 == 0, (v >> 4) % 7, t, (v >> 8) & 1, (v >> 9) % 3 == 0))
+        elif act == "safe_command":
+            evs.append(("safe_command", 1 + v % 1000, t))
+        elif act == "stage":
+            segs = list(params.segments)
+            j = v % len(segs)
+            segs[j] = dataclasses.replace(segs[j], kp=v % (40 << 16), eps=1 + v % 50)
+            if len(segs) > 1 and v % 3 == 0:
+                segs[1] = dataclasses.replace(segs[1], from_count=1 + v % 9999)
+            evs.append(("stage", dataclasses.replace(params, segments=tuple(segs),
+                                                      fixed=dataclasses.replace(params.fixed, ki=v % (3 << 16)))))
+        elif act == "set_mode":
+            evs.append(("set_mode", v % 5))
+        elif act == "missed":
+            evs.append(("missed",))
+        if v % 11 == 0:
+            evs.append(("poll", s.t))
+    return evs
+
+
+
+def random_actions(seed: int, n: int, *, missed: bool = True) -> list[tuple[str, int]]:
+    """n seeded actions for ``events_for``: three in four a good frame, the
+    rest drawn from ACTIONS, and every 500 a fresh servo position (twice),
+    FaultReset, Arm and Start so the controller keeps returning to RUNNING.
+    ``missed=False`` leaves out the missed-frame action (fw_run has none)."""
+    rng = random.Random(seed)
+    pool = ACTIONS if missed else tuple(a for a in ACTIONS if a != "missed")
+    acts: list[tuple[str, int]] = []
+    for i in range(n):
+        if i % 500 == 450:
+            acts += [("servo_position", 2), ("servo_position", 2), ("operator", 3), ("operator", 5), ("operator", 1)]
+        a = "good" if rng.random() < 0.75 else rng.choice(pool)
+        acts.append((a, rng.randrange(2**31)))
+    return acts
+
+
+def sequence_params(params):
+    """The parameters the long sequences run with: the loop closed on every
+    tick, a small output limit (saturation), wide following-error and jump
+    limits and a tolerant E2E window (so the run is not all FAULT)."""
+    return dataclasses.replace(params, pid_always=True, u_limit=3 << 16, ferr_limit=32767, jump_counts=100000,
+                               e2e_max_errors=30)
 
 
 # -- the vector runner's files (firmware/c/fw_run.c) ------------------------------

@@ -26,13 +26,12 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from bus import e2e
-from bus.codec import Codec
 from bus.dbc import load_database
 from firmware import c_isr, golden, sil
+from firmware.sil import ACTIONS, SensorNode, events_for
 from firmware import isr as pyisr
 from firmware.config import build_params, load_controller
-from firmware.fixed import INT32_MAX, wrap32
+from firmware.fixed import INT32_MAX
 from firmware import supervisor as S
 from firmware.supervisor import ARMED, FAULT, INIT, RUNNING
 from firmware.synthetic import synthetic_image
@@ -56,9 +55,6 @@ def clib():
 
 
 DB = load_database()
-CODEC = Codec(DB)
-PACK = CODEC.packer("SensorFrame").pack
-CRC = e2e.frame_crc_function(e2e.lean_checker_for(DB, "SensorFrame").data_id, 8)
 IMAGE = synthetic_image()
 GOLDEN_PARAMS = build_params(load_controller(golden.CONTROLLER), source=str(golden.CONTROLLER))
 
@@ -160,123 +156,6 @@ def test_lockstep_detects_a_difference(clib):
 
 # -- generated sequences ---------------------------------------------------------------
 
-ACTIONS = ("good", "good", "good", "good", "good", "good", "lost", "repeat", "bad_crc", "counter15", "wrong_seq",
-           "wrong_len", "enc_fault", "k_jump", "y_jump", "y_extreme", "k_range", "time_jump", "heartbeat",
-           "operator", "poll", "servo_position", "servo_status", "safe_command", "stage", "set_mode", "missed",
-           "offset")
-
-
-class SensorNode:
-    """Frames as the plant sends them, with the faults an action asks for."""
-
-    def __init__(self, image, k0, t0, offset):
-        self.image, self.k, self.t, self.offset, self.counter, self.rev = image, k0, t0, offset, 0, 0
-        self.prev = None
-
-    def frame(self, *, k=None, y=None, fault=0, counter=None):
-        n = self.image.n if self.image is not None else 10000
-        kk = self.k if k is None else k
-        ref = self.image.ref[kk % n] if self.image is not None else 0
-        yy = ref + self.offset if y is None else y
-        raw = bytearray(PACK(0, 0, 1 if kk == 0 else 0, fault, kk & 0x3FFF, self.rev & 0xFFF, yy))
-        c = self.counter if counter is None else counter
-        raw[1] = (raw[1] & 0xF0) | c
-        raw[0] = CRC(raw)
-        self.prev = bytes(raw)
-        return bytes(raw)
-
-    def advance(self, pulses=1):
-        n = self.image.n if self.image is not None else 10000
-        self.k = (self.k + pulses) % n
-        self.counter = (self.counter + pulses) % 15
-        self.t = wrap32(self.t + 300 * pulses)
-
-
-def events_for(actions, image, params, k0, t0):
-    s = SensorNode(image, k0, t0, 2)
-    uc0 = image.uc[k0] if image is not None else 0
-    # a servo standing at u_c(k0), reported twice (a disabled servo's position is confirmed by the next)
-    evs = [("heartbeat", 5, s.t), ("servo_position", uc0, s.t), ("servo_position", uc0, s.t), ("operator", 5, 0, s.t),
-           ("operator", 1, 0, s.t)]
-    for act, v in actions:
-        t = s.t
-        if act == "good":
-            evs.append(("sensor", s.frame(), t))
-            s.advance()
-        elif act == "lost":
-            s.advance(1 + v % 3)
-            evs.append(("sensor", s.frame(), s.t))
-            s.advance()
-        elif act == "repeat" and s.prev is not None:
-            evs.append(("sensor", s.prev, t))
-        elif act == "bad_crc":
-            f = bytearray(s.frame())
-            f[1 + v % 7] ^= 1 << (v % 8)
-            evs.append(("sensor", bytes(f), t))
-            s.advance()
-        elif act == "counter15":
-            evs.append(("sensor", s.frame(counter=15), t))
-        elif act == "wrong_seq":
-            s.counter = (s.counter + 4 + v % 10) % 15
-            evs.append(("sensor", s.frame(), t))
-            s.advance()
-        elif act == "wrong_len":
-            f = s.frame()
-            evs.append(("sensor", f[: v % 8] if v % 2 else f + bytes(1 + v % 3), t))
-        elif act == "enc_fault":
-            evs.append(("sensor", s.frame(fault=1), t))
-            s.advance()
-        elif act == "k_jump":
-            s.k = (s.k + 2 + v % 40) % (image.n if image is not None else 10000)
-            evs.append(("sensor", s.frame(), t))
-            s.advance()
-        elif act == "y_jump":
-            evs.append(("sensor", s.frame(y=(image.ref[s.k] if image else 0) + 25 + v % 200), t))
-            s.advance()
-        elif act == "y_extreme":
-            evs.append(("sensor", s.frame(y=(1 << 21) - 1 if v % 2 else -(1 << 21)), t))
-            s.advance()
-        elif act == "k_range":
-            evs.append(("sensor", s.frame(k=10000 + v % 6384), t))
-            s.advance()
-        elif act == "time_jump":
-            s.t = wrap32(s.t + [30_000, 60_000, 400_000, 1 << 31, (1 << 32) - 7][v % 5])
-            evs.append(("poll", s.t))
-        elif act == "offset":
-            s.offset = [0, 1, -3, 12, 60, -200][v % 6]
-        elif act == "heartbeat":
-            evs.append(("heartbeat", (0, 4, 5, 127)[v % 4], t))
-        elif act == "operator":
-            evs.append(("operator", v % 7, (v >> 3) % 6, t))
-        elif act == "poll":
-            evs.append(("poll", t))
-        elif act == "servo_position":
-            # where a following servo is (near u_c(k)), far from it (disagrees while enabled), out of range
-            uc = image.uc[s.k % image.n] if image is not None else 0
-            far = params.servo_pos_window_cu + 1 + v % 1000
-            evs.append(("servo_position", [INT32_MAX - v % 3, uc + far if v & 32 else uc - far,
-                                           uc + (v % 4001) - 2000, uc + (v % 4001) - 2000, uc0][v % 5], t))
-        elif act == "servo_status":
-            evs.append(("servo_status", v & 1, (v >> 1) % 5 == 0, (v >> 4) % 7, t, (v >> 8) & 1, (v >> 9) % 3 == 0))
-        elif act == "safe_command":
-            evs.append(("safe_command", 1 + v % 1000, t))
-        elif act == "stage":
-            segs = list(params.segments)
-            j = v % len(segs)
-            segs[j] = dataclasses.replace(segs[j], kp=v % (40 << 16), eps=1 + v % 50)
-            if len(segs) > 1 and v % 3 == 0:
-                segs[1] = dataclasses.replace(segs[1], from_count=1 + v % 9999)
-            evs.append(("stage", dataclasses.replace(params, segments=tuple(segs),
-                                                      fixed=dataclasses.replace(params.fixed, ki=v % (3 << 16)))))
-        elif act == "set_mode":
-            evs.append(("set_mode", v % 5))
-        elif act == "missed":
-            evs.append(("missed",))
-        if v % 11 == 0:
-            evs.append(("poll", s.t))
-    return evs
-
-
 def narrow(image):
     lo, hi = min(image.uc), max(image.uc)
     span = hi - lo
@@ -320,16 +199,8 @@ def test_sequences_reach_every_status_and_state(clib):
     """The generator above is not idle: one long sequence visits every
     supervisor state and every E2E status, saturates the PID and the soft
     limits, and both implementations agree throughout."""
-    import random
-    rng = random.Random(5)
-    acts = []
-    for i in range(3000):
-        if i % 500 == 450:     # a fresh servo position, FaultReset, Arm (from INIT), Start
-            acts += [("servo_position", 2), ("servo_position", 2), ("operator", 3), ("operator", 5), ("operator", 1)]
-        a = "good" if rng.random() < 0.75 else rng.choice(ACTIONS)
-        acts.append((a, rng.randrange(2**31)))
-    params = dataclasses.replace(GOLDEN_PARAMS, pid_always=True, u_limit=3 << 16, ferr_limit=32767,
-                                 jump_counts=100000, e2e_max_errors=30)
+    acts = sil.random_actions(5, 3000)
+    params = sil.sequence_params(GOLDEN_PARAMS)
     states, statuses, flags, positions, refused = set(), set(), 0, set(), set()
     span = max(IMAGE.uc) - min(IMAGE.uc)
     uc0 = IMAGE.uc[IMAGE.window_start_k]
