@@ -42,10 +42,7 @@ from typing import Any, Callable, Iterator, Mapping
 import can
 import numpy as np
 
-
-def wrap32(v: int) -> int:
-    """Two's-complement wrap to int32."""
-    return ((v + (1 << 31)) & 0xFFFFFFFF) - (1 << 31)
+from core.units import wrap32
 
 
 def monotonic_us(t0_ns: int | None = None, perf_ns: Callable[[], int] = time.perf_counter_ns) -> Callable[[], int]:

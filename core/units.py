@@ -27,6 +27,7 @@ function                    contract
                             integer µs, floor: ``60e9 // (mrpm n)``, >= 1
 ``wrap32(x)``               two's-complement int32 of an integer (mod 2**32)
 ``sat32(x)``                ``x`` clamped to int32 ``[-2**31, 2**31-1]``
+``sat(x, lo, hi)``          ``x`` clamped to ``[lo, hi]`` (a signal's raw range)
 ==========================  ===================================================
 """
 
@@ -37,7 +38,7 @@ import math
 import numpy as np
 
 __all__ = ["INT32_MIN", "INT32_MAX", "cu_per_mm", "mm_to_cu", "cu_to_mm", "count_from_mm", "counts_from_mm", "mm_from_counts",
-           "crank_angle_rad", "crank_angle_deg", "crank_count", "crank_delta", "pulse_period_us", "wrap32", "sat32"]
+           "crank_angle_rad", "crank_angle_deg", "crank_count", "crank_delta", "pulse_period_us", "wrap32", "sat32", "sat"]
 
 INT32_MIN, INT32_MAX = -(1 << 31), (1 << 31) - 1
 
@@ -93,3 +94,7 @@ def wrap32(x: int) -> int:
 
 def sat32(x: int) -> int:
     return INT32_MIN if x < INT32_MIN else INT32_MAX if x > INT32_MAX else x
+
+
+def sat(x, lo, hi):
+    return lo if x < lo else hi if x > hi else x

@@ -88,7 +88,6 @@ FAULTS: tuple[FaultInfo, ...] = (
 )
 
 N_FAULTS = len(FAULTS)
-ALL_MASK = (1 << N_FAULTS) - 1
 NAMES = tuple(f.name for f in FAULTS)
 assert all(f.bit == i for i, f in enumerate(FAULTS))
 

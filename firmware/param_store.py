@@ -40,7 +40,6 @@ from .params import ControllerParams, Gains
 from .fixed import Q16
 
 KP, KI, KD, EPSILON, FROM_COUNT = 0, 1, 2, 3, 4
-PARAM_NAMES = ("kp", "ki", "kd", "epsilon_counts", "from_count")
 SEGMENTS, FIXED = 0, 1
 
 APPLIED, ACCEPTED, REJECTED_RANGE, REJECTED_SEGMENT, REJECTED_PARAMETER, REJECTED_ORDER, REJECTED_BUSY = range(7)

@@ -72,8 +72,9 @@ import can
 import numpy as np
 
 from bus import e2e
-from bus.node_runner import NodeBase, TimingLog, atomic_write_json, run_node, wrap32
+from bus.node_runner import NodeBase, TimingLog, atomic_write_json, run_node
 from bus.wiring import Wiring
+from core.units import sat, wrap32
 
 from .amplifier import ENABLED, FAULT_COMMAND_REJECTED, QUICK_STOP
 from .press import PressPlant
@@ -88,10 +89,6 @@ LOCKSTEP, REALTIME = "lockstep", "realtime"
 TIMING_LIMIT = 4_000_000        # pulses kept in timing.npz (40 bytes each)
 START_WAIT_S = 2.0              # real time: wait this long at most for a first frame before pulse 0
 _RPM = 60.0 / (2.0 * math.pi)
-
-
-def _sat(v: int, lo: int, hi: int) -> int:
-    return lo if v < lo else hi if v > hi else v
 
 
 class PlantNode(NodeBase):
@@ -197,12 +194,12 @@ class PlantNode(NodeBase):
         raw = self._status.pack(
             0, 0, 1 if a.fault == 0 else 0, 1 if a.mode == ENABLED else 0, 1 if a.mode == QUICK_STOP else 0,
             1 if a.fault else 0, a.fault,
-            _sat(round(p.servo_speed_rad_s * _RPM * 10.0), -32768, 32767),
-            _sat(round(p.servo_torque_nm / rated * 1000.0), -32768, 32767),
-            _sat(self.rejected_total, 0, 255),
+            sat(round(p.servo_speed_rad_s * _RPM * 10.0), -32768, 32767),
+            sat(round(p.servo_torque_nm / rated * 1000.0), -32768, 32767),
+            sat(self.rejected_total, 0, 255),
         )
         self._send(self._status, self._status_prot.seal(raw))
-        raw = self._pos.pack(0, 0, wrap32(p.servo_position_cu), _sat(p.position_error_cu, -32768, 32767))
+        raw = self._pos.pack(0, 0, wrap32(p.servo_position_cu), sat(p.position_error_cu, -32768, 32767))
         self._send(self._pos, self._pos_prot.seal(raw))
 
     def _send_heartbeats(self, nmt: int | None = None) -> None:

@@ -57,5 +57,6 @@ def test_counts_from_mm_takes_arrays():
 @given(st.integers(-(1 << 40), 1 << 40))
 def test_wrap_and_saturation_match_the_fixed_point_module(x):
     assert units.wrap32(x) == fixed.wrap32(x)
-    assert units.sat32(x) == fixed.sat32(x)
+    assert units.sat32(x) == fixed.sat32(x) == units.sat(x, units.INT32_MIN, units.INT32_MAX)
+    assert units.sat(x, -32768, 32767) == fixed.sat16(x)
     assert units.INT32_MIN == fixed.INT32_MIN and units.INT32_MAX == fixed.INT32_MAX
