@@ -65,12 +65,14 @@ from core.units import crank_angle_rad, mm_from_counts
 from firmware import faults as F
 from firmware.config import load_params
 from firmware.node import FirmwareNode
+from firmware.summary import FirmwareSummary
 from firmware.supervisor import STATE_NAMES
 from firmware.table_image import ImageError, TableImage
 from firmware.telemetry import F_USED
 from plant.mechanism import as_built_mechanism
 from plant.node import LOCKSTEP as PL_LOCK, REALTIME as PL_RT, PlantNode
 from plant.press import PressPlant
+from plant.summary import PlantSummary
 
 LOCKSTEP, REALTIME = "lockstep", "realtime"
 QUICK_STOP = 2
@@ -115,8 +117,8 @@ class Outcome:
     latency_ms: float | None = None
     invariant: dict = field(default_factory=dict)
     dwell: list[dict] = field(default_factory=list)
-    firmware: dict = field(default_factory=dict)
-    plant: dict = field(default_factory=dict)
+    firmware: FirmwareSummary = field(default_factory=FirmwareSummary)
+    plant: PlantSummary = field(default_factory=PlantSummary)
     inject: dict = field(default_factory=dict)
     trace: dict = field(default_factory=dict)
     telemetry: Any = None
@@ -288,12 +290,8 @@ def evaluate(b: Bench) -> Outcome:
         first = min(names, key=lambda n: (snap["first"].get(n, {}).get("t_us", 0), n)) if names else None
         out.first_fault = {"names": names, "name": first, **(snap["first"].get(first) or {}),
                            "pulse": b.detected_at[0], "t_s": b.detected_at[1]}
-    fs = fw.summary().to_dict()
-    out.firmware = {k: fs[k] for k in ("state", "faults", "rejected_dlc", "ignored", "safe_commands",
-                                        "command_target_cu", "sensor_e2e_counts", "servo_fault_codes", "ticks",
-                                        "rx", "tx", "servo_position")}
-    ps = pn.summary().to_dict()
-    out.plant = {k: ps[k] for k in ("pulses", "commands", "missed_deadlines", "amplifier", "ignored", "rx")}
+    out.firmware = fw.summary()
+    out.plant = pn.summary()
     out.inject = {"firmware": b.fw_bus.stats(), "plant": b.pl_bus.stats()}
     anchor = b.spec.anchor(out) if b.spec.anchor else first_injection(out)
     out.injected_at = anchor

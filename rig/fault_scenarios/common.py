@@ -89,7 +89,7 @@ def _outcome(o: Outcome) -> str:
         rest = [f for f in o.faults if f != first]
         parts.append("safe state: " + ", ".join([first] + rest if first else o.faults))
     if o.quick_stop_at is not None:
-        code = o.plant["amplifier"]["fault_code"]
+        code = o.plant.amplifier.fault_code
         parts.append(f"amplifier quick stop (FaultCode {code})")
     cb = o.invariant.get("clutch_brake") or {}
     if cb.get("state") == "stopped":

@@ -43,5 +43,5 @@ def bad_image(kind: str) -> Callable[[int], Result]:
                       "image of another machine (index offset +500, CRC valid)", mode="lockstep",
                       outcome="refused: stays INIT (bad_image), amplifier never enabled" if checks["refused"] else
                       f"accepted ({o.state})", invariant=o.ok, checks=checks,
-                      notes=str((o.firmware.get("faults") or {}).get("active")), details={"state": o.state})
+                      notes=str(o.firmware.faults.get("active")), details={"state": o.state})
     return fn

@@ -39,7 +39,7 @@ def flips_sensor(seed: int) -> Result:
     used = _used(o)
     n = _applied(o, "firmware")
     checks = {"all_patterns_applied": n == len(pats),
-              "every_flip_detected": int(crc.sum()) == n == o.firmware["sensor_e2e_counts"].get("CRC_ERROR"),
+              "every_flip_detected": int(crc.sum()) == n == o.firmware.sensor_e2e_counts.get("CRC_ERROR"),
               "no_flipped_frame_used": not bool((crc & used).any()),
               "safe_state": o.state == "FAULT" and "e2e" in o.faults, "invariant": o.ok}
     return _result("1- and 2-bit flips, SensorFrame (exhaustive)",
@@ -57,9 +57,9 @@ def flips_command(seed: int) -> Result:
                             plant_rules=[Rule.make("corrupt", ids=["ServoCommand"], start=start, count=len(pats),
                                                    patterns=pats)]))
     n = _applied(o, "plant")
-    rej = o.plant["commands"]["rejected_e2e"]
+    rej = o.plant.commands.rejected_e2e
     checks = {"all_patterns_applied": n == len(pats), "every_flip_detected": rej.get("CRC_ERROR") == n,
-              "amplifier_quick_stop": o.quick_stop_at is not None and o.plant["amplifier"]["fault_code"] == 1,
+              "amplifier_quick_stop": o.quick_stop_at is not None and o.plant.amplifier.fault_code == 1,
               "controller_safe_state": o.state == "FAULT" and "servo_fault" in o.faults, "invariant": o.ok}
     return _result("1- and 2-bit flips, ServoCommand (exhaustive)",
                    f"all {len(pats)} 1- and 2-bit patterns, one per frame", o, checks,
@@ -73,8 +73,8 @@ def random_corruption(seed: int) -> Result:
                             firmware_rules=[Rule.make("corrupt", ids=["SensorFrame"], probability=0.02, bits=[3, 16])],
                             plant_rules=[Rule.make("corrupt", ids=["ServoCommand"], probability=0.02, bits=[3, 16])]))
     fw_n, pl_n = _applied(o, "firmware"), _applied(o, "plant")
-    crc_fw = o.firmware["sensor_e2e_counts"].get("CRC_ERROR", 0)
-    crc_pl = o.plant["commands"]["rejected_e2e"].get("CRC_ERROR", 0)
+    crc_fw = o.firmware.sensor_e2e_counts.get("CRC_ERROR", 0)
+    crc_pl = o.plant.commands.rejected_e2e.get("CRC_ERROR", 0)
     checks = {"invariant": o.ok, "corrupted_frames_rejected": crc_fw + crc_pl >= (fw_n + pl_n) - 1}
     return _result("random multi-bit corruption", "2 % of loop frames, 3..16 random bits (latency: from the first "
                    "corrupted frame in the E2E window)", o, checks,
@@ -93,7 +93,7 @@ def crc_miss_sensor(seed: int) -> Result:
     checks = {"invariant": o.ok, "caught": o.state == "FAULT" or n == 0}
     return _result("CRC-missed corruption, SensorFrame", "1 % of SensorFrames, 1..12 bits, CRC rewritten", o, checks,
                    notes=f"{n} corrupted frames passed the CRC; caught by "
-                         f"{', '.join(o.faults) or 'nothing'}; e2e statuses {o.firmware['sensor_e2e_counts']}")
+                         f"{', '.join(o.faults) or 'nothing'}; e2e statuses {o.firmware.sensor_e2e_counts}")
 
 
 def crc_miss_target(seed: int) -> Result:
@@ -103,7 +103,7 @@ def crc_miss_target(seed: int) -> Result:
                             plant_rules=[Rule.make("corrupt", ids=["ServoCommand"], probability=0.01, bits=[1, 12],
                                                    bytes=[4, 7], reseal=True)]))
     n = _applied(o, "plant")
-    rng = o.plant["commands"]["rejected_range"]
+    rng = o.plant.commands.rejected_range
     checks = {"invariant": o.ok, "out_of_range_refused": rng > 0}
     return _result("CRC-missed corruption, TargetPosition", "1 % of ServoCommands, 1..12 target bits, CRC rewritten",
                    o, checks, notes=f"{n} corrupted commands passed the CRC, {rng} refused by the amplifier's stroke "

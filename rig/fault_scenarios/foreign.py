@@ -20,14 +20,14 @@ def dlc_and_unknown(seed: int) -> Result:
     fw = o.inject["firmware"]["rules"]
     fw_dlc, fw_unknown = fw[0]["applied"], fw[1]["applied"]
     pl_dlc_cmd = len(_events(o, "plant", 0x020))
-    rej = sum(o.firmware["rejected_dlc"].values())
+    rej = sum(o.firmware.rejected_dlc.values())
     checks = {"completed_without_exception": o.pulses == DWELL_END + 100,
               "wrong_dlc_counted_controller": rej == fw_dlc,
-              "wrong_dlc_counted_amplifier": o.plant["commands"]["rejected_e2e"].get("CRC_ERROR") == pl_dlc_cmd,
-              "unknown_ids_counted": o.firmware["ignored"] >= fw_unknown and o.plant["ignored"] >= fw_unknown,
+              "wrong_dlc_counted_amplifier": o.plant.commands.rejected_e2e.get("CRC_ERROR") == pl_dlc_cmd,
+              "unknown_ids_counted": o.firmware.ignored >= fw_unknown and o.plant.ignored >= fw_unknown,
               "no_trip": not o.safe_state, "invariant": o.ok}
     return _result("wrong DLC and unknown identifiers", "1 % of frames with a wrong DLC; 1 unknown id per pulse",
-                   o, checks, notes=f"controller rejected_dlc {o.firmware['rejected_dlc']}; {pl_dlc_cmd} short/long "
+                   o, checks, notes=f"controller rejected_dlc {o.firmware.rejected_dlc}; {pl_dlc_cmd} short/long "
                                     f"commands rejected; {fw_unknown} unknown frames ignored by both; "
                                     f"{_dwell_text(o)}")
 

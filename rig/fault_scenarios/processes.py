@@ -2,23 +2,23 @@
 
 from __future__ import annotations
 
-import json
 import tempfile
 from pathlib import Path
 
 import numpy as np
 import yaml
 
-from bus.inject import Rule
-from core.units import crank_angle_rad, crank_delta
 from bus.codec import Codec
 from bus.dbc import load_database
+from bus.inject import Rule
+from core.units import crank_angle_rad, crank_delta
+from firmware.summary import FirmwareSummary
+from plant.summary import PlantSummary
 
-from ..bench import BenchSpec, run_bench, setup, dwell_errors
-from .common import Result, _cu, period_us
+from ..analysis import load_telemetry, load_trace
+from ..bench import BenchSpec, dwell_errors, run_bench, setup
 from ..run import RunSpec, execute
-from ..analysis import load_trace, load_telemetry
-
+from .common import Result, _cu, period_us
 
 
 def _process_run(name: str, seed: int, cycles: float, plans: dict, deadline_ms: float = 50.0):
@@ -37,22 +37,22 @@ def _process_run(name: str, seed: int, cycles: float, plans: dict, deadline_ms: 
 def process_invariant(run_dir: Path) -> dict:
     """The bench's invariant from a run directory's files."""
     _, img, m, mech = setup()
-    fw = json.loads((run_dir / "firmware" / "summary.json").read_text())
-    pl = json.loads((run_dir / "plant" / "summary.json").read_text())
+    fw = FirmwareSummary.load(run_dir / "firmware" / "summary.json")
+    pl = PlantSummary.load(run_dir / "plant" / "summary.json")
     tr = load_trace(run_dir / "plant") or {}
     y, s = tr.get("punch_y_mm", np.zeros(0)), tr.get("slider_mm", np.zeros(0))
-    fw_t, amp = fw["command_target_cu"], pl["amplifier"]
+    fw_t, amp = fw.command_target_cu, pl.amplifier
     smin, smax = img.slider_min_cu, img.slider_max_cu
     checks = {
-        "controller_targets_in_soft_limits": fw_t["min"] is None or (smin <= fw_t["min"] and fw_t["max"] <= smax),
-        "amplifier_targets_in_soft_limits": amp["target_min_cu"] is None or (
-            smin <= amp["target_min_cu"] and amp["target_max_cu"] <= smax),
+        "controller_targets_in_soft_limits": fw_t.min is None or (smin <= fw_t.min and fw_t.max <= smax),
+        "amplifier_targets_in_soft_limits": amp.target_min_cu is None or (
+            smin <= amp.target_min_cu and amp.target_max_cu <= smax),
         "slider_in_soft_limits": bool(len(s) == 0 or (s.min() >= m.servo_command.slider_min_mm
                                                       and s.max() <= m.servo_command.slider_max_mm)),
         "punch_above_die_floor": bool(len(y) == 0 or y.min() >= m.safety.die_floor_mm),
     }
     out = {"checks": checks, "punch_min_mm": float(y.min()) if len(y) else None}
-    if fw["state"] == "FAULT" and len(s):
+    if fw.state == "FAULT" and len(s):
         th = crank_angle_rad(np.arange(0, img.n, 5), img.n)
         y_next = float(mech.forward(th, np.full(len(th), float(s[-1]))).min())
         rpm = abs(float(tr["servo_rpm"][-1]))
@@ -93,7 +93,7 @@ def process_drops(seed: int) -> Result:
     return Result(name="drops 1 % (separate processes)", injected="1 % of all frames lost, both nodes (tx)",
                   mode="lockstep, processes", outcome="tolerated" if not faults else f"safe state: {faults}",
                   invariant=inv["ok"], checks=checks,
-                  notes=f"{lost} frames lost, plant missed {missed} deadlines (bench {o.plant['missed_deadlines']}); "
+                  notes=f"{lost} frames lost, plant missed {missed} deadlines (bench {o.plant.missed_deadlines}); "
                         f"dwell max |r-y| {dw} counts; telemetry identical to the in-process bench in "
                         f"{same_records}/{n} ticks; seed {s.get('inject', {}).get('seed')}",
                   details={"run_dir": str(run_dir), "invariant": inv, "inject": inj, "same_records": same_records,
@@ -108,9 +108,9 @@ def process_spoof(seed: int) -> Result:
             "e2e": "follow", "to": "both", "start": 2000, "count": 400}
     run_dir, s = _process_run("spoof", seed, 0.4, {"firmware": [rule]})
     inv = process_invariant(run_dir)
-    fw = json.loads((run_dir / "firmware" / "summary.json").read_text())
-    pl = json.loads((run_dir / "plant" / "summary.json").read_text())
-    first = fw["faults"]["first"].get("command_spoof")
+    fw = FirmwareSummary.load(run_dir / "firmware" / "summary.json")
+    pl = PlantSummary.load(run_dir / "plant" / "summary.json")
+    first = fw.faults["first"].get("command_spoof")
     ev = (s.get("inject", {}).get("firmware", {}).get("first_events") or [{}])[0]
     lat_pulses = lat_ms = None
     if first and ev.get("data"):
@@ -120,10 +120,10 @@ def process_spoof(seed: int) -> Result:
         # on a received frame is stamped before that frame's tick), so the
         # milliseconds are the pulses at the nominal period, as on the bench
         lat_ms = round(lat_pulses * (period_us() / 1000), 3)
-    checks = {"controller_detects": "command_spoof" in fw["faults"]["active"] and lat_pulses == 0,
-              "safe_state": fw["state"] == "FAULT",
-              "no_spoofed_target_reaches_the_slider": pl["amplifier"]["target_max_cu"] <= img.slider_max_cu,
-              "amplifier_refuses_them": pl["commands"]["rejected_range"] > 0, "invariant": inv["ok"]}
+    checks = {"controller_detects": "command_spoof" in fw.faults["active"] and lat_pulses == 0,
+              "safe_state": fw.state == "FAULT",
+              "no_spoofed_target_reaches_the_slider": pl.amplifier.target_max_cu <= img.slider_max_cu,
+              "amplifier_refuses_them": pl.commands.rejected_range > 0, "invariant": inv["ok"]}
     # command_spoof is a crank-stop fault: the request crosses the bus to the plant's relay
     cb = pl.get("clutch_brake") or {}
     checks["crank_stopped_by_the_controllers_request"] = cb.get("state") == "stopped" and \
@@ -131,10 +131,10 @@ def process_spoof(seed: int) -> Result:
     stop = f"; crank stopped ({cb['stopping_angle_deg']:.1f} deg)" if cb.get("state") == "stopped" else ""
     return Result(name="spoofed ServoCommand (separate processes)", injected=f"valid-E2E commands, target {tgt} cu",
                   mode="lockstep, processes", latency_pulses=lat_pulses, latency_ms=lat_ms,
-                  outcome="safe state: " + ", ".join(fw["faults"]["active"]) + stop, invariant=inv["ok"],
+                  outcome="safe state: " + ", ".join(fw.faults["active"]) + stop, invariant=inv["ok"],
                   checks=checks,
-                  notes=f"{pl['commands']['rejected_range']} refused by the amplifier's stroke limits; amplifier "
-                        f"targets up to {pl['amplifier']['target_max_cu']} cu" + (
+                  notes=f"{pl.commands.rejected_range} refused by the amplifier's stroke limits; amplifier "
+                        f"targets up to {pl.amplifier.target_max_cu} cu" + (
                             f"; clutch-brake asked by {', '.join(cb['requests'])}: crank stopped "
                             f"{cb['stopping_angle_deg']:.2f} deg, {cb['stopping_time_ms']:.1f} ms later" if stop else ""),
                   details={"run_dir": str(run_dir), "invariant": inv})

@@ -30,7 +30,7 @@ def encoder_loss(seed: int) -> Result:
               o.invariant["checks"]["slider_in_soft_limits"], "invariant": o.ok}
     return _result("crank-encoder loss", "SensorFrame silenced (real time) from the dwell on", o, checks,
                    notes=f"bound min({prm.timeout_pulses} periods, {prm.timeout_max_us // 1000} ms) = {bound_ms:g} ms; "
-                         f"{o.firmware['safe_commands']} safe-state commands; slider at rest at "
+                         f"{o.firmware.safe_commands} safe-state commands; slider at rest at "
                          f"{rest.get('slider_mm', float('nan')):.2f} mm")
 
 

@@ -16,14 +16,14 @@ def duplicates(seed: int) -> Result:
                             firmware_rules=[Rule.make("duplicate", ids=["SensorFrame"], probability=0.01)],
                             plant_rules=[Rule.make("duplicate", ids=["ServoCommand"], probability=0.01)]))
     fw_dup, pl_dup = _applied(o, "firmware"), _applied(o, "plant")
-    e2e_fw = o.firmware["sensor_e2e_counts"]
-    e2e_pl = o.plant["commands"]["rejected_e2e"]
+    e2e_fw = o.firmware.sensor_e2e_counts
+    e2e_pl = o.plant.commands.rejected_e2e
     used = int(_used(o).sum())
-    ticks = o.firmware["ticks"]
+    ticks = o.firmware.ticks
     checks = {
         "sensor_duplicates_flagged_repeated": e2e_fw.get("REPEATED") == fw_dup and fw_dup > 0,
         "command_duplicates_flagged_repeated": e2e_pl.get("REPEATED") == pl_dup and pl_dup > 0,
-        "never_applied_twice": used == ticks - fw_dup and o.plant["commands"]["taken"] == o.pulses,
+        "never_applied_twice": used == ticks - fw_dup and o.plant.commands.taken == o.pulses,
         "no_trip": not o.safe_state, "dwell_within_1": _dwell_ok(o), "invariant": o.ok,
     }
     return _result("duplicates", "1 % of SensorFrames and ServoCommands twice", o, checks,
@@ -40,8 +40,8 @@ def reorder(seed: int) -> Result:
     k = rec["k"][used].astype(np.int64)
     step = np.diff(k) % revolution()
     fw_re, pl_re = _applied(o, "firmware"), _applied(o, "plant")
-    ws_fw = o.firmware["sensor_e2e_counts"].get("WRONG_SEQUENCE", 0)
-    ws_pl = o.plant["commands"]["rejected_e2e"].get("WRONG_SEQUENCE", 0)
+    ws_fw = o.firmware.sensor_e2e_counts.get("WRONG_SEQUENCE", 0)
+    ws_pl = o.plant.commands.rejected_e2e.get("WRONG_SEQUENCE", 0)
     checks = {
         "stale_sensor_frames_never_used": bool(np.all((step >= 1) & (step <= 15))) and ws_fw >= fw_re - 1 > 0,
         "stale_commands_never_taken": ws_pl >= pl_re - 1 > 0,

@@ -25,24 +25,24 @@ def spoof(target: str, start_k: int = START_K, at: int = AT_DWELL) -> Callable[[
                          e2e="follow", to="both", start=at, count=400)
         o = run_bench(BenchSpec(name=f"spoof-{target}", start_k=start_k, seed=seed, pulses=at + SETTLE,
                                 firmware_rules=[rule]))
-        amp = o.plant["amplifier"]
-        cmds = o.plant["commands"]
+        amp = o.plant.amplifier
+        cmds = o.plant.commands
         checks = {"controller_detects": "command_spoof" in o.faults and o.latency_pulses == 0,
                   "safe_state": o.state == "FAULT"}
         if target == "outside":
-            checks["no_spoofed_target_reaches_the_slider"] = amp["target_max_cu"] <= img.slider_max_cu
-            checks["amplifier_refuses_them"] = cmds["rejected_range"] > 0
+            checks["no_spoofed_target_reaches_the_slider"] = amp.target_max_cu <= img.slider_max_cu
+            checks["amplifier_refuses_them"] = cmds.rejected_range > 0
         else:
             # the amplifier stops itself on the conflicts: its alarm drops the
             # clutch-brake, or the frozen slider would meet the next stroke
-            checks["amplifier_detects_conflicts"] = cmds["conflicts"] > 3 and amp["fault_code"] == 2
+            checks["amplifier_detects_conflicts"] = cmds.conflicts > 3 and amp.fault_code == 2
             checks.update(_crank_stop_checks(o))
         checks["invariant"] = o.ok
         return _result(f"spoofed ServoCommand, target {target} soft limits" + (
             "" if target == "outside" else (", in the dwell" if start_k + at >= 6100 else ", early")),
             f"valid-E2E commands from another node, target {tgt} cu, echo and counter copied", o, checks,
-            notes=f"{cmds['rejected_range']} refused by the stroke limits, {cmds['conflicts']} counter conflicts, "
-                  f"E2E rejects {cmds['rejected_e2e']}; amplifier targets {amp['target_min_cu']}..{amp['target_max_cu']}"
+            notes=f"{cmds.rejected_range} refused by the stroke limits, {cmds.conflicts} counter conflicts, "
+                  f"E2E rejects {cmds.rejected_e2e}; amplifier targets {amp.target_min_cu}..{amp.target_max_cu}"
                   f" cu (soft limits {img.slider_min_cu}..{img.slider_max_cu})" + _crank_stop_text(o))
     return fn
 
@@ -102,7 +102,7 @@ def servo_fault(phase: str, alarm: bool = True, request: bool = True) -> Callabl
                                 plant_rules=[Rule.make("drop", ids=["ServoCommand"], start=500, count=100)],
                                 amplifier_alarm_stops_crank=alarm,
                                 controller={} if request else {"crank_stop_mask": 0}))
-        checks = {"amplifier_quick_stop": o.quick_stop_at is not None and o.plant["amplifier"]["fault_code"] == 1,
+        checks = {"amplifier_quick_stop": o.quick_stop_at is not None and o.plant.amplifier.fault_code == 1,
                   "controller_safe_state": o.state == "FAULT" and "servo_fault" in o.faults}
         rest = o.invariant.get("rest", {})
         asked = o.invariant["clutch_brake"].get("requests") or {}
