@@ -171,9 +171,10 @@ def analyse(run_dir: Path, plan) -> dict:
     out["bus_log"] = bus
     pulses = pl_sum.pulses if pl_sum is not None else None
     if bus.get("frames_by_id") and pulses:
-        fb = bus["frames_by_id"]
-        out["bus_log"]["sensor_frames_per_pulse"] = fb.get("0x010", 0) / pulses
-        out["bus_log"]["command_frames_per_pulse"] = fb.get("0x020", 0) / pulses
+        fb, db = bus["frames_by_id"], load_database()
+        hex_id = {n: f"0x{db.get_message_by_name(n).frame_id:03X}" for n in ("SensorFrame", "ServoCommand")}
+        out["bus_log"]["sensor_frames_per_pulse"] = fb.get(hex_id["SensorFrame"], 0) / pulses
+        out["bus_log"]["command_frames_per_pulse"] = fb.get(hex_id["ServoCommand"], 0) / pulses
     out["bus_load"] = _busload(machine, plan)
     return out
 

@@ -153,6 +153,11 @@ def _db():
     return load_database()
 
 
+def frame_id(message: str) -> int:
+    """The DBC's identifier of a message (config/press.dbc)."""
+    return _db().get_message_by_name(message).frame_id
+
+
 class Bench:
     """The two nodes, their injectors and the observations of one run."""
 

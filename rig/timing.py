@@ -417,7 +417,8 @@ def format_speed(e: dict) -> str:
                  f"{'analysis R':>10} {'deadline':>9}")
     frames = an.get("frames") or {}
     wresp = (bl.get("wire_response") or {})
-    ids = {"SensorFrame": "0x010", "ServoCommand": "0x020"}
+    db = load_database()
+    ids = {n: f"0x{db.get_message_by_name(n).frame_id:03X}" for n in ("SensorFrame", "ServoCommand")}
     for name in ("SensorFrame", "ServoCommand", "loop chain"):
         s = e["response_measured"].get(name)
         if name == "loop chain":

@@ -23,7 +23,7 @@ import numpy as np
 from core.units import mm_to_cu, pulse_period_us
 from firmware.telemetry import F_USED
 
-from ..bench import LOCKSTEP, Outcome, pulse_of_time, setup, first_injection
+from ..bench import LOCKSTEP, Outcome, first_injection, frame_id, pulse_of_time, setup
 
 START_K = 5000
 AT_DWELL = 1200          # pulses after the start: crank count 6200, inside the dwell
@@ -139,7 +139,7 @@ def _loss_anchor(o: Outcome) -> tuple[int, float] | None:
     """Start of the run of lost sensor frames that ended just before the
     detection (the first lost one of it); else the first injection."""
     det = o.detected_at or o.quick_stop_at
-    ev = [e for e in _events(o, "plant", 0x010) + _events(o, "firmware", 0x010) if det is None or e["t"] <= det[1]]
+    ev = [e for e in _events(o, "plant", frame_id("SensorFrame")) + _events(o, "firmware", frame_id("SensorFrame")) if det is None or e["t"] <= det[1]]
     if not ev or det is None:
         return first_injection(o)
     pulses = sorted({pulse_of_time(o.trace, e["t"]) for e in ev})

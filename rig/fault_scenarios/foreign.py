@@ -6,7 +6,7 @@ import tracemalloc
 
 from bus.inject import Rule
 
-from ..bench import BenchSpec, run_bench
+from ..bench import BenchSpec, frame_id, run_bench
 from .common import DWELL_END, Result, START_K, _dwell_ok, _dwell_text, _events, _result
 
 
@@ -19,7 +19,7 @@ def dlc_and_unknown(seed: int) -> Result:
                             plant_rules=[Rule.make("dlc", probability=0.01, dlc=[0, 8])]))
     fw = o.inject["firmware"]["rules"]
     fw_dlc, fw_unknown = fw[0]["applied"], fw[1]["applied"]
-    pl_dlc_cmd = len(_events(o, "plant", 0x020))
+    pl_dlc_cmd = len(_events(o, "plant", frame_id("ServoCommand")))
     rej = sum(o.firmware.rejected_dlc.values())
     checks = {"completed_without_exception": o.pulses == DWELL_END + 100,
               "wrong_dlc_counted_controller": rej == fw_dlc,
