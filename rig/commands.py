@@ -1,4 +1,5 @@
-"""The rig's subcommands: `press run`, `press experiment`, `press timing`, `press rehearse`, `press replay`, `press faults`."""
+"""The rig's subcommands: `press run`, `press experiment`, `press timing`, `press rehearse`, `press replay`, `press faults`,
+`press sweep`."""
 
 from __future__ import annotations
 
@@ -6,7 +7,8 @@ from .experiment import register as register_experiment
 from .fault_table import register as register_faults
 from .rehearsal import register as register_rehearse
 from .replay import register as register_replay
-from .run import MODES, add_run_arguments, cmd_run, controller_mode
+from .run import MODES, add_override_arguments, add_run_arguments, cmd_run, controller_mode
+from .sweep.cli import register as register_sweep
 from .timing import register as register_timing
 
 
@@ -22,6 +24,7 @@ def register(sub) -> None:
     p.add_argument("--controller", type=controller_mode, choices=MODES, default=None,
                    help="controller mode, the DBC's OperatorCommand.Mode spelling (default: the controller "
                         "file's, piecewise; the old spelling open-loop is still accepted)")
+    add_override_arguments(p)
     p.set_defaults(func=cmd_run)
 
     register_experiment(sub)
@@ -29,3 +32,4 @@ def register(sub) -> None:
     register_rehearse(sub)
     register_replay(sub)
     register_faults(sub)
+    register_sweep(sub)
