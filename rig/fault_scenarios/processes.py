@@ -125,7 +125,7 @@ def process_spoof(seed: int) -> Result:
               "no_spoofed_target_reaches_the_slider": pl.amplifier.target_max_cu <= img.slider_max_cu,
               "amplifier_refuses_them": pl.commands.rejected_range > 0, "invariant": inv["ok"]}
     # command_spoof is a crank-stop fault: the request crosses the bus to the plant's relay
-    cb = pl.get("clutch_brake") or {}
+    cb = pl.clutch_brake or {}
     checks["crank_stopped_by_the_controllers_request"] = cb.get("state") == "stopped" and \
         "controller CrankStopRequest" in (cb.get("requests") or {})
     stop = f"; crank stopped ({cb['stopping_angle_deg']:.1f} deg)" if cb.get("state") == "stopped" else ""
