@@ -23,8 +23,9 @@ one row:
                            and its metric <= max_counts
 
 An exception anywhere is caught: the row has status ``failed`` and the
-error; ``wall_s`` is the case's own time inside the worker (a measurement,
-not a result: it is not compared between runs).
+error; ``wall_s`` is the case's own time inside the worker and ``cpu_s``
+its processor time there (measurements, not results: not compared between
+runs; on a shared machine wall_s - cpu_s is the time other jobs took).
 """
 
 from __future__ import annotations
@@ -46,7 +47,7 @@ from bus.inject import plan_from_data
 from rig.bench import BenchSpec, run_bench
 
 #: columns that are measurements of the run, not results of the case
-MEASURED = ("wall_s", "worker")
+MEASURED = ("wall_s", "cpu_s", "worker")
 #: the columns of each output (every row has them all, None where not computed)
 OUTPUT_COLUMNS = {
     "dwell_max": ("dwell_max_counts", "dwell_max_per_cycle"),
@@ -93,20 +94,22 @@ def base_row(case: dict) -> dict:
 
 
 def run_case(case: dict) -> dict:
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     row = base_row(case)
     try:
-        row.update(_outputs(case, _run(case)))
+        row.update(_outputs(case, run_bench(bench_spec(case))))
         row["status"] = "ok"
     except Exception as exc:       # recorded; the sweep goes on
         msg = " ".join(f"{type(exc).__name__}: {exc}".split())
         row.update(status="failed", error=msg[:500], within=False)
     row["wall_s"] = time.perf_counter() - t0
+    row["cpu_s"] = time.process_time() - c0
     row["worker"] = f"{socket.gethostname()}:{os.getpid()}"
     return row
 
 
-def _run(case: dict):
+def bench_spec(case: dict) -> BenchSpec:
+    """The bench run of a case: its files materialised, its crank speed, fault rules and seeds."""
     m = case["machine"]
     n = m["crank_encoder"]["pulses_per_rev"]
     start_k = (m["simulation"]["start_crank_pulse"] - m["crank_encoder"]["index_offset_pulses"]) % n
@@ -121,7 +124,7 @@ def _run(case: dict):
         machine_path=str(materialise("machine", m)), profile_path=str(materialise("profile", case["profile"])),
         controller_path=str(materialise("controller", case["controller"])), rpm=case["rpm"],
     )
-    return run_bench(spec)
+    return spec
 
 
 def _outputs(case: dict, out) -> dict:
