@@ -3,6 +3,8 @@ rows as the serial run; a failing case is recorded and the sweep goes on;
 --resume runs only the cases missing from the journal."""
 
 import json
+import os
+import shlex
 import subprocess
 import sys
 from pathlib import Path
@@ -11,8 +13,10 @@ import pytest
 
 from rig.sweep.case import MEASURED
 from rig.sweep.cli import execute
+from rig.sweep.report import rerun_command
 from rig.sweep.spec import load_sweep
 from rig.sweep.store import read_parquet
+from tests.helpers import wait_until
 
 # the machine is shared: generous per-test limits (pytest-timeout), no wall-time asserts
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(1500)]
@@ -58,7 +62,7 @@ def test_serial_and_two_workers_give_identical_rows(tmp_path, serial):
     assert len(serial) == 4 and _results(serial) == _results(dask_rows)
     # the two workers both took cases (other processes than this one)
     workers = {r["worker"] for r in dask_rows}
-    assert len(workers) == 2 and all(not w.endswith(f":{__import__('os').getpid()}") for w in workers)
+    assert len(workers) == 2 and all(not w.endswith(f":{os.getpid()}") for w in workers)
     info = json.loads((tmp_path / "dask" / "sweep.json").read_text())
     assert info["workers"] == 2 and info["dashboard"].startswith("http://127.0.0.1:")
     # the failing case: recorded with its error, the others ran
@@ -101,17 +105,6 @@ def test_resume_runs_only_what_is_missing(tmp_path, serial):
     assert _results(rows) == _results(sorted(full, key=lambda x: x["index"]))
 
 
-def _poll(pred, timeout_s: float, what: str):
-    import time
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        v = pred()
-        if v:
-            return v
-        time.sleep(0.2)
-    raise AssertionError(f"no {what} within {timeout_s} s")
-
-
 def test_existing_cluster_via_scheduler_gives_the_same_rows(tmp_path, serial):
     """`dask scheduler` + `dask worker` (2 processes) on loopback; the same sweep
     file with --scheduler gives the serial run's rows."""
@@ -122,8 +115,8 @@ def test_existing_cluster_via_scheduler_gives_the_same_rows(tmp_path, serial):
         procs.append(subprocess.Popen([dask_cli, "scheduler", "--host", "127.0.0.1", "--port", "0",
                                        "--dashboard-address", "127.0.0.1:0", "--scheduler-file", str(sched_file)],
                                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=REPO))
-        address = _poll(lambda: sched_file.exists() and json.loads(sched_file.read_text() or "{}").get("address"),
-                        120, "scheduler file")
+        address = wait_until(lambda: sched_file.exists() and json.loads(sched_file.read_text() or "{}").get("address"),
+                             120, "the scheduler file")
         procs.append(subprocess.Popen([dask_cli, "worker", address, "--nworkers", "2", "--nthreads", "1",
                                        "--no-dashboard"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                                       cwd=tmp_path))           # the workers need no files of the sweep
@@ -154,11 +147,9 @@ def test_rerun_command_reproduces_the_case_as_press_run(tmp_path):
     assert execute(sw, tmp_path / "one", workers=0) == 0
     row = read_parquet(tmp_path / "one" / "results.parquet")[0]
     assert row["status"] == "ok"
-    from rig.sweep.report import rerun_command
-    import shlex
     argv = shlex.split(rerun_command(sw, sw.cases[0]))
     assert argv[:2] == ["press", "run"]
-    r = subprocess.run([sys.executable, "-m", "rig.cli", *argv[2:], "--runs-dir", str(tmp_path / "runs"),
+    r = subprocess.run([sys.executable, "-m", "rig.cli", *argv[1:], "--runs-dir", str(tmp_path / "runs"),
                         "--no-progress"], capture_output=True, text=True, cwd=REPO, timeout=600)
     assert r.returncode == 0, r.stderr
     s = json.loads((tmp_path / "runs" / f"one-{row['case']}" / "summary.json").read_text())
