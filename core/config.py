@@ -393,6 +393,11 @@ PROFILE_SCHEMA = Check(
             ),
             "revision": Map(
                 fields={
+                    # paper: the 100-candidate, acceleration-only revision of
+                    # the paper's Figs. 9-10; optimal: the smallest change of
+                    # the window's non-dwell points inside the acceleration
+                    # AND jerk box (planner/criterion.py revise_optimal)
+                    "method": Str(choices=("optimal", "paper"), optional=True, default="optimal"),
                     "candidates": Int(lo=2, hi=100000),
                     "max_passes": Int(lo=1, hi=1000),
                 }

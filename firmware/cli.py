@@ -24,6 +24,9 @@ def register(sub) -> None:
     p.add_argument("--image", default=DEFAULT_IMAGE, help="table image from `press plan` (default: %(default)s)")
     p.add_argument("--machine", default=None,
                    help="machine file the image must fit (encoder, lead, soft limits); a mismatch is a bad image")
+    p.add_argument("--rpm", type=float, default=None,
+                   help="the press's crank speed, r/min (the run configuration: `press run` passes the plant's); "
+                        "an image planned for another speed is a bad image")
     p.add_argument("--dbc", default=None, help="DBC file (default: config/press.dbc)")
     p.add_argument("--out", default="runs/firmware", help="telemetry and summary directory (default: %(default)s)")
     p.add_argument("--lockstep", action="store_true",
@@ -50,10 +53,11 @@ def register(sub) -> None:
     g.set_defaults(func=cmd_golden)
 
 
-def load_image(path: str, machine=None):
+def load_image(path: str, machine=None, rpm: float | None = None):
     """(image, error message): a bad image is not fatal -- the node runs in
     INIT with BadImage and refuses to arm.  With a machine (a loaded
-    machine file) an image planned for another machine is bad too."""
+    machine file) an image planned for another machine is bad too, and with
+    the press's crank speed (``rpm``) one planned for another speed."""
     from .table_image import ImageError, TableImage
     try:
         img = TableImage.load(path)
@@ -63,6 +67,10 @@ def load_image(path: str, machine=None):
         bad = img.machine_mismatches(machine)
         if bad:
             return None, f"{path}: planned for another machine: " + "; ".join(bad)
+    if rpm is not None:
+        bad_speed = img.speed_mismatch(rpm)
+        if bad_speed:
+            return None, f"{path}: {bad_speed}"
     return img, None
 
 
@@ -80,7 +88,10 @@ def cmd_firmware(args) -> int:
     if args.machine:
         from core.config import load_machine
         machine = load_machine(args.machine)
-    image, err = load_image(args.image, machine)
+    if args.rpm is not None and not 1.0 <= args.rpm <= 120.0:
+        from core.schema import ConfigError
+        raise ConfigError("--rpm", "", f"{args.rpm:g} is out of range (allowed 1 .. 120 r/min)")
+    image, err = load_image(args.image, machine, args.rpm)
     if err:
         print(f"press firmware: table image rejected, staying in INIT: {err}", file=sys.stderr)
     else:

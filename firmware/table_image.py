@@ -12,7 +12,7 @@ verifies it and refuses to arm on a bad one.  Layout, all little endian:
     16      4     mm_per_count_nm: linear-encoder resolution, nanometres per count
     20      4     units_per_motor_rev: servo command units per motor revolution
     24      4     lead_nm: ballscrew lead, nanometres per motor revolution
-    28      4     crank_speed_mrpm: planned crank speed, 1/1000 r/min
+    28      4     crank_speed_mrpm: the crank speed the plan was made and checked for, 1/1000 r/min
     32      4     slider_min_cu: slider soft limit, servo command units (int32)
     36      4     slider_max_cu
     40      4     dwell_start_k, crank count of the first dwell entry
@@ -46,7 +46,12 @@ revolution, index offset, linear-encoder resolution, servo units per
 revolution, ballscrew lead and the slider soft limits of the header must be
 the machine file's.  An image planned for another machine has a valid CRC
 but would command the slider by the wrong map; the firmware refuses it like
-a corrupt one (BadImage, stays in INIT).
+a corrupt one (BadImage, stays in INIT).  ``speed_mismatch(image, rpm)``
+does the same for the crank speed: the press's speed reaches the firmware
+as run configuration (``press firmware --rpm``, which ``press run`` and
+``press rehearse`` pass with the plant's ``--rpm``), and an image planned at
+another speed is refused the same way.  (The measured pulse period cannot
+do this job at arming: the crank may be standing or accelerating then.)
 """
 
 from __future__ import annotations
@@ -182,6 +187,18 @@ class TableImage:
                 (self.slider_max_cu, int(math.floor(sc.slider_max_mm * units_per_mm))),
         }
         return [f"{k}: image {a}, machine {b}" for k, (a, b) in want.items() if a != b]
+
+    def speed_mismatch(self, rpm: float) -> str | None:
+        """Why an image cannot run at crank speed ``rpm`` (None: it can).  The
+        header's crank_speed_mrpm is the speed the plan was checked at: its
+        velocities, accelerations, jerks and torques scale with the speed
+        (jerk with its cube), so an image is valid at that speed only (to the
+        1/1000 r/min of the header)."""
+        want = int(round(float(rpm) * 1000))
+        if want != self.crank_speed_mrpm:
+            return (f"planned for {self.crank_speed_mrpm / 1000:g} r/min, the press runs at {rpm:g} r/min "
+                    "(re-plan: press plan --rpm)")
+        return None
 
     @property
     def units_per_mm(self) -> float:

@@ -20,6 +20,8 @@ def register(sub) -> None:
     p.add_argument("--machine", default=str(DEFAULT_MACHINE), help="machine YAML (default: %(default)s)")
     p.add_argument("--out", default="out/plan", help="output directory (default: %(default)s)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument("--rpm", type=float, default=None,
+                   help="crank speed to plan for, r/min (default: the profile's crank_speed_rpm)")
     p.set_defaults(func=run)
 
 
@@ -28,15 +30,29 @@ def image_path(out: Path, profile_name: str) -> Path:
 
 
 def run(args: argparse.Namespace) -> int:
+    from core.schema import ConfigError
+
     from .criterion import RevisionError
-    from .plan import plan_files
+    from .plan import infeasible_message, plan_files
     from .report import text_report, write_plots, write_summary
 
     out = Path(args.out)
+    if args.rpm is not None and not 1.0 <= args.rpm <= 120.0:
+        raise ConfigError("--rpm", "", f"{args.rpm:g} is out of range (allowed 1 .. 120 r/min)")
     try:
-        p = plan_files(args.machine, args.profile)
+        p = plan_files(args.machine, args.profile, rpm=args.rpm)
     except RevisionError as exc:
         print(f"press plan: {args.profile}: {exc}", file=sys.stderr)
+        return 1
+    if not p.feasible:
+        # every check printed, the image not written: the firmware must never get it
+        print(text_report(p))
+        out.mkdir(parents=True, exist_ok=True)
+        plots = [] if args.no_plots else write_plots(p, out)
+        write_summary(p, out / "summary.json", {"image": None, "plots": [str(x) for x in plots],
+                                                  "profile_file": str(args.profile),
+                                                  "machine_file": str(args.machine)})
+        print(f"press plan: {args.profile}: {infeasible_message(p)}", file=sys.stderr)
         return 1
     out.mkdir(parents=True, exist_ok=True)
     img = p.image(args.profile, args.machine)

@@ -34,9 +34,11 @@ from .servo import timing
 class RevisionError(RuntimeError):
     """Some discretised points cannot be brought inside the criterion box."""
 
-    def __init__(self, message: str, points: list[int]):
+    def __init__(self, message: str, points: list[int], partial=None):
         super().__init__(message)
         self.points = points
+        #: (s, revisions, passes) of the revision as far as it got, or None
+        self.partial = partial
 
 
 @dataclass(frozen=True)
@@ -151,7 +153,7 @@ def revise(
         raise RevisionError(
             f"criterion box: after {max_passes} revision passes points remain outside the box "
             f"(a_max = {a_max:g} rad/s^2, j_max = {j_max:g} rad/s^3): {detail}",
-            pts,
+            pts, (s, _revisions(original, s, last_pass, feasible_at, angles_deg), max_passes),
         )
     return s, _revisions(original, s, last_pass, feasible_at, angles_deg), max_passes
 
@@ -194,3 +196,106 @@ def _pick_point(worst: int, protected: np.ndarray, moved: set[int], n: int) -> i
             if not protected[i] and i not in moved:
                 return i
     return None
+
+
+# -- the jerk-aware optimal revision ---------------------------------------------
+
+def revise_optimal(
+    s: np.ndarray,
+    protected: np.ndarray,
+    movable: np.ndarray,
+    dt: float,
+    lead_mm: float,
+    a_max: float,
+    j_max: float,
+    angles_deg: np.ndarray,
+    margin: float = 0.995,
+    outside_weight: float = 0.02,
+) -> tuple[np.ndarray, list[Revision], int]:
+    """The smallest change of the movable slider points that puts every point
+    inside the criterion box (acceleration AND jerk), as one linear program.
+
+    Variables: x = the slider positions of every point not ``protected`` (the
+    dwell points stay exactly where they are); a change of a ``movable``
+    point (the working window's) costs 1 per mm, of any other point
+    ``outside_weight`` per mm: outside the window the punch path is free
+    (§3) and the return motion is only "near uniform", so the program bends
+    the return first and the window's punch path as little as it can.  At
+    20 r/min and below the shipped profile needs no change; at 30 r/min the
+    dwell's own acceleration (~1000 rad/s^2, fixed) can only be reached at the
+    jerk limit by ramping from outside the window.  a_i and j_i of
+    ``servo.timing`` are linear in s, so the box |a_i| <= margin a_max,
+    |j_i| <= margin j_max of every point whose stencil (a: i-1..i+1, j:
+    i-2..i+1) touches a variable is a set of linear inequalities.  Objective:
+    the L1 deviation sum |x - x0| (auxiliary t >= |x - x0|), solved by
+    scipy.optimize.linprog (HiGHS, deterministic); L1 moves few points, as
+    the paper's revision does.  A point whose stencil touches no variable and
+    violates, or an infeasible program, raises RevisionError naming the points.
+    ``margin`` keeps the solution strictly inside the box (round-off).
+    Returns (s revised, one Revision per moved point (pass 1), 1), or
+    (s, [], 0) when nothing violates."""
+    from scipy.optimize import linprog
+
+    s0 = np.array(s, float)
+    n = len(s0)
+    box = criterion_box(s0, dt, lead_mm, a_max, j_max)
+    if len(box.violators) == 0:
+        return s0, [], 0
+    k = 2.0 * np.pi / lead_mm
+    var = np.flatnonzero(~protected)
+    col = {int(i): c for c, i in enumerate(var)}
+    nv = len(var)
+    # rows: a_i = k/dt^2 (s_{i+1} - 2 s_i + s_{i-1});
+    #       j_i = k/dt^3 (s_{i+1} - 3 s_i + 3 s_{i-1} - s_{i-2})
+    stencils = (((1, 1.0), (0, -2.0), (-1, 1.0)), k / dt**2, margin * a_max), \
+               (((1, 1.0), (0, -3.0), (-1, 3.0), (-2, -1.0)), k / dt**3, margin * j_max)
+    A, b = [], []
+    touched = np.zeros(n, bool)
+    for taps, scale, lim in stencils:
+        for i in range(n):
+            row = np.zeros(nv)
+            const = 0.0
+            hit = False
+            for d, w in taps:
+                m = (i + d) % n
+                if m in col:
+                    row[col[m]] += w * scale
+                    hit = True
+                else:
+                    const += w * scale * s0[m]
+            if not hit:
+                continue
+            touched[i] = True
+            A.append(row)
+            b.append(lim - const)        #  a_i <= lim
+            A.append(-row)
+            b.append(lim + const)        # -a_i <= lim
+    fixed_bad = [int(i) for i in box.violators if not touched[i]]
+    if fixed_bad:
+        pts = [i + 1 for i in fixed_bad]
+        raise RevisionError(
+            f"criterion box: points {pts} ({', '.join(f'{angles_deg[i]:.2f}' for i in fixed_bad[:8])} deg) "
+            "violate and depend only on dwell points, which no revision moves", pts)
+    # [x, t]: minimise sum t, t >= x - x0, t >= x0 - x
+    A = np.array(A)
+    I = np.eye(nv)
+    A_ub = np.block([[A, np.zeros((len(A), nv))], [I, -I], [-I, -I]])
+    x0 = s0[var]
+    b_ub = np.concatenate([np.array(b), x0, -x0])
+    c = np.concatenate([np.zeros(nv), np.where(movable[var], 1.0, outside_weight)])
+    res = linprog(c, A_ub=A_ub, b_ub=b_ub, bounds=[(None, None)] * (2 * nv), method="highs")
+    if res.status != 0:
+        pts = [int(i) + 1 for i in box.violators]
+        detail = ", ".join(
+            f"{i + 1} ({angles_deg[i]:.2f} deg: a = {box.accel[i]:.0f} rad/s^2, j = {box.jerk[i]:.0f} rad/s^3)"
+            for i in box.violators[:8])
+        raise RevisionError(
+            f"criterion box: no revision of the {nv} non-dwell slider points brings every point inside "
+            f"the box (a_max = {a_max:g} rad/s^2, j_max = {j_max:g} rad/s^3; linprog: {res.message}): {detail}",
+            pts)
+    out = s0.copy()
+    out[var] = res.x[:nv]
+    moved = [int(i) for i in var if abs(out[i] - s0[i]) > 1e-9]
+    revs = [Revision(i + 1, i, float(angles_deg[i]), float(s0[i]), float(out[i]),
+                     (float(out[(i - 1) % n]), float(out[(i + 1) % n])), True, 1) for i in moved]
+    return out, revs, 1

@@ -10,8 +10,14 @@ Steps, in the order ``plan`` runs them:
      points 3 and 6 is unchanged (Fig. 6).
   4. Discretise at the profile's grid (251 points); velocity, acceleration
      and jerk of the servo in time at the crank speed.
-  5. Criterion box (Fig. 8) and revision (Figs. 9-11) of the violators.
+  5. Criterion box (Fig. 8) and revision of the violators: the paper's
+     100-candidate method (Figs. 9-11, ``revision.method: paper``) or the
+     jerk-aware optimal revision (``optimal``, the default).
   6. Kineto-static servo torque (Fig. 7) with the profile's forming load.
+  6b. The machine checks (``Plan.checks``): slider soft limits, servo speed,
+     acceleration, jerk and torque, each with its margin; ``require_feasible``
+     raises PlanInfeasible naming the points, angles and limit of every
+     failing one (``press plan`` and ``press run`` exit 1 on it).
   7. Per crank pulse (10,000 per revolution): the slider by a periodic C2
      cubic through the revised points, the reference punch position r(k) by
      forward kinematics of it (so reference and feed-forward agree), the
@@ -33,10 +39,14 @@ from firmware.table_image import TableImage
 from plant.mechanism import Mechanism, nominal_mechanism
 from core.config import file_sha256
 
-from .criterion import BoxResult, Revision, criterion_box, revise
+from .criterion import BoxResult, Revision, RevisionError, criterion_box, revise, revise_optimal
 from .punch import PunchPath
 from .servo import RAD, SliderTrajectory, timing
 from .torque import forming_force_n, servo_torque
+
+
+class PlanInfeasible(RevisionError):
+    """The plan asks for more than the machine can do (a failing check)."""
 
 
 def counts_from_mm(y_mm, zero_mm: float, mm_per_count: float) -> np.ndarray:
@@ -72,6 +82,12 @@ class Plan:
     dy_ds_pulse: np.ndarray
     figures: dict = field(default_factory=dict)
     planning_time_s: float = 0.0
+    rpm: float = 0.0               # the crank speed planned for (profile's or the run's override)
+    checks: list = field(default_factory=list)
+
+    @property
+    def feasible(self) -> bool:
+        return all(c["ok"] for c in self.checks)
 
     # -- per-pulse tables in crank-count order -------------------------
     def _by_count(self, arr: np.ndarray) -> np.ndarray:
@@ -112,7 +128,7 @@ class Plan:
             mm_per_count_nm=int(round(m.linear_encoder.mm_per_count * 1e6)),
             units_per_motor_rev=m.servo_command.units_per_motor_rev,
             lead_nm=int(round(m.ballscrew.lead_mm * 1e6)),
-            crank_speed_mrpm=int(round(self.profile.crank_speed_rpm * 1000)),
+            crank_speed_mrpm=int(round(self.rpm * 1000)),
             slider_min_cu=int(math.ceil(m.servo_command.slider_min_mm * units_per_mm)),
             slider_max_cu=int(math.floor(m.servo_command.slider_max_mm * units_per_mm)),
             dwell_start_k=int(self.count_of_pulse(pulse(d0))),
@@ -127,11 +143,12 @@ class Plan:
         )
 
 
-def plan(machine, profile, mech: Mechanism | None = None) -> Plan:
+def plan(machine, profile, mech: Mechanism | None = None, rpm: float | None = None) -> Plan:
+    """Plan ``profile`` at ``rpm`` (default: the profile's crank_speed_rpm)."""
     t0 = time.perf_counter()
     mech = mech or nominal_mechanism(machine)
     lead = machine.ballscrew.lead_mm
-    rpm = profile.crank_speed_rpm
+    rpm = float(profile.crank_speed_rpm if rpm is None else rpm)
     deg_per_s = 6.0 * rpm
 
     # 1-2. Punch path, servo by IK everywhere and optimised.
@@ -154,10 +171,24 @@ def plan(machine, profile, mech: Mechanism | None = None) -> Plan:
         protected |= (grid >= d0 - 1e-9) & (grid <= d1 + 1e-9)
     lim = profile.servo_limits
     box_before = criterion_box(s_opt, dt, lead, lim.max_accel_rad_s2, lim.max_jerk_rad_s3)
-    s_rev, revisions, passes = revise(
-        s_opt, protected, dt, lead, lim.max_accel_rad_s2, lim.max_jerk_rad_s3,
-        profile.revision.candidates, profile.revision.max_passes, grid,
-    )
+    revision_error = None
+    if profile.revision.method == "paper":
+        try:
+            s_rev, revisions, passes = revise(
+                s_opt, protected, dt, lead, lim.max_accel_rad_s2, lim.max_jerk_rad_s3,
+                profile.revision.candidates, profile.revision.max_passes, grid,
+            )
+        except RevisionError as exc:
+            if exc.partial is None:
+                raise
+            # the passes ran out: the plan is built on what they reached, and
+            # its acceleration/jerk checks fail (require_feasible names them)
+            s_rev, revisions, passes = exc.partial
+            revision_error = str(exc)
+    else:
+        in_window = (grid >= w[0] - 1e-9) & (grid <= w[1] + 1e-9)
+        s_rev, revisions, passes = revise_optimal(
+            s_opt, protected, in_window, dt, lead, lim.max_accel_rad_s2, lim.max_jerk_rad_s3, grid)
     box_after = criterion_box(s_rev, dt, lead, lim.max_accel_rad_s2, lim.max_jerk_rad_s3)
 
     # 6. Torque at the grid (before and after revision).
@@ -187,17 +218,87 @@ def plan(machine, profile, mech: Mechanism | None = None) -> Plan:
         y_plan=y_plan, s_ik=s_ik, s_opt=s_opt, s_rev=s_rev, protected=protected, box_before=box_before,
         box_after=box_after, revisions=revisions, passes=passes, torque_nm=torque_after,
         torque_before_nm=torque_before, pulse_deg=pulse_deg, s_pulse=s_pulse, y_ref_pulse=y_ref,
-        dy_ds_pulse=dy_ds,
+        dy_ds_pulse=dy_ds, rpm=rpm,
     )
     out.figures = _figures(out, spline)
+    out.checks = _checks(out, spline)
+    out.figures["checks"] = out.checks
+    out.figures["feasible"] = out.feasible
+    out.figures["revision_error"] = revision_error
     out.planning_time_s = time.perf_counter() - t0
     return out
+
+
+def _where(idx, angles, limit: int = 8) -> list[dict]:
+    """Points (1-based) and angles of the indices, at most ``limit`` of them."""
+    return [{"point": int(i) + 1, "angle_deg": round(float(angles[i]), 3)} for i in list(idx)[:limit]]
+
+
+def _check(name: str, value: float, limit: float, unit: str, where: list, lower: bool = False) -> dict:
+    """One check: value against an upper limit (or a lower one), margin in
+    the limit's unit (positive: inside) and in percent of the limit."""
+    margin = (value - limit) if lower else (limit - value)
+    return {"check": name, "value": float(value), "limit": float(limit), "unit": unit, "ok": bool(margin >= 0),
+            "margin": float(margin), "margin_pct": float(margin / abs(limit) * 100.0) if limit else 0.0,
+            "where": where}
+
+
+def _checks(p: Plan, spline: CubicSpline) -> list[dict]:
+    """What the machine can do, every check with its margin (module step 6b).
+    Slider and speed per crank pulse (what the table commands), acceleration,
+    jerk and torque on the grid (the criterion box's points)."""
+    m, lim = p.machine, p.profile.servo_limits
+    sc, lead = m.servo_command, m.ballscrew.lead_mm
+    deg_per_s = 6.0 * p.rpm
+    out = []
+    s = p.s_pulse
+    pulse_pts = lambda mask: [{"pulse": int(i), "angle_deg": round(float(p.pulse_deg[i]), 3)}  # noqa: E731
+                              for i in np.flatnonzero(mask)[:: max(1, int(mask.sum()) // 6)][:8]]
+    out.append(_check("slider above soft limit slider_min_mm", float(s.min()), sc.slider_min_mm, "mm",
+                      pulse_pts(s < sc.slider_min_mm), lower=True))
+    out.append(_check("slider below soft limit slider_max_mm", float(s.max()), sc.slider_max_mm, "mm",
+                      pulse_pts(s > sc.slider_max_mm)))
+    rpm_servo = np.abs(spline(p.pulse_deg, 1) * deg_per_s) / lead * 60.0
+    vmax = min(lim.max_speed_rpm, m.servo.max_speed_rpm)
+    out.append(_check("servo speed", float(rpm_servo.max()), vmax, "r/min", pulse_pts(rpm_servo > vmax)))
+    box = p.box_after
+    a, j = np.abs(box.accel), np.abs(box.jerk)
+    out.append(_check("servo acceleration (criterion box)", float(a.max()), lim.max_accel_rad_s2, "rad/s^2",
+                      _where(np.flatnonzero(box.accel_violators), p.grid_deg)))
+    out.append(_check("servo jerk (criterion box)", float(j.max()), lim.max_jerk_rad_s3, "rad/s^3",
+                      _where(np.flatnonzero(box.jerk_violators), p.grid_deg)))
+    tq = np.abs(p.torque_nm)
+    tmax = m.servo.max_torque_nm
+    out.append(_check("servo torque (kineto-static)", float(tq.max()), tmax, "N*m",
+                      _where(np.flatnonzero(tq > tmax), p.grid_deg)))
+    return out
+
+
+def infeasible_message(p: Plan) -> str:
+    bad = [c for c in p.checks if not c["ok"]]
+    parts = []
+    for c in bad:
+        where = ", ".join(
+            (f"point {w['point']}" if "point" in w else f"pulse {w['pulse']}") + f" ({w['angle_deg']:.2f} deg)"
+            for w in c["where"])
+        parts.append(f"{c['check']}: {c['value']:.4g} {c['unit']} against the limit {c['limit']:g} "
+                     f"{c['unit']}" + (f" at {where}" if where else ""))
+    return (f"the plan at {p.rpm:g} r/min asks for more than the machine can do: " + "; ".join(parts))
+
+
+def require_feasible(p: Plan) -> Plan:
+    """The plan, or PlanInfeasible naming every failing check."""
+    if not p.feasible:
+        bad = [c for c in p.checks if not c["ok"]]
+        pts = sorted({w["point"] for c in bad for w in c["where"] if "point" in w})
+        raise PlanInfeasible(infeasible_message(p), pts)
+    return p
 
 
 def _figures(p: Plan, spline: CubicSpline) -> dict:
     m, prof = p.machine, p.profile
     lead = m.ballscrew.lead_mm
-    deg_per_s = 6.0 * prof.crank_speed_rpm
+    deg_per_s = 6.0 * p.rpm
     v_pulse = spline(p.pulse_deg, 1) * deg_per_s            # mm/s of slider
     omega, alpha, jerk = timing(p.s_rev, p.dt, lead)
     rated = m.servo.rated_torque_nm
@@ -242,12 +343,14 @@ def _figures(p: Plan, spline: CubicSpline) -> dict:
             for r in p.revisions
         ],
         "return_velocity_mm_per_deg": float(p.slider.blend.vc),
+        "crank_speed_rpm": p.rpm,
+        "revision_method": prof.revision.method,
     }
 
 
-def plan_files(machine_path: str | Path, profile_path: str | Path):
+def plan_files(machine_path: str | Path, profile_path: str | Path, rpm: float | None = None):
     from core.config import load_machine, load_profile
 
     machine = load_machine(machine_path)
     profile = load_profile(profile_path)
-    return plan(machine, profile)
+    return plan(machine, profile, rpm=rpm)

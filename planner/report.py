@@ -17,7 +17,9 @@ def text_report(p: Plan) -> str:
     lim = prof.servo_limits
     lines = [
         f"profile {prof.name}: {prof.description}",
-        f"crank {prof.crank_speed_rpm:g} r/min, {prof.segments} segments ({360 / prof.segments:g} deg, "
+        f"crank {p.rpm:g} r/min" + ("" if p.rpm == prof.crank_speed_rpm else
+                                    f" (the profile's {prof.crank_speed_rpm:g} overridden)")
+        + f", {prof.segments} segments ({360 / prof.segments:g} deg, "
         f"{p.dt * 1e3:.1f} ms apart), window {prof.window_deg.start:g}..{prof.window_deg.end:g} deg",
         "",
         "via points            angle deg   punch mm   velocity mm/s",
@@ -55,7 +57,17 @@ def text_report(p: Plan) -> str:
             f"  revised point {r.point} ({r.angle_deg:.2f} deg): {r.before_mm:.3f} -> {r.after_mm:.3f} mm "
             f"(between {r.neighbours_mm[0]:.3f} and {r.neighbours_mm[1]:.3f}; pass {r.pass_no})"
         )
-    lines.append(f"criterion box after revision:  {len(f['violators_after'])} violators ({p.passes} passes)")
+    lines.append(f"criterion box after revision:  {len(f['violators_after'])} violators ({p.passes} passes, "
+                 f"method {prof.revision.method})")
+    lines += ["", "machine checks                              value        limit       margin"]
+    for c in p.checks:
+        where = ""
+        if c["where"]:
+            where = "  at " + ", ".join(
+                (f"point {w['point']}" if "point" in w else f"pulse {w['pulse']}") + f" ({w['angle_deg']:.2f} deg)"
+                for w in c["where"])
+        lines.append(f"  {'pass' if c['ok'] else 'FAIL'} {c['check']:<36} {c['value']:10.4g} {c['limit']:10.4g} "
+                     f"{c['margin']:+10.4g} {c['unit']} ({c['margin_pct']:+.1f} %){where}")
     lines.append(f"planning time {p.planning_time_s * 1e3:.0f} ms")
     return "\n".join(lines)
 

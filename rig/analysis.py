@@ -188,9 +188,10 @@ def _busload(machine, plan) -> dict | None:
         from bus.busload import analyse_database
         from bus.dbc import load_database
 
-        a = analyse_database(load_database(), bitrate=1_000_000, crank_speed_rpm=plan.profile.crank_speed_rpm,
+        a = analyse_database(load_database(), bitrate=1_000_000, crank_speed_rpm=plan.rpm,
                              pulses_per_rev=machine.crank_encoder.pulses_per_rev)
-        return {"utilisation": float(a.utilisation), "bitrate": 1_000_000, "loop_ok": bool(a.loop_ok)}
+        return {"utilisation": float(a.utilisation), "bitrate": 1_000_000, "loop_ok": bool(a.loop_ok),
+                "crank_speed_rpm": plan.rpm}
     except Exception as exc:
         return {"error": f"{type(exc).__name__}: {exc}"}
 

@@ -89,6 +89,10 @@ class BenchSpec:
     hook: Callable[["Bench"], None] | None = None    # called after every pass
     # the amplifier's ALM output in the safety chain (clutch_brake.stop_on_amplifier_alarm)
     amplifier_alarm_stops_crank: bool = True
+    # the motion profile and the crank speed (None: the default profile at its own speed);
+    # the plant runs at the speed the image is planned for
+    profile: Any = None
+    rpm: float | None = None
 
 
 @dataclass
@@ -120,22 +124,24 @@ class Outcome:
         return bool(self.invariant.get("ok"))
 
 
-@functools.lru_cache(maxsize=4)
-def _setup(machine_path: str, profile_path: str):
-    from planner.plan import plan_files
+@functools.lru_cache(maxsize=8)
+def _setup(machine_path: str, profile_path: str, rpm: float | None = None):
+    from planner.plan import plan_files, require_feasible
     from core.config import load_machine
     from plant.mechanism import as_built_mechanism
 
-    plan = plan_files(machine_path, profile_path)
+    plan = require_feasible(plan_files(machine_path, profile_path, rpm=rpm))
     image = plan.image(profile_path, machine_path)
     machine = load_machine(machine_path)
     return plan, image, machine, as_built_mechanism(machine)
 
 
-def setup(machine_path=None, profile_path=None):
-    """(plan, image, machine, as-built mechanism) of the default files (cached)."""
+def setup(machine_path=None, profile_path=None, rpm: float | None = None):
+    """(plan, image, machine, as-built mechanism) of the files (default: the
+    shipped ones) at ``rpm`` (default: the profile's speed), cached."""
     from core.config import DEFAULT_MACHINE, DEFAULT_PROFILE
-    return _setup(str(machine_path or DEFAULT_MACHINE), str(profile_path or DEFAULT_PROFILE))
+    return _setup(str(machine_path or DEFAULT_MACHINE), str(profile_path or DEFAULT_PROFILE),
+                  None if rpm is None else float(rpm))
 
 
 @functools.lru_cache(maxsize=1)
@@ -154,12 +160,12 @@ class Bench:
         from plant.press import PressPlant
 
         self.spec = spec
-        plan, image, machine, mech = setup()
+        plan, image, machine, mech = setup(None, spec.profile, spec.rpm)
         self.plan, self.image, self.machine, self.mech = plan, image, machine, mech
         db = _db()
         n = machine.crank_encoder.pulses_per_rev
         start_pulse = (spec.start_k + machine.crank_encoder.index_offset_pulses) % n
-        self.plant = PressPlant.from_machine(machine, start_pulse=start_pulse, seed=spec.noise_seed,
+        self.plant = PressPlant.from_machine(machine, start_pulse=start_pulse, seed=spec.noise_seed, rpm=plan.rpm,
                                              # as `press run` passes it (--slider-mm, 6 decimals)
                                              slider_mm=float(f"{float(plan.s_pulse[start_pulse]):.6f}"))
         if not spec.amplifier_alarm_stops_crank:

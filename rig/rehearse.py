@@ -218,6 +218,7 @@ class Rehearsal:
         self.results = [StepResult(s) for s in sc.steps]
         self.bus_args: list[str] = []
         self.plan = None
+        self.rpm = 0.0                   # the run's crank speed (scenario rpm or the profile's)
         self.image = None
         self.image_path: Path | None = None
         self.controller_file: Path | None = None
@@ -284,7 +285,7 @@ class Rehearsal:
 
     def _start_firmware(self) -> None:
         argv = press_argv("firmware", "--config", str(self.controller_file), "--image", str(self.image_path),
-                          "--out", str(self.run_dir / "firmware"),
+                          "--out", str(self.run_dir / "firmware"), "--rpm", f"{self.rpm:g}",
                           *(["--lockstep"] if self.mode == "lockstep" else []), *self.bus_args,
                           *self._inject_args("firmware"))
         self.nodes.start("firmware", argv)
@@ -297,7 +298,7 @@ class Rehearsal:
         argv = press_argv("plant", "--machine", str(sc.machine or DEFAULT_MACHINE), "--mode", self.mode,
                           "--seed", str(self.seed), "--slider-mm", f"{slider:.6f}", "--out",
                           str(self.run_dir / "plant"), "--deadline-ms", f"{self.opts.deadline_ms:g}", "--linger",
-                          *(["--rpm", f"{sc.rpm:g}"] if sc.rpm else []), *self.bus_args,
+                          "--rpm", f"{self.rpm:g}", *self.bus_args,
                           *self._inject_args("plant"))
         self.nodes.start("plant", argv)
 
@@ -503,7 +504,7 @@ class Rehearsal:
 
 def evaluate(sc: Scenario, rh: Rehearsal, ev: Evidence, analysis: dict) -> list[junit.Case]:
     cases = []
-    period_s = 60.0 / ((sc.rpm or rh.plan.profile.crank_speed_rpm) * rh.image.n)
+    period_s = 60.0 / (rh.rpm * rh.image.n)
     by_name = {r.step.name: r for r in rh.results}
     cycles = ev.dwell_cycles(rh.image)
     for e in sc.expect:
@@ -695,7 +696,9 @@ def rehearse(scenario: Scenario | str | Path, opts: Options, log=print) -> tuple
     for src in (profile, machine_path):
         shutil.copy2(src, cfg / Path(src).name)
     rh.controller_file = _write_controller(sc.controller or DEFAULT_CONTROLLER, cfg)
-    image_path, rh.plan = ensure_image(Path(profile), Path(machine_path), opts.image_dir, log)
+    from .run import run_rpm
+    rh.rpm = run_rpm(Path(profile), sc.rpm)
+    image_path, rh.plan = ensure_image(Path(profile), Path(machine_path), opts.image_dir, log, rpm=rh.rpm)
     shutil.copy2(image_path, run_dir / image_path.name)
     from firmware.table_image import TableImage
     rh.image_path = run_dir / image_path.name

@@ -89,16 +89,31 @@ class RunFailed(RuntimeError):
 
 # -- step 2: the table image ---------------------------------------------------
 
-def ensure_image(profile_path: Path, machine_path: Path, image_dir: Path, log=print) -> tuple[Path, object]:
-    """Path of an up-to-date image for the profile, planning it if needed; and the Plan
-    (always computed: the rig needs the slider's start position)."""
+def run_rpm(profile_path: Path, rpm: float | None) -> float:
+    """The run's one crank speed: ``--rpm`` if given, else the profile's."""
+    return float(rpm) if rpm else float(load_profile(profile_path).crank_speed_rpm)
+
+
+def image_name(profile_name: str, rpm: float, profile_rpm: float) -> str:
+    """``<profile>.img`` at the profile's own speed, ``<profile>@<rpm>rpm.img`` at another."""
+    return f"{profile_name}.img" if rpm == profile_rpm else f"{profile_name}@{rpm:g}rpm.img"
+
+
+def ensure_image(profile_path: Path, machine_path: Path, image_dir: Path, log=print,
+                 rpm: float | None = None) -> tuple[Path, object]:
+    """Path of an up-to-date image for the profile at the run's crank speed
+    (``rpm``, default the profile's), planning it if needed; and the Plan
+    (always computed: the rig needs the slider's start position).  A plan
+    the machine cannot run raises planner.plan.PlanInfeasible (or the
+    revision's RevisionError) with the planner's message."""
     from firmware.table_image import ImageError, TableImage
-    from planner.plan import plan
+    from planner.plan import plan, require_feasible
 
     machine = load_machine(machine_path)
     profile = load_profile(profile_path)
-    path = image_dir / f"{profile.name}.img"
-    p = plan(machine, profile)
+    rpm = float(profile.crank_speed_rpm if rpm is None else rpm)
+    path = image_dir / image_name(profile.name, rpm, profile.crank_speed_rpm)
+    p = require_feasible(plan(machine, profile, rpm=rpm))
     reason = None
     try:
         img = TableImage.load(path)
@@ -106,6 +121,8 @@ def ensure_image(profile_path: Path, machine_path: Path, image_dir: Path, log=pr
             reason = "profile changed"
         elif img.machine_sha256.hex() != file_sha256(machine_path):
             reason = "machine file changed"
+        elif img.crank_speed_mrpm != int(round(rpm * 1000)):
+            reason = f"planned for {img.crank_speed_mrpm / 1000:g} r/min, the run is at {rpm:g}"
     except ImageError as exc:
         reason = "missing" if not path.exists() else f"unreadable ({exc})"
     if reason:
@@ -212,12 +229,15 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
     run_dir = spec.runs_dir / _run_name(spec)
     if run_dir.exists() and any(run_dir.iterdir()):
         raise ConfigError("--name", "", f"run directory {run_dir} already exists and is not empty")
+    # 2 (first: a plan the machine cannot run stops here, before any directory or node)
+    rpm = run_rpm(Path(spec.profile), spec.rpm)
+    image, the_plan = ensure_image(Path(spec.profile), Path(spec.machine), spec.image_dir, log, rpm=rpm)
     run_dir.mkdir(parents=True, exist_ok=True)
     t_start = time.time()
     status = {"status": "running", "reason": None}
     summary: dict = {}
     seed = spec.seed if spec.seed is not None else int(load_machine(spec.machine).simulation.noise_seed)
-    log(f"run {run_dir} (seed {seed}, {spec.mode}, {spec.cycles:g} cycles)")
+    log(f"run {run_dir} (seed {seed}, {spec.mode}, {spec.cycles:g} cycles, {rpm:g} r/min)")
 
     # 1. configuration copies
     cfg_dir = run_dir / "config"
@@ -235,8 +255,7 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
             inject_argv[node_name] = ["--inject", str(dest)] + (
                 ["--inject-seed", str(spec.inject_seed)] if spec.inject_seed is not None else [])
 
-    # 2. image
-    image, the_plan = ensure_image(Path(spec.profile), Path(spec.machine), spec.image_dir, log)
+    # 2. image (planned above)
     shutil.copy2(image, run_dir / image.name)
     machine = the_plan.machine
     start_pulse = int(machine.simulation.start_crank_pulse)
@@ -266,7 +285,7 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
         # 4. firmware, then plant
         fw_argv = press_argv(
             "firmware", "--config", str(controller_file), "--image", str(run_dir / image.name),
-            "--machine", str(spec.machine),
+            "--machine", str(spec.machine), "--rpm", f"{rpm:g}",
             "--out", str(run_dir / "firmware"), "--auto-start",
             *(["--lockstep"] if spec.mode == "lockstep" else []), *bus_args, *spec.firmware_args,
             *inject_argv.get("firmware", []),
@@ -285,7 +304,7 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
             "plant", "--machine", str(spec.machine), "--mode", spec.mode, "--cycles", f"{spec.cycles:g}",
             "--seed", str(seed), "--slider-mm", f"{start_slider:.6f}", "--out", str(run_dir / "plant"),
             "--deadline-ms", f"{spec.deadline_ms:g}", "--linger",
-            *(["--rpm", f"{spec.rpm:g}"] if spec.rpm else []), *bus_args, *spec.plant_args,
+            "--rpm", f"{rpm:g}", *bus_args, *spec.plant_args,
             *inject_argv.get("plant", []),
         )
         plant = nodes.start("plant", plant_argv)
@@ -342,7 +361,8 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
             "mode": spec.mode,
             "controller_mode": spec.controller_mode,
             "cycles_requested": spec.cycles,
-            "rpm": spec.rpm,
+            "rpm": rpm,
+            "rpm_source": "--rpm" if spec.rpm else "profile",
             "bus": "hub" if not spec.bus_args else " ".join(spec.bus_args),
             "exit_codes": exit_codes,
             "wall_time_s": time.time() - t_start,
@@ -394,7 +414,8 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
                    help="lockstep (deterministic) or realtime (paced by the wall clock); default %(default)s")
     p.add_argument("--cycles", type=float, default=3.0, help="press cycles (crank revolutions, default 3)")
-    p.add_argument("--rpm", type=float, default=None, help="crank speed, r/min (default: the machine file's)")
+    p.add_argument("--rpm", type=float, default=None, help="crank speed, r/min (default: the profile's crank_speed_rpm; another "
+                   "speed re-plans the profile, or fails with the planner's message)")
     p.add_argument("--seed", type=int, default=None, help="plant noise seed (default: the machine file's)")
     p.add_argument("--runs-dir", default="runs", help="parent of the run directories (default: %(default)s)")
     p.add_argument("--name", default=None, help="run directory name (default: a timestamp)")
@@ -428,6 +449,8 @@ def node_bus_args(args) -> list[str]:
 
 def spec_from_args(args) -> RunSpec:
     bus_args = node_bus_args(args)
+    if args.rpm is not None and not 1.0 <= args.rpm <= 120.0:
+        raise ConfigError("--rpm", "", f"{args.rpm:g} is out of range (allowed 1 .. 120 r/min)")
     if not args.cycles > 0 or args.cycles > 1000:
         raise ConfigError("--cycles", "", f"{args.cycles} is out of range (allowed 0 .. 1000)")
     return RunSpec(
@@ -445,6 +468,12 @@ def _mirror_from_args(args) -> dict | None:
 
 
 def cmd_run(args) -> int:
+    from planner.criterion import RevisionError
+
     spec = spec_from_args(args)
-    _, summary = execute(spec, log=lambda s: print(s, file=sys.stderr, flush=True))
+    try:
+        _, summary = execute(spec, log=lambda s: print(s, file=sys.stderr, flush=True))
+    except RevisionError as exc:
+        print(f"press run: {spec.profile}: {exc}", file=sys.stderr)
+        return 1
     return 0 if summary.get("status") == "completed" else 1

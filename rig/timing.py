@@ -264,6 +264,8 @@ def run_timing(spec: TimingSpec, log=print) -> tuple[Path, dict]:
     doc = {"settings": settings, "conditions_start": conditions(), "speeds": []}
     log(f"press timing: {root} ({bus}; {spec.cycles:g} cycles per speed; gc {spec.gc}, timer slack "
         f"{spec.timer_slack_ns} ns, affinity {plan or 'none'}, load {doc['conditions_start']['loadavg']})")
+    from planner.criterion import RevisionError
+
     arrays: dict[float, dict[str, np.ndarray]] = {}
     for rpm in spec.rpms:
         period_us = 60e6 / (rpm * ppr)
@@ -274,7 +276,13 @@ def run_timing(spec: TimingSpec, log=print) -> tuple[Path, dict]:
                      firmware_args=_node_args(spec, "firmware", plan), plant_args=_node_args(spec, "plant", plan),
                      hub_args=hub_args, record=spec.record, hub_client=spec.client)
         log(f"--- {rpm:g} r/min (period {period_us:.1f} us), load {cond['loadavg']}")
-        run_dir, summ = execute(rs, log=lambda s: None)
+        try:
+            run_dir, summ = execute(rs, log=lambda s: None)
+        except RevisionError as exc:
+            # the profile cannot be planned at this speed (the run refuses it)
+            doc.setdefault("not_plannable", []).append({"rpm": rpm, "reason": str(exc)})
+            log(f"    not plannable at {rpm:g} r/min: {exc}")
+            continue
         arr, facts = tick_figures(run_dir, period_us)
         arrays[rpm] = arr
         entry = _speed_entry(rpm, period_us, run_dir, summ, arr, facts, spec, ppr, cond)

@@ -40,7 +40,7 @@ servo_limits:
   # than 50 ms (S-curve jerk time a_max / j_max).
   max_jerk_rad_s3: 40000.0
 
-revision:                        # paper §3, Figs. 9-10
+revision:                        # paper §3, Figs. 9-10; method optimal (default) or paper
   candidates: 100
   max_passes: 20
 

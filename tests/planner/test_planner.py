@@ -10,7 +10,7 @@ from scipy.interpolate import CubicSpline
 
 from firmware.table_image import FORMAT_VERSION, ImageError, TableImage
 from planner.criterion import RevisionError, criterion_box, revise
-from planner.plan import counts_from_mm, plan
+from planner.plan import counts_from_mm, plan, require_feasible
 from planner.punch import PunchPath
 from planner.servo import RAD, timing
 from planner.spline import CubicHermiteSpline, EndCondition
@@ -137,9 +137,10 @@ def test_tight_jerk_limit_names_the_points(machine, profile):
     raw = yaml.safe_load(open(DEFAULT_PROFILE))
     raw["servo_limits"]["max_jerk_rad_s3"] = 10000.0
     raw["revision"]["max_passes"] = 3
+    raw["revision"]["method"] = "paper"
     tight = load_profile(DEFAULT_PROFILE, data=raw)
     with pytest.raises(RevisionError) as exc:
-        plan(machine, tight)
+        require_feasible(plan(machine, tight))
     # The corners the clamped spline leaves at the dwell edges.
     assert {121, 131} & set(exc.value.points)
 
