@@ -42,6 +42,16 @@ pid:
   # |correction| bound (anti-windup acts here) and its rate limit per tick.
   output_limit_counts: 100
   rate_limit_counts_per_tick: 1.0
+  # The gains and the rate limit above are per tick at this crank speed (the
+  # paper's 20 r/min); at another speed firmware/config.py build_params
+  # scales ki and the rate limit with the tick period, kd with its inverse,
+  # so the loop means the same in time at every speed.
+  schedule: {reference_rpm: 20.0}
+  # Smooth engagement and output (firmware/isr.py step 3), in time units.
+  smoothing:
+    engage_bleed_counts_per_s: 200.0   # the open-loop offset at engagement is removed at this rate
+    fade_counts_per_s: 100.0           # the correction leaves after the window at this rate
+    correction_filter_ms: 1.5          # each of the two correction filter stages
 
 slider:
   # |u_p(k) - u_p(k-1)| bound per crank pulse: 1600 cu/tick is 2440 r/min of

@@ -80,7 +80,8 @@ def cmd_firmware(args) -> int:
     from .node import FirmwareNode
 
     cfg = load_controller(args.config)
-    params = build_params(cfg, source=args.config)
+    # the gain schedule and the smoothing rates at the press's speed (--rpm)
+    params = build_params(cfg, source=args.config, rpm=args.rpm)
     if args.auto_start:
         import dataclasses
         params = dataclasses.replace(params, auto_start=True)

@@ -68,6 +68,22 @@ CONTROLLER_SCHEMA = Map(fields={
             rule=_segments_rule),
         "output_limit_counts": Num(lo=0.0, hi=32767.0, unit="counts"),
         "rate_limit_counts_per_tick": Num(lo=0.0, hi=32767.0, unit="counts/tick"),
+        # Gain schedule over crank speed (build_params): the gains above are
+        # per tick at reference_rpm (the paper's 20 r/min); at another speed
+        # ki and the per-tick rate limits scale with the tick period
+        # (reference_rpm / rpm), kd with its inverse, kp stays.
+        "schedule": Map(optional=True, fields={
+            "reference_rpm": Num(lo=1.0, hi=120.0, unit="r/min"),
+        }),
+        # Smooth engagement and output (firmware/isr.py step 3), physical units:
+        "smoothing": Map(optional=True, fields={
+            "engage_bleed_counts_per_s": Num(lo=0.0, hi=1e6, unit="counts/s",
+                                             doc="the error found at engagement is removed at this rate"),
+            "fade_counts_per_s": Num(lo=0.0, hi=1e6, unit="counts/s",
+                                     doc="the correction leaves the window at this rate"),
+            "correction_filter_ms": Num(lo=0.0, hi=1000.0, unit="ms",
+                                        doc="time constant of each of the two correction filter stages"),
+        }),
     }), rule=_pid_rule),
     "slider": Map(fields={
         "rate_limit_cu_per_tick": Int(lo=1, hi=1 << 24, unit="cu/tick"),
@@ -120,22 +136,57 @@ def to_q(value: float, q: int, *, file: str = "", key: str = "", lo: int = -(1 <
     return raw
 
 
-def _gains(g: Any, frm: int, file: str, key: str) -> Gains:
+def _gains(g: Any, frm: int, file: str, key: str, tick: float = 1.0) -> Gains:
+    """One segment; ``tick`` = T / T_ref (the tick period against the
+    reference speed's): ki x tick, kd / tick (module ``schedule``)."""
     return Gains(
         from_count=frm,
         kp=to_q(g.kp, Q16, file=file, key=f"{key}.kp"),
-        ki=to_q(g.ki, Q16, file=file, key=f"{key}.ki"),
-        kd=to_q(g.kd, Q16, file=file, key=f"{key}.kd"),
+        ki=to_q(g.ki * tick, Q16, file=file, key=f"{key}.ki"),
+        kd=to_q(g.kd / tick, Q16, file=file, key=f"{key}.kd"),
         eps=int(g.epsilon_counts),
     )
 
 
-def build_params(cfg: Section, *, source: str | None = None) -> ControllerParams:
-    """Convert a validated controller Section into integer parameters."""
+def build_params(cfg: Section, *, source: str | None = None, rpm: float | None = None) -> ControllerParams:
+    """Convert a validated controller Section into integer parameters for a
+    press at crank speed ``rpm`` (None: the schedule's reference speed).
+
+    Schedule (``pid.schedule``): the gains are per tick at reference_rpm and
+    a tick is one crank pulse, T = 60 / (rpm n).  The loop means the same in
+    time at every speed when Kp (on the increment of e) stays, Ki (the
+    error added per tick) scales with T and Kd (on the second difference)
+    with 1/T: tick = T / T_ref = reference_rpm / rpm.  The per-tick rate
+    limit of the output scales with T too.  Smoothing (``pid.smoothing``):
+    rates in counts/s become Q16 counts (or PID units) per tick at this
+    speed; the filter's time constant becomes a = 1 - exp(-T / tau), Q16.
+    Without the two sections the values are exactly the configured per-tick
+    ones (the golden trace's controller)."""
     file = source or str(DEFAULT_CONTROLLER)
     pid, sup, node = cfg.pid, cfg.supervisor, cfg.node
     shift = pid.output_shift
+    sched = pid.get("schedule") if hasattr(pid, "get") else getattr(pid, "schedule", None)
+    ref_rpm = sched.reference_rpm if sched else None
+    run_rpm = float(rpm) if (rpm and sched) else (ref_rpm or 0.0)
+    tick = (ref_rpm / run_rpm) if sched else 1.0
+    sm = pid.get("smoothing") if hasattr(pid, "get") else getattr(pid, "smoothing", None)
+    t_s = 60.0 / (run_rpm * 10000) if run_rpm else 0.0   # crank pulse period (10,000 pulses/rev)
+    bleed = fade = filt = 0
+    if sm:
+        if not run_rpm:
+            raise ConfigError(file, "pid.smoothing", "needs pid.schedule.reference_rpm (the rates are per second)")
+        bleed = to_q(sm.engage_bleed_counts_per_s * t_s, Q16, file=file, key="pid.smoothing.engage_bleed_counts_per_s",
+                     lo=0)
+        fade = to_q(sm.fade_counts_per_s * t_s * (1 << shift), Q16, file=file, key="pid.smoothing.fade_counts_per_s",
+                    lo=0)
+        if sm.correction_filter_ms > 0:
+            filt = max(1, to_q(1.0 - math.exp(-t_s / (sm.correction_filter_ms * 1e-3)), Q16, file=file,
+                               key="pid.smoothing.correction_filter_ms", lo=0))
     return ControllerParams(
+        engage_bleed=bleed,
+        fade_limit=fade,
+        corr_filter=filt,
+        rpm=run_rpm,
         mode=MODES[cfg.mode],
         auto_start=cfg.auto_start,
         armed_hold=cfg.armed_output == "hold",
@@ -143,10 +194,10 @@ def build_params(cfg: Section, *, source: str | None = None) -> ControllerParams
         safe_retract=cfg.safe_state == "retract",
         output_shift=shift,
         pid_always=pid.active == "always",
-        fixed=_gains(pid.fixed, 0, file, "pid.fixed"),
-        segments=tuple(_gains(s, s.from_count, file, f"pid.segments[{i}]") for i, s in enumerate(pid.segments)),
+        fixed=_gains(pid.fixed, 0, file, "pid.fixed", tick),
+        segments=tuple(_gains(s, s.from_count, file, f"pid.segments[{i}]", tick) for i, s in enumerate(pid.segments)),
         u_limit=to_q(pid.output_limit_counts * (1 << shift), Q16, file=file, key="pid.output_limit_counts", lo=0),
-        du_limit=to_q(pid.rate_limit_counts_per_tick * (1 << shift), Q16, file=file,
+        du_limit=to_q(pid.rate_limit_counts_per_tick * tick * (1 << shift), Q16, file=file,
                       key="pid.rate_limit_counts_per_tick", lo=0),
         slider_rate_cu=cfg.slider.rate_limit_cu_per_tick,
         timeout_pulses=sup.sensor_timeout.pulses,
@@ -177,6 +228,6 @@ def check_against_image(params: ControllerParams, n: int) -> None:
                               f"for an image of {n} pulses per revolution)")
 
 
-def load_params(path: str | Path = DEFAULT_CONTROLLER) -> ControllerParams:
-    """Load, validate and convert a controller file in one step."""
-    return build_params(load_controller(path), source=str(path))
+def load_params(path: str | Path = DEFAULT_CONTROLLER, rpm: float | None = None) -> ControllerParams:
+    """Load, validate and convert a controller file in one step (for a press at ``rpm``)."""
+    return build_params(load_controller(path), source=str(path), rpm=rpm)

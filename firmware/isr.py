@@ -20,6 +20,19 @@ returns the ServoCommand payload that answers it.  Steps, in code order:
    output fades to 0 at its rate limit.  The output u (Q16 PID units,
    2**-S counts of punch correction) becomes slider command units with
    g(k) = ∂s/∂y: corr = u·g / 2**(32+S), one rounded 64-bit product.
+   Smoothing (each off when its parameter is 0, params.py):
+   - engagement from the open-loop offset: at engagement the error found
+     there, e0, becomes an offset ``off`` (Q16 counts) that moves to 0 by
+     ``engage_bleed`` per tick; the PID acts on e - round(off), so it starts
+     on zero error and the open-loop offset is removed at a bounded rate
+     instead of at the output's rate limit (the old engagement stepped the
+     slider by up to 1 count x g, ~870 cu, per tick);
+   - the fade outside the loop runs at ``fade_limit`` (pid.py);
+   - the correction passes two first-order stages, c += (x - c)·a >> 16
+     (a = ``corr_filter``, Q16; states cf1, cf2 in Q8 cu, the products in
+     64 bits): the ±1-count dither of y and the PID's per-tick steps reach
+     the amplifier as ramps, not as steps its speed feed-forward turns into
+     torque.  The filter runs on every used tick, also with the loop open.
 4. u_p(k) = u_c(k) + corr (ARMED feed-forward, RUNNING) or the held target
    (ARMED hold, FAULT safe state), limited to the slider rate (per crank
    pulse elapsed) and clamped to the image's soft limits (a clamp latches
@@ -153,6 +166,8 @@ class Isr:
         "mode", "seq", "k_prev", "y_prev", "ky_prev", "have_prev", "up_prev", "up_valid", "loop_was_on",
         "ext_sat", "e2e_hist", "ferr_on", "ferr_t0", "servo_actual", "servo_actual_valid",
         "last_e", "last_arrival", "image_ok",
+        # smoothing (step 3): offset bleed, correction filter
+        "bleed", "filt", "off", "cf1", "cf2",
         # parameter changes (firmware/param_store.py): staged shadow, swaps done
         "shadow", "param_swaps",
     )
@@ -197,7 +212,12 @@ class Isr:
         self.quick_stop = 1 if params.safe_quick_stop else 0
         self.retract = 1 if params.safe_retract and image is not None else 0
         self.retract_cu = retract_target(image) if image is not None else 0
-        self.pid = Pid(params.u_limit, params.du_limit)
+        self.pid = Pid(params.u_limit, params.du_limit, params.fade_limit)
+        self.bleed = params.engage_bleed
+        self.filt = params.corr_filter
+        self.off = 0            # Q16 counts: the engagement offset still to remove
+        self.cf1 = 0            # Q8 cu: correction filter stages
+        self.cf2 = 0
         self.set_mode(params.mode)
         self.seq = 0
         self.k_prev = 0
@@ -358,11 +378,21 @@ class Isr:
             if w and state == RUNNING and self.mode != MODE_OPEN:
                 if self.mode == MODE_PIECEWISE:
                     seg = w - 1
+                ee = e
+                if self.bleed:
+                    if not self.loop_was_on:
+                        # engage on the open-loop offset (|e| <= ferr limit: fits Q16)
+                        self.off = (e if -32767 <= e <= 32767 else (32767 if e > 0 else -32767)) << 16
+                    off = self.off
+                    b = self.bleed
+                    off = off - b if off > b else (off + b if off < -b else 0)
+                    self.off = off
+                    ee = e - ((off + 0x8000) >> 16)
                 if not self.loop_was_on:
-                    pid.start(e)
+                    pid.start(ee)
                     self.loop_was_on = True
                 kp, ki, kd, eps = self.gains[seg]
-                u = pid.step(e, kp, ki, kd, eps, self.ext_sat)
+                u = pid.step(ee, kp, ki, kd, eps, self.ext_sat)
                 flags |= pid.flags | F_LOOP
             else:
                 self.loop_was_on = False
@@ -387,6 +417,16 @@ class Isr:
                 if not INT32_MIN <= c <= INT32_MAX:
                     c = INT32_MAX if c > 0 else INT32_MIN
                 corr = c
+            a = self.filt
+            if a:
+                # two first-order stages in Q8 cu (|corr| < 2**23: u_limit x g), 64-bit products
+                c1 = self.cf1
+                c1 += ((corr << 8) - c1) * a >> 16
+                c2 = self.cf2
+                c2 += (c1 - c2) * a >> 16
+                self.cf1 = c1
+                self.cf2 = c2
+                corr = (c2 + 0x80) >> 8
             # following error (RUNNING only)
             if state == RUNNING and (e > self.ferr_limit or -e > self.ferr_limit):
                 if not self.ferr_on:

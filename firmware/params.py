@@ -59,3 +59,8 @@ class ControllerParams:
     source: str = ""
     safe_retract: bool = False  # safe_state == retract
     crank_stop_mask: int = 0    # fault bits whose safe state also asks the press to stop the crank
+    # Smooth engagement and output (firmware/isr.py step 3); 0 = off (the paper's loop as it was):
+    engage_bleed: int = 0       # Q16 counts per tick: the engagement offset moves to 0 at this rate
+    fade_limit: int = 0         # Q16 PID units per tick: |u| fades at this rate outside the loop (0: du_limit)
+    corr_filter: int = 0        # Q16 coefficient a = 1 - exp(-T/tau) of the two-stage correction filter
+    rpm: float = 0.0            # crank speed the per-tick values were scheduled for (0: unscheduled)

@@ -86,11 +86,12 @@ F_SAT_LO = 1 << 4        # u clamped to -limit
 class Pid:
     """State and last outputs of the incremental PID (a C struct)."""
 
-    __slots__ = ("u_limit", "du_limit", "e1", "de1", "u", "p", "i", "d", "du", "flags")
+    __slots__ = ("u_limit", "du_limit", "fade_limit", "e1", "de1", "u", "p", "i", "d", "du", "flags")
 
-    def __init__(self, u_limit: int, du_limit: int) -> None:
+    def __init__(self, u_limit: int, du_limit: int, fade_limit: int = 0) -> None:
         self.u_limit = u_limit      # Q16 PU, >= 0
         self.du_limit = du_limit    # Q16 PU per tick, >= 0
+        self.fade_limit = fade_limit or du_limit   # Q16 PU per tick, > 0: the fade's rate
         self.e1 = 0                 # e(k-1), Q0 counts
         self.de1 = 0                # Δe(k-1), Q0 counts
         self.u = 0                  # u(k-1), Q16 PU
@@ -114,10 +115,11 @@ class Pid:
 
     def fade(self) -> int:
         """Loop open (outside the window, or not RUNNING): move u towards 0
-        by at most the rate limit, so the correction leaves without a step.
+        by at most the fade limit (default: the rate limit), so the correction
+        leaves without a step.
         Returns u.  Q16 PU.  Overflow: none (|u| <= u_limit)."""
         u = self.u
-        lim = self.du_limit
+        lim = self.fade_limit
         if u > lim:
             u -= lim
         elif u < -lim:

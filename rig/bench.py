@@ -93,6 +93,7 @@ class BenchSpec:
     # the plant runs at the speed the image is planned for
     profile: Any = None
     rpm: float | None = None
+    controller_file: Any = None          # controller YAML (None: config/controller.yaml)
 
 
 @dataclass
@@ -154,7 +155,7 @@ class Bench:
     """The two nodes, their injectors and the observations of one run."""
 
     def __init__(self, spec: BenchSpec):
-        from firmware.config import load_params
+        from firmware.config import DEFAULT_CONTROLLER, load_params
         from firmware.node import FirmwareNode
         from plant.node import LOCKSTEP as PL_LOCK, REALTIME as PL_RT, PlantNode
         from plant.press import PressPlant
@@ -179,7 +180,8 @@ class Bench:
         self.pl_bus = FaultyBus(can.Bus(interface="virtual", channel=ch),
                                 InjectPlan(rules=list(spec.plant_rules)), spec.seed, clock=clock, db=db,
                                 name="plant")
-        params = dataclasses.replace(load_params(), auto_start=True, **spec.controller)
+        params = dataclasses.replace(load_params(spec.controller_file or DEFAULT_CONTROLLER, rpm=plan.rpm),
+                                     auto_start=True, **spec.controller)
         self.realtime = spec.mode == REALTIME
         fw_image, self.image_error = image, None
         if spec.image_edit is not None:
