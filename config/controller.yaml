@@ -49,7 +49,7 @@ pid:
   schedule: {reference_rpm: 20.0}
   # Smooth engagement and output (firmware/isr.py step 3), in time units.
   smoothing:
-    engage_bleed_counts_per_s: 200.0   # the open-loop offset at engagement is removed at this rate
+    engage_bleed_counts_per_s: 500.0   # the open-loop offset at engagement is removed at this rate
     fade_counts_per_s: 100.0           # the correction leaves after the window at this rate
     correction_filter_ms: 1.5          # each of the two correction filter stages
 

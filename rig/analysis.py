@@ -135,6 +135,9 @@ def analyse(run_dir: Path, plan) -> dict:
         tq = float(np.abs(trace["servo_torque_nm"][after]).max())
         out["servo_peak_torque_nm"] = tq
         out["servo_peak_torque_pct_rated"] = tq / rated * 100.0
+        if img is not None:
+            from .control_figures import torque_figures
+            out["servo_effort"] = torque_figures(trace, img, machine, plan)
         out["crank_rpm_min"] = float(trace["crank_rpm"].min())
         out["crank_rpm_max"] = float(trace["crank_rpm"].max())
         out["forming_force_peak_kn"] = float(trace["forming_force_n"].max()) / 1e3
@@ -207,6 +210,11 @@ def print_table(s: dict, log=print) -> None:
     if "servo_peak_speed_rpm" in s:
         rows.append(("servo peak speed", f"{s['servo_peak_speed_rpm']:.0f} r/min"))
         rows.append(("servo peak torque", f"{s['servo_peak_torque_nm']:.1f} N*m = {s['servo_peak_torque_pct_rated']:.0f} % of rated"))
+        se = s.get("servo_effort") or {}
+        if se:
+            rows.append(("servo on torque clamp", f"{se['clamp_pulses']} pulses (|T| >= {se['clamp_threshold_nm']:.1f} N*m); "
+                         f"plan predicts {se.get('plan_peak_torque_nm', float('nan')):.1f} N*m"))
+            rows.append(("torque chatter in window", f"{se['chatter_nm']:.2f} N*m rms tick to tick"))
     pl = s.get("plant") or {}
     if pl.get("flywheel_drop_percent") is not None:
         rows.append(("flywheel speed drop", f"{pl['flywheel_drop_percent']:.2f} %"))
@@ -289,7 +297,17 @@ def write_plots(run_dir: Path, plan) -> list[Path]:
     if trace is not None and len(trace.get("pulse", [])):
         fig, (a1, a2) = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
         t = trace["t_s"]
-        a1.plot(t, trace["servo_torque_nm"] / plan.machine.servo.rated_torque_nm * 100, lw=0.8)
+        rated = plan.machine.servo.rated_torque_nm
+        a1.plot(t, trace["servo_torque_nm"] / rated * 100, lw=0.8, label="servo torque")
+        for lvl, name in ((100.0, "rated"), (plan.machine.servo.max_torque_nm / rated * 100, "maximum (300 %)")):
+            a1.axhline(lvl, color="k", ls="--", lw=0.8)
+            a1.axhline(-lvl, color="k", ls="--", lw=0.8)
+            a1.text(t[0], lvl, f" {name}", va="bottom", fontsize=7)
+        # the plan's kineto-static prediction at the run's speed, by crank angle of each pulse
+        deg = (trace["pulse"] % plan.machine.crank_encoder.pulses_per_rev) * (360.0 / plan.machine.crank_encoder.pulses_per_rev)
+        pred = np.interp(deg, np.append(plan.grid_deg, 360.0), np.append(plan.torque_nm, plan.torque_nm[0]))
+        a1.plot(t, pred / rated * 100, "r:", lw=1.0, label="plan (kineto-static)")
+        a1.legend(fontsize=7, loc="lower right")
         a1.set_ylabel("servo torque (% rated)")
         a1.grid(alpha=0.3)
         a2.plot(t, trace["servo_rpm"], lw=0.8)
