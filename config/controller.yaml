@@ -52,6 +52,10 @@ pid:
     engage_bleed_counts_per_s: 500.0   # the open-loop offset at engagement is removed at this rate
     fade_counts_per_s: 100.0           # the correction leaves after the window at this rate
     correction_filter_ms: 1.5          # each of the two correction filter stages
+    # The amplifier's position loop trails a moving target by (1 - FF) v / Kp
+    # (config/press.yaml amplifier: Kp 70 rad/s, FF 0.5 -> 7.14 ms): the
+    # feed-forward leads by it, so the open loop sits on the plan.
+    amplifier_lag_ms: 7.14
 
 slider:
   # |u_p(k) - u_p(k-1)| bound per crank pulse: 1600 cu/tick is 2440 r/min of

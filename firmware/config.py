@@ -83,6 +83,9 @@ CONTROLLER_SCHEMA = Map(fields={
                                      doc="the correction leaves the window at this rate"),
             "correction_filter_ms": Num(lo=0.0, hi=1000.0, unit="ms",
                                         doc="time constant of each of the two correction filter stages"),
+            "amplifier_lag_ms": Num(lo=0.0, hi=1000.0, unit="ms", optional=True, default=0.0,
+                                    doc="(1 - FF) / Kp of the amplifier's position loop: the feed-forward "
+                                        "leads by it"),
         }),
     }), rule=_pid_rule),
     "slider": Map(fields={
@@ -171,7 +174,7 @@ def build_params(cfg: Section, *, source: str | None = None, rpm: float | None =
     tick = (ref_rpm / run_rpm) if sched else 1.0
     sm = pid.get("smoothing") if hasattr(pid, "get") else getattr(pid, "smoothing", None)
     t_s = 60.0 / (run_rpm * 10000) if run_rpm else 0.0   # crank pulse period (10,000 pulses/rev)
-    bleed = fade = filt = 0
+    bleed = fade = filt = lead = 0
     if sm:
         if not run_rpm:
             raise ConfigError(file, "pid.smoothing", "needs pid.schedule.reference_rpm (the rates are per second)")
@@ -179,6 +182,8 @@ def build_params(cfg: Section, *, source: str | None = None, rpm: float | None =
                      lo=0)
         fade = to_q(sm.fade_counts_per_s * t_s * (1 << shift), Q16, file=file, key="pid.smoothing.fade_counts_per_s",
                     lo=0)
+        if sm.amplifier_lag_ms:
+            lead = to_q(sm.amplifier_lag_ms * 1e-3 / t_s, Q16, file=file, key="pid.smoothing.amplifier_lag_ms", lo=0)
         if sm.correction_filter_ms > 0:
             filt = max(1, to_q(1.0 - math.exp(-t_s / (sm.correction_filter_ms * 1e-3)), Q16, file=file,
                                key="pid.smoothing.correction_filter_ms", lo=0))
@@ -186,6 +191,7 @@ def build_params(cfg: Section, *, source: str | None = None, rpm: float | None =
         engage_bleed=bleed,
         fade_limit=fade,
         corr_filter=filt,
+        ff_lead=lead,
         rpm=run_rpm,
         mode=MODES[cfg.mode],
         auto_start=cfg.auto_start,

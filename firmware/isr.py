@@ -33,6 +33,14 @@ returns the ServoCommand payload that answers it.  Steps, in code order:
      64 bits): the ±1-count dither of y and the PID's per-tick steps reach
      the amplifier as ramps, not as steps its speed feed-forward turns into
      torque.  The filter runs on every used tick, also with the loop open.
+   - amplifier-lag lead (``ff_lead``, Q16 ticks; ``lead_table``, built once
+     at configuration time, not in the interrupt): the amplifier's position
+     loop (gain Kp, speed feed-forward FF) trails a target moving at v by
+     (1 - FF) v / Kp, so the flash records carry u_c(k) + lead(k), lead(k) =
+     ff_lead x (u_c(k+m) - u_c(k-m)) / 2m (the table is known ahead: a
+     central difference over 2m = 16 pulses, no lag and 1/16 of the rounding
+     noise of a one-pulse difference), ff_lead = (1 - FF) / (Kp T).  The open
+     loop then sits on the plan and the PID engages on a small offset.
 4. u_p(k) = u_c(k) + corr (ARMED feed-forward, RUNNING) or the held target
    (ARMED hold, FAULT safe state), limited to the slider rate (per crank
    pulse elapsed) and clamped to the image's soft limits (a clamp latches
@@ -196,7 +204,7 @@ class Isr:
         self.seg = segment_table(params, n)
         # one flash record per crank count: r, u_c, g, and 0 outside the
         # window / 1 + piecewise segment inside (C: struct of 3 int32 + uint8)
-        self.tab = tuple(zip(self.ref, self.uc, self.gain,
+        self.tab = tuple(zip(self.ref, lead_table(self.uc, params.ff_lead), self.gain,
                              (self.seg[k] + 1 if self.win[k] else 0 for k in range(n)))) if image is not None \
             else ((0, 0, 0, 0),)
         self.tables = {m: gain_tables(params, m) for m in MODES.values()}
@@ -520,6 +528,20 @@ class Isr:
         ring.written = (ring.written + 1) & 0x7FFFFFFF
         self.seq = seq + 1 if seq < INT32_MAX else 0
         return out
+
+
+LEAD_HALF_SPAN = 8
+
+
+def lead_table(uc, ff_lead: int) -> tuple[int, ...]:
+    """u_c(k) + lead(k) (configuration time, module step 3): lead(k) =
+    ff_lead (Q16 ticks) x (u_c(k+m) - u_c(k-m)) / 2m, rounded half up,
+    m = LEAD_HALF_SPAN, cyclic.  ff_lead = 0: u_c unchanged."""
+    if not ff_lead:
+        return tuple(uc)
+    n, m = len(uc), LEAD_HALF_SPAN
+    den = 2 * m << 16
+    return tuple(uc[k] + (((uc[(k + m) % n] - uc[(k - m) % n]) * ff_lead + den // 2) // den) for k in range(n))
 
 
 def retract_target(image) -> int:

@@ -63,4 +63,5 @@ class ControllerParams:
     engage_bleed: int = 0       # Q16 counts per tick: the engagement offset moves to 0 at this rate
     fade_limit: int = 0         # Q16 PID units per tick: |u| fades at this rate outside the loop (0: du_limit)
     corr_filter: int = 0        # Q16 coefficient a = 1 - exp(-T/tau) of the two-stage correction filter
+    ff_lead: int = 0            # Q16 ticks: amplifier-lag lead of the feed-forward (isr.py step 3)
     rpm: float = 0.0            # crank speed the per-tick values were scheduled for (0: unscheduled)

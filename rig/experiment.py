@@ -7,6 +7,15 @@ one seed and one image, changing only the controller:
     P   (Kp 3)                     paper Fig. 18
     PD  (Kp 3, Kd 1)               paper Fig. 18
     piecewise PID (paper's gains)  Kp 2, Ki 1, Kd 0.5, from count 6300 Kp 3, Ki 0.5, Kd 0.5 (Fig. 19)
+    project's controller           config/controller.yaml: the piecewise PID with the gain schedule,
+                                   smooth engagement, correction filter and amplifier-lag lead
+
+The four paper rows run config/controller_paper.yaml (the paper's loop as it
+ran, per-tick gains, nothing added) unless ``--controller-config`` names
+another file; the last row runs ``--controller-config`` (default
+config/controller.yaml).  Every row reports the servo effort too: peak
+torque, pulses on the torque clamp, chatter (rig/control_figures.py).
+``--profile`` and ``--rpm`` choose the motion and the speed as for `press run`.
 
 and writes ``comparison.json``, ``comparison.txt`` (the table) and
 ``overlay_bdc.png`` (the punch around BDC in the last cycle, every
@@ -25,13 +34,18 @@ from pathlib import Path
 
 import numpy as np
 
-from .run import RunSpec, add_run_arguments, execute, spec_from_args
+from core.config import CONFIG_DIR
 
+from .run import DEFAULT_CONTROLLER, RunSpec, add_run_arguments, execute, spec_from_args
+
+PAPER_CONTROLLER = CONFIG_DIR / "controller_paper.yaml"
+# (label, mode, fixed gains, run name, paper row)
 CASES = (
-    ("open-loop", "open-loop", None),
-    ("P", "p", {"kp": 3.0, "ki": 0.0, "kd": 0.0}),
-    ("PD", "pd", {"kp": 3.0, "ki": 0.0, "kd": 1.0}),
-    ("piecewise PID", "piecewise", None),
+    ("open-loop", "open-loop", None, "open-loop", True),
+    ("P", "p", {"kp": 3.0, "ki": 0.0, "kd": 0.0}, "p", True),
+    ("PD", "pd", {"kp": 3.0, "ki": 0.0, "kd": 1.0}, "pd", True),
+    ("piecewise PID", "piecewise", None, "piecewise", True),
+    ("project (piecewise, smoothed)", "piecewise", None, "project", False),
 )
 
 
@@ -53,9 +67,11 @@ def run_experiment(base: RunSpec, log=print) -> tuple[Path, list[dict]]:
     root = base.runs_dir / (base.name or time.strftime("experiment-%Y%m%d-%H%M%S"))
     root.mkdir(parents=True, exist_ok=True)
     rows = []
-    for label, mode, gains in CASES:
-        spec = RunSpec(**{**base.__dict__, "name": mode, "runs_dir": root, "controller_mode": mode,
-                          "fixed_gains": gains, "plots": False})
+    user_file = Path(base.controller) != Path(DEFAULT_CONTROLLER)
+    for label, mode, gains, name, paper in CASES:
+        controller = base.controller if (user_file or not paper) else PAPER_CONTROLLER
+        spec = RunSpec(**{**base.__dict__, "name": name, "runs_dir": root, "controller_mode": mode,
+                          "fixed_gains": gains, "plots": False, "controller": controller})
         log(f"--- {label}")
         run_dir, s = execute(spec, log=log)
         worst, rear, mean, front_mean, rear_mean = _dwell_rows(s)
@@ -66,6 +82,8 @@ def run_experiment(base: RunSpec, log=print) -> tuple[Path, list[dict]]:
             "after_first_cycle_max_abs_counts": max(worst[1:]) if len(worst) > 1 else None,
             "servo_peak_torque_pct_rated": s.get("servo_peak_torque_pct_rated"),
             "servo_peak_speed_rpm": s.get("servo_peak_speed_rpm"),
+            "controller_file": str(controller),
+            "servo_effort": s.get("servo_effort"),
             "faults": ((s.get("firmware") or {}).get("faults") or {}).get("active"),
         })
     (root / "comparison.json").write_text(json.dumps(rows, indent=2))
@@ -81,7 +99,7 @@ def run_experiment(base: RunSpec, log=print) -> tuple[Path, list[dict]]:
 
 def format_table(rows: list[dict]) -> str:
     head = ("controller", "dwell max |r-y| per cycle (counts)", "mean r-y front/rear half (last cycle)",
-            "after cycle 1", "within +-1?", "peak torque %", "faults")
+            "after cycle 1", "within +-1?", "peak torque %", "clamp pulses", "chatter N*m", "faults")
     lines = []
     for r in rows:
         after = r["after_first_cycle_max_abs_counts"]
@@ -92,6 +110,8 @@ def format_table(rows: list[dict]) -> str:
             "-" if after is None else str(after),
             "-" if after is None else ("yes" if after <= 1 else "no"),
             "-" if r["servo_peak_torque_pct_rated"] is None else f"{r['servo_peak_torque_pct_rated']:.0f}",
+            "-" if not r.get("servo_effort") else str(r["servo_effort"]["clamp_pulses"]),
+            "-" if not r.get("servo_effort") else f"{r['servo_effort']['chatter_nm']:.2f}",
             ",".join(r["faults"] or []) or "none",
         ))
     w = [max(len(head[i]), *(len(x[i]) for x in lines)) for i in range(len(head))]

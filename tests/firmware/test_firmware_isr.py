@@ -35,8 +35,12 @@ class ScriptedCheck:
         return s
 
 
+# The base ISR (the paper's loop): the smoothing and the lead are tested on their own below.
+BASE = dict(engage_bleed=0, fade_limit=0, corr_filter=0, ff_lead=0)
+
+
 def controller(**overrides):
-    params = dataclasses.replace(load_params(), **overrides)
+    params = dataclasses.replace(load_params(), **{**BASE, **overrides})
     check = ScriptedCheck()
     ports = Ports(check, SENSOR.unpack, COMMAND.pack, lambda d: None, int(OK), int(SOME_LOST))
     isr = make_controller(IMAGE, params, ports, ring_records=4096)
@@ -187,7 +191,7 @@ def test_soft_limit_clamps_and_faults():
     k0 = 3000                  # u_c rises here
     assert IMAGE.uc[k0 + 50] > IMAGE.uc[k0] + 200
     img = dataclasses.replace(IMAGE, slider_max_cu=IMAGE.uc[k0] + 100)
-    params = dataclasses.replace(load_params(), safe_retract=False)     # safe_state: hold
+    params = dataclasses.replace(load_params(), safe_retract=False, **BASE)     # safe_state: hold
     ports = Ports(ScriptedCheck(), SENSOR.unpack, COMMAND.pack, lambda d: None, int(OK), int(SOME_LOST))
     isr = make_controller(img, params, ports, ring_records=64)
     isr.on_servo_position(img.uc[k0])
@@ -309,7 +313,7 @@ def test_armed_hold_holds_until_start_then_ramps_to_the_cam():
 
 
 def test_bad_image_stays_in_init():
-    params = load_params()
+    params = dataclasses.replace(load_params(), **BASE)
     ports = Ports(ScriptedCheck(), SENSOR.unpack, COMMAND.pack, lambda d: None, int(OK), int(SOME_LOST))
     isr = make_controller(None, params, ports, ring_records=16)
     isr.sup.on_servo_heartbeat(5, 0)

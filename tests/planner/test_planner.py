@@ -197,3 +197,41 @@ def test_plan_cli_writes_everything(tmp_path):
                  "torque.png"):
         assert (tmp_path / name).stat().st_size > 0
     TableImage.load(tmp_path / "sheet_forging.img")
+
+
+def test_every_check_is_reported_and_30_rpm_plans(machine, profile):
+    p = plan(machine, profile, rpm=30.0)
+    assert len(p.checks) == 6 and p.feasible
+    assert p.rpm == 30.0 and p.image(DEFAULT_PROFILE, DEFAULT_MACHINE).crank_speed_mrpm == 30000
+    box = criterion_box(p.s_rev, p.dt, machine.ballscrew.lead_mm, profile.servo_limits.max_accel_rad_s2,
+                        profile.servo_limits.max_jerk_rad_s3)
+    assert len(box.violators) == 0 and len(p.revisions) > 0
+    assert np.all(p.s_rev[p.protected] == p.s_opt[p.protected])        # the dwell never moves
+
+
+def test_soft_limit_refusal_names_where(machine, profile):
+    p = plan(machine, profile, rpm=40.0)
+    bad = [c for c in p.checks if not c["ok"]]
+    assert [c["check"] for c in bad] == ["slider below soft limit slider_max_mm"]
+    assert bad[0]["value"] > machine.servo_command.slider_max_mm and bad[0]["where"]
+    with pytest.raises(RevisionError, match="slider_max_mm"):
+        require_feasible(p)
+
+
+def test_paper_revision_profile_acts_on_points_120_and_132(machine):
+    from core.config import CONFIG_DIR
+    p = plan(machine, load_profile(CONFIG_DIR / "profiles" / "paper_revision.yaml"))
+    assert [r.point for r in p.revisions] == [120, 132]
+    assert p.box_before.violators.size and not p.feasible       # acceleration-only: jerk stays
+    assert abs(p.revisions[1].after_mm - 43.69) < 0.01           # the paper's 43.69 mm
+
+
+def test_plan_cli_rpm_refusal_exit_1(tmp_path, capsys):
+    from planner.cli import run
+    import argparse
+    args = argparse.Namespace(profile=str(DEFAULT_PROFILE), machine=str(DEFAULT_MACHINE), out=str(tmp_path),
+                              no_plots=True, rpm=40.0)
+    assert run(args) == 1
+    out = capsys.readouterr()
+    assert "FAIL slider below soft limit" in out.out and "pulse" in out.err
+    assert not list(tmp_path.glob("*.img"))

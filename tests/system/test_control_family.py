@@ -21,8 +21,8 @@ from rig.control_figures import torque_figures
 from rig.profile_family import GRID, write_family_profile
 
 MACHINE = load_machine(DEFAULT_MACHINE)
-# measured (bench, 3 cycles): the integral lags the open-loop error's ramp at 30 r/min
-DWELL_MISSES = {(d, y, 30.0) for d in (10.0, 20.0, 30.0) for y in (-783.4, -784.0)}
+# members measured to miss the dwell target (none since the amplifier-lag lead)
+DWELL_MISSES: set = set()
 
 
 @pytest.fixture(scope="module")
