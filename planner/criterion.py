@@ -234,6 +234,7 @@ def revise_optimal(
     ``margin`` keeps the solution strictly inside the box (round-off).
     Returns (s revised, one Revision per moved point (pass 1), 1), or
     (s, [], 0) when nothing violates."""
+    # scipy.optimize (HiGHS) loads in about a second: only when a revision is needed
     from scipy.optimize import linprog
 
     s0 = np.array(s, float)

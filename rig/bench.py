@@ -59,8 +59,18 @@ from typing import Any, Callable
 import can
 import numpy as np
 
+from bus.dbc import load_database
 from bus.inject import FaultyBus, InjectPlan, Rule
+from core.config import DEFAULT_MACHINE, DEFAULT_PROFILE, load_machine
+from firmware import faults as F
+from firmware.config import DEFAULT_CONTROLLER, load_params
+from firmware.node import FirmwareNode
+from firmware.supervisor import STATE_NAMES
+from firmware.table_image import ImageError, TableImage
 from firmware.telemetry import F_USED
+from plant.mechanism import as_built_mechanism
+from plant.node import LOCKSTEP as PL_LOCK, REALTIME as PL_RT, PlantNode
+from plant.press import PressPlant
 
 LOCKSTEP, REALTIME = "lockstep", "realtime"
 QUICK_STOP = 2
@@ -127,9 +137,8 @@ class Outcome:
 
 @functools.lru_cache(maxsize=8)
 def _setup(machine_path: str, profile_path: str, rpm: float | None = None):
+    # the planner pulls in scipy (about 2 s): imported where it is used, not by every `press` process
     from planner.plan import plan_files, require_feasible
-    from core.config import load_machine
-    from plant.mechanism import as_built_mechanism
 
     plan = require_feasible(plan_files(machine_path, profile_path, rpm=rpm))
     image = plan.image(profile_path, machine_path)
@@ -140,14 +149,12 @@ def _setup(machine_path: str, profile_path: str, rpm: float | None = None):
 def setup(machine_path=None, profile_path=None, rpm: float | None = None):
     """(plan, image, machine, as-built mechanism) of the files (default: the
     shipped ones) at ``rpm`` (default: the profile's speed), cached."""
-    from core.config import DEFAULT_MACHINE, DEFAULT_PROFILE
     return _setup(str(machine_path or DEFAULT_MACHINE), str(profile_path or DEFAULT_PROFILE),
                   None if rpm is None else float(rpm))
 
 
 @functools.lru_cache(maxsize=1)
 def _db():
-    from bus.dbc import load_database
     return load_database()
 
 
@@ -155,11 +162,6 @@ class Bench:
     """The two nodes, their injectors and the observations of one run."""
 
     def __init__(self, spec: BenchSpec):
-        from firmware.config import DEFAULT_CONTROLLER, load_params
-        from firmware.node import FirmwareNode
-        from plant.node import LOCKSTEP as PL_LOCK, REALTIME as PL_RT, PlantNode
-        from plant.press import PressPlant
-
         self.spec = spec
         plan, image, machine, mech = setup(None, spec.profile, spec.rpm)
         self.plan, self.image, self.machine, self.mech = plan, image, machine, mech
@@ -261,7 +263,6 @@ class Bench:
 
 def verify_image(blob: bytes, machine, source: str = "flash"):
     """(image, None) or (None, why): firmware/cli.py load_image's checks on bytes."""
-    from firmware.table_image import ImageError, TableImage
     try:
         img = TableImage.from_bytes(blob, source=source)
     except ImageError as exc:
@@ -282,8 +283,6 @@ def run_bench(spec: BenchSpec) -> Outcome:
 # -- evaluation ------------------------------------------------------------------
 
 def evaluate(b: Bench) -> Outcome:
-    from firmware import faults as F
-    from firmware.supervisor import STATE_NAMES
 
     fw, pn, p = b.fw, b.pn, b.plant
     trace = pn.trace.arrays()
@@ -297,11 +296,11 @@ def evaluate(b: Bench) -> Outcome:
         first = min(names, key=lambda n: (snap["first"].get(n, {}).get("t_us", 0), n)) if names else None
         out.first_fault = {"names": names, "name": first, **(snap["first"].get(first) or {}),
                            "pulse": b.detected_at[0], "t_s": b.detected_at[1]}
-    fs = fw.summary()
+    fs = fw.summary().to_dict()
     out.firmware = {k: fs[k] for k in ("state", "faults", "rejected_dlc", "ignored", "safe_commands",
                                         "command_target_cu", "sensor_e2e_counts", "servo_fault_codes", "ticks",
                                         "rx", "tx")}
-    ps = pn.summary()
+    ps = pn.summary().to_dict()
     out.plant = {k: ps[k] for k in ("pulses", "commands", "missed_deadlines", "amplifier", "ignored", "rx")}
     out.inject = {"firmware": b.fw_bus.stats(), "plant": b.pl_bus.stats()}
     anchor = b.spec.anchor(out) if b.spec.anchor else first_injection(out)

@@ -35,13 +35,15 @@ from pathlib import Path
 import numpy as np
 
 from core.config import CONFIG_DIR
+from firmware.table_image import TableImage
 
+from .analysis import cycles_of, load_telemetry
 from .run import DEFAULT_CONTROLLER, RunSpec, add_run_arguments, execute, spec_from_args
 
 PAPER_CONTROLLER = CONFIG_DIR / "controller_paper.yaml"
 # (label, mode, fixed gains, run name, paper row)
 CASES = (
-    ("open-loop", "open-loop", None, "open-loop", True),
+    ("open-loop", "open_loop", None, "open-loop", True),
     ("P", "p", {"kp": 3.0, "ki": 0.0, "kd": 0.0}, "p", True),
     ("PD", "pd", {"kp": 3.0, "ki": 0.0, "kd": 1.0}, "pd", True),
     ("piecewise PID", "piecewise", None, "piecewise", True),
@@ -121,14 +123,11 @@ def format_table(rows: list[dict]) -> str:
 
 
 def _overlay(root: Path, rows: list[dict]) -> None:
+    # matplotlib is heavy and only for the plot: imported here, not at the top
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from firmware.table_image import TableImage
-
-    from .analysis import cycles_of, load_telemetry
 
     fig, ax = plt.subplots(figsize=(10, 5.5))
     img = None
