@@ -50,7 +50,12 @@ pid:
   # Smooth engagement and output (firmware/isr.py step 3), in time units.
   smoothing:
     engage_bleed_counts_per_s: 500.0   # the open-loop offset at engagement is removed at this rate
-    fade_counts_per_s: 100.0           # the correction leaves after the window at this rate
+    # the correction leaves after the window at this rate: a constant-rate fade
+    # starts with a slider speed step (rate x g(k), 100 counts/s ~ 6.6 mm/s of
+    # slider) that the amplifier's speed feed-forward turns into a torque spike
+    # (+10 N*m at 200 deg on the shipped profile at 30 r/min); 15 counts/s keeps
+    # it within a few N*m and still clears a 4-count correction within ~0.3 s
+    fade_counts_per_s: 15.0
     correction_filter_ms: 1.5          # each of the two correction filter stages
     # The amplifier's position loop trails a moving target by (1 - FF) v / Kp
     # (config/press.yaml amplifier: Kp 70 rad/s, FF 0.5 -> 7.14 ms): the

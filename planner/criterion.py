@@ -83,7 +83,7 @@ def _clusters(idx: np.ndarray, n: int) -> list[list[int]]:
     return out
 
 
-def _three_accels(s: np.ndarray, i: int, cand: np.ndarray, dt: float, k: float) -> np.ndarray:
+def three_accels(s: np.ndarray, i: int, cand: np.ndarray, dt: float, k: float) -> np.ndarray:
     """|a_{i-1}|, |a_i|, |a_{i+1}| (rad/s^2) for each candidate value of s_i."""
     n = len(s)
     w = np.array([s[(i + d) % n] for d in range(-2, 3)])
@@ -133,7 +133,7 @@ def revise(
                 targets.append(target)
         for i in targets:
             cand = np.linspace(s[(i - 1) % n], s[(i + 1) % n], candidates)
-            acc = _three_accels(s, i, cand, dt, k)
+            acc = three_accels(s, i, cand, dt, k)
             ok = np.all(acc <= a_max, axis=1)
             # All three within the limit, and the smallest (largest of the three).
             score = np.where(ok, acc.max(1), np.inf)

@@ -42,7 +42,7 @@ from core.config import file_sha256
 from .criterion import BoxResult, Revision, RevisionError, criterion_box, revise, revise_optimal
 from .punch import PunchPath
 from .servo import RAD, SliderTrajectory, timing
-from .torque import forming_force_n, servo_torque
+from .torque import forming_force_n, rising_after_lowest, servo_torque
 
 
 class PlanInfeasible(RevisionError):
@@ -199,7 +199,7 @@ def plan(machine, profile, mech: Mechanism | None = None, rpm: float | None = No
         omega, alpha, _ = timing(s, dt, lead)
         y = mech.forward(grid * RAD, s)
         _, dy_ds = mech.jacobian(grid * RAD, s)
-        f = forming_force_n(y, fl.onset_position_mm, depth, fl.peak_force_kn)
+        f = forming_force_n(y, fl.onset_position_mm, depth, fl.peak_force_kn, rising_after_lowest(y))
         return servo_torque(machine, alpha, omega, dy_ds, f)[0]
 
     torque_before = torque(s_opt)

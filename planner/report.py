@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .criterion import three_accels
 from .plan import Plan
 from .servo import RAD, timing
 
@@ -150,6 +151,30 @@ def write_plots(p: Plan, out: Path) -> list[Path]:
     paths.append(out / "criterion_box.png")
     fig.savefig(paths[-1], dpi=110)
     plt.close(fig)
+
+    # 3b. The paper's revision of each moved point (Figs. 9-10): the three
+    # accelerations its position sets, over the candidates between its neighbours.
+    if p.profile.revision.method == "paper" and p.revisions:
+        revs = p.revisions[:4]
+        k = 2.0 * np.pi / lead
+        fig, axes = plt.subplots(1, len(revs), figsize=(5.2 * len(revs), 4.2), squeeze=False)
+        for ax, r in zip(axes[0], revs):
+            cand = np.linspace(r.neighbours_mm[0], r.neighbours_mm[1], p.profile.revision.candidates)
+            acc = three_accels(p.s_rev, r.index, cand, p.dt, k)
+            for col, lab in enumerate((f"point {r.point - 1}", f"point {r.point}", f"point {r.point + 1}")):
+                ax.plot(cand, acc[:, col], ".-", ms=3, label=f"|a| {lab}")
+            ax.axhline(lim.max_accel_rad_s2, color="r", ls="--", label="a_max")
+            ax.axvline(r.before_mm, color="0.5", ls=":", label=f"before {r.before_mm:.3f} mm")
+            ax.axvline(r.after_mm, color="k", ls="-", lw=1, label=f"after {r.after_mm:.3f} mm")
+            ax.set_title(f"revision of point {r.point} ({r.angle_deg:.2f} deg)")
+            ax.set_xlabel("candidate slider position (mm)")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7)
+        axes[0][0].set_ylabel("servo acceleration (rad/s^2)")
+        fig.tight_layout()
+        paths.append(out / "revision.png")
+        fig.savefig(paths[-1], dpi=110)
+        plt.close(fig)
 
     # 4. Torque (Fig. 7).
     fig, ax = plt.subplots(figsize=(9, 4))

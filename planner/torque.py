@@ -10,7 +10,12 @@
               screw must put on the slider, +s downward, to balance an upward
               forming force F_punch on the punch and the slider's weight)
 The forming force rises linearly from the workpiece's top surface (onset) to
-the peak at the dwell depth and stays there below it.  Not modelled: the
+the peak at the dwell depth and stays there below it, while the punch goes
+down and through the dwell; once the punch rises from its lowest point the
+blank unloads elastically (plant/forming.py: within F / k of a few
+hundredths of a millimetre), so the estimate takes the force as gone
+(``unloaded``): the inertia of the slider reversing at the dwell end is then
+not offset by a forming load that is no longer there.  Not modelled: the
 weight and inertia of the links and the punch carried by the slider, friction
 in the guides; they are second order beside the forming load.
 """
@@ -33,11 +38,24 @@ def reflected_inertia(machine) -> float:
     )
 
 
-def forming_force_n(y_mm: np.ndarray, onset_mm: float, depth_mm: float, peak_kn: float) -> np.ndarray:
-    """Upward force (N) of the workpiece on the punch at punch height y."""
+def forming_force_n(y_mm: np.ndarray, onset_mm: float, depth_mm: float, peak_kn: float,
+                    unloaded: np.ndarray | None = None) -> np.ndarray:
+    """Upward force (N) of the workpiece on the punch at punch height y;
+    0 where ``unloaded`` (the punch rising after its lowest point)."""
     span = onset_mm - depth_mm
     frac = np.clip((onset_mm - np.asarray(y_mm, float)) / span, 0.0, 1.0) if span > 0 else 0.0
-    return peak_kn * 1e3 * frac
+    f = peak_kn * 1e3 * frac
+    return f if unloaded is None else np.where(unloaded, 0.0, f)
+
+
+def rising_after_lowest(y_mm: np.ndarray, tol_mm: float = 1e-3) -> np.ndarray:
+    """True at the points of one cycle (from TDC) after the last one within
+    ``tol_mm`` of the lowest punch height: the punch on its way up."""
+    y = np.asarray(y_mm, float)
+    last = int(np.flatnonzero(y <= y.min() + tol_mm)[-1])
+    out = np.zeros(len(y), bool)
+    out[last + 1:] = True
+    return out
 
 
 def servo_torque(machine, alpha: np.ndarray, omega: np.ndarray, dy_ds: np.ndarray, f_punch_n: np.ndarray):

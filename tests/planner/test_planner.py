@@ -235,3 +235,40 @@ def test_plan_cli_rpm_refusal_exit_1(tmp_path, capsys):
     out = capsys.readouterr()
     assert "FAIL slider below soft limit" in out.out and "pulse" in out.err
     assert not list(tmp_path.glob("*.img"))
+
+
+def test_paper_revision_report_and_figs_8_to_11(tmp_path, capsys):
+    """press plan on the paper's box: exit 1 (jerk stays), the report names
+    both revisions, and the plots show the box before/after and each revision."""
+    from core.config import CONFIG_DIR
+    from rig.cli import main
+
+    assert main(["plan", str(CONFIG_DIR / "profiles" / "paper_revision.yaml"), "--out", str(tmp_path)]) == 1
+    text = capsys.readouterr().out
+    assert "revised point 120 (171.36 deg)" in text and "revised point 132 (188.64 deg)" in text
+    assert "criterion box before revision" in text and "criterion box after revision" in text
+    for name in ("criterion_box.png", "revision.png", "window.png", "torque.png"):
+        assert (tmp_path / name).stat().st_size > 0
+    assert not list(tmp_path.glob("*.img"))
+
+
+def test_forming_load_is_gone_once_the_punch_rises():
+    from planner.torque import forming_force_n, rising_after_lowest
+
+    y = np.array([-780.0, -783.5, -784.0, -784.0, -784.0, -783.5, -780.0])
+    up = rising_after_lowest(y)
+    assert up.tolist() == [False, False, False, False, False, True, True]
+    f = forming_force_n(y, -783.1, -784.0, 40.0, up)
+    assert f[2:5].tolist() == [40e3] * 3 and f[5] == 0.0
+    assert f[1] == pytest.approx(40e3 * 0.4 / 0.9)                  # loading on the way down
+
+
+def test_torque_estimate_sees_the_reversal_after_a_long_dwell(machine, tmp_path):
+    """A 30 deg dwell at 10 r/min: the slider reverses as the punch leaves the
+    blank; with the load gone the estimate's peak is the reversal's inertia
+    (the bench measured -32.5 N*m there; the load-held estimate said 21.5)."""
+    from rig.profile_family import write_family_profile
+
+    p = plan(machine, load_profile(write_family_profile(30.0, -784.0, tmp_path)), rpm=10.0)
+    after = (p.grid_deg > 195.0) & (p.grid_deg < 200.0)
+    assert np.abs(p.torque_nm[after]).max() > 20.0
