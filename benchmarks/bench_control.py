@@ -15,6 +15,10 @@ plant's truth trace (rig/control_figures.py):
     (target <= 50);
   * the dwell's max |r - y| per cycle, counts (target <= 1 in every cycle).
 
+A baseline run that faults (the paper's loop trips following_error on some
+profiles at 30 r/min) ran its window only until the fault: its case has no
+chatter ratio target.  Exit status 1 when a case misses a target.
+
 ``run(quick)`` (``make bench``): the shipped profile at 10, 20 and 30 r/min
 (quick: 20 r/min, 2 cycles).  ``python -m benchmarks.bench_control``
 prints the per-case table; ``--family`` adds the profile family of
@@ -71,8 +75,10 @@ def compare(profile: str | Path, rpm: float, cycles: int = 3) -> dict:
     before = measure(profile, rpm, PAPER, cycles)
     after = measure(profile, rpm, PROJECT, cycles)
     ratio = before["chatter_nm"] / after["chatter_nm"] if after["chatter_nm"] else None
+    # a baseline that faulted ran its window only until the fault: no ratio target
+    baseline_ran = before["state"] == "RUNNING" and not before["faults"]
     return {"profile": Path(profile).stem, "rpm": rpm, "before": before, "after": after, "chatter_ratio": ratio,
-            "chatter_target_met": ratio is not None and ratio >= CHATTER_TARGET_RATIO}
+            "chatter_target_met": (ratio is not None and ratio >= CHATTER_TARGET_RATIO) if baseline_ran else None}
 
 
 def family_cases(cycles: int, out_dir: Path) -> list[dict]:
@@ -119,11 +125,14 @@ def format_cases(cases: list[dict]) -> str:
                           "refused by the planner: " + ", ".join(c["refused"])))
             continue
         b, a = c["before"], c["after"]
-        ok = a["targets_met"] and c["chatter_target_met"]
+        ok = a["targets_met"] and c["chatter_target_met"] is not False
+        verdict = "met" if ok else "MISSED"
+        if c["chatter_target_met"] is None:
+            verdict += f" (baseline {b['state']} {','.join(b['faults'])}: no chatter ratio)"
         lines.append((c["profile"], f"{c['rpm']:g}", " ".join(map(str, b["dwell_max_abs_counts"])),
                       " ".join(map(str, a["dwell_max_abs_counts"])), f"{b['clamp_pulses']}/{a['clamp_pulses']}",
                       f"{a['peak_over_plan_pct_rated']:+.1f}", f"{b['chatter_nm']:.2f}", f"{a['chatter_nm']:.2f}",
-                      f"{c['chatter_ratio']:.1f}x" if c["chatter_ratio"] else "-", "met" if ok else "MISSED"))
+                      f"{c['chatter_ratio']:.1f}x" if c["chatter_ratio"] else "-", verdict))
     w = [max(len(head[i]), *(len(x[i]) for x in lines)) for i in range(len(head))]
     out = ["  ".join(h.ljust(w[i]) for i, h in enumerate(head)), "  ".join("-" * x for x in w)]
     out += ["  ".join(v.ljust(w[i]) for i, v in enumerate(x)) for x in lines]
@@ -155,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         Path(args.json).write_text(json.dumps(cases, indent=2))
     measured = [c for c in cases if "refused" not in c]
-    return 0 if all(c["after"]["targets_met"] and c["chatter_target_met"] for c in measured) else 1
+    return 0 if all(c["after"]["targets_met"] and c["chatter_target_met"] is not False for c in measured) else 1
 
 
 if __name__ == "__main__":

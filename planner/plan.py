@@ -13,7 +13,11 @@ Steps, in the order ``plan`` runs them:
   5. Criterion box (Fig. 8) and revision of the violators: the paper's
      100-candidate method (Figs. 9-11, ``revision.method: paper``) or the
      jerk-aware optimal revision (``optimal``, the default).
-  6. Kineto-static servo torque (Fig. 7) with the profile's forming load.
+  6. Kineto-static servo torque (Fig. 7) with the profile's forming load,
+     held down to and through the dwell and gone once the punch rises
+     (planner/torque.py); on the grid (the paper's figure) and per crank
+     pulse on the table's spline (the prediction a run is held to, and the
+     torque check).
   6b. The machine checks (``Plan.checks``): slider soft limits, servo speed,
      acceleration, jerk and torque, each with its margin; ``require_feasible``
      raises PlanInfeasible naming the points, angles and limit of every
@@ -75,6 +79,10 @@ class Plan:
     passes: int
     torque_nm: np.ndarray          # at the grid, after revision
     torque_before_nm: np.ndarray
+    # Per crank pulse, indexed by pulse p after TDC: the torque of the table
+    # the firmware plays (the spline's exact derivatives between the grid
+    # points, where a three-point difference 1.44 deg wide misses short peaks).
+    torque_pulse_nm: np.ndarray
     # Per crank pulse, indexed by pulse p after TDC (not crank count k).
     pulse_deg: np.ndarray
     s_pulse: np.ndarray
@@ -212,12 +220,17 @@ def plan(machine, profile, mech: Mechanism | None = None, rpm: float | None = No
     s_pulse = spline(pulse_deg)
     y_ref = mech.forward(pulse_deg * RAD, s_pulse)
     _, dy_ds = mech.jacobian(pulse_deg * RAD, s_pulse)
+    kr = 2.0 * math.pi / lead
+    omega_p = spline(pulse_deg, 1) * deg_per_s * kr
+    alpha_p = spline(pulse_deg, 2) * deg_per_s ** 2 * kr
+    f_p = forming_force_n(y_ref, fl.onset_position_mm, depth, fl.peak_force_kn, rising_after_lowest(y_ref))
+    torque_pulse = servo_torque(machine, alpha_p, omega_p, dy_ds, f_p)[0]
 
     out = Plan(
         machine=machine, profile=profile, mech=mech, punch=punch, slider=slider, dt=dt, grid_deg=grid,
         y_plan=y_plan, s_ik=s_ik, s_opt=s_opt, s_rev=s_rev, protected=protected, box_before=box_before,
         box_after=box_after, revisions=revisions, passes=passes, torque_nm=torque_after,
-        torque_before_nm=torque_before, pulse_deg=pulse_deg, s_pulse=s_pulse, y_ref_pulse=y_ref,
+        torque_before_nm=torque_before, torque_pulse_nm=torque_pulse, pulse_deg=pulse_deg, s_pulse=s_pulse, y_ref_pulse=y_ref,
         dy_ds_pulse=dy_ds, rpm=rpm,
     )
     out.figures = _figures(out, spline)
@@ -267,10 +280,10 @@ def _checks(p: Plan, spline: CubicSpline) -> list[dict]:
                       _where(np.flatnonzero(box.accel_violators), p.grid_deg)))
     out.append(_check("servo jerk (criterion box)", float(j.max()), lim.max_jerk_rad_s3, "rad/s^3",
                       _where(np.flatnonzero(box.jerk_violators), p.grid_deg)))
-    tq = np.abs(p.torque_nm)
+    tq = np.abs(p.torque_pulse_nm)
     tmax = m.servo.max_torque_nm
-    out.append(_check("servo torque (kineto-static)", float(tq.max()), tmax, "N*m",
-                      _where(np.flatnonzero(tq > tmax), p.grid_deg)))
+    out.append(_check("servo torque (per pulse)", float(tq.max()), tmax, "N*m",
+                      pulse_pts(tq > tmax)))
     return out
 
 
@@ -318,11 +331,12 @@ def _figures(p: Plan, spline: CubicSpline) -> dict:
         "peak_servo_speed_rpm": float(np.abs(v_pulse).max() / lead * 60.0),
         "peak_servo_accel_rad_s2": float(np.abs(alpha).max()),
         "peak_servo_jerk_rad_s3": float(np.abs(jerk).max()),
-        "peak_torque_nm": float(np.abs(p.torque_nm).max()),
-        "peak_torque_pct_rated": float(np.abs(p.torque_nm).max() / rated * 100.0),
+        "peak_torque_nm": float(np.abs(p.torque_pulse_nm).max()),
+        "peak_torque_pct_rated": float(np.abs(p.torque_pulse_nm).max() / rated * 100.0),
+        "peak_torque_grid_nm": float(np.abs(p.torque_nm).max()),
         "peak_torque_before_revision_nm": float(np.abs(p.torque_before_nm).max()),
         "max_torque_nm": m.servo.max_torque_nm,
-        "torque_within_max": bool(np.abs(p.torque_nm).max() <= m.servo.max_torque_nm),
+        "torque_within_max": bool(np.abs(p.torque_pulse_nm).max() <= m.servo.max_torque_nm),
         "servo_speed_within_limit": bool(np.abs(v_pulse).max() / lead * 60.0 <= prof.servo_limits.max_speed_rpm),
         "slider_range_mm": [float(p.s_pulse.min()), float(p.s_pulse.max())],
         "slider_range_ik_everywhere_mm": [float(p.s_ik.min()), float(p.s_ik.max())],

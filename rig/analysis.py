@@ -295,8 +295,7 @@ def write_plots(run_dir: Path, plan) -> list[Path]:
             a1.axhline(-lvl, color="k", ls="--", lw=0.8)
             a1.text(t[0], lvl, f" {name}", va="bottom", fontsize=7)
         # the plan's kineto-static prediction at the run's speed, by crank angle of each pulse
-        deg = (trace["pulse"] % plan.machine.crank_encoder.pulses_per_rev) * (360.0 / plan.machine.crank_encoder.pulses_per_rev)
-        pred = np.interp(deg, np.append(plan.grid_deg, 360.0), np.append(plan.torque_nm, plan.torque_nm[0]))
+        pred = plan.torque_pulse_nm[np.asarray(trace["pulse"], np.int64) % plan.machine.crank_encoder.pulses_per_rev]
         a1.plot(t, pred / rated * 100, "r:", lw=1.0, label="plan (kineto-static)")
         a1.legend(fontsize=7, loc="lower right")
         a1.set_ylabel("servo torque (% rated)")

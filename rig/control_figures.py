@@ -12,7 +12,8 @@ left out as in rig/analysis.py) and the image's working window:
 * ``chatter_nm``: the rms of the tick-to-tick torque change
   T(p) - T(p-1) over consecutive pulses both inside the working window.
 * ``plan_peak_torque_nm``: the planner's kineto-static prediction at the
-  run's speed; ``peak_over_plan_pct_rated`` = (peak - plan) / rated x 100
+  run's speed, per pulse of the table (``Plan.torque_pulse_nm``);
+  ``peak_over_plan_pct_rated`` = (peak - plan) / rated x 100
   (the target is <= 50).
 """
 
@@ -53,7 +54,7 @@ def torque_figures(trace: dict, image, machine, plan=None) -> dict:
         "window_peak_torque_nm": float(np.abs(tq[win]).max()) if win.any() else 0.0,
     }
     if plan is not None:
-        pp = float(np.abs(plan.torque_nm).max())
+        pp = float(np.abs(plan.torque_pulse_nm).max())
         out["plan_peak_torque_nm"] = pp
         out["peak_over_plan_pct_rated"] = (out["peak_torque_nm"] - pp) / rated * 100.0
     return out
