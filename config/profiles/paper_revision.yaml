@@ -7,7 +7,7 @@
 # lowers accelerations, and the violations are jerk; after its one pass the
 # box still fails and `press plan` exits 1, printing and plotting the box
 # before and after (Figs. 8, 11).  With `revision.method: optimal` the same
-# box plans (docs/planner.md).
+# box plans (docs/control.md).
 name: paper_revision
 description: Table 3 under a 19,000 rad/s^3 jerk box, the paper's acceleration-only revision (Figs. 8-11).
 crank_speed_rpm: 20.0          # paper §4.4

@@ -7,7 +7,7 @@ lockstep, the real firmware and plant nodes); members it refuses must fail
 a named check.  Targets (the control brief): the dwell within +-1 count in
 every cycle, never on the torque clamp, peak torque <= the plan's
 prediction + 50 % of rated.  Members measured to miss the dwell target are
-xfailed with the measured figure in the reason (DWELL_MISSES).
+xfailed with the measured figure in the reason (DWELL_MISSES, docs/control.md).
 """
 
 from __future__ import annotations
