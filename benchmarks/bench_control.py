@@ -37,7 +37,7 @@ import tempfile
 from pathlib import Path
 
 from core.config import CONFIG_DIR, DEFAULT_MACHINE, DEFAULT_PROFILE
-from planner.criterion import RevisionError
+from planner.errors import RevisionError
 from planner.plan import plan_files
 from rig.bench import BenchSpec, run_bench, setup
 from rig.control_figures import torque_figures
@@ -55,7 +55,7 @@ def measure(profile: str | Path, rpm: float, controller: str | Path, cycles: int
     plan, image, machine, _ = setup(None, str(profile), rpm)
     n = machine.crank_encoder.pulses_per_rev
     out = run_bench(BenchSpec(name="control", pulses=cycles * n, settle_pulses=None, start_k=0,
-                              profile=str(profile), rpm=rpm, controller_file=str(controller)))
+                              profile_path=str(profile), rpm=rpm, controller_path=str(controller)))
     tf = torque_figures(out.trace, image, machine, plan)
     dwell = [int(d["max_abs_error_counts"]) for d in out.dwell]
     return {

@@ -7,6 +7,9 @@ import sys
 from pathlib import Path
 
 from core.config import DEFAULT_MACHINE, DEFAULT_PROFILE
+from core.schema import ConfigError
+
+from .errors import RevisionError
 
 
 def register(sub) -> None:
@@ -30,9 +33,7 @@ def image_path(out: Path, profile_name: str) -> Path:
 
 
 def run(args: argparse.Namespace) -> int:
-    from core.schema import ConfigError
-
-    from .criterion import RevisionError
+    # the planner pulls in scipy (about 2 s): imported here, not by every `press` process
     from .plan import infeasible_message, plan_files
     from .report import text_report, write_plots, write_summary
 

@@ -27,18 +27,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.optimize import linprog
 
+from .errors import RevisionError
 from .servo import timing
-
-
-class RevisionError(RuntimeError):
-    """Some discretised points cannot be brought inside the criterion box."""
-
-    def __init__(self, message: str, points: list[int], partial=None):
-        super().__init__(message)
-        self.points = points
-        #: (s, revisions, passes) of the revision as far as it got, or None
-        self.partial = partial
 
 
 @dataclass(frozen=True)
@@ -234,9 +226,6 @@ def revise_optimal(
     ``margin`` keeps the solution strictly inside the box (round-off).
     Returns (s revised, one Revision per moved point (pass 1), 1), or
     (s, [], 0) when nothing violates."""
-    # scipy.optimize (HiGHS) loads in about a second: only when a revision is needed
-    from scipy.optimize import linprog
-
     s0 = np.array(s, float)
     n = len(s0)
     box = criterion_box(s0, dt, lead_mm, a_max, j_max)

@@ -43,7 +43,7 @@ from .run import DEFAULT_CONTROLLER, RunSpec, add_run_arguments, execute, spec_f
 PAPER_CONTROLLER = CONFIG_DIR / "controller_paper.yaml"
 # (label, mode, fixed gains, run name, paper row)
 CASES = (
-    ("open-loop", "open_loop", None, "open-loop", True),
+    ("open loop", "open_loop", None, "open-loop", True),
     ("P", "p", {"kp": 3.0, "ki": 0.0, "kd": 0.0}, "p", True),
     ("PD", "pd", {"kp": 3.0, "ki": 0.0, "kd": 1.0}, "pd", True),
     ("piecewise PID", "piecewise", None, "piecewise", True),

@@ -25,6 +25,7 @@ the run ended (``completed``, ``failed`` with the reason, ``interrupted``).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import shutil
 import sys
@@ -43,12 +44,13 @@ from bus.recorder import BusLog
 from core.config import DEFAULT_MACHINE, DEFAULT_PROFILE, REPO_ROOT, load_machine
 from core.schema import ConfigError
 from firmware.config import load_controller
-from planner.criterion import RevisionError
+from planner.errors import RevisionError
 
 from .analysis import analyse, print_table, write_plots
 from .procs import press_argv
 from .scenario import CONTROLLER_MODES
 from .session import RunFailed, RunSession, ensure_image, run_rpm  # noqa: F401 (ensure_image, RunFailed: re-exported)
+from .sweep.overrides import parse_sets, write_overridden
 
 DEFAULT_CONTROLLER = REPO_ROOT / "config" / "controller.yaml"
 #: controller modes, the DBC's OperatorCommand.Mode value table in the YAML spelling (open_loop, p, ...)
@@ -95,6 +97,10 @@ class RunSpec:
     inject_firmware: Path | None = None
     inject_plant: Path | None = None
     inject_seed: int | None = None
+    # --set KEY=VALUE overrides of the machine, profile and controller files
+    # (rig/sweep/overrides.py: validated (target, value) pairs); the overridden
+    # files are written into the run directory and the image is planned there
+    overrides: list = field(default_factory=list)
 
 
 # -- helpers ---------------------------------------------------------------------
@@ -153,10 +159,19 @@ class _Watcher:
 
 def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
     """Run end to end; returns (run directory, summary).  Never leaves a node running."""
-    # 2 (first: a plan the machine cannot run stops here, before any directory or node)
+    ses = None
+    if spec.overrides:
+        # the overridden files live in the run directory: it is made first
+        ses = RunSession.create(spec.runs_dir, _run_name(spec), log)
+        files = {"machine": spec.machine, "profile": spec.profile, "controller": spec.controller}
+        spec = dataclasses.replace(spec, **write_overridden(spec.overrides, files, ses.run_dir / "set"),
+                                   image_dir=ses.run_dir / "plan")
+    # 2 (first: a plan the machine cannot run stops here, before any node, and
+    # without overrides before any directory)
     rpm = run_rpm(Path(spec.profile), spec.rpm)
     image_src, the_plan = ensure_image(Path(spec.profile), Path(spec.machine), spec.image_dir, log, rpm=rpm)
-    ses = RunSession.create(spec.runs_dir, _run_name(spec), log)
+    if ses is None:
+        ses = RunSession.create(spec.runs_dir, _run_name(spec), log)
     run_dir = ses.run_dir
     t_start = time.time()
     status = {"status": "running", "reason": None}
@@ -324,6 +339,20 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     add_mirror_arguments(p)
 
 
+def add_override_arguments(p: argparse.ArgumentParser) -> None:
+    """`press run`'s --set and fault-plan options (the rerun of a `press sweep` case)."""
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one value of the machine, profile or controller file by its key path, e.g. "
+                        "machine.ballscrew.backlash_mm=0.012 or controller.pid.segments[0].kp=2.5 (repeatable; "
+                        "validated by the file's schema)")
+    p.add_argument("--inject-firmware", default=None, metavar="PLAN.yaml",
+                   help="fault-injection plan (bus/inject/) for the firmware's bus")
+    p.add_argument("--inject-plant", default=None, metavar="PLAN.yaml",
+                   help="fault-injection plan (bus/inject/) for the plant's bus")
+    p.add_argument("--inject-seed", type=int, default=None, metavar="N",
+                   help="the injectors' seed (default: the plans')")
+
+
 def node_bus_args(args) -> list[str]:
     """The nodes' bus options from the rig's -i/-c/-b/--bus-kwargs (empty:
     the rig starts a hub)."""
@@ -347,12 +376,23 @@ def spec_from_args(args) -> RunSpec:
         raise ConfigError("--rpm", "", f"{args.rpm:g} is out of range (allowed 1 .. 120 r/min)")
     if not args.cycles > 0 or args.cycles > 1000:
         raise ConfigError("--cycles", "", f"{args.cycles} is out of range (allowed 0 .. 1000)")
+    overrides = []
+    if getattr(args, "set", None):
+        overrides = parse_sets(args.set, {"machine": Path(args.machine), "profile": Path(args.profile),
+                                          "controller": Path(args.controller_config)})
+    inject = {}
+    for node in ("firmware", "plant"):
+        plan = getattr(args, f"inject_{node}", None)
+        if plan is not None:
+            load_plan(plan)              # validate before anything starts
+            inject[f"inject_{node}"] = Path(plan)
     return RunSpec(
         name=args.name, runs_dir=Path(args.runs_dir), profile=Path(args.profile), machine=Path(args.machine),
         controller=Path(args.controller_config), mode=args.mode,
         controller_mode=getattr(args, "controller", None), cycles=args.cycles, rpm=args.rpm, seed=args.seed,
         bus_args=bus_args, plots=not args.no_plots, progress=not args.no_progress and sys.stderr.isatty(),
-        mirror=bus_args_from(args),
+        mirror=bus_args_from(args), overrides=overrides, inject_seed=getattr(args, "inject_seed", None),
+        **inject,
     )
 
 

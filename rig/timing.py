@@ -63,6 +63,7 @@ from bus.transport import af_can_available
 from core.config import DEFAULT_MACHINE, DEFAULT_PROFILE, load_machine
 from core.schema import ConfigError
 from firmware.summary import FirmwareSummary
+from planner.errors import RevisionError
 from plant.summary import PlantSummary
 
 from .analysis import load_telemetry
@@ -267,8 +268,6 @@ def run_timing(spec: TimingSpec, log=print) -> tuple[Path, dict]:
     doc = {"settings": settings, "conditions_start": conditions(), "speeds": []}
     log(f"press timing: {root} ({bus}; {spec.cycles:g} cycles per speed; gc {spec.gc}, timer slack "
         f"{spec.timer_slack_ns} ns, affinity {plan or 'none'}, load {doc['conditions_start']['loadavg']})")
-    from planner.criterion import RevisionError
-
     arrays: dict[float, dict[str, np.ndarray]] = {}
     for rpm in spec.rpms:
         period_us = 60e6 / (rpm * ppr)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from bus.mirror import add_mirror_arguments, bus_args_from
 from core.schema import ConfigError
-from planner.criterion import RevisionError
+from planner.errors import RevisionError
 
 from ..run import node_bus_args
 from ..scenario import load_scenario

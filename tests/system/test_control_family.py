@@ -40,7 +40,7 @@ def test_family_member(profiles, dwell, depth, rpm):
         bad = [c for c in p.checks if not c["ok"]]
         assert bad and all(c["where"] for c in bad)      # refused, naming where
         pytest.skip(f"outside the workspace: {[c['check'] for c in bad]}")
-    out = run_bench(BenchSpec(name="family", pulses=30000, settle_pulses=None, start_k=0, profile=str(path),
+    out = run_bench(BenchSpec(name="family", pulses=30000, settle_pulses=None, start_k=0, profile_path=str(path),
                               rpm=rpm))
     plan, image, machine, _ = setup(None, str(path), rpm)
     tf = torque_figures(out.trace, image, machine, plan)
