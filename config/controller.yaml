@@ -42,6 +42,25 @@ pid:
   # |correction| bound (anti-windup acts here) and its rate limit per tick.
   output_limit_counts: 100
   rate_limit_counts_per_tick: 1.0
+  # The gains and the rate limit above are per tick at this crank speed (the
+  # paper's 20 r/min); at another speed firmware/config.py build_params
+  # scales ki and the rate limit with the tick period, kd with its inverse,
+  # so the loop means the same in time at every speed.
+  schedule: {reference_rpm: 20.0}
+  # Smooth engagement and output (firmware/isr.py step 3), in time units.
+  smoothing:
+    engage_bleed_counts_per_s: 500.0   # the open-loop offset at engagement is removed at this rate
+    # the correction leaves after the window at this rate: a constant-rate fade
+    # starts with a slider speed step (rate x g(k), 100 counts/s ~ 6.6 mm/s of
+    # slider) that the amplifier's speed feed-forward turns into a torque spike
+    # (+10 N*m at 200 deg on the shipped profile at 30 r/min); 15 counts/s keeps
+    # it within a few N*m and still clears a 4-count correction within ~0.3 s
+    fade_counts_per_s: 15.0
+    correction_filter_ms: 1.5          # each of the two correction filter stages
+    # The amplifier's position loop trails a moving target by (1 - FF) v / Kp
+    # (config/press.yaml amplifier: Kp 70 rad/s, FF 0.5 -> 7.14 ms): the
+    # feed-forward leads by it, so the open loop sits on the plan.
+    amplifier_lag_ms: 7.14
 
 slider:
   # |u_p(k) - u_p(k-1)| bound per crank pulse: 1600 cu/tick is 2440 r/min of

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 from bus.mirror import add_mirror_arguments, bus_args_from
 from core.schema import ConfigError
+from planner.errors import RevisionError
 
 from ..run import node_bus_args
 from ..scenario import load_scenario
@@ -46,5 +48,9 @@ def cmd_rehearse(args) -> int:
     opts = Options(runs_dir=Path(args.runs_dir), name=args.name, external=args.external, bus_args=bus_args,
                    mode=args.mode, external_timeout_s=args.external_timeout, mirror=bus_args_from(args),
                    plots=not args.no_plots, junit=Path(args.junit) if args.junit else None)
-    _, summary = rehearse(sc, opts, log=lambda s: print(s, flush=True))
+    try:
+        _, summary = rehearse(sc, opts, log=lambda s: print(s, flush=True))
+    except RevisionError as exc:        # the planner refuses the scenario's profile at its speed
+        print(f"press rehearse: {args.scenario}: {exc}", file=sys.stderr)
+        return 1
     return 0 if summary["rehearsal"]["passed"] else 1

@@ -91,6 +91,7 @@ class Rehearsal:
         self.station: OperatorStation | None = None
         self.results = [StepResult(s) for s in sc.steps]
         self.plan = None
+        self.rpm = 0.0                   # the run's crank speed (the scenario's rpm or the profile's)
         self.image = None
         self.image_path: Path | None = None
         self.controller_file: Path | None = None
@@ -166,7 +167,7 @@ class Rehearsal:
 
     def _firmware_argv(self) -> list[str]:
         return press_argv("firmware", "--config", str(self.controller_file), "--image", str(self.image_path),
-                          "--out", str(self.run_dir / "firmware"),
+                          "--out", str(self.run_dir / "firmware"), "--rpm", f"{self.rpm:g}",
                           *(["--lockstep"] if self.mode == "lockstep" else []), *self.bus_args,
                           *self._inject_args("firmware"))
 
@@ -178,7 +179,7 @@ class Rehearsal:
         return press_argv("plant", "--machine", str(sc.machine or DEFAULT_MACHINE), "--mode", self.mode,
                           "--seed", str(self.seed), "--slider-mm", f"{slider:.6f}", "--out",
                           str(self.run_dir / "plant"), "--deadline-ms", f"{self.opts.deadline_ms:g}", "--linger",
-                          *(["--rpm", f"{sc.rpm:g}"] if sc.rpm else []), *self.bus_args,
+                          "--rpm", f"{self.rpm:g}", *self.bus_args,
                           *self._inject_args("plant"))
 
     def _external_heartbeat(self, ids: dict[int, str], role: str, bus_desc: str) -> None:
