@@ -16,7 +16,7 @@ from firmware.summary import FirmwareSummary
 from plant.summary import PlantSummary
 
 from ..analysis import load_telemetry, load_trace
-from ..bench import BenchSpec, dwell_errors, run_bench, setup
+from ..bench import FIRMWARE_IMPL, BenchSpec, dwell_errors, run_bench, setup
 from ..run import RunSpec, execute
 from .common import Result, _cu, period_us
 
@@ -29,7 +29,8 @@ def _process_run(name: str, seed: int, cycles: float, plans: dict, deadline_ms: 
         p.write_text(yaml.safe_dump({"seed": seed, "rules": rules}, sort_keys=False))
         paths[node] = p
     spec = RunSpec(name=name, runs_dir=tmp, cycles=cycles, progress=False, plots=False, deadline_ms=deadline_ms,
-                   inject_firmware=paths.get("firmware"), inject_plant=paths.get("plant"), inject_seed=seed)
+                   inject_firmware=paths.get("firmware"), inject_plant=paths.get("plant"), inject_seed=seed,
+                   impl=FIRMWARE_IMPL.get())
     run_dir, s = execute(spec, log=lambda *_: None)
     return run_dir, s
 
