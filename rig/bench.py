@@ -66,12 +66,14 @@ from core.units import crank_angle_rad, mm_from_counts
 from firmware import faults as F
 from firmware.config import DEFAULT_CONTROLLER, check_against_image, load_params
 from firmware.node import FirmwareNode
+from firmware.summary import FirmwareSummary
 from firmware.supervisor import STATE_NAMES
 from firmware.table_image import ImageError, TableImage
 from firmware.telemetry import F_USED
 from plant.mechanism import as_built_mechanism
 from plant.node import LOCKSTEP as PL_LOCK, REALTIME as PL_RT, PlantNode
 from plant.press import PressPlant
+from plant.summary import PlantSummary
 
 LOCKSTEP, REALTIME = "lockstep", "realtime"
 QUICK_STOP = 2
@@ -104,7 +106,8 @@ class BenchSpec:
     # the amplifier's ALM output in the safety chain (clutch_brake.stop_on_amplifier_alarm)
     amplifier_alarm_stops_crank: bool = True
     # the files (None: config/press.yaml, the default profile, config/controller.yaml)
-    # and the plant's idle crank speed (None: the machine's); `press sweep` sets them
+    # and the run's one crank speed (None: the profile's): the image is planned
+    # for it and the plant and the controller's schedule run at it (`press sweep` sets them)
     machine_path: str | None = None
     profile_path: str | None = None
     controller_path: str | None = None
@@ -125,8 +128,8 @@ class Outcome:
     latency_ms: float | None = None
     invariant: dict = field(default_factory=dict)
     dwell: list[dict] = field(default_factory=list)
-    firmware: dict = field(default_factory=dict)
-    plant: dict = field(default_factory=dict)
+    firmware: FirmwareSummary = field(default_factory=FirmwareSummary)
+    plant: PlantSummary = field(default_factory=PlantSummary)
     inject: dict = field(default_factory=dict)
     trace: dict = field(default_factory=dict)
     telemetry: Any = None
@@ -140,20 +143,22 @@ class Outcome:
         return bool(self.invariant.get("ok"))
 
 
-@functools.lru_cache(maxsize=4)
-def _setup(machine_path: str, profile_path: str):
+@functools.lru_cache(maxsize=8)
+def _setup(machine_path: str, profile_path: str, rpm: float | None = None):
     # the planner pulls in scipy (about 2 s): imported where it is used, not by every `press` process
-    from planner.plan import plan_files
+    from planner.plan import plan_files, require_feasible
 
-    plan = plan_files(machine_path, profile_path)
+    plan = require_feasible(plan_files(machine_path, profile_path, rpm=rpm))
     image = plan.image(profile_path, machine_path)
     machine = load_machine(machine_path)
     return plan, image, machine, as_built_mechanism(machine)
 
 
-def setup(machine_path=None, profile_path=None):
-    """(plan, image, machine, as-built mechanism) of the default files (cached)."""
-    return _setup(str(machine_path or DEFAULT_MACHINE), str(profile_path or DEFAULT_PROFILE))
+def setup(machine_path=None, profile_path=None, rpm: float | None = None):
+    """(plan, image, machine, as-built mechanism) of the files (default: the
+    shipped ones) at ``rpm`` (default: the profile's speed), cached."""
+    return _setup(str(machine_path or DEFAULT_MACHINE), str(profile_path or DEFAULT_PROFILE),
+                  None if rpm is None else float(rpm))
 
 
 @functools.lru_cache(maxsize=1)
@@ -161,17 +166,22 @@ def _db():
     return load_database()
 
 
+def frame_id(message: str) -> int:
+    """The DBC's identifier of a message (config/press.dbc)."""
+    return _db().get_message_by_name(message).frame_id
+
+
 class Bench:
     """The two nodes, their injectors and the observations of one run."""
 
     def __init__(self, spec: BenchSpec):
         self.spec = spec
-        plan, image, machine, mech = setup(spec.machine_path, spec.profile_path)
+        plan, image, machine, mech = setup(spec.machine_path, spec.profile_path, spec.rpm)
         self.plan, self.image, self.machine, self.mech = plan, image, machine, mech
         db = _db()
         n = machine.crank_encoder.pulses_per_rev
         start_pulse = (spec.start_k + machine.crank_encoder.index_offset_pulses) % n
-        self.plant = PressPlant.from_machine(machine, start_pulse=start_pulse, seed=spec.noise_seed, rpm=spec.rpm,
+        self.plant = PressPlant.from_machine(machine, start_pulse=start_pulse, seed=spec.noise_seed, rpm=plan.rpm,
                                              # as `press run` passes it (--slider-mm, 6 decimals)
                                              slider_mm=float(f"{float(plan.s_pulse[start_pulse]):.6f}"))
         if not spec.amplifier_alarm_stops_crank:
@@ -185,8 +195,8 @@ class Bench:
         self.pl_bus = FaultyBus(can.Bus(interface="virtual", channel=ch),
                                 InjectPlan(rules=list(spec.plant_rules)), spec.seed, clock=clock, db=db,
                                 name="plant")
-        params = dataclasses.replace(load_params(spec.controller_path or DEFAULT_CONTROLLER), auto_start=True,
-                                     **spec.controller)
+        params = dataclasses.replace(load_params(spec.controller_path or DEFAULT_CONTROLLER, rpm=plan.rpm),
+                                     auto_start=True, **spec.controller)
         check_against_image(params, image.n)       # as `press firmware` does
         self.realtime = spec.mode == REALTIME
         fw_image, self.image_error = image, None
@@ -301,13 +311,8 @@ def evaluate(b: Bench) -> Outcome:
         first = min(names, key=lambda n: (snap["first"].get(n, {}).get("t_us", 0), n)) if names else None
         out.first_fault = {"names": names, "name": first, **(snap["first"].get(first) or {}),
                            "pulse": b.detected_at[0], "t_s": b.detected_at[1]}
-    fs = fw.summary().to_dict()
-    out.firmware = {k: fs[k] for k in ("state", "faults", "rejected_dlc", "ignored", "safe_commands",
-                                        "command_target_cu", "sensor_e2e_counts", "servo_fault_codes", "ticks",
-                                        "rx", "tx", "servo_position", "arm_refused",
-                                        "arm_blocker")}
-    ps = pn.summary().to_dict()
-    out.plant = {k: ps[k] for k in ("pulses", "commands", "missed_deadlines", "amplifier", "ignored", "rx")}
+    out.firmware = fw.summary()
+    out.plant = pn.summary()
     out.inject = {"firmware": b.fw_bus.stats(), "plant": b.pl_bus.stats()}
     anchor = b.spec.anchor(out) if b.spec.anchor else first_injection(out)
     out.injected_at = anchor

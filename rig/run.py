@@ -44,11 +44,12 @@ from bus.recorder import BusLog
 from core.config import DEFAULT_MACHINE, DEFAULT_PROFILE, REPO_ROOT, load_machine
 from core.schema import ConfigError
 from firmware.config import load_controller
+from planner.errors import RevisionError
 
 from .analysis import analyse, print_table, write_plots
 from .procs import press_argv
 from .scenario import CONTROLLER_MODES
-from .session import RunFailed, RunSession, ensure_image  # noqa: F401 (ensure_image, RunFailed: re-exported)
+from .session import RunFailed, RunSession, ensure_image, run_rpm  # noqa: F401 (ensure_image, RunFailed: re-exported)
 from .sweep.overrides import parse_sets, write_overridden
 
 DEFAULT_CONTROLLER = REPO_ROOT / "config" / "controller.yaml"
@@ -159,19 +160,27 @@ class _Watcher:
 
 def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
     """Run end to end; returns (run directory, summary).  Never leaves a node running."""
-    ses = RunSession.create(spec.runs_dir, _run_name(spec), log)
+    ses = None
+    if spec.overrides:
+        # the overridden files live in the run directory: it is made first
+        ses = RunSession.create(spec.runs_dir, _run_name(spec), log)
+        files = {"machine": spec.machine, "profile": spec.profile, "controller": spec.controller}
+        spec = dataclasses.replace(spec, **write_overridden(spec.overrides, files, ses.run_dir / "set"),
+                                   image_dir=ses.run_dir / "plan")
+    # 2 (first: a plan the machine cannot run stops here, before any node, and
+    # without overrides before any directory)
+    rpm = run_rpm(Path(spec.profile), spec.rpm)
+    image_src, the_plan = ensure_image(Path(spec.profile), Path(spec.machine), spec.image_dir, log, rpm=rpm)
+    if ses is None:
+        ses = RunSession.create(spec.runs_dir, _run_name(spec), log)
     run_dir = ses.run_dir
     t_start = time.time()
     status = {"status": "running", "reason": None}
     summary: dict = {}
     seed = spec.seed if spec.seed is not None else int(load_machine(spec.machine).simulation.noise_seed)
-    log(f"run {run_dir} (seed {seed}, {spec.mode}, {spec.cycles:g} cycles, firmware {spec.impl})")
+    log(f"run {run_dir} (seed {seed}, {spec.mode}, {spec.cycles:g} cycles, {rpm:g} r/min, firmware {spec.impl})")
 
     # 1. configuration copies
-    if spec.overrides:
-        files = {"machine": spec.machine, "profile": spec.profile, "controller": spec.controller}
-        spec = dataclasses.replace(spec, **write_overridden(spec.overrides, files, run_dir / "set"),
-                                   image_dir=run_dir / "plan")
     ses.copy_config(spec.profile, spec.machine)
     controller_file = _write_controller(spec, ses.cfg_dir)
     inject_argv = {}
@@ -183,8 +192,8 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
             inject_argv[node_name] = ["--inject", str(dest)] + (
                 ["--inject-seed", str(spec.inject_seed)] if spec.inject_seed is not None else [])
 
-    # 2. image
-    image, the_plan = ses.image(Path(spec.profile), Path(spec.machine), spec.image_dir)
+    # 2. image (planned above)
+    image = ses.copy_image(image_src)
     machine = the_plan.machine
     start_pulse = int(machine.simulation.start_crank_pulse)
     start_slider = float(the_plan.s_pulse[start_pulse % len(the_plan.s_pulse)])
@@ -203,7 +212,7 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
             # 4. firmware (up when its heartbeat is on the bus), then plant
             fw_argv = press_argv(
                 "firmware", "--config", str(controller_file), "--image", str(image),
-                "--machine", str(spec.machine),
+                "--machine", str(spec.machine), "--rpm", f"{rpm:g}",
                 "--out", str(run_dir / "firmware"), "--auto-start", "--impl", spec.impl,
                 *(["--lockstep"] if spec.mode == "lockstep" else []), *bus_args, *spec.firmware_args,
                 *inject_argv.get("firmware", []),
@@ -213,7 +222,7 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
                 "plant", "--machine", str(spec.machine), "--mode", spec.mode, "--cycles", f"{spec.cycles:g}",
                 "--seed", str(seed), "--slider-mm", f"{start_slider:.6f}", "--out", str(run_dir / "plant"),
                 "--deadline-ms", f"{spec.deadline_ms:g}", "--linger",
-                *(["--rpm", f"{spec.rpm:g}"] if spec.rpm else []), *bus_args, *spec.plant_args,
+                "--rpm", f"{rpm:g}", *bus_args, *spec.plant_args,
                 *inject_argv.get("plant", []),
             )
             plant = ses.start_node("plant", plant_argv)
@@ -263,7 +272,8 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
             "mode": spec.mode,
             "controller_mode": spec.controller_mode,
             "cycles_requested": spec.cycles,
-            "rpm": spec.rpm,
+            "rpm": rpm,
+            "rpm_source": "--rpm" if spec.rpm else "profile",
             "bus": "hub" if not spec.bus_args else " ".join(spec.bus_args),
             "exit_codes": exit_codes,
             "wall_time_s": time.time() - t_start,
@@ -315,7 +325,8 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
                    help="lockstep (deterministic) or realtime (paced by the wall clock); default %(default)s")
     p.add_argument("--cycles", type=float, default=3.0, help="press cycles (crank revolutions, default 3)")
-    p.add_argument("--rpm", type=float, default=None, help="crank speed, r/min (default: the machine file's)")
+    p.add_argument("--rpm", type=float, default=None, help="crank speed, r/min (default: the profile's crank_speed_rpm; another "
+                   "speed re-plans the profile, or fails with the planner's message)")
     p.add_argument("--seed", type=int, default=None, help="plant noise seed (default: the machine file's)")
     p.add_argument("--runs-dir", default="runs", help="parent of the run directories (default: %(default)s)")
     p.add_argument("--impl", choices=("python", "c"), default="python",
@@ -364,6 +375,8 @@ def node_bus_args(args) -> list[str]:
 
 def spec_from_args(args) -> RunSpec:
     bus_args = node_bus_args(args)
+    if args.rpm is not None and not 1.0 <= args.rpm <= 120.0:
+        raise ConfigError("--rpm", "", f"{args.rpm:g} is out of range (allowed 1 .. 120 r/min)")
     if not args.cycles > 0 or args.cycles > 1000:
         raise ConfigError("--cycles", "", f"{args.cycles} is out of range (allowed 0 .. 1000)")
     overrides = []
@@ -388,5 +401,9 @@ def spec_from_args(args) -> RunSpec:
 
 def cmd_run(args) -> int:
     spec = spec_from_args(args)
-    _, summary = execute(spec, log=lambda s: print(s, file=sys.stderr, flush=True))
+    try:
+        _, summary = execute(spec, log=lambda s: print(s, file=sys.stderr, flush=True))
+    except RevisionError as exc:
+        print(f"press run: {spec.profile}: {exc}", file=sys.stderr)
+        return 1
     return 0 if summary.get("status") == "completed" else 1

@@ -70,6 +70,7 @@ from core.config import DEFAULT_MACHINE, DEFAULT_PROFILE, load_machine
 from core.schema import ConfigError
 from firmware import pil
 from firmware.summary import FirmwareSummary
+from planner.errors import RevisionError
 from plant.summary import PlantSummary
 
 from .analysis import load_telemetry
@@ -315,7 +316,13 @@ def run_timing(spec: TimingSpec, log=print) -> tuple[Path, dict]:
                      firmware_args=_node_args(spec, "firmware", plan), plant_args=_node_args(spec, "plant", plan),
                      hub_args=hub_args, record=spec.record, hub_client=spec.client, impl=spec.impl)
         log(f"--- {rpm:g} r/min (period {period_us:.1f} us), load {cond['loadavg']}")
-        run_dir, summ = execute(rs, log=lambda s: None)
+        try:
+            run_dir, summ = execute(rs, log=lambda s: None)
+        except RevisionError as exc:
+            # the profile cannot be planned at this speed (the run refuses it)
+            doc.setdefault("not_plannable", []).append({"rpm": rpm, "reason": str(exc)})
+            log(f"    not plannable at {rpm:g} r/min: {exc}")
+            continue
         arr, facts = tick_figures(run_dir, period_us)
         arrays[rpm] = arr
         entry = _speed_entry(rpm, period_us, run_dir, summ, arr, facts, spec, ppr, cond)
@@ -455,7 +462,8 @@ def format_speed(e: dict) -> str:
                  f"{'analysis R':>10} {'deadline':>9}")
     frames = an.get("frames") or {}
     wresp = (bl.get("wire_response") or {})
-    ids = {"SensorFrame": "0x010", "ServoCommand": "0x020"}
+    db = load_database()
+    ids = {n: f"0x{db.get_message_by_name(n).frame_id:03X}" for n in ("SensorFrame", "ServoCommand")}
     for name in ("SensorFrame", "ServoCommand", "loop chain"):
         s = e["response_measured"].get(name)
         if name == "loop chain":
