@@ -121,7 +121,7 @@ class Lib:
             "fw_sup_go_running": ([vp], None),
             "fw_sup_sensor_timeout_us": ([vp], i32),
             "fw_sup_poll": ([vp, i32], None),
-            "fw_pid_init": ([vp, i32, i32], None),
+            "fw_pid_init": ([vp, i32, i32, i32], None),
             "fw_pid_start": ([vp, i32], None),
             "fw_pid_fade": ([vp], i32),
             "fw_pid_step": ([vp, i32, i32, i32, i32, i32, i32], i32),
@@ -182,8 +182,9 @@ class _View:
         return self._base + self._L.off(self._struct, name)
 
 
-def _scalar(struct: str, name: str, *, unsigned: bool = False, boolean: bool = False, none_if: int | None = None):
-    ct = ctypes.c_uint32 if unsigned else ctypes.c_int32
+def _scalar(struct: str, name: str, *, unsigned: bool = False, boolean: bool = False, none_if: int | None = None,
+            wide: bool = False):
+    ct = ctypes.c_int64 if wide else (ctypes.c_uint32 if unsigned else ctypes.c_int32)
 
     def get(self):
         v = ct.from_address(self._base + self._L.off(struct, name)).value
@@ -214,13 +215,14 @@ SUP_BOOLS = ("image_ok", "auto_pending", "start_pending", "hb_seen", "servo_read
 SUP_INTS = ("state", "mode_request", "hb_last_us", "hb_nmt", "hb_timeout_us", "pos_last_us", "pos_max_age_us",
             "servo_fault_code",
             "timeout_pulses", "timeout_max_us", "sensor_last_us", "period_us", "last_k", "rejected", "transitions")
-PID_INTS = ("u_limit", "du_limit", "e1", "de1", "u", "p", "i", "d", "du", "flags")
+PID_INTS = ("u_limit", "du_limit", "fade_limit", "e1", "de1", "u", "p", "i", "d", "du", "flags")
 ISR_BOOLS = ("image_ok", "have_prev", "up_valid", "loop_was_on", "ferr_on", "servo_actual_valid",
              "pos_candidate_valid")
 ISR_INTS = ("n", "smin", "smax", "rate", "shift", "jump", "ferr_limit", "ferr_time_us", "e2e_max", "armed_hold",
             "quick_stop", "retract", "retract_cu", "mode", "seq", "k_prev", "y_prev", "ky_prev", "up_prev",
             "ext_sat", "ferr_t0", "servo_actual", "last_e", "last_arrival", "cmd_enabled", "pos_window", "pos_still",
-            "pos_candidate", "param_swaps")
+            "pos_candidate", "bleed", "filt", "off", "param_swaps")
+ISR_INT64S = ("cf1", "cf2")
 ISR_UINTS = ("e2e_mask", "e2e_hist")
 
 
@@ -385,6 +387,8 @@ def params_struct(L: Lib, params: ControllerParams, sensor_id: int, command_id: 
         "ferr_time_us": params.ferr_time_us, "servo_hb_timeout_us": params.servo_hb_timeout_us,
         "servo_pos_window_cu": params.servo_pos_window_cu, "servo_pos_max_age_us": params.servo_pos_max_age_us,
         "servo_pos_still_cu": params.servo_pos_still_cu,
+        "engage_bleed": params.engage_bleed, "fade_limit": params.fade_limit, "corr_filter": params.corr_filter,
+        "ff_lead": params.ff_lead,
         "sensor_data_id": sensor_id, "command_data_id": command_id,
     }
     missing = set(lay) - set(vals) - {"fixed", "segments"}
@@ -542,6 +546,8 @@ for _n in ISR_INTS:
     setattr(CIsr, _n, _scalar("isr", _n))
 for _n in ISR_UINTS:
     setattr(CIsr, _n, _scalar("isr", _n, unsigned=True))
+for _n in ISR_INT64S:
+    setattr(CIsr, _n, _scalar("isr", _n, wide=True))
 
 
 def make_controller(image, params: ControllerParams, ports, *, ring_records: int | None = None,
@@ -569,7 +575,7 @@ def snapshot(isr, *, tables: bool = True) -> dict:
         return int(v)
 
     out = {}
-    for n in ISR_BOOLS + ISR_INTS + ISR_UINTS:
+    for n in ISR_BOOLS + ISR_INTS + ISR_UINTS + ISR_INT64S:
         out[f"isr.{n}"] = iv(getattr(isr, n))
     sup = isr.sup
     for n in SUP_BOOLS + SUP_INTS:

@@ -337,9 +337,12 @@ def random_actions(seed: int, n: int, *, missed: bool = True) -> list[tuple[str,
 def sequence_params(params):
     """The parameters the long sequences run with: the loop closed on every
     tick, a small output limit (saturation), wide following-error and jump
-    limits and a tolerant E2E window (so the run is not all FAULT)."""
+    limits and a tolerant E2E window (so the run is not all FAULT), and the
+    smoothing of config/controller.yaml on (engagement bleed, fade rate,
+    correction filter, amplifier-lag lead)."""
     return dataclasses.replace(params, pid_always=True, u_limit=3 << 16, ferr_limit=32767, jump_counts=100000,
-                               e2e_max_errors=30)
+                               e2e_max_errors=30, engage_bleed=9830, fade_limit=9437, corr_filter=11880,
+                               ff_lead=1559757)
 
 
 # -- the vector runner's files (firmware/c/fw_run.c) ------------------------------

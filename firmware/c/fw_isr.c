@@ -106,6 +106,22 @@ int32_t fw_image_check(const uint8_t *blob, int32_t len)
 #define IMG_UC(isr, k) rd32((isr)->image + IMG_HEADER + 4 * ((isr)->n + (k)))
 #define IMG_GAIN(isr, k) rd32((isr)->image + IMG_HEADER + 4 * (2 * (isr)->n + (k)))
 
+/* u_c(k) + the amplifier-lag lead (isr.py lead_table, here per tick instead
+ * of a table): ff_lead (Q16 ticks) x (u_c(k+8) - u_c(k-8)) / 16, rounded
+ * half up (the floor of (x + 2**19) / 2**20), cyclic; ff_lead 0: u_c(k).
+ * int64: |u_c difference| < 2**32, ff_lead < 2**31. */
+#define LEAD_HALF_SPAN 8
+static int32_t uc_at(const struct fw_isr *isr, int32_t k)
+{
+    int32_t uc = IMG_UC(isr, k), n = isr->n, kp, km;
+    if (!isr->ff_lead)
+        return uc;
+    kp = (k + LEAD_HALF_SPAN) % n;
+    km = ((k - LEAD_HALF_SPAN) % n + n) % n;
+    return (int32_t)(uc + fw_asr64(((int64_t)IMG_UC(isr, kp) - IMG_UC(isr, km)) * isr->ff_lead
+                                   + ((int64_t)1 << 19), 20));
+}
+
 /* retract_target: the u_c extreme that raises the punch (min u_c when most
  * g < 0, else max), clamped into the soft limits. */
 static int32_t retract_target(const struct fw_isr *isr)
@@ -240,7 +256,10 @@ int32_t fw_init(struct fw_isr *isr, const uint8_t *image, int32_t image_len, con
     isr->retract_cu = isr->image_ok ? retract_target(isr) : 0;
     isr->pos_window = p->servo_pos_window_cu;
     isr->pos_still = p->servo_pos_still_cu;
-    fw_pid_init(&isr->pid, p->u_limit, p->du_limit);
+    fw_pid_init(&isr->pid, p->u_limit, p->du_limit, p->fade_limit);
+    isr->bleed = p->engage_bleed;
+    isr->filt = p->corr_filter;
+    isr->ff_lead = isr->image_ok ? p->ff_lead : 0;
     fw_set_mode(isr, p->mode);
     fw_e2e_rx_init(&isr->rx, p->sensor_data_id, PRESS_SENSOR_FRAME_LENGTH, p->e2e_max_delta);
     fw_e2e_tx_init(&isr->txp, p->command_data_id, PRESS_SERVO_COMMAND_LENGTH);
@@ -333,7 +352,7 @@ const uint8_t *fw_on_sensor_frame(struct fw_isr *isr, const uint8_t *data, int32
     struct fw_pid *pid = &isr->pid;
     struct press_sensor_frame_t sf;
     int32_t status, enc_fault, k, y, used, dk, flags, state, up_prev;
-    int32_t r, uc, g, e, corr, seg, u, enable, qs, ext, target, sent;
+    int32_t r, uc, g, e, ee, corr, seg, u, enable, qs, ext, target, sent;
     int32_t *rec;
     uint32_t hist;
 
@@ -410,7 +429,7 @@ const uint8_t *fw_on_sensor_frame(struct fw_isr *isr, const uint8_t *data, int32
         const struct fw_bank *bank = &isr->banks[isr->bank];
         int32_t w = bank->w[k];
         r = IMG_REF(isr, k);
-        uc = IMG_UC(isr, k);
+        uc = uc_at(isr, k);
         g = IMG_GAIN(isr, k);
         e = fw_sub_sat(r, y);
         isr->last_e = e;
@@ -418,12 +437,23 @@ const uint8_t *fw_on_sensor_frame(struct fw_isr *isr, const uint8_t *data, int32
             const struct fw_gains *gs;
             if (isr->mode == FW_MODE_PIECEWISE)
                 seg = w - 1;
+            ee = e;
+            if (isr->bleed) {
+                /* engage on the open-loop offset: off (Q16 counts) moves to 0 by bleed per tick */
+                int64_t off, b = isr->bleed;
+                if (!isr->loop_was_on)
+                    isr->off = fw_clamp(e, -32767, 32767) * 65536;
+                off = isr->off;
+                off = off > b ? off - b : (off < -b ? off + b : 0);
+                isr->off = (int32_t)off;
+                ee = fw_sat32((int64_t)e - fw_asr64(off + 0x8000, 16));
+            }
             if (!isr->loop_was_on) {
-                fw_pid_start(pid, e);
+                fw_pid_start(pid, ee);
                 isr->loop_was_on = 1;
             }
             gs = &bank->gains[isr->mode][seg];
-            u = fw_pid_step(pid, e, gs->kp, gs->ki, gs->kd, gs->eps, isr->ext_sat);
+            u = fw_pid_step(pid, ee, gs->kp, gs->ki, gs->kd, gs->eps, isr->ext_sat);
             flags |= pid->flags | F_LOOP;
         } else {
             isr->loop_was_on = 0;
@@ -442,6 +472,15 @@ const uint8_t *fw_on_sensor_frame(struct fw_isr *isr, const uint8_t *data, int32
         if (u) {
             /* corr = u*g / 2**(32+S), RHAZ, SATURATE (|u*g| < 2**62) */
             corr = fw_shr_sat((int64_t)u * g, isr->shift);
+        }
+        if (isr->filt) {
+            /* two first-order stages in Q8 cu, c += (x - c) * a >> 16 (floor), 64-bit */
+            int64_t a = isr->filt;
+            int64_t c1 = isr->cf1 + fw_asr64(((int64_t)corr * 256 - isr->cf1) * a, 16);
+            int64_t c2 = isr->cf2 + fw_asr64((c1 - isr->cf2) * a, 16);
+            isr->cf1 = c1;
+            isr->cf2 = c2;
+            corr = fw_sat32(fw_asr64(c2 + 0x80, 8));
         }
         /* following error (RUNNING only) */
         if (state == FW_RUNNING && ((int64_t)e > isr->ferr_limit || -(int64_t)e > isr->ferr_limit)) {

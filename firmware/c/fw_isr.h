@@ -73,6 +73,7 @@ struct fw_gains { FW_GAINS_FIELDS(FW_DECLARE) };
     X(int32_t, e2e_max_delta, ) X(int32_t, jump_counts, ) X(int32_t, ferr_limit, ) X(int32_t, ferr_time_us, ) \
     X(int32_t, servo_hb_timeout_us, ) X(int32_t, servo_pos_window_cu, ) X(int32_t, servo_pos_max_age_us, ) \
     X(int32_t, servo_pos_still_cu, ) \
+    X(int32_t, engage_bleed, ) X(int32_t, fade_limit, ) X(int32_t, corr_filter, ) X(int32_t, ff_lead, ) \
     X(int32_t, sensor_data_id, ) X(int32_t, command_data_id, )
 struct fw_params { FW_PARAMS_FIELDS(FW_DECLARE) };
 
@@ -95,7 +96,7 @@ struct fw_sup { FW_SUP_FIELDS(FW_DECLARE) };
 
 /* The incremental PID (pid.py Pid). */
 #define FW_PID_FIELDS(X) \
-    X(int32_t, u_limit, ) X(int32_t, du_limit, ) X(int32_t, e1, ) X(int32_t, de1, ) X(int32_t, u, ) \
+    X(int32_t, u_limit, ) X(int32_t, du_limit, ) X(int32_t, fade_limit, ) X(int32_t, e1, ) X(int32_t, de1, ) X(int32_t, u, ) \
     X(int32_t, p, ) X(int32_t, i, ) X(int32_t, d, ) X(int32_t, du, ) X(int32_t, flags, )
 struct fw_pid { FW_PID_FIELDS(FW_DECLARE) };
 
@@ -134,7 +135,8 @@ struct fw_bank {
     X(int32_t, ext_sat, ) X(uint32_t, e2e_hist, ) X(int32_t, ferr_on, ) X(int32_t, ferr_t0, ) \
     X(int32_t, servo_actual, ) X(int32_t, servo_actual_valid, ) X(int32_t, last_e, ) \
     X(int32_t, last_arrival, ) X(int32_t, cmd_enabled, ) X(int32_t, pos_window, ) \
-    X(int32_t, pos_still, ) X(int32_t, pos_candidate, ) X(int32_t, pos_candidate_valid, ) X(int32_t, param_swaps, ) X(int32_t, shadow_pending, ) X(int32_t, bank, ) \
+    X(int32_t, pos_still, ) X(int32_t, pos_candidate, ) X(int32_t, pos_candidate_valid, ) \
+    X(int32_t, bleed, ) X(int32_t, filt, ) X(int32_t, ff_lead, ) X(int32_t, off, ) X(int64_t, cf1, ) X(int64_t, cf2, ) X(int32_t, param_swaps, ) X(int32_t, shadow_pending, ) X(int32_t, bank, ) \
     X(struct fw_sup, sup, ) X(struct fw_faults, faults, ) X(struct fw_pid, pid, ) \
     X(struct fw_e2e_rx, rx, ) X(struct fw_e2e_tx, txp, ) X(uint8_t, tx, [8])
 struct fw_isr {
@@ -220,7 +222,8 @@ void fw_sup_poll(struct fw_isr *isr, int32_t now_us);
 void fw_faults_clear(struct fw_faults *f);
 
 /* -- PID (pid.py) ------------------------------------------------------------- */
-void fw_pid_init(struct fw_pid *pid, int32_t u_limit, int32_t du_limit);
+/* fade_limit 0: the fade runs at du_limit (pid.py). */
+void fw_pid_init(struct fw_pid *pid, int32_t u_limit, int32_t du_limit, int32_t fade_limit);
 void fw_pid_start(struct fw_pid *pid, int32_t e);
 int32_t fw_pid_fade(struct fw_pid *pid);
 int32_t fw_pid_step(struct fw_pid *pid, int32_t e, int32_t kp, int32_t ki, int32_t kd, int32_t eps,

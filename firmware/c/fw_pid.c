@@ -24,10 +24,11 @@
 #define PID_F_SAT_LO (1 << 4)
 
 /* Pid(u_limit, du_limit): limits Q16 PU (per tick), state zero. */
-void fw_pid_init(struct fw_pid *pid, int32_t u_limit, int32_t du_limit)
+void fw_pid_init(struct fw_pid *pid, int32_t u_limit, int32_t du_limit, int32_t fade_limit)
 {
     pid->u_limit = u_limit;
     pid->du_limit = du_limit;
+    pid->fade_limit = fade_limit ? fade_limit : du_limit;
     pid->e1 = 0;
     pid->de1 = 0;
     pid->u = 0;
@@ -52,7 +53,7 @@ void fw_pid_start(struct fw_pid *pid, int32_t e)
 int32_t fw_pid_fade(struct fw_pid *pid)
 {
     int32_t u = pid->u;
-    int32_t lim = pid->du_limit;
+    int32_t lim = pid->fade_limit;
     if (u > lim)
         u -= lim;
     else if (u < -lim)

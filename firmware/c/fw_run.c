@@ -186,7 +186,7 @@ int main(int argc, char **argv)
             break;
         }
         case EV_PID_START:
-            fw_pid_init(&vec_pid, w[2], w[3]);
+            fw_pid_init(&vec_pid, w[2], w[3], 0);
             fw_pid_start(&vec_pid, w[4]);
             break;
         case EV_PID_STEP:

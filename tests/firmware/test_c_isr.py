@@ -86,7 +86,7 @@ def test_pid_vectors(clib, tmp_path):
             r = {k: (v if k == "case" else int(v)) for k, v in row.items()}
             if r["case"] != case:
                 case = r["case"]
-                clib.pid_init(pid.base, r["u_limit"], r["du_limit"])
+                clib.pid_init(pid.base, r["u_limit"], r["du_limit"], 0)
                 clib.pid_start(pid.base, r["e"])
             u = clib.pid_step(pid.base, r["e"], r["kp"], r["ki"], r["kd"], r["eps"], r["ext_sat"])
             assert u == r["u"]
@@ -175,7 +175,10 @@ def params_variant(v: int):
         timeout_max_us=[p.timeout_max_us, 1000][(v >> 22) % 2], e2e_max_delta=1 + (v >> 23) % 14,
         servo_pos_window_cu=[p.servo_pos_window_cu, 1, 1 << 24][(v >> 27) % 3],
         servo_pos_max_age_us=[p.servo_pos_max_age_us, 1000, 10_000_000][(v >> 29) % 3],
-        servo_pos_still_cu=[p.servo_pos_still_cu, 0, 1 << 24][(v >> 25) % 3])
+        servo_pos_still_cu=[p.servo_pos_still_cu, 0, 1 << 24][(v >> 25) % 3],
+        # the smoothing (engagement bleed, fade rate, correction filter, amplifier-lag lead): off, shipped, extreme
+        engage_bleed=[0, 9830, 1 << 24][(v >> 2) % 3], fade_limit=[0, 9437, 1][(v >> 5) % 3],
+        corr_filter=[0, 11880, 65536][(v >> 9) % 3], ff_lead=[0, 1559757, -(1 << 22)][(v >> 13) % 3])
 
 
 IMAGES = {"synthetic": IMAGE, "narrow": narrow(IMAGE), "none": None}
