@@ -372,8 +372,9 @@ def render(r: dict) -> str:
     s = r["sizes"]
     f = s["firmware"]
     L.append(f"  firmware sections (the controller's objects + generated press.o, after --gc-sections): .text {f['text']} B, "
-             f".data {f['data']} B, .bss {f['bss']} B; controller state struct fw_isr {s['state_bytes']} B "
-             "(the caller's static)")
+             f".data {f['data']} B, .bss {f['bss']} B (.text without fw_layout.o, the layout tables the runner "
+             f"reads: {f['text'] - f['text_per_object'].get('fw_layout.o', 0)} B); controller state struct "
+             f"fw_isr {s['state_bytes']} B (the caller's static)")
     L.append("      .text per object: " + ", ".join(f"{k} {v}" for k, v in sorted(f["text_per_object"].items()))
              + " (fw_layout.o: layout tables and the vector-test entry, not on the ISR path)")
     e = s["elf"]

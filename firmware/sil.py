@@ -431,8 +431,7 @@ def expected_rows(image, params, events, *, db=None, ring_records: int = 64):
 
 
 def region_of(cisr) -> bytes:
-    """The pointer-free state region fw_run dumps (image_ok .. tx) of a CIsr."""
-    L = cisr._L
-    a = L.off("isr", "image_ok")
-    b = L.off("isr", "tx") + 8
-    return ctypes.string_at(cisr._base + a, b - a)
+    """The state fw_run dumps of a CIsr: every fw_layout("isr") field but
+    the ring descriptor and the banks, concatenated in table order."""
+    return b"".join(ctypes.string_at(cisr._base + off, size) for name, (off, size) in cisr._L.layouts["isr"].items()
+                    if name not in ("ring", "banks"))

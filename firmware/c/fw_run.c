@@ -11,7 +11,8 @@
  * data[8] (a STAGE event is followed by P bytes of fw_params).  Output
  * file: "FWOU", version, fw_init result, then per event 25 words: kind,
  * result, tx[8], telemetry record[20], measured ticks; then the size and
- * bytes of the controller's pointer-free state region (image_ok .. tx).
+ * bytes of the controller's state fields (fw_layout("isr") order, without
+ * the ring descriptor and the banks).
  *
  * On the target the ISR call is timed with SysTick (processor clock,
  * counting down, 24 bits), which under QEMU's -icount advances with the
@@ -210,10 +211,21 @@ int main(int argc, char **argv)
         fwrite(rec, 4, FW_RECORD_FIELDS, out);
         wr_i32(out, (int32_t)t);
     }
-    region = (const uint8_t *)&isr.image_ok;
-    region_size = (int32_t)((const uint8_t *)(isr.tx + 8) - region);
-    wr_i32(out, region_size);
-    fwrite(region, 1, (size_t)region_size, out);
+    /* the state: every field of fw_layout("isr") but the ring descriptor (a
+     * pointer) and the banks (compared by the tables), concatenated in table
+     * order -- independent of the ABI's padding and pointer size */
+    {
+        const struct fw_field *fl = fw_layout("isr");
+        region = (const uint8_t *)&isr;
+        region_size = 0;
+        for (i = 0; fl[i].name != NULL; i++)
+            if (strcmp(fl[i].name, "ring") != 0 && strcmp(fl[i].name, "banks") != 0)
+                region_size += fl[i].size;
+        wr_i32(out, region_size);
+        for (i = 0; fl[i].name != NULL; i++)
+            if (strcmp(fl[i].name, "ring") != 0 && strcmp(fl[i].name, "banks") != 0)
+                fwrite(region + fl[i].offset, 1, (size_t)fl[i].size, out);
+    }
     /* calibration: an empty measurement, loops of 1000 and 2000 iterations */
     {
         uint32_t t0 = ticks_now();
