@@ -43,6 +43,10 @@ FINISH_WAIT_S = 10.0        # teardown: time the plant has to finish its cycles 
 STOP_GRACE_S = 10.0
 
 
+#: how long the arm step waits for ARMED before pressing ARM again
+ARM_RETRY_S = 0.5
+
+
 @dataclass
 class Options:
     runs_dir: Path = Path("runs")
@@ -194,9 +198,29 @@ class Rehearsal:
                 f"sending its heartbeat as config/press.dbc says?")
 
     def step_arm(self, st: Step, o: dict) -> str:
-        self.station.command("arm")
-        self._expect_state("ARMED", o["timeout_s"])
-        return "ARMED"
+        """Press ARM, and again every ARM_RETRY_S while the controller stays in
+        INIT, as an operator does: the firmware refuses to arm until it holds a
+        confirmed servo position (two ServoPosition frames that agree), which
+        right after bring-up it may not have yet."""
+        end = time.monotonic() + o["timeout_s"]
+        init, armed, fault = self._state("INIT"), self._state("ARMED"), self._state("FAULT")
+        presses = 0
+        while True:
+            self.station.command("arm")
+            presses += 1
+            left = end - time.monotonic()
+            if self._wait_quiet(lambda s: s.state in (armed, fault), min(ARM_RETRY_S, max(left, 0.0))):
+                break
+            if self.station.state != init or time.monotonic() >= end:
+                break
+        self._expect_state("ARMED", max(end - time.monotonic(), 0.0))
+        return "ARMED" if presses == 1 else f"ARMED (ARM pressed {presses} times)"
+
+    def _wait_quiet(self, pred, timeout_s: float) -> bool:
+        try:
+            return self.station.wait_for(pred, timeout_s, self._alive)
+        except RuntimeError as exc:
+            raise StepFailed(str(exc)) from None
 
     def step_start(self, st: Step, o: dict) -> str:
         self.station.command("start")
