@@ -13,6 +13,7 @@ from rig.sweep.case import MEASURED
 from rig.sweep.cli import execute
 from rig.sweep.spec import load_sweep
 from rig.sweep.store import read_parquet
+from tests.helpers import wait_until
 
 # the machine is shared: generous per-test limits (pytest-timeout), no wall-time asserts
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(1500)]
@@ -102,14 +103,7 @@ def test_resume_runs_only_what_is_missing(tmp_path, serial):
 
 
 def _poll(pred, timeout_s: float, what: str):
-    import time
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        v = pred()
-        if v:
-            return v
-        time.sleep(0.2)
-    raise AssertionError(f"no {what} within {timeout_s} s")
+    return wait_until(pred, timeout_s, what)
 
 
 def test_existing_cluster_via_scheduler_gives_the_same_rows(tmp_path, serial):
