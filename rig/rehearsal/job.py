@@ -30,7 +30,7 @@ from ..analysis import analyse, load_trace, write_plots
 from ..operator import OperatorStation
 from ..run import DEFAULT_CONTROLLER
 from ..scenario import RehearsalScenario, ScenarioError, load_scenario
-from ..session import RunFailed, RunSession, bus_namespace
+from ..session import RunFailed, RunSession, bus_namespace, run_rpm
 from .evidence import Evidence
 from .expectations import evaluate, not_evaluated, slug
 from .steps import Options, Rehearsal
@@ -67,7 +67,8 @@ def prepare(sc: RehearsalScenario, opts: Options, log) -> Rehearsal:
     shutil.copy2(sc.path, ses.run_dir / "scenario.yaml")
     ses.copy_config(profile, machine_path)
     rh.controller_file = write_controller(sc.controller or DEFAULT_CONTROLLER, ses.cfg_dir)
-    rh.image_path, rh.plan = ses.image(Path(profile), Path(machine_path), opts.image_dir)
+    rh.rpm = run_rpm(Path(profile), sc.rpm)
+    rh.image_path, rh.plan = ses.image(Path(profile), Path(machine_path), opts.image_dir, rpm=rh.rpm)
     rh.image = TableImage.load(rh.image_path)
     return rh
 
