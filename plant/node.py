@@ -72,8 +72,9 @@ import can
 import numpy as np
 
 from bus import e2e
-from bus.node_runner import TimingLog, atomic_write_json, run_node, wrap32
+from bus.node_runner import NodeBase, TimingLog, atomic_write_json, run_node
 from bus.wiring import Wiring
+from core.units import sat, wrap32
 
 from .amplifier import ENABLED, FAULT_COMMAND_REJECTED, QUICK_STOP
 from .press import PressPlant
@@ -90,11 +91,7 @@ START_WAIT_S = 2.0              # real time: wait this long at most for a first 
 _RPM = 60.0 / (2.0 * math.pi)
 
 
-def _sat(v: int, lo: int, hi: int) -> int:
-    return lo if v < lo else hi if v > hi else v
-
-
-class PlantNode:
+class PlantNode(NodeBase):
     """The Plant and Amplifier nodes around a PressPlant (see the module docstring)."""
 
     def __init__(self, bus: can.BusABC, plant: PressPlant, db, *, mode: str = LOCKSTEP,
@@ -103,12 +100,12 @@ class PlantNode:
                  clock: Callable[[], float] = time.monotonic, wall_s: Callable[[], float] = time.time) -> None:
         if mode not in (LOCKSTEP, REALTIME):
             raise ValueError(f"mode {mode!r} (allowed: {LOCKSTEP}, {REALTIME})")
-        self.bus, self.plant, self.db, self.mode = bus, plant, db, mode
+        super().__init__(bus, meta)
+        self.plant, self.db, self.mode = plant, db, mode
         self.lockstep = mode == LOCKSTEP
         self.deadline_s = deadline_s
         self.max_pulses = None if cycles is None else int(round(cycles * plant.N))
         self.out_dir = Path(out_dir) if out_dir else None
-        self.meta = dict(meta or {})
         self.clock = clock
         w = self.wiring = Wiring(db)
         self.codec = w.codec
@@ -139,8 +136,6 @@ class PlantNode:
         # state of the exchange
         self.started = False
         self.done = False
-        self.closed = False
-        self.stop_requested = False
         self.finish_requested = False   # SIGUSR1 (run): end the cycles now
         self._answered = False          # the published pulse got its command
         self._row_cmd = CMD_NONE
@@ -161,9 +156,6 @@ class PlantNode:
         self._conflict_mask = (1 << plant.amp.p.conflict_window) - 1
         self._last_taken = b""          # bytes of the last command that passed E2E
         self.rejected = {s.name: 0 for s in e2e.E2EStatus if s > e2e.E2EStatus.OK_SOME_LOST}
-        self.rx: dict[str, int] = {}
-        self.tx: dict[str, int] = {}
-        self.ignored = 0
         self.wall_start = None
         self.wall_end = None
         # flywheel statistics over the run
@@ -181,9 +173,6 @@ class PlantNode:
     def rejected_total(self) -> int:
         return sum(self.rejected.values()) + self.stale + self.rejected_range
 
-    def _count(self, table: dict, name: str) -> None:
-        table[name] = table.get(name, 0) + 1
-
     # -- sending ----------------------------------------------------------------
     def _publish(self) -> None:
         rd = self.plant.reading
@@ -199,22 +188,18 @@ class PlantNode:
             self.timing.append(rd.crank_count, self._t0_wall + self.plant.t, self._wait_since, math.nan, math.nan)
         self._count(self.tx, "SensorFrame")
 
-    def _send(self, packer, data: bytes) -> None:
-        self.bus.send(can.Message(arbitration_id=packer.frame_id, is_extended_id=False, data=data))
-        self._count(self.tx, packer.name)
-
     def _send_status(self) -> None:
         p, a = self.plant, self.plant.amp
         rated = a.p.rated_torque
         raw = self._status.pack(
             0, 0, 1 if a.fault == 0 else 0, 1 if a.mode == ENABLED else 0, 1 if a.mode == QUICK_STOP else 0,
             1 if a.fault else 0, a.fault,
-            _sat(round(p.servo_speed_rad_s * _RPM * 10.0), -32768, 32767),
-            _sat(round(p.servo_torque_nm / rated * 1000.0), -32768, 32767),
-            _sat(self.rejected_total, 0, 255),
+            sat(round(p.servo_speed_rad_s * _RPM * 10.0), -32768, 32767),
+            sat(round(p.servo_torque_nm / rated * 1000.0), -32768, 32767),
+            sat(self.rejected_total, 0, 255),
         )
         self._send(self._status, self._status_prot.seal(raw))
-        raw = self._pos.pack(0, 0, wrap32(p.servo_position_cu), _sat(p.position_error_cu, -32768, 32767))
+        raw = self._pos.pack(0, 0, wrap32(p.servo_position_cu), sat(p.position_error_cu, -32768, 32767))
         self._send(self._pos, self._pos_prot.seal(raw))
 
     def _send_heartbeats(self, nmt: int | None = None) -> None:
