@@ -89,8 +89,12 @@ class Pacer:
         kw = {k: v for k, v in kw.items() if k not in ("n", "probe_s", "quantile")}
         return cls(cal["margin_us"] * 1e-6, **kw), cal
 
-    def wait_until(self, t: float, coarse=None) -> float:
-        """Return at (or just after) ``t``; the lateness in seconds (see the module docstring)."""
+    def wait_until(self, t: float, coarse=None, spin=None) -> float:
+        """Return at (or just after) ``t``; the lateness in seconds (see the module docstring).
+
+        ``coarse(dt)`` replaces the coarse sleep, ``spin()`` the yield of a
+        fine round (a non-blocking poll, say); either returning True ends the
+        wait early (the lateness is then negative: the time still left)."""
         clock = self.clock
         st = self.stats
         st.waits += 1
@@ -100,22 +104,27 @@ class Pacer:
             st.coarse_calls += 1
             if coarse is None:
                 self.sleep(rem - margin)
-            else:
-                coarse(rem - margin)
+            elif coarse(rem - margin):
+                return clock() - t
             rem = t - clock()
         if rem > 0:
             c0, w0 = self.cpu_clock(), clock()
-            busy, y = self.busy_s, self.yield_
+            busy = self.busy_s
+            y = self.yield_ if spin is None else spin
+            now = w0
             while True:
                 now = clock()
                 rem = t - now
                 if rem <= 0:
                     break
                 if rem > busy:
-                    y()
                     st.yields += 1
+                    if y():
+                        break
             st.spin_s += now - w0
             st.spin_cpu_s += self.cpu_clock() - c0
+            if rem > 0:
+                return now - t
         late = clock() - t
         if late > self.busy_s:
             st.late += 1

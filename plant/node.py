@@ -59,6 +59,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import signal
 import sys
 import time
@@ -71,6 +72,7 @@ import numpy as np
 
 from bus import e2e
 from bus.codec import Codec
+from core.pacing import Pacer
 
 from .amplifier import ENABLED, FAULT_COMMAND_REJECTED, QUICK_STOP
 from .press import PressPlant
@@ -83,6 +85,7 @@ DEFAULT_DEADLINE_S = 0.2        # lockstep: wall time to wait for the answer to 
 LOCKSTEP, REALTIME = "lockstep", "realtime"
 TIMING_LIMIT = 4_000_000        # pulses kept in timing.npz (40 bytes each)
 START_WAIT_S = 2.0              # real time: wait this long at most for a first frame before pulse 0
+MIN_BUDGET_S = 20e-6            # real time: the least time kept before a due time to compute the pulse
 _RPM = 60.0 / (2.0 * math.pi)
 
 
@@ -99,7 +102,8 @@ class PlantNode:
 
     def __init__(self, bus: can.BusABC, plant: PressPlant, db, *, mode: str = LOCKSTEP,
                  cycles: float | None = None, deadline_s: float = DEFAULT_DEADLINE_S,
-                 out_dir: str | Path | None = None, meta: dict | None = None, clock=time.monotonic) -> None:
+                 out_dir: str | Path | None = None, meta: dict | None = None, clock=time.monotonic,
+                 pacer: Pacer | None = None) -> None:
         if mode not in (LOCKSTEP, REALTIME):
             raise ValueError(f"mode {mode!r} (allowed: {LOCKSTEP}, {REALTIME})")
         self.bus, self.plant, self.db, self.mode = bus, plant, db, mode
@@ -127,8 +131,9 @@ class PlantNode:
                                        data=bytearray(8))
         self._ok = int(e2e.E2EStatus.OK_SOME_LOST)
         self.trace = TruthTrace()
-        # per published pulse (real time): k, due, sent, command handled (clock s), command stamp (wall s)
-        self._tm = (array("l"), array("d"), array("d"), array("d"), array("d"))
+        # per published pulse (real time): k, due, sent, command handled (clock s), command stamp (wall s),
+        # computed (clock s: when its physics was done and its frame ready)
+        self._tm = (array("l"), array("d"), array("d"), array("d"), array("d"), array("d"))
         self._wall_minus_clock = time.time() - clock()
         # state of the exchange
         self.started = False
@@ -137,6 +142,18 @@ class PlantNode:
         self.stop_requested = False
         self.finish_requested = False   # SIGUSR1 (run): end the cycles now
         self._answered = False          # the published pulse got its command
+        self._published_k = -1          # CrankCount of the pulse last published
+        # real time: the next pulse computed ahead of its due time
+        self.pacer = pacer
+        self._ready = False             # its frame is packed, waiting for its due time
+        self._ready_data = bytearray(8)
+        self._ready_at = math.nan       # when it became ready (clock s)
+        self._budget_s = 50e-6          # time kept before a due time to compute the pulse (adapted)
+        self._prep_ewma_s = 25e-6
+        self.after_cutoff = 0           # commands for a pulse that came after its physics was computed
+        self.epilogue = False           # real time, linger: publishing on after the cycles, nothing recorded
+        self.epilogue_pulses = 0
+        self._final: dict | None = None  # the summary at the end of the cycles (linger)
         self._row_cmd = CMD_NONE
         self._wait_since = 0.0
         self._t0_wall: float | None = None
@@ -179,23 +196,30 @@ class PlantNode:
         table[name] = table.get(name, 0) + 1
 
     # -- sending ----------------------------------------------------------------
-    def _publish(self) -> None:
+    def _frame(self) -> bytearray:
         rd = self.plant.reading
         raw = self._sensor.pack(0, 0, rd.index_seen, rd.encoder_fault, rd.crank_count, rd.rev_counter,
                                 rd.linear_count)
+        return self._sensor_prot.protect(bytearray(raw))
+
+    def _publish(self, data: bytearray | None = None) -> None:
         m = self._sensor_msg
-        m.data = self._sensor_prot.protect(bytearray(raw))
+        m.data = self._frame() if data is None else data
         self.bus.send(m)
         self._answered = False
         self._row_cmd = CMD_NONE
         self._wait_since = self.clock()
-        if not self.lockstep and len(self._tm[0]) < TIMING_LIMIT:
+        self._published_k = k = self.plant.reading.crank_count
+        if self.epilogue:
+            self.epilogue_pulses += 1
+        elif not self.lockstep and len(self._tm[0]) < TIMING_LIMIT:
             tm = self._tm
-            tm[0].append(rd.crank_count)
+            tm[0].append(k)
             tm[1].append(self._t0_wall + self.plant.t)
             tm[2].append(self._wait_since)
             tm[3].append(math.nan)
             tm[4].append(math.nan)
+            tm[5].append(self._ready_at if data is not None else self._wait_since)
         self._count(self.tx, "SensorFrame")
 
     def _send(self, packer, data: bytes) -> None:
@@ -249,6 +273,8 @@ class PlantNode:
     def _finish_pulse(self) -> None:
         """Record the pulse just answered (or missed) and the flywheel statistics."""
         p = self.plant
+        if self.epilogue:
+            return
         self.trace.record(p, p.last_target_cu if p.last_target_cu is not None else 0, self._row_cmd)
         if self._row_cmd == CMD_NONE:
             self.missed += 1
@@ -317,6 +343,8 @@ class PlantNode:
 
     def _stand_row(self) -> None:
         p = self.plant
+        if self.epilogue:
+            return
         self.trace.record(p, p.last_target_cu if p.last_target_cu is not None else 0, CMD_NONE)
         self._servo_peaks(p)
 
@@ -383,7 +411,7 @@ class PlantNode:
         self._last_taken = bytes(data)
         if self.done or not self.started:
             return
-        k = self.plant.reading.crank_count
+        k = self._published_k
         if self.lockstep:
             if echo != k or self._answered:
                 self.stale += 1
@@ -394,6 +422,8 @@ class PlantNode:
             self._lockstep_step(target, enable, quick_stop)
             return
         # real time: hand it to the amplifier at the simulated time it arrived
+        # (not before the pulse computed last: once the next pulse is ready,
+        # from its time on)
         now = self.clock() if now is None else now
         self.plant.command(target, enable, quick_stop, arrival_s=now - self._t0_wall)
         tk, tc = self._tm[0], self._tm[3]
@@ -408,9 +438,12 @@ class PlantNode:
             self.late += 1
             if self._row_cmd == CMD_NONE:
                 self._row_cmd = CMD_LATE
-        elif self._row_cmd == CMD_NONE:
-            self._row_cmd = CMD_TAKEN
-        self._answered = True
+        else:
+            if self._ready and not self._answered:
+                self.after_cutoff += 1
+            if self._row_cmd == CMD_NONE:
+                self._row_cmd = CMD_TAKEN
+            self._answered = True
 
     # -- driving ------------------------------------------------------------------
     def poll(self, now: float | None = None) -> int:
@@ -452,24 +485,141 @@ class PlantNode:
         self.meta["start_waited_s"] = None
 
     def _next_pulse_due(self) -> float:
-        """Wall time at which the next pulse is due (real time): the current
+        """Wall time at which the next pulse is due (real time): the pulse
+        computed ahead (``_ready``) at its simulated time, else the current
         pulse's simulated time plus the period at the current crank speed."""
         p = self.plant
         if p.crank_stopped:
             return self._t0_wall + p.t + self._stand_dt
+        if self._ready:
+            return self._t0_wall + p.t
         return self._t0_wall + p.t + p.dtheta / p.crank.omega
 
-    def _pace(self, now: float) -> None:
+    # -- real time: compute ahead, publish on time ------------------------------
+    def _rt_prepare(self) -> None:
+        """The published pulse is answered (or its cut-off passed): record it,
+        compute the next pulse's physics and pack its frame, to be sent at its
+        due time (``_rt_send``).  The cut-off before the due time (``_budget_s``)
+        is three times the moving average of this computation, at least
+        ``MIN_BUDGET_S``, at most a third of the period."""
         p = self.plant
-        while not self.done and now >= self._next_pulse_due():
+        c0 = self.clock()
+        self._finish_pulse()
+        if p.advance() is None:
+            self._crank_stood()
+            return
+        if not self.epilogue and self.max_pulses is not None and p.pulses_stepped >= self.max_pulses:
+            self.done = True            # its frame is still made ready: the epilogue's first
+        self._ready_data = self._frame()
+        self._ready = True
+        rpm = p.crank.omega * _RPM
+        if not p.clutch.coupled:
+            pass
+        elif rpm < self.min_crank_rpm:
+            self.min_crank_rpm = rpm
+        elif rpm > self.max_crank_rpm:
+            self.max_crank_rpm = rpm
+        self._servo_peaks(p)
+        if p.forming_force_n > self.peak_force:
+            self.peak_force = p.forming_force_n
+        self._ready_at = c1 = self.clock()
+        e = self._prep_ewma_s = 0.9 * self._prep_ewma_s + 0.1 * (c1 - c0)
+        self._budget_s = min(max(3.0 * e, MIN_BUDGET_S), p.dtheta / p.crank.omega / 3.0)
+
+    def _rt_send(self) -> None:
+        """The ready pulse at its due time: the frame first, the status frames after it."""
+        self._ready = False
+        self._publish(self._ready_data)
+        self._timers()
+
+    def _pace(self, now: float) -> None:
+        """Non-blocking pacing (``poll``): compute ahead once answered or at
+        the cut-off, publish when due, catching up pulse by pulse when behind."""
+        p = self.plant
+        while not self.done:
             if p.crank_stopped:
+                if now < self._next_pulse_due():
+                    break
                 self._stand_step()
+            elif not self._ready:
+                if not (self._answered or now >= self._next_pulse_due() - self._budget_s):
+                    break
+                self._rt_prepare()
+            elif now >= self._next_pulse_due():
+                self._rt_send()
+            else:
+                break
+
+    def _drain(self) -> bool:
+        recv = self.bus.recv
+        while True:
+            msg = recv(0)
+            if msg is None:
+                return self._answered
+            self.handle(msg)
+
+    def _rx_wait(self, dt: float) -> bool:
+        msg = self.bus.recv(timeout=min(dt, 0.05))
+        if msg is not None:
+            self.handle(msg)
+            self._drain()
+        return self._answered
+
+    def _rx_idle(self, dt: float) -> bool:
+        self._rx_wait(dt)
+        return self.stop_requested
+
+    def _rx_poll(self) -> bool:
+        if self._drain():
+            return True
+        os.sched_yield()
+        return False
+
+    def _run_realtime(self, end: float | None, linger: bool) -> None:
+        """The real-time loop (see ``run``): wait for the answer to the
+        published pulse until its cut-off (polling the bus in the last
+        stretch), compute the next pulse, wait precisely for its due time,
+        send it.  After the cycles, with ``linger``, the summary and trace are
+        written (``cycles done``) and the press runs on, publishing, taking
+        commands, recording nothing (``epilogue``), until SIGINT/SIGTERM: the
+        rig stops the controller first, which so never sees the frames stop."""
+        if self.pacer is None:
+            self.pacer, self.meta["pacer_calibration"] = Pacer.calibrated(clock=self.clock)
+        pacer = self.pacer
+        p = self.plant
+        while not self.stop_requested:
+            if self.finish_requested and not self.done:
+                self.done = True
+                self.meta.setdefault("stopped_by", "finish (SIGUSR1)")
+            if end is not None and self.clock() >= end:
+                self.meta.setdefault("stopped_by", "duration")
+                break
+            if self.done and not self.epilogue:
+                self.meta.setdefault("stopped_by", "cycles")
+                if not linger:
+                    break
+                # a copy of the counters now; the trace and timing arrays are
+                # no longer appended to, and are written at close (nothing
+                # slow here: the next frame is due within a period)
+                self._final = json.loads(json.dumps(self.summary(realtime=False), default=_json_default))
+                print("press plant: cycles done", file=sys.stderr, flush=True)
+                self.epilogue = True
                 continue
-            self._finish_pulse()
-            if p.advance() is None:
-                self._crank_stood()
-                continue
-            self._after_advance()
+            if p.crank_stopped:
+                if self.epilogue and p.t >= self._stand_end - 1e-12:
+                    self._rx_idle(0.05)             # the press stands; only the bus is left
+                    continue
+                pacer.wait_until(self._next_pulse_due(), coarse=self._rx_idle)
+                self._stand_step()
+            elif not self._ready:
+                if not self._answered:
+                    pacer.wait_until(self._next_pulse_due() - self._budget_s, coarse=self._rx_wait,
+                                     spin=self._rx_poll)
+                self._drain()
+                self._rt_prepare()
+            else:
+                pacer.wait_until(self._next_pulse_due(), coarse=self._rx_idle)
+                self._rt_send()
 
     def run(self, duration_s: float | None = None, linger: bool = False) -> int:
         """Blocking loop until SIGINT/SIGTERM, ``duration_s`` (wall) or the
@@ -503,10 +653,14 @@ class PlantNode:
         try:
             if not self.lockstep:
                 self._await_bus()
+                if self.pacer is None:
+                    self.pacer, self.meta["pacer_calibration"] = Pacer.calibrated(clock=self.clock)
             self.start()
             end = None if duration_s is None else self.wall_start + duration_s
+            if not self.lockstep:
+                self._run_realtime(end, linger)
             recv = self.bus.recv
-            while not (self.done or self.stop_requested):
+            while self.lockstep and not (self.done or self.stop_requested):
                 if self.finish_requested:
                     self.done = True
                     self.meta.setdefault("stopped_by", "finish (SIGUSR1)")
@@ -515,15 +669,12 @@ class PlantNode:
                 if end is not None and now >= end:
                     self.meta.setdefault("stopped_by", "duration")
                     break
-                if self.lockstep:
-                    wait = self._wait_since + self.deadline_s - now
-                else:
-                    wait = self._next_pulse_due() - now
+                wait = self._wait_since + self.deadline_s - now
                 msg = recv(timeout=min(max(wait, 0.0), 0.05))
                 if msg is not None:
                     self.handle(msg)
                 self.poll()
-            if self.done:
+            if self.done and self.lockstep:
                 self.meta.setdefault("stopped_by", "cycles")
                 if linger:
                     self._write_outputs(self.summary())
@@ -540,7 +691,7 @@ class PlantNode:
         return 1 if self.plant.amp.fault else 0
 
     # -- the end ----------------------------------------------------------------
-    def summary(self) -> dict[str, Any]:
+    def summary(self, realtime: bool = True) -> dict[str, Any]:
         p = self.plant
         P = p.params
         wall = (self.wall_end or self.clock()) - (self.wall_start or self.clock())
@@ -575,8 +726,26 @@ class PlantNode:
             "rx": self.rx, "tx": self.tx, "ignored": self.ignored,
             "controller_status_rejected": self.controller_status_rejected,
             "trace_rows": len(self.trace),
+            "realtime": None if self.lockstep or not realtime else self._rt_summary(),
             "meta": self.meta,
         }
+
+    def _rt_summary(self) -> dict[str, Any]:
+        tm = self._tm
+        n = len(tm[0])
+        late = (np.frombuffer(tm[2], dtype="d") - np.frombuffer(tm[1], dtype="d")) * 1e6 if n else np.zeros(0)
+        ahead = (np.frombuffer(tm[1], dtype="d") - np.frombuffer(tm[5], dtype="d")) * 1e6 if n else np.zeros(0)
+        p = self.plant
+        period_us = p.dtheta / (p.params.idle_rpm * 2.0 * math.pi / 60.0) * 1e6
+
+        def st(a):
+            return None if len(a) == 0 else {"median": float(np.median(a)), "p99": float(np.percentile(a, 99)),
+                                             "max": float(a.max()), "n": int(len(a))}
+        wall = (self.wall_end or self.clock()) - (self.wall_start or self.clock())
+        return {"publish_late_us": st(late), "ready_ahead_us": st(ahead),
+                "published_late_half_period": int((late > 0.5 * period_us).sum()),
+                "commands_after_cutoff": self.after_cutoff, "budget_us": round(self._budget_s * 1e6, 1),
+                "pacer": self.pacer.stats.as_dict(wall) if self.pacer else None}
 
     def close(self) -> dict[str, Any] | None:
         """NMT Stopped heartbeats, trace.npz and summary.json (idempotent)."""
@@ -589,6 +758,12 @@ class PlantNode:
                 self._send_heartbeats(NMT_STOPPED)
         except Exception as exc:  # the bus may be gone; the trace must still be written
             self.meta["final_heartbeat_error"] = f"{type(exc).__name__}: {exc}"
+        if self._final is not None:         # lingered: the cycles' summary, with how it ended
+            summary = {**self._final, "realtime": self._rt_summary(), "meta": self.meta,
+                       "epilogue": {"pulses": self.epilogue_pulses, "sensor_frames_total": self.tx.get("SensorFrame"),
+                                    "wall_s": self.wall_end - self.wall_start - self._final["wall_s"]}}
+            self._write_outputs(summary)
+            return summary
         summary = self.summary()
         self._write_outputs(summary)
         return summary
@@ -599,9 +774,9 @@ class PlantNode:
             self.trace.write(self.out_dir / "trace.npz", meta={k: v for k, v in summary.items()
                                                                if k not in ("rx", "tx")})
             if self._tm[0]:
-                k, due, sent, cmd, stamp = (np.frombuffer(a, dtype=a.typecode) for a in self._tm)
+                k, due, sent, cmd, stamp, ready = (np.frombuffer(a, dtype=a.typecode) for a in self._tm)
                 np.savez(self.out_dir / "timing.npz", k=k, due_s=due, sent_s=sent, cmd_s=cmd, cmd_stamp_s=stamp,
-                         wall_minus_clock=np.array(self._wall_minus_clock))
+                         ready_s=ready, publish_late_s=sent - due, wall_minus_clock=np.array(self._wall_minus_clock))
             tmp = self.out_dir / "summary.json.tmp"
             tmp.write_text(json.dumps(summary, indent=2, default=_json_default))
             tmp.replace(self.out_dir / "summary.json")

@@ -19,7 +19,11 @@ Steps, in the order ``execute`` runs them:
      (``rig.analysis``) into ``summary.json``, print the summary table and
      write the plots.
 Whatever happens, the run directory ends with a ``summary.json`` saying how
-the run ended (``completed``, ``failed`` with the reason, ``interrupted``).
+the run ended (``completed``: the cycles ran and the controller latched no
+fault; ``faulted``: they ran, but it did, the faults are the reason;
+``failed`` with the reason; ``interrupted``).  In real time the plant keeps
+publishing after its cycles (its epilogue, recorded nowhere) until the rig has
+stopped the controller, so the end of a run latches nothing.
 """
 
 from __future__ import annotations
@@ -356,6 +360,8 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
             summary.update(analyse(run_dir, the_plan))
         except Exception as exc:  # analysis must never cost the run its summary
             summary["analysis_error"] = f"{type(exc).__name__}: {exc}"
+        if summary["status"] == "completed":
+            summary.update(_fault_status(summary))
         (run_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
     if spec.plots and "analysis_error" not in summary:
         try:
@@ -367,6 +373,19 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
     if interrupted:
         raise KeyboardInterrupt
     return run_dir, summary
+
+
+def _fault_status(summary: dict) -> dict:
+    """``completed`` means the cycles ran and no fault was latched: a
+    controller that ended in FAULT (or with a latched fault) makes the run
+    ``faulted``, with the faults as the reason."""
+    fw = summary.get("firmware") or {}
+    faults = fw.get("faults")
+    active = (faults.get("active") if isinstance(faults, dict) else faults) or []
+    if fw.get("state") == "FAULT" or active:
+        return {"status": "faulted",
+                "reason": f"the controller ended in {fw.get('state')} with faults {', '.join(active) or 'none'}"}
+    return {}
 
 
 def _inject_summary(run_dir: Path, spec: RunSpec) -> dict:

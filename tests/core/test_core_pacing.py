@@ -94,3 +94,20 @@ def test_calibrate_takes_the_quantile_of_the_wake_latency_bounded():
     assert calibrate(n=10, clock=quiet.clock, sleep=quiet.sleep)["margin_us"] == MIN_MARGIN_S * 1e6
     stalled = FakeHost(wake=(0.1,))
     assert calibrate(n=10, clock=stalled.clock, sleep=stalled.sleep)["margin_us"] == MAX_MARGIN_S * 1e6
+
+
+def test_coarse_or_spin_returning_true_ends_the_wait_early():
+    h = FakeHost(wake=(0.0,))
+    p = _pacer(h, 100e-6)
+    assert p.wait_until(1e-3, coarse=lambda dt: True) < 0          # the frame came during the coarse wait
+    h2 = FakeHost(wake=(0.0,))
+    p2 = _pacer(h2, 100e-6)
+    n = []
+
+    def spin():
+        n.append(1)
+        h2.t += 1e-6
+        return len(n) >= 5
+
+    late = p2.wait_until(1e-3, spin=spin)
+    assert len(n) == 5 and late < -50e-6 and h2.yields == 0

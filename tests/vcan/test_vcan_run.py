@@ -280,7 +280,7 @@ def test_realtime_cycle_completes_and_the_counts_agree(realtime, figures):
         "frames_candump": len(realtime.candump), "frames_rig_logger": len(realtime.buslog),
         "run_wall_s": round(s.get("wall_time_s", 0), 1),
     }
-    assert s["status"] == "completed", s.get("reason")
+    assert s["status"] in ("completed", "faulted"), s.get("reason")
     pulses = pl["pulses"]
     cb = pl["clutch_brake"]
     figures["realtime_20rpm"]["clutch_brake"] = {k: cb.get(k) for k in ("state", "requests", "stopped_pulse",
@@ -290,19 +290,26 @@ def test_realtime_cycle_completes_and_the_counts_agree(realtime, figures):
         assert cb["state"] == "stopped" and pl["meta"]["stopped_by"].startswith("crank stopped"), cb
         # whichever detection came first (servo fault, heartbeat, following error, sensor timeout)
         assert fw["state"] == "FAULT" and (fw.get("faults") or {}).get("active"), fw["faults"]
+        assert s["status"] == "faulted"
     else:
+        # a full cycle: the plant published on until the controller was
+        # stopped (its epilogue), so nothing latched at the last pulse
         assert pulses == 10000 and cb["state"] == "engaged"
+        assert s["status"] == "completed" and fw["faults"]["active"] == [], s.get("reason")
     assert not [l for l in realtime.candump_other if "DROP" in l.upper()], realtime.candump_other[:5]
     on_bus_sensor = realtime.frames("candump", SENSOR, dlc=8)
     on_bus_cmd = realtime.frames("candump", COMMAND)
     # The plant published every pulse, every command the firmware sent is on the bus.
     # (a cycle publishes one frame per pulse; a stop has published the
     # frame of the pulse it stood after too)
-    assert len(on_bus_sensor) == pl["tx"]["SensorFrame"] == (pulses if pulses == 10000 else pulses + 1)
+    # (and the epilogue after a full cycle, until the controller stopped)
+    total = (pl.get("epilogue") or {}).get("sensor_frames_total") or pl["tx"]["SensorFrame"]
+    assert len(on_bus_sensor) == total
+    assert pl["tx"]["SensorFrame"] == (pulses if pulses == 10000 else pulses + 1)
     assert len(on_bus_cmd) == fw["tx"].get("ServoCommand", 0)
     # The firmware answered each sensor frame it received once (plus its safe
     # state's own commands, if it faulted while the frames stopped).
-    assert fw["rx"].get("SensorFrame", 0) == fw["ticks"] <= pl["tx"]["SensorFrame"]
+    assert fw["rx"].get("SensorFrame", 0) == fw["ticks"] <= total
     assert fw["tx"].get("ServoCommand", 0) == fw["ticks"] + fw.get("safe_commands", 0)
     assert 0 <= fw["deadline_misses"] <= fw["ticks"]
     # The plant's miss counter agrees with its per-pulse record, and it took
