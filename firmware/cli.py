@@ -41,6 +41,9 @@ def register(sub) -> None:
     p.add_argument("--auto-start", action="store_true", help="arm and start without an operator station")
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     p.add_argument("--max-ticks", type=int, default=None, help="stop after this many sensor frames")
+    p.add_argument("--rt-spin", action="store_true",
+                   help="real time: poll the bus (yielding) from the host's wake-up margin before the next "
+                        "expected SensorFrame instead of blocking (firmware/node.py _loop_spin)")
     add_bus_arguments(p)
     add_inject_arguments(p)
     rtsetup.add_arguments(p)
@@ -93,7 +96,7 @@ def cmd_firmware(args) -> int:
         bus = FaultyBus(bus, plan, plan.seed, db=db)
         hooks[signal.SIGUSR2] = lambda name: bus.trigger()    # SIGUSR2 arms the after_trigger rules
     try:
-        node = FirmwareNode(bus, image, params, db, lockstep=args.lockstep,
+        node = FirmwareNode(bus, image, params, db, lockstep=args.lockstep, spin=args.rt_spin,
                             measure=True if args.measure else None, out_dir=args.out, image_error=err,
                             meta={"config": args.config, "image": args.image, "argv": sys.argv[1:]})
         if plan is not None:

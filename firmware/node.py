@@ -67,6 +67,7 @@ firmware/summary.py; atomically).
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
 from pathlib import Path
 from typing import Callable, Mapping
@@ -125,8 +126,9 @@ class FirmwareNode:
                  measure: bool | None = None, out_dir: str | Path | None = None,
                  image_error: str | None = None, meta: dict | None = None,
                  clock_us: Callable[[], int] | None = None, perf_ns: Callable[[], int] = time.perf_counter_ns,
-                 wall_s: Callable[[], float] = time.time) -> None:
+                 wall_s: Callable[[], float] = time.time, spin: bool = False) -> None:
         self.bus = bus
+        self.spin = spin and not lockstep
         self.db = db
         self.codec = Codec(db)
         self.params = params
@@ -198,8 +200,12 @@ class FirmwareNode:
         self.stamp_fallbacks = 0    # ticks whose latency was measured from the pick-up (no usable stamp)
         # per tick: receive stamp, pick-up and send (wall s), ISR time (ns)
         self.timing = TimingLog(TIMING_LIMIT, rx_s="d", pick_s="d", tx_s="d", isr_ns="q") if self.measure else None
+        # frames counted by message name; the SensorFrames received and the
+        # ServoCommands answering them are the tick counter (folded in by
+        # rx_counts / tx_counts), not counted per tick
         self.rx: dict[str, int] = {}
         self.tx: dict[str, int] = {}
+        self._last_pick_ns = 0
         self.ignored = 0
         self.operator_rejected_e2e = 0
         self.servo_status_rejected_e2e = 0
@@ -237,30 +243,44 @@ class FirmwareNode:
     def _count(self, table: dict, name: str) -> None:
         table[name] = table.get(name, 0) + 1
 
+    def rx_counts(self) -> dict[str, int]:
+        """Frames received by message name (the SensorFrames: the ticks)."""
+        out = {"SensorFrame": self._ticks} if self._ticks else {}
+        out.update(self.rx)
+        return out
+
+    def tx_counts(self) -> dict[str, int]:
+        """Frames sent by message name (the ServoCommands: one per tick, plus the safe state's)."""
+        out = dict(self.tx)
+        if self._ticks:
+            out["ServoCommand"] = out.get("ServoCommand", 0) + self._ticks
+        return out
+
     def _on_sensor(self, msg: can.Message, now_us: int | None) -> None:
+        # the critical path: receive -> ISR -> send, one copy of the payload
+        # (handle() checked the length; the counts are the tick counter)
         perf_ns = self._perf_ns
         t_arr = perf_ns()
         self._ticks += 1
         if now_us is None:
             now_us = self.now_us()
-        data = msg.data
-        if len(data) != 8:
-            self.ignored += 1
-            return
         isr = self.isr
         t0 = perf_ns()
-        out = isr.on_sensor_frame(data, now_us)
+        out = isr.on_sensor_frame(msg.data, now_us)
         t1 = perf_ns()
         m = self._cmd_msg
-        m.data = bytearray(out)
-        m.timestamp = 0.0
+        m.data = last = bytes(out)
         self.bus.send(m)
         t2 = perf_ns()
-        self._last_cmd = bytes(out)
+        # off the critical path: bookkeeping and measurement
+        self._last_cmd = last
         self._last_cmd_us = now_us
-        self._note_target(isr.up_prev)
-        self._count(self.tx, "ServoCommand")
-        self._count(self.rx, "SensorFrame")
+        self._last_pick_ns = t_arr
+        up = isr.up_prev
+        if self.target_min_cu is None or up < self.target_min_cu:
+            self.target_min_cu = up
+        if self.target_max_cu is None or up > self.target_max_cu:
+            self.target_max_cu = up
         if self.measure:
             t_tx = self._wall_s()
             isr_ns = t1 - t0
@@ -487,6 +507,9 @@ class FirmwareNode:
         perf_ns = self._perf_ns
         end = None if duration_s is None else perf_ns() + int(duration_s * 1e9)
         self.timers(self.now_us())
+        if self.spin:
+            self._loop_spin(end, max_ticks)
+            return
         lockstep = self.lockstep
         # Lockstep time advances with the sensor frames only, so the timers
         # have nothing to do between frames: block on the bus instead of
@@ -514,6 +537,74 @@ class FirmwareNode:
             if max_ticks is not None and self._ticks >= max_ticks:
                 self.meta.setdefault("stopped_by", "max_ticks")
                 break
+
+    def _loop_spin(self, end_ns: int | None, max_ticks: int | None) -> None:
+        """Real time with ``spin``: the next SensorFrame is expected one
+        (measured) period after the last one was picked up; the node sleeps
+        in the bus until the host's wake-up margin before that (core/pacing
+        ``calibrate``, the 0.9 quantile), then polls the bus without blocking,
+        yielding the CPU between polls, until the frame is there or half a
+        period past the expected time (then it blocks again).  So the frame
+        is picked up within a poll of its arrival instead of one wake-up
+        latency after it, for the CPU of the spin (``spin_stats``)."""
+        from core.pacing import calibrate
+
+        perf_ns = self._perf_ns
+        cal = calibrate(clock=lambda: perf_ns() * 1e-9)
+        margin = int(cal["margin_us"] * 1000)
+        recv, handle = self.bus.recv, self.handle
+        yield_ = os.sched_yield
+        st = {"calibration": cal, "polls": 0, "spin_wins": 0, "spin_misses": 0, "spin_s": 0.0}
+        self.meta["spin"] = st
+        cpu0 = time.thread_time()
+        w0 = perf_ns()
+        while not self.stop_requested:
+            now = perf_ns()
+            msg = None
+            if self._last_pick_ns:
+                period = (self.sup.period_us or self.period_us) * 1000
+                expect = self._last_pick_ns + period
+                if expect - margin <= now < expect + period // 2:
+                    s0 = now
+                    while True:
+                        msg = recv(0)
+                        st["polls"] += 1
+                        if msg is not None:
+                            st["spin_wins"] += 1
+                            break
+                        now = perf_ns()
+                        if now >= expect + period // 2:
+                            st["spin_misses"] += 1
+                            break
+                        if expect - now > 20_000:
+                            yield_()
+                    st["spin_s"] += (now - s0) * 1e-9
+                elif now < expect - margin:
+                    msg = recv(timeout=min(expect - margin - now, 1_000_000) * 1e-9)
+                else:
+                    msg = recv(timeout=0.001)
+            else:
+                msg = recv(timeout=0.001)
+            if msg is not None:
+                handle(msg)
+                while True:
+                    msg = recv(0)
+                    if msg is None:
+                        break
+                    handle(msg)
+            self.timers(self.now_us())
+            now = perf_ns()
+            if end_ns is not None and now >= end_ns:
+                self.meta.setdefault("stopped_by", "duration")
+                break
+            if max_ticks is not None and self._ticks >= max_ticks:
+                self.meta.setdefault("stopped_by", "max_ticks")
+                break
+        wall = (perf_ns() - w0) * 1e-9
+        st["cpu_s"] = round(time.thread_time() - cpu0, 4)
+        st["wall_s"] = round(wall, 4)
+        st["spin_s"] = round(st["spin_s"], 4)
+        st["cpu_share"] = round(st["cpu_s"] / wall, 4) if wall > 0 else None
 
     # -- the end ----------------------------------------------------------------
     def summary(self) -> FirmwareSummary:
@@ -548,7 +639,7 @@ class FirmwareNode:
             deadline_pulses=self.params.deadline_pulses,
             measured_period_us=self.sup.period_us,
             nominal_period_us=self.period_us,
-            rx=self.rx, tx=self.tx, ignored=self.ignored, rejected_dlc=self.rejected_dlc,
+            rx=self.rx_counts(), tx=self.tx_counts(), ignored=self.ignored, rejected_dlc=self.rejected_dlc,
             safe_commands=self.safe_commands,
             command_target_cu=CommandTarget(min=self.target_min_cu, max=self.target_max_cu,
                                             soft_limits=[isr.smin, isr.smax] if self.image is not None else None,
