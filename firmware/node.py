@@ -77,6 +77,7 @@ import numpy as np
 
 from bus import e2e
 from bus.codec import Codec
+from bus.waiting import readable_waiter
 from bus.node_runner import TimingLog, atomic_savez, atomic_write_json, monotonic_us, run_node
 
 from . import faults as F
@@ -553,6 +554,7 @@ class FirmwareNode:
         cal = calibrate(clock=lambda: perf_ns() * 1e-9)
         margin = int(cal["margin_us"] * 1000)
         recv, handle = self.bus.recv, self.handle
+        readable = readable_waiter(self.bus)     # microseconds (recv's timeout may be whole ms)
         yield_ = os.sched_yield
         st = {"calibration": cal, "polls": 0, "spin_wins": 0, "spin_misses": 0, "spin_s": 0.0}
         self.meta["spin"] = st
@@ -580,7 +582,11 @@ class FirmwareNode:
                             yield_()
                     st["spin_s"] += (now - s0) * 1e-9
                 elif now < expect - margin:
-                    msg = recv(timeout=min(expect - margin - now, 1_000_000) * 1e-9)
+                    dt = min(expect - margin - now, 1_000_000) * 1e-9
+                    if readable is None:
+                        msg = recv(timeout=dt)
+                    elif readable(dt):
+                        msg = recv(0)
                 else:
                     msg = recv(timeout=0.001)
             else:

@@ -75,6 +75,7 @@ import numpy as np
 from bus import e2e
 from bus.codec import Codec
 from bus.node_runner import TimingLog, atomic_write_json, run_node, wrap32
+from bus.waiting import readable_waiter
 from core.pacing import Pacer
 
 from .amplifier import ENABLED, FAULT_COMMAND_REJECTED, QUICK_STOP
@@ -158,6 +159,7 @@ class PlantNode:
         self.after_cutoff = 0           # commands for a pulse that came after its physics was computed
         self.epilogue = False           # real time, linger: publishing on after the cycles, nothing recorded
         self.epilogue_pulses = 0
+        self._readable = None           # bus/waiting.py, set by the real-time loop
         self._final: PlantSummary | None = None  # the summary at the end of the cycles (linger)
         self._row_cmd = CMD_NONE
         self._wait_since = 0.0
@@ -559,6 +561,10 @@ class PlantNode:
             self.handle(msg)
 
     def _rx_wait(self, dt: float) -> bool:
+        if self._readable is not None:       # microseconds (recv's timeout may be whole ms)
+            if self._readable(min(dt, 0.05)):
+                self._drain()
+            return self._answered
         msg = self.bus.recv(timeout=min(dt, 0.05))
         if msg is not None:
             self.handle(msg)
@@ -586,6 +592,7 @@ class PlantNode:
         if self.pacer is None:
             self.pacer, self.meta["pacer_calibration"] = Pacer.calibrated(clock=self.clock)
         pacer = self.pacer
+        self._readable = readable_waiter(self.bus)
         p = self.plant
         while not self.stop_requested:
             if self.finish_requested and not self.done:

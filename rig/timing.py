@@ -81,7 +81,12 @@ class TimingSpec:
     rpms: tuple[float, ...] = DEFAULT_RPMS
     cycles: float = 10.0
     wire_bitrate: int | None = None       # hub emulates the wire at this bit rate
-    bus_args: list[str] = field(default_factory=list)   # -i/-c/... instead of a hub
+    bus_args: list[str] = field(default_factory=list)   # -i/-c/... instead of the default buses
+    buses: tuple[str, ...] = ("press_ipc", "hub")       # without -i/-c: each speed on each of these
+    hostlat: bool = True                  # cyclictest beside every run (rig/hostlat.py)
+    hostlat_interval_us: int = 200
+    stall_us: float | None = None         # host-stall threshold (default: half the period)
+    fw_spin: bool = True                  # the firmware polls for the expected frame (press firmware --rt-spin)
     gc: str = "freeze"
     timer_slack_ns: int | None = 1
     affinity: str = "auto"                # none | auto | "firmware=1,plant=0,hub=0"
@@ -117,6 +122,8 @@ def affinity_plan(spec: str, ncpu: int) -> dict[str, str]:
 
 def _node_args(spec: TimingSpec, who: str, plan: dict[str, str]) -> list[str]:
     a = ["--rt-gc", spec.gc]
+    if who == "firmware" and spec.fw_spin:
+        a += ["--rt-spin"]
     if spec.timer_slack_ns is not None:
         a += ["--rt-timer-slack-ns", str(spec.timer_slack_ns)]
     if who in plan:
@@ -245,10 +252,30 @@ def _read_json(p: Path) -> dict | None:
 
 # -- the sweep ------------------------------------------------------------------
 
+def _bus_list(spec: TimingSpec) -> list[tuple[str, list[str] | None]]:
+    """(label, node bus args) per bus of the sweep; None: the rig starts a hub."""
+    if spec.bus_args:
+        return [(" ".join(spec.bus_args), list(spec.bus_args))]
+    out = []
+    for b in spec.buses:
+        if b == "hub":
+            out.append(("hub", None))
+        elif b == "press_ipc":
+            out.append(("press_ipc", ["-i", "press_ipc", "-c", f"timing-{os.getpid()}"]))
+        else:
+            raise ConfigError("--buses", "", f"{b!r}: allowed press_ipc, hub (or -i/-c for any python-can bus)")
+    return out
+
+
 def run_timing(spec: TimingSpec, log=print) -> tuple[Path, dict]:
     root = spec.runs_dir / (spec.name or time.strftime("timing-%Y%m%d-%H%M%S"))
     if root.exists() and any(root.iterdir()):
         raise ConfigError("--name", "", f"timing directory {root} already exists and is not empty")
+    buses = _bus_list(spec)
+    ct = None
+    if spec.hostlat:
+        from .hostlat import ensure_cyclictest
+        ct = ensure_cyclictest(log=log)
     root.mkdir(parents=True, exist_ok=True)
     machine = load_machine(spec.machine)
     ppr = machine.crank_encoder.pulses_per_rev
@@ -257,34 +284,62 @@ def run_timing(spec: TimingSpec, log=print) -> tuple[Path, dict]:
     hub_args = _node_args(spec, "hub", plan)             # press hub takes the same set-up options
     if spec.wire_bitrate:
         hub_args += ["--bitrate", str(spec.wire_bitrate)]
-    bus = (f"hub (clients: {spec.client})" if not spec.bus_args else " ".join(spec.bus_args)) + (
+    label = ", ".join(f"hub (clients: {spec.client})" if a is None else n for n, a in buses) + (
         f", wire emulation {spec.wire_bitrate:,} bit/s" if spec.wire_bitrate else "")
-    settings = {"bus": bus, "cycles": spec.cycles, "rpms": list(spec.rpms), "gc": spec.gc,
-                "timer_slack_ns": spec.timer_slack_ns, "affinity": spec.affinity, "affinity_plan": plan,
-                "fifo": spec.fifo, "recorder": spec.record, "analysis_bitrate": spec.analysis_bitrate,
-                "latency_from": "the transport's receive stamp of the sensor frame",
+    probe_cpus = sorted({int(c) for v in plan.values() for c in v.split(",")}) or sorted(os.sched_getaffinity(0))
+    settings = {"bus": label, "buses": [n for n, _ in buses], "cycles": spec.cycles, "rpms": list(spec.rpms),
+                "gc": spec.gc, "timer_slack_ns": spec.timer_slack_ns, "affinity": spec.affinity,
+                "affinity_plan": plan, "fifo": spec.fifo, "recorder": spec.record,
+                "analysis_bitrate": spec.analysis_bitrate, "firmware_spin": spec.fw_spin,
+                "hostlat": {"probe": "cyclictest" if ct else None, "interval_us": spec.hostlat_interval_us,
+                            "cpus": probe_cpus, "threshold_us": spec.stall_us or "half the period"},
+                "latency_from": "the transport's receive stamp of the sensor frame (press_ipc: its pick-up)",
                 "logging": "no per-frame logging in the nodes; python-can's socketcand logger at ERROR"}
     doc = {"settings": settings, "conditions_start": conditions(), "speeds": []}
-    log(f"press timing: {root} ({bus}; {spec.cycles:g} cycles per speed; gc {spec.gc}, timer slack "
+    log(f"press timing: {root} ({label}; {spec.cycles:g} cycles per speed; gc {spec.gc}, timer slack "
         f"{spec.timer_slack_ns} ns, affinity {plan or 'none'}, load {doc['conditions_start']['loadavg']})")
-    arrays: dict[float, dict[str, np.ndarray]] = {}
+    arrays: dict[str, dict[str, np.ndarray]] = {}
     for rpm in spec.rpms:
-        period_us = 60e6 / (rpm * ppr)
-        cond = conditions()
-        rs = RunSpec(name=f"rpm{rpm:g}", runs_dir=root, profile=spec.profile, machine=spec.machine,
-                     controller=spec.controller, mode="realtime", cycles=spec.cycles, rpm=rpm, seed=spec.seed,
-                     bus_args=list(spec.bus_args), plots=False, progress=False,
-                     firmware_args=_node_args(spec, "firmware", plan), plant_args=_node_args(spec, "plant", plan),
-                     hub_args=hub_args, record=spec.record, hub_client=spec.client)
-        log(f"--- {rpm:g} r/min (period {period_us:.1f} us), load {cond['loadavg']}")
-        run_dir, summ = execute(rs, log=lambda s: None)
-        arr, facts = tick_figures(run_dir, period_us)
-        arrays[rpm] = arr
-        entry = _speed_entry(rpm, period_us, run_dir, summ, arr, facts, spec, ppr, cond)
-        doc["speeds"].append(entry)
-        log(format_speed(entry))
-    clean = [e["rpm"] for e in doc["speeds"] if e["clean"]]
-    doc["highest_clean_rpm"] = max(clean) if clean else None
+        for bus_name, bus_args in buses:
+            period_us = 60e6 / (rpm * ppr)
+            cond = conditions()
+            tag = bus_name.replace(" ", "_").replace("/", "_")[:40]
+            name = f"rpm{rpm:g}" if len(buses) == 1 else f"{tag}-rpm{rpm:g}"
+            rs = RunSpec(name=name, runs_dir=root, profile=spec.profile, machine=spec.machine,
+                         controller=spec.controller, mode="realtime", cycles=spec.cycles, rpm=rpm, seed=spec.seed,
+                         bus_args=list(bus_args or []), plots=False, progress=False,
+                         firmware_args=_node_args(spec, "firmware", plan),
+                         plant_args=_node_args(spec, "plant", plan),
+                         hub_args=hub_args, record=spec.record, hub_client=spec.client)
+            if bus_args and bus_args[:2] == ["-i", "press_ipc"]:
+                rs.bus_args[3] = f"timing-{os.getpid()}-{tag}-{rpm:g}"
+            log(f"--- {rpm:g} r/min (period {period_us:.1f} us) on {bus_name}, load {cond['loadavg']}")
+            probe = None
+            if ct:
+                from .hostlat import Probe
+                probe = Probe(root / "hostlat" / name, probe_cpus, spec.hostlat_interval_us, spec.fifo, exe=ct)
+                probe.start()
+            try:
+                run_dir, summ = execute(rs, log=lambda s: None)
+            finally:
+                tl = probe.stop() if probe is not None else None
+            arr, facts = tick_figures(run_dir, period_us)
+            arrays[f"{bus_name} {rpm:g} r/min"] = arr
+            entry = _speed_entry(rpm, period_us, run_dir, summ, arr, facts, spec, ppr, cond)
+            entry["bus"] = bus_name
+            entry["attribution"], entry["host_stalls"] = _attribution(run_dir, tl, spec, period_us, probe)
+            entry["clean_attributed"] = (entry["status"] == "completed" and entry["pulses"] > 0
+                                         and entry["attribution"]["ours"] == 0)
+            doc["speeds"].append(entry)
+            log(format_speed(entry))
+    doc["highest_clean_rpm"] = {}
+    doc["highest_clean_rpm_attributed"] = {}
+    for bus_name, _ in buses:
+        es = [e for e in doc["speeds"] if e["bus"] == bus_name]
+        clean = [e["rpm"] for e in es if e["clean"]]
+        attr = [e["rpm"] for e in es if e["clean_attributed"]]
+        doc["highest_clean_rpm"][bus_name] = max(clean) if clean else None
+        doc["highest_clean_rpm_attributed"][bus_name] = max(attr) if attr else None
     doc["conditions_end"] = conditions()
     (root / "timing.json").write_text(json.dumps(doc, indent=2, default=_jd) + "\n")
     text = format_report(doc)
@@ -298,6 +353,40 @@ def run_timing(spec: TimingSpec, log=print) -> tuple[Path, dict]:
     log("")
     log(format_summary(doc))
     return root, doc
+
+
+def miss_windows(run_dir: Path, period_us: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The plant's missed pulses (trace ``command`` none, published rows) as
+    (index, window start, window end) on CLOCK_MONOTONIC: from the pulse's due
+    time to the next pulse's, the time its command had to come back in."""
+    pl = _load(run_dir / "plant" / "timing.npz")
+    tr = _load(run_dir / "plant" / "trace.npz")
+    if pl is None or tr is None or not len(pl["k"]):
+        return np.zeros(0, int), np.zeros(0), np.zeros(0)
+    due = pl["due_s"]
+    n = min(len(due), len(tr["command"]))
+    cmd = tr["command"][:n]
+    nxt = np.append(due[1:n], due[n - 1] + period_us * 1e-6) if n else due[:0]
+    idx = np.flatnonzero(cmd == 0)
+    return idx, due[idx], nxt[idx]
+
+
+def _attribution(run_dir: Path, tl, spec: TimingSpec, period_us: float, probe) -> tuple[dict, dict | None]:
+    from .hostlat import attribution, stall_summary, write_json
+
+    thr = spec.stall_us if spec.stall_us is not None else 0.5 * period_us
+    idx, t0, t1 = miss_windows(run_dir, period_us)
+    covered = (probe.start_s, probe.stopped_s) if probe is not None and probe.start_s else None
+    a = attribution(t0, t1, tl, thr, covered=covered)
+    host = a.pop("per_miss_host", None)
+    pl = _load(run_dir / "plant" / "timing.npz")
+    t_ref = float(pl["due_s"][0]) if pl is not None and len(pl["due_s"]) else (tl.start_s if tl is not None else 0.0)
+    a["per_miss"] = [{"pulse": int(i), "at_s": round(float(s - t_ref), 6), "host_stall": bool(h)}
+                     for i, s, h in zip(idx[:500], t0[:500], host[:500] if host is not None else [False] * len(idx))]
+    a["per_miss_truncated"] = max(0, len(idx) - 500)
+    stalls = stall_summary(tl, thr, t_ref) if tl is not None and len(tl) else None
+    write_json(run_dir / "hostlat.json", {"attribution": a, "stalls": stalls})
+    return a, stalls
 
 
 def _jd(o):
@@ -376,7 +465,7 @@ def _rate(r) -> str:
 
 
 def format_speed(e: dict) -> str:
-    lines = [f"{e['rpm']:g} r/min, period {e['period_us']:.1f} us: {e['pulses']} pulses, {e['ticks']} ticks, "
+    lines = [f"{e.get('bus', '')} {e['rpm']:g} r/min, period {e['period_us']:.1f} us: {e['pulses']} pulses, {e['ticks']} ticks, "
              f"status {e['status']}, state {e['state']}, faults {e['faults'] or 'none'}; "
              f"load {tuple(round(x, 2) for x in (e['conditions']['loadavg'] or ()))}"]
     hdr = f"  {'figure':<48} {'median':>9} {'p99':>9} {'p99.9':>9} {'max':>10} {'n':>7}"
@@ -397,6 +486,15 @@ def format_speed(e: dict) -> str:
         lines.append(f"  ended early: the clutch-brake stopped the crank after {e['pulses']} pulses (asked by "
                      f"{', '.join(cs.get('requests') or {})}; {_f(cs.get('stopping_angle_deg'), 2)} deg, "
                      f"{_f(cs.get('stopping_time_ms'))} ms): the loop fell behind the amplifier's watchdog")
+    at = e.get("attribution")
+    if at:
+        hs = e.get("host_stalls") or {}
+        lines.append(f"  attribution (threshold {_f(at.get('threshold_us'))} us): {at['misses']} missed pulses, "
+                     f"{at.get('host_stall', '-')} during a host stall, {at.get('ours')} ours; host: "
+                     f"{hs.get('windows', '-')} stall windows, {_f(hs.get('stalled_s', 0) * 1e3)} ms stalled of "
+                     f"{_f(hs.get('span_s'))} s, probe latency median {_f((hs.get('latency_us') or {}).get('median'))} "
+                     f"max {_f((hs.get('latency_us') or {}).get('max'), 0)} us; longest "
+                     f"{', '.join(str(w['ms']) + ' ms at ' + str(w['at_s']) + ' s' for w in (hs.get('longest') or [])[:5])}")
     lag = e.get("plant_send_lag")
     if lag:
         lines.append(f"  plant: pulse due -> SensorFrame sent (us): median {_f(lag['median'])}, p99 {_f(lag['p99'])}, "
@@ -451,18 +549,29 @@ def format_summary(doc: dict) -> str:
             f"{'on' if s['recorder'] else 'off'}",
             f"load average at start {doc['conditions_start']['loadavg']}, at end {doc['conditions_end']['loadavg']} "
             f"({doc['conditions_start']['cpus']} CPUs)",
-            f"{'r/min':>6} {'period us':>9} {'plant missed':>13} {'rate':>9} {'fw late':>8} {'latency p99.9':>13} "
-            f"{'ISR median':>10} {'dwell max':>9}  status"]
+            f"{'bus':<10} {'r/min':>6} {'period us':>9} {'plant missed':>12} {'rate':>9} {'host':>6} {'ours':>6} "
+            f"{'fw late':>7} {'lat med':>8} {'lat p99':>8} {'pub p99':>8} {'dwell':>5}  status"]
     for e in doc["speeds"]:
         m = e["misses"]
-        lat = (e["figures"].get("latency") or {}).get("p999")
-        isr = (e["figures"].get("isr") or {}).get("median")
+        lat = e["figures"].get("latency") or {}
+        pub = e.get("plant_send_lag") or {}
         d = e["dwell_max_abs_error_counts"]
-        rows.append(f"{e['rpm']:>6g} {e['period_us']:>9.1f} {_f(m['plant_missed'], 0):>13} "
-                    f"{_rate(m['plant_missed_rate']):>9} {_f(m['firmware_late'], 0):>8} {_f(lat):>13} {_f(isr):>10} "
-                    f"{max(d) if d else '-':>9}  {e['status']}{' clean' if e['clean'] else ''}")
-    hc = doc.get("highest_clean_rpm")
-    rows.append(f"highest speed with zero misses: {f'{hc:g} r/min' if hc is not None else 'none of the speeds run'}")
+        at = e.get("attribution") or {}
+        host = at.get("host_stall")
+        rows.append(f"{e.get('bus', '-'):<10.10} {e['rpm']:>6g} {e['period_us']:>9.1f} {_f(m['plant_missed'], 0):>12} "
+                    f"{_rate(m['plant_missed_rate']):>9} {'-' if host is None else host:>6} {at.get('ours', '-'):>6} "
+                    f"{_f(m['firmware_late'], 0):>7} {_f(lat.get('median')):>8} {_f(lat.get('p99')):>8} "
+                    f"{_f(pub.get('p99')):>8} {max(d) if d else '-':>5}  {e['status']}"
+                    f"{' clean' if e['clean'] else (' clean (misses all host stalls)' if e.get('clean_attributed') else '')}")
+    hc, ha = doc.get("highest_clean_rpm") or {}, doc.get("highest_clean_rpm_attributed") or {}
+    if not isinstance(hc, dict):
+        hc, ha = {"-": hc}, {}
+    for b in hc:
+        z, a = hc.get(b), ha.get(b)
+        rows.append(f"{b}: highest speed with zero misses {f'{z:g} r/min' if z is not None else 'none'}; with no "
+                    f"miss not attributed to a host stall {f'{a:g} r/min' if a is not None else 'none'}")
+    rows.append("(host/ours: the plant's missed pulses overlapping a cyclictest stall window, rig/hostlat.py, or not; "
+                "lat: firmware latency, us; pub: plant pulse due -> SensorFrame sent, us)")
     return "\n".join(rows)
 
 
@@ -473,7 +582,7 @@ def format_report(doc: dict) -> str:
     return "\n".join(parts)
 
 
-def write_histograms(root: Path, arrays: dict[float, dict[str, np.ndarray]]) -> list[Path]:
+def write_histograms(root: Path, arrays: dict) -> list[Path]:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -498,7 +607,7 @@ def write_histograms(root: Path, arrays: dict[float, dict[str, np.ndarray]]) -> 
             ax.set_xscale("log")
             where = "log scale"
         for rpm, v in data.items():
-            ax.hist(np.clip(v, lo, hi), bins=bins, histtype="step", lw=1.2, label=f"{rpm:g} r/min")
+            ax.hist(np.clip(v, lo, hi), bins=bins, histtype="step", lw=1.2, label=rpm if isinstance(rpm, str) else f"{rpm:g} r/min")
         ax.set_yscale("log")
         ax.set_xlabel(f"{label} ({unit}); {where}")
         ax.set_ylabel("ticks")
@@ -550,7 +659,17 @@ def register(sub) -> None:
     p.add_argument("--runs-dir", default="runs")
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--no-plots", action="store_true")
-    p.add_argument("-i", "--interface", default=None, help="python-can interface instead of the loopback hub")
+    p.add_argument("--buses", default=None,
+                   help="without -i/-c: the buses each speed runs on, of press_ipc and hub (default: "
+                        "press_ipc,hub; hub alone with --wire-bitrate)")
+    p.add_argument("--no-hostlat", action="store_true",
+                   help="no cyclictest beside the runs (no host-stall attribution)")
+    p.add_argument("--stall-us", type=float, default=None,
+                   help="a probe wake-up at least this late is a host stall (default: half the period)")
+    p.add_argument("--hostlat-interval-us", type=int, default=200, help="cyclictest interval (default 200)")
+    p.add_argument("--no-fw-spin", action="store_true",
+                   help="the firmware blocks in the bus between frames instead of polling for the expected one")
+    p.add_argument("-i", "--interface", default=None, help="python-can interface instead of the default buses")
     p.add_argument("-c", "--channel", default=None)
     p.add_argument("--bus-kwargs", nargs="+", default=None, metavar="KEY=VALUE")
     p.set_defaults(func=cmd_timing)
@@ -574,10 +693,30 @@ def cmd_timing(args) -> int:
         raise ConfigError("--wire-bitrate", "", "wire emulation is the hub's: do not combine it with -i/-c")
     if not 0 < args.cycles <= 1000:
         raise ConfigError("--cycles", "", f"{args.cycles} is out of range (allowed 0 .. 1000)")
+    if args.buses is not None:
+        buses = tuple(b.strip() for b in args.buses.split(",") if b.strip())
+        for b in buses:
+            if b not in ("press_ipc", "hub"):
+                raise ConfigError("--buses", "", f"{b!r}: allowed press_ipc, hub (or -i/-c for any python-can bus)")
+        if not buses:
+            raise ConfigError("--buses", "", f"{args.buses!r}: name at least one of press_ipc, hub")
+        if bus_args:
+            raise ConfigError("--buses", "", "give either --buses or -i/-c")
+    else:
+        buses = ("hub",) if args.wire_bitrate else ("press_ipc", "hub")
+    if args.wire_bitrate and "press_ipc" in buses:
+        raise ConfigError("--wire-bitrate", "", "wire emulation is the hub's: use --buses hub")
+    if args.stall_us is not None and not 0 < args.stall_us <= 1e6:
+        raise ConfigError("--stall-us", "", f"{args.stall_us:g} is out of range (allowed 0 .. 1000000)")
+    if not 20 <= args.hostlat_interval_us <= 100_000:
+        raise ConfigError("--hostlat-interval-us", "", f"{args.hostlat_interval_us} is out of range (allowed 20 .. "
+                          "100000)")
     spec = TimingSpec(name=args.name, runs_dir=Path(args.runs_dir), rpms=_rpm_list(args.rpms), cycles=args.cycles,
                       wire_bitrate=args.wire_bitrate, bus_args=bus_args, gc=args.gc,
                       timer_slack_ns=args.timer_slack_ns, affinity=args.affinity, fifo=args.fifo,
-                      record=args.record, plots=not args.no_plots, seed=args.seed, client=args.client)
+                      record=args.record, plots=not args.no_plots, seed=args.seed, client=args.client,
+                      buses=buses, hostlat=not args.no_hostlat, stall_us=args.stall_us,
+                      hostlat_interval_us=args.hostlat_interval_us, fw_spin=not args.no_fw_spin)
     affinity_plan(spec.affinity, 2)   # validate early
     root, doc = run_timing(spec, log=lambda s: print(s, file=sys.stderr, flush=True))
     print(f"press timing: wrote {root / 'timing.txt'}, {root / 'timing.json'}", file=sys.stderr)
