@@ -207,6 +207,8 @@ class FirmwareNode:
         self.rx: dict[str, int] = {}
         self.tx: dict[str, int] = {}
         self._last_pick_ns = 0
+        self._flags_seen = 0
+        self.fault_ticks: dict[str, int] = {}   # fault -> SensorFrames handled when it was first seen latched
         self.ignored = 0
         self.operator_rejected_e2e = 0
         self.servo_status_rejected_e2e = 0
@@ -282,6 +284,8 @@ class FirmwareNode:
             self.target_min_cu = up
         if self.target_max_cu is None or up > self.target_max_cu:
             self.target_max_cu = up
+        if isr.faults.flags != self._flags_seen:
+            self._note_faults()
         if self.measure:
             t_tx = self._wall_s()
             isr_ns = t1 - t0
@@ -412,9 +416,22 @@ class FirmwareNode:
         self.safe_commands += 1
         self._count(self.tx, "ServoCommand")
 
+    def _note_faults(self) -> None:
+        """The tick count at which each fault was first seen latched (after a
+        tick or a timer run): the rig tells a fault of the run from one
+        latched after the plant's last cycle (rig/run.py)."""
+        flags = self.isr.faults.flags
+        new = flags & ~self._flags_seen
+        self._flags_seen = flags
+        for f in F.FAULTS:
+            if new & (1 << f.bit):
+                self.fault_ticks.setdefault(f.name, self._ticks)
+
     def timers(self, now_us: int) -> None:
         """Supervisor timeouts and the cyclic frames due at now_us."""
         self.sup.poll(now_us)
+        if self.isr.faults.flags != self._flags_seen:
+            self._note_faults()
         self._safe_command(now_us)
         if self.isr.param_swaps != self._swaps_seen:
             self._sync_parameters()
@@ -634,7 +651,7 @@ class FirmwareNode:
             state=STATE_NAMES[self.sup.state],
             inter_arrival=inter,
             mode=MODE_NAMES[isr.mode],
-            faults=isr.faults.snapshot(),
+            faults={**isr.faults.snapshot(), "first_tick": dict(self.fault_ticks)},
             servo_fault_codes=sorted(self.servo_fault_codes),
             ticks=self._ticks,
             lockstep=self.lockstep,

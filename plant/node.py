@@ -62,6 +62,7 @@ trace behind.
 from __future__ import annotations
 
 import math
+from array import array
 import os
 import signal
 import sys
@@ -91,6 +92,7 @@ LOCKSTEP, REALTIME = "lockstep", "realtime"
 TIMING_LIMIT = 4_000_000        # pulses kept in timing.npz (40 bytes each)
 START_WAIT_S = 2.0              # real time: wait this long at most for a first frame before pulse 0
 MIN_BUDGET_S = 20e-6            # real time: the least time kept before a due time to compute the pulse
+BUDGET_WINDOW = 128             # real time: compute times the cut-off is taken from
 _RPM = 60.0 / (2.0 * math.pi)
 
 
@@ -155,7 +157,10 @@ class PlantNode:
         self._ready_data = bytearray(8)
         self._ready_at = math.nan       # when it became ready (clock s)
         self._budget_s = 50e-6          # time kept before a due time to compute the pulse (adapted)
-        self._prep_ewma_s = 25e-6
+        self._prep_s = array("d")       # the last BUDGET_WINDOW compute times (ring)
+        self._prep_i = 0
+        self._send_s = 10e-6            # moving average of a SensorFrame's send call
+        self._send_lead_s = 0.0         # the send starts this much before the due time
         self.after_cutoff = 0           # commands for a pulse that came after its physics was computed
         self.epilogue = False           # real time, linger: publishing on after the cycles, nothing recorded
         self.epilogue_pulses = 0
@@ -502,8 +507,10 @@ class PlantNode:
         """The published pulse is answered (or its cut-off passed): record it,
         compute the next pulse's physics and pack its frame, to be sent at its
         due time (``_rt_send``).  The cut-off before the due time (``_budget_s``)
-        is three times the moving average of this computation, at least
-        ``MIN_BUDGET_S``, at most a third of the period."""
+        is 1.5 times the 0.9 quantile of the last ``BUDGET_WINDOW`` compute
+        times plus the send lead, at least ``MIN_BUDGET_S``, at most a third
+        of the period (a quantile, not a mean: one host stall inside a
+        computation must not move the cut-off for the next hundred pulses)."""
         p = self.plant
         c0 = self.clock()
         self._finish_pulse()
@@ -525,13 +532,27 @@ class PlantNode:
         if p.forming_force_n > self.peak_force:
             self.peak_force = p.forming_force_n
         self._ready_at = c1 = self.clock()
-        e = self._prep_ewma_s = 0.9 * self._prep_ewma_s + 0.1 * (c1 - c0)
-        self._budget_s = min(max(3.0 * e, MIN_BUDGET_S), p.dtheta / p.crank.omega / 3.0)
+        w = self._prep_s
+        if len(w) < BUDGET_WINDOW:
+            w.append(c1 - c0)
+        else:
+            w[self._prep_i] = c1 - c0
+        self._prep_i = i = (self._prep_i + 1) % BUDGET_WINDOW
+        if i % 32 == 0:
+            q = sorted(w)[int(0.9 * (len(w) - 1))]
+            self._budget_s = min(max(1.5 * q + self._send_lead_s, MIN_BUDGET_S), p.dtheta / p.crank.omega / 3.0)
 
     def _rt_send(self) -> None:
-        """The ready pulse at its due time: the frame first, the status frames after it."""
+        """The ready pulse at its due time: the frame first, the status frames
+        after it.  The send is called ``_send_lead_s`` before the due time,
+        the moving average of how long the send call takes (at most 30 µs),
+        so the frame leaves at its due time rather than a send after it."""
         self._ready = False
+        c0 = self.clock()
         self._publish(self._ready_data)
+        d = self._wait_since - c0
+        self._send_s = s = 0.95 * self._send_s + 0.05 * min(d, 200e-6)
+        self._send_lead_s = min(s, 30e-6)
         self._timers()
 
     def _pace(self, now: float) -> None:
@@ -625,7 +646,7 @@ class PlantNode:
                 self._drain()
                 self._rt_prepare()
             else:
-                pacer.wait_until(self._next_pulse_due(), coarse=self._rx_idle)
+                pacer.wait_until(self._next_pulse_due() - self._send_lead_s, coarse=self._rx_idle)
                 self._rt_send()
 
     def request_stop(self, why: str) -> None:
@@ -744,6 +765,7 @@ class PlantNode:
         return {"publish_late_us": st(late), "ready_ahead_us": st(ahead),
                 "published_late_half_period": int((late > 0.5 * period_us).sum()),
                 "commands_after_cutoff": self.after_cutoff, "budget_us": round(self._budget_s * 1e6, 1),
+                "send_call_us": round(self._send_s * 1e6, 1), "send_lead_us": round(self._send_lead_s * 1e6, 1),
                 "pacer": self.pacer.stats.as_dict(wall) if self.pacer else None}
 
     def close(self) -> PlantSummary | None:
