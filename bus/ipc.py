@@ -7,14 +7,19 @@ sent by one node is delivered to every other node on NAME, no hub process.
 Contract
 --------
 * Channel directory ``<base>/<NAME>/`` (NAME: ``[A-Za-z0-9_.-]``, not
-  starting with ``.``, at most 64 characters), base = the ``ipc_dir``
+  starting with ``.``, at most 64 characters; none given: ``can0``; a bad
+  one or a bad ``queue_frames``: ``IpcArgumentError``, a ValueError and a
+  ``CanInitializationError``), base = the ``ipc_dir``
   argument, else ``$PRESS_IPC_DIR``, else ``$XDG_RUNTIME_DIR/press_ipc``,
   else ``/dev/shm/press_ipc-<uid>``, else ``<tmp>/press_ipc-<uid>``.  Each
   node owns one listening AF_UNIX ``SOCK_SEQPACKET`` socket there, named
   ``<pid>-<n>``; ``.gen`` holds a u32 join counter (mmap'd).
 * Join (under ``flock`` of the directory): bind and listen, connect to every
   socket already in the directory (a refused one is a dead node's file:
-  removed), send each a HELLO with our name, bump ``.gen``.  So every pair of
+  removed) from a socket bound to the abstract address
+  ``\0press_ipc/<uid>/<our name>><its name>/<x>`` (so ``accept`` names us at
+  once), send each a HELLO with our name (the name for a peer that cannot
+  bind so), bump ``.gen``.  So every pair of
   nodes shares exactly ONE connection, used both ways; an older node accepts
   it when its listener is readable (in ``recv``) or, in ``send``, when
   ``.gen`` changed (one memory read per send, no directory listing or
@@ -40,10 +45,16 @@ Contract
   to ``net.unix.max_dgram_qlen``).  ``queue_frames`` (default 256) sets
   SO_SNDBUF to ``queue_frames * 768 / 2`` (the kernel doubles it; a small
   datagram's skb costs ~768 bytes): 256 frames here for classic and FD frames
-  (tests/bus/test_ipc_bus.py measures it), 77 ms at 3,333 frames/s.
+  (tests/bus/test_ipc_bus.py measures it), 77 ms at 3,333 frames/s.  The
+  kernel caps SO_SNDBUF at 2 x ``net.core.wmem_max``; ``stats["queue_frames"]``
+  is the depth after that cap.
 * Receive: one ``epoll`` over the listener and the connections
   (level-triggered, one event per call: the kernel rotates ready
-  connections, so senders are served round robin), one ``recv``; the
+  connections, so senders are served round robin), one ``recv``.  With a
+  single connection (two nodes, the closed loop) one system call per frame:
+  timeout 0 is a ``recv(MSG_DONTWAIT)``; None or >= 50 ms a blocking
+  ``recv`` bounded by SO_RCVTIMEO in 50 ms slices (a node joining meanwhile
+  is accepted within a slice; shorter timeouts use epoll's precise ones).  The
   timestamp is ``time.time()`` on arrival; ``is_rx`` False for our own
   frames (``receive_own_messages=True`` loops them through a connection to
   ourselves, so they wake ``fileno()`` like any other).  Filters: python-can's
@@ -80,9 +91,10 @@ from typing import Any
 
 import can
 
-__all__ = ["PressIpcBus", "channel_dir", "ipc_base"]
+__all__ = ["IpcArgumentError", "PressIpcBus", "channel_dir", "ipc_base"]
 
 VERSION = 1
+DEFAULT_CHANNEL = "can0"             # the project's default channel name (bus/transport.py)
 KIND_CLASSIC, KIND_FD, KIND_HELLO = 0, 1, 2
 CAN_EFF_FLAG, CAN_RTR_FLAG, CAN_ERR_FLAG = 0x80000000, 0x40000000, 0x20000000
 CAN_EFF_MASK, CAN_SFF_MASK = 0x1FFFFFFF, 0x7FF
@@ -102,6 +114,14 @@ _CHANNEL = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9_.-]{0,63}")
 _GEN_FILE = ".gen"
 _SUN_PATH_MAX = 107
 _instances = count()
+_Message = can.Message
+_new_message = object.__new__
+_SLICE_S = 0.05                      # the single-connection blocking receive checks for joins this often
+_SLICE_TIMEVAL = struct.pack("@ll", 0, int(_SLICE_S * 1e6))
+
+
+class IpcArgumentError(can.CanInitializationError, ValueError):
+    """A bad argument (channel name, queue_frames): a configuration error, not a run-time one."""
 
 
 def ipc_base(ipc_dir: str | os.PathLike | None = None) -> Path:
@@ -127,7 +147,7 @@ def channel_dir(channel: Any, ipc_dir: str | os.PathLike | None = None) -> Path:
 
 
 class _Peer:
-    __slots__ = ("name", "sock", "fd", "dropped", "last_seq", "own")
+    __slots__ = ("name", "sock", "fd", "dropped", "last_seq", "own", "timed")
 
     def __init__(self, name: str, sock: socket.socket, own: bool = False) -> None:
         self.name = name
@@ -136,6 +156,7 @@ class _Peer:
         self.dropped = 0
         self.last_seq = -1
         self.own = own
+        self.timed = False                      # SO_RCVTIMEO set (the single-connection receive path)
 
 
 def _probe_dead(path: str) -> bool:
@@ -156,20 +177,31 @@ def _probe_dead(path: str) -> bool:
 class PressIpcBus(can.BusABC):
     """A node on a broker-free local virtual CAN bus (see the module docstring)."""
 
-    def __init__(self, channel: Any = "vcan0", can_filters=None, receive_own_messages: bool = False,
+    def __init__(self, channel: Any = DEFAULT_CHANNEL, can_filters=None, receive_own_messages: bool = False,
                  fd: bool = False, queue_frames: int = 256, ipc_dir: str | None = None, **kwargs: Any) -> None:
+        if channel is None:
+            channel = DEFAULT_CHANNEL
         try:
             self._dir = channel_dir(channel, ipc_dir)
         except ValueError as exc:
-            raise can.CanInitializationError(str(exc)) from None
-        queue_frames = int(queue_frames)
-        if queue_frames < 1:
-            raise can.CanInitializationError(f"press_ipc queue_frames={queue_frames}: allowed is >= 1")
+            raise IpcArgumentError(str(exc)) from None
+        try:
+            queue_frames = int(queue_frames)
+            if queue_frames < 1:
+                raise ValueError
+        except (TypeError, ValueError):
+            raise IpcArgumentError(f"press_ipc queue_frames={queue_frames!r}: allowed is an integer >= 1") from None
         self.channel = str(channel)
         self.channel_info = f"press_ipc virtual bus {self.channel} ({self._dir})"
         self._can_protocol = can.CanProtocol.CAN_FD if fd else can.CanProtocol.CAN_20
         self._sndbuf = max(2048, queue_frames * SKB_BYTES // 2)
-        self._queue_frames = queue_frames
+        probe = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        try:                                    # the kernel caps SO_SNDBUF at net.core.wmem_max (x2)
+            probe.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, self._sndbuf)
+            self._queue_frames = min(queue_frames, -(-probe.getsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF)
+                                                     // SKB_BYTES))
+        finally:
+            probe.close()
         self._receive_own = bool(receive_own_messages)
         self._seq = 0xFFFFFFFF
         self._peers: list[_Peer] = []            # send targets (incl. our own loop when receive_own)
@@ -263,6 +295,10 @@ class PressIpcBus(can.BusABC):
         s = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
         s.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, self._sndbuf)
         s.setblocking(False)
+        try:                                    # our name, for accept() to return: see _accept_pending
+            s.bind(b"\0press_ipc/%d/%s>%s/%x" % (os.getuid(), self._name.encode(), name.encode(), id(s)))
+        except OSError:
+            pass                                # then the HELLO names us
         try:
             s.connect(path)
         except (ConnectionRefusedError, FileNotFoundError):
@@ -292,13 +328,17 @@ class PressIpcBus(can.BusABC):
         self._gen = self._gen_view[0]
         while True:
             try:
-                s, _ = lst.accept()
+                s, addr = lst.accept()
             except (BlockingIOError, InterruptedError):
                 return
             except OSError:
                 return
             s.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, self._sndbuf)
             p = _Peer("?", s)
+            if isinstance(addr, bytes) and addr.startswith(b"\0press_ipc/"):
+                # the connector's abstract address names it at once (its HELLO may still be on the way)
+                p.name = addr.split(b"/")[2].split(b">")[0].decode(errors="replace")
+                p.own = p.name == self._name
             try:
                 first = s.recv(128, _DONTWAIT)  # the connector sent HELLO right after connecting
             except (BlockingIOError, InterruptedError):
@@ -393,15 +433,101 @@ class PressIpcBus(can.BusABC):
                 self._drop(p)
 
     # -- receiving ----------------------------------------------------------------
+    def _take(self, p: _Peer, d: bytes) -> can.Message | None:
+        """Decode datagram ``d`` from peer ``p`` (None for a HELLO or an invalid one).
+
+        The Message is made with ``object.__new__`` and its slots set directly: every
+        attribute ``Message.__init__`` sets, a third of its cost (its keyword handling)."""
+        now = time.time()
+        if len(d) >= 16:
+            ver, kind, seq, can_id, n, flags = _HEAD.unpack_from(d)
+            if kind <= KIND_FD and ver == VERSION and len(d) == (80 if kind else 24):
+                last = p.last_seq
+                if last >= 0 and seq != (last + 1) & 0xFFFFFFFF:
+                    self._rx_dropped += (seq - last - 1) & 0xFFFFFFFF
+                p.last_seq = seq
+                self._rx += 1
+                m = _new_message(_Message)
+                m.timestamp = now
+                m.channel = self.channel
+                m.is_rx = not p.own
+                m.is_extended_id = ext = can_id >= CAN_EFF_FLAG
+                m.is_error_frame = err = bool(can_id & CAN_ERR_FLAG)
+                m.arbitration_id = can_id & CAN_EFF_MASK if ext or err else can_id & CAN_SFF_MASK
+                if can_id & CAN_RTR_FLAG:
+                    m.is_remote_frame = True
+                    m.data = bytearray()
+                    m.dlc = n
+                else:
+                    m.is_remote_frame = False
+                    if n > 8 and not kind:
+                        n = 8
+                    m.data = bytearray(d[16:16 + n])
+                    m.dlc = len(m.data)
+                if kind:
+                    m.is_fd = True
+                    m.bitrate_switch = bool(flags & CANFD_BRS)
+                    m.error_state_indicator = bool(flags & CANFD_ESI)
+                else:
+                    m.is_fd = m.bitrate_switch = m.error_state_indicator = False
+                return m
+        if len(d) >= _HDR.size and _HDR.unpack_from(d)[1] == KIND_HELLO:
+            p.name = d[_HDR.size:].decode(errors="replace")
+        else:
+            self._rx_invalid += 1
+        return None
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        """``BusABC.recv``; without filters straight to the frame (no per-frame log call)."""
+        if self._filters is None:
+            return self._recv_internal(timeout)[0]
+        return super().recv(timeout)
+
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-        poll = self._ep.poll
+        if timeout == 0 and len(self._by_fd) == 1 and self._gen_view[0] == self._gen:
+            p = next(iter(self._by_fd.values()))      # one connection, a look without waiting: one recv
+            try:
+                d = p.sock.recv(128, _DONTWAIT)
+            except (BlockingIOError, InterruptedError):
+                return None, False
+            except OSError:
+                d = b""
+            if d:
+                msg = self._take(p, d)
+                if msg is not None:
+                    return msg, False
+            else:
+                self._drop(p)
         end = None if timeout is None else time.monotonic() + timeout
-        left = -1 if timeout is None else timeout
+        if (timeout is None or timeout >= _SLICE_S) and len(self._by_fd) == 1:
+            # One connection and nothing else to watch: a blocking recv bounded by SO_RCVTIMEO
+            # (one system call per frame, no epoll_wait).  A join shows in .gen, checked per slice.
+            p = next(iter(self._by_fd.values()))
+            if not p.timed:
+                p.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, _SLICE_TIMEVAL)
+                p.timed = True
+            while self._gen_view[0] == self._gen and self._by_fd.get(p.fd) is p:
+                try:
+                    d = p.sock.recv(128)
+                except (BlockingIOError, InterruptedError):
+                    d = None                        # a slice passed
+                except OSError:
+                    d = b""
+                if d:
+                    msg = self._take(p, d)
+                    if msg is not None:
+                        return msg, False
+                elif d is not None:
+                    self._drop(p)                   # end of stream: the peer closed or died
+                    break
+                if end is not None and end - time.monotonic() < _SLICE_S:
+                    break
+        poll = self._ep.poll
+        left = -1 if end is None else max(0.0, end - time.monotonic())
         while True:
             events = poll(left, 1)
             if events:
-                fd = events[0][0]
-                p = self._by_fd.get(fd)
+                p = self._by_fd.get(events[0][0])
                 if p is None:
                     self._accept_pending()
                 else:
@@ -412,45 +538,18 @@ class PressIpcBus(can.BusABC):
                     except OSError:
                         d = b""
                     if d:
-                        now = time.time()
-                        if len(d) >= 16:
-                            ver, kind, seq, can_id, n, flags = _HEAD.unpack_from(d)
-                            if kind <= KIND_FD and ver == VERSION and len(d) == (80 if kind else 24):
-                                last = p.last_seq
-                                if last >= 0 and seq != (last + 1) & 0xFFFFFFFF:
-                                    self._rx_dropped += (seq - last - 1) & 0xFFFFFFFF
-                                p.last_seq = seq
-                                self._rx += 1
-                                ext = bool(can_id & CAN_EFF_FLAG)
-                                err = bool(can_id & CAN_ERR_FLAG)
-                                rtr = bool(can_id & CAN_RTR_FLAG)
-                                if kind:
-                                    n = min(n, 64)
-                                    return can.Message(
-                                        timestamp=now, arbitration_id=can_id & CAN_EFF_MASK if ext or err
-                                        else can_id & CAN_SFF_MASK, is_extended_id=ext, is_remote_frame=rtr,
-                                        is_error_frame=err, channel=self.channel, dlc=n, data=d[16:16 + n],
-                                        is_fd=True, bitrate_switch=bool(flags & CANFD_BRS),
-                                        error_state_indicator=bool(flags & CANFD_ESI), is_rx=not p.own), False
-                                n = min(n, 8) if not rtr else n
-                                return can.Message(
-                                    timestamp=now, arbitration_id=can_id & CAN_EFF_MASK if ext or err
-                                    else can_id & CAN_SFF_MASK, is_extended_id=ext, is_remote_frame=rtr,
-                                    is_error_frame=err, channel=self.channel, dlc=n,
-                                    data=None if rtr else d[16:16 + n], is_rx=not p.own), False
-                        if len(d) >= _HDR.size and _HDR.unpack_from(d)[1] == KIND_HELLO:
-                            p.name = d[_HDR.size:].decode(errors="replace")
-                        else:
-                            self._rx_invalid += 1
+                        msg = self._take(p, d)
+                        if msg is not None:
+                            return msg, False
                     elif d is not None:
-                        self._drop(p)           # end of stream: the peer closed or died
+                        self._drop(p)               # end of stream: the peer closed or died
             if end is None:
                 continue
             left = end - time.monotonic()
             if left <= 0:
                 if not events:
                     return None, False
-                left = 0                        # something was read (a HELLO, a closed peer): look once more
+                left = 0                            # something was read (a HELLO, a closed peer): look once more
 
     # -- the rest -----------------------------------------------------------------
     @property

@@ -247,11 +247,12 @@ def test_full_queue_drops_counts_and_gap_is_seen(channel, fd):
             x.shutdown()
 
 
-def test_default_queue_depth_is_256_frames(channel):
+@pytest.mark.parametrize("fd", [False, True])
+def test_default_queue_depth_is_256_frames(channel, fd):
     a, b = _pair(channel)
     try:
         for k in range(400):
-            a.send(can.Message(arbitration_id=1, is_extended_id=False, data=bytes(8)))
+            a.send(can.Message(arbitration_id=1, is_extended_id=False, is_fd=fd, data=bytes(64 if fd else 8)))
         assert a.stats["tx_dropped_full"] == 400 - 256 and a.stats["queue_frames"] == 256
         assert len(_drain(b, 0.1)) == 256
     finally:
@@ -338,3 +339,78 @@ def test_forked_child_shutdown_leaves_the_parents_node(channel):
     finally:
         a.shutdown()
         b.shutdown()
+
+
+def test_node_joining_while_a_single_peer_receive_blocks(channel):
+    """The one-connection blocking receive still accepts a joiner (within a 50 ms slice)."""
+    import threading
+
+    a, b = _pair(channel)
+    got = []
+    t = threading.Thread(target=lambda: got.append(a.recv(10.0)))
+    try:
+        t.start()
+        c = _bus(channel)
+        try:
+            c.send(can.Message(arbitration_id=0x77, is_extended_id=False, data=b"\x01"))
+            t.join(15)
+            assert got and got[0] is not None and got[0].arbitration_id == 0x77
+            assert sorted(a.peer_names) == sorted([b.node_name, c.node_name])
+        finally:
+            c.shutdown()
+    finally:
+        t.join(15)
+        a.shutdown()
+        b.shutdown()
+
+
+def test_accept_names_a_peer_before_its_hello(channel):
+    """The joiner's abstract address names it at accept time (stats may run before its HELLO arrives)."""
+    a = _bus(channel)
+    raw = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    try:
+        raw.bind(b"\0press_ipc/%d/999-9>%s/1" % (os.getuid(), a.node_name.encode()))
+        raw.connect(str(ipc.channel_dir(channel) / a.node_name))
+        assert a.peer_names == ["999-9"]
+        raw.setblocking(False)
+        for _ in range(300):
+            a.send(can.Message(arbitration_id=1, is_extended_id=False))
+        assert a.stats["tx_dropped_full_per_peer"] == {"999-9": 300 - 256}
+    finally:
+        raw.close()
+        a.shutdown()
+
+
+def test_open_bus_turns_bad_arguments_into_config_errors(channel):
+    from bus.transport import open_bus
+    from core.schema import ConfigError
+
+    with pytest.raises(ConfigError, match=r"channel: press_ipc channel 'a/b': allowed are"):
+        open_bus("press_ipc", "a/b")
+    with pytest.raises(ConfigError, match=r"bus-kwargs: press_ipc queue_frames=0: allowed is an integer >= 1"):
+        open_bus("press_ipc", channel, queue_frames=0)
+    bus = open_bus("press_ipc", channel)
+    try:
+        assert isinstance(bus, ipc.PressIpcBus) and bus.channel == channel
+    finally:
+        bus.shutdown()
+
+
+def test_no_channel_means_can0():
+    bus = can.Bus(interface="press_ipc", channel=None, ipc_dir=str(ipc.ipc_base()) + f"-t{os.getpid()}")
+    try:
+        assert bus.channel == "can0"
+    finally:
+        bus.shutdown()
+    assert not (ipc.ipc_base(str(ipc.ipc_base()) + f"-t{os.getpid()}") / "can0").exists()
+    os.rmdir(str(ipc.ipc_base()) + f"-t{os.getpid()}")
+
+
+def test_queue_depth_reported_after_the_kernels_cap(channel):
+    cap = int(open("/proc/sys/net/core/wmem_max").read()) * 2
+    want = cap // ipc.SKB_BYTES + 1000                     # more than SO_SNDBUF may hold
+    a = _bus(channel, queue_frames=want)
+    try:
+        assert a.stats["queue_frames"] == -(-cap // ipc.SKB_BYTES) < want
+    finally:
+        a.shutdown()
