@@ -6,7 +6,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: run test test-all bench timing setup clean test-vcan vm-packages
+.PHONY: run test test-all bench timing setup clean test-vcan vm-packages rt-packages
 
 setup: $(STAMP)
 
@@ -31,9 +31,15 @@ test-all: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python -m benchmarks
 
-# real-time timing sweep (10..60 r/min, 10 cycles each, ~3 min): runs/timing-*/timing.txt
-timing: $(STAMP)
+# real-time timing sweep (10..60 r/min, 10 cycles each, on press_ipc and the
+# hub): runs/timing-*/timing.txt; cyclictest (Debian rt-tests) runs beside
+# every speed to tell host stalls from the emulator's own misses
+timing: $(STAMP) rt-packages
 	$(BIN)/press timing
+
+# cyclictest for press timing and tests/system/test_hostlat_probe.py
+rt-packages:
+	@command -v cyclictest >/dev/null || $(MAKE) --no-print-directory vm-packages VM_PKGS=rt-tests
 
 # The vcan suite (tests/vcan): the nodes on a real SocketCAN vcan0.  This
 # machine has no AF_CAN, so by default it runs in a QEMU guest with the stock
@@ -59,8 +65,8 @@ endif
 vm-packages:
 	@missing=$$(for p in $(VM_PKGS); do dpkg -s $$p >/dev/null 2>&1 || echo $$p; done); \
 	if [ -n "$$missing" ]; then \
-	  if [ "$$(id -u)" != 0 ]; then echo "make test-vcan: install (as root):" $$missing; exit 2; fi; \
-	  echo "make test-vcan: installing" $$missing; \
+	  if [ "$$(id -u)" != 0 ]; then echo "make: install (as root):" $$missing; exit 2; fi; \
+	  echo "make: installing" $$missing; \
 	  export DEBIAN_FRONTEND=noninteractive; \
 	  apt-get update -q && apt-get install -y -q --no-install-recommends $$missing; \
 	fi

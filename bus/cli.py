@@ -24,10 +24,12 @@ import sys
 import threading
 from pathlib import Path
 
+import can
+
 from core.schema import ConfigError
 
 from .config import DEFAULT_BUS_CONFIG, load_bus_config
-from .transport import add_bus_arguments, bus_from_args
+from .transport import DEFAULT_SOCKETCAND_CHANNEL, add_bus_arguments, bus_from_args
 
 
 def _pick(option, configured):
@@ -51,6 +53,12 @@ def _log_to_stderr(name: str, level: int) -> None:
 
 # -- press hub ---------------------------------------------------------------
 
+def _shutdown_bridges(bridges: dict) -> None:
+    for b in bridges.values():
+        if isinstance(b, can.BusABC):
+            b.shutdown()
+
+
 def _cmd_hub(args: argparse.Namespace) -> int:
     from .hub import Hub
 
@@ -59,15 +67,27 @@ def _cmd_hub(args: argparse.Namespace) -> int:
     port = _pick(args.port, cfg.port)
     interval = _pick(args.stats_interval, cfg.stats_interval_s)
     _log_to_stderr("bus.hub", logging.WARNING if args.quiet else logging.INFO)
+    bridges: dict = {}
+    for spec in args.bridge or ():
+        name, _, hub_ch = spec.partition("=")
+        try:
+            bridges[hub_ch or DEFAULT_SOCKETCAND_CHANNEL] = can.Bus(interface="press_ipc", channel=name)
+        except (ValueError, can.CanInitializationError) as exc:
+            print(f"press hub: error: --bridge {spec!r}: {exc} (allowed: a press_ipc channel name, "
+                  f"optionally =HUB_CHANNEL)", file=sys.stderr)
+            _shutdown_bridges(bridges)
+            return 2
     try:
         hub = Hub(host, port, queue_frames=_pick(args.queue_frames, cfg.queue_frames),
-                  settle_s=_pick(args.settle, cfg.settle_s), bitrate=args.bitrate)
+                  settle_s=_pick(args.settle, cfg.settle_s), bitrate=args.bitrate, bridges=bridges)
     except ValueError as exc:
         print(f"press hub: error: {exc}", file=sys.stderr)
+        _shutdown_bridges(bridges)
         return 2
     try:
         bound = hub.bind()
     except OSError as exc:
+        _shutdown_bridges(bridges)
         if exc.errno == errno.EADDRINUSE:
             print(f"press hub: error: {host}:{port} is already in use (another hub running? use --port)",
                   file=sys.stderr)
@@ -89,6 +109,8 @@ def _cmd_hub(args: argparse.Namespace) -> int:
         wire = f"; emulating a {args.bitrate:,} bit/s wire" if args.bitrate else ""
         print(f"press hub: listening on {host}:{bound} (socketcand protocol; connect with "
               f"-i socketcand -c can0 --bus-kwargs host={host} port={bound}){wire}", flush=True)
+        for hub_ch, b in bridges.items():
+            print(f"press hub: bridging press_ipc channel {b.channel} to hub channel {hub_ch}", flush=True)
         while not done.wait(interval if interval > 0 else None):
             if hub.error is not None:
                 break
@@ -97,6 +119,7 @@ def _cmd_hub(args: argparse.Namespace) -> int:
                 break
     finally:
         hub.stop()
+        _shutdown_bridges(bridges)
         for s, h in old.items():
             signal.signal(s, h)
     st = hub.stats()
@@ -105,7 +128,8 @@ def _cmd_hub(args: argparse.Namespace) -> int:
         import json
 
         doc = {"frames_in": st.frames_in, "frames_out": st.frames_out, "dropped": st.dropped,
-               "clients_total": st.clients_total, "bitrate": args.bitrate, "wire": hub.wire_stats()}
+               "clients_total": st.clients_total, "bitrate": args.bitrate, "wire": hub.wire_stats(),
+               "bridges": hub.bridge_stats()}
         Path(args.stats_json).write_text(json.dumps(doc, indent=2) + "\n")
     for c in st.closed:
         if c.dropped:
@@ -231,6 +255,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--bitrate", type=int, default=None, metavar="BIT/S",
                    help="emulate a classic CAN wire at this bit rate: frames delivered after their worst-case "
                         "stuffed transmission time, pending frames arbitrated by identifier (default: off)")
+    p.add_argument("--bridge", action="append", default=None, metavar="NAME[=HUB_CHANNEL]",
+                   help="join the press_ipc channel NAME to the hub channel HUB_CHANNEL (default can0): "
+                        "socketcand clients see its frames and theirs go to it (repeatable)")
     p.add_argument("--stats-json", default=None, metavar="FILE",
                    help="at exit write the counters and the wire's response times per identifier to FILE")
     from core import rtsetup

@@ -36,6 +36,15 @@ Step 3 is the only place that decides WHEN a frame reaches the others.
 emulated wire of bus/wire.py (arbitration, transmission times;
 ``wire_stats()``); the default path (``bitrate=None``) is untouched.
 
+Bridges: ``Hub(bridges={hub_channel: bus})`` joins a python-can bus (a
+``press_ipc`` channel: ``press hub --bridge NAME[=HUB_CHANNEL]``) to a hub
+channel: the loop waits on the bus's ``fileno()`` beside the sockets, and
+the frames it reads are fanned out like a client's (to every raw-mode
+client of the channel), while every frame a client of the channel sends
+goes to the bus too (one non-blocking ``send`` each).  So stock socketcand
+clients and remote tools see a broker-free run.  The bus belongs to the
+caller (shut it down after ``stop()``).
+
 Use in-process (``with Hub(port=0) as hub: hub.port``) or as a process
 (``press hub``).  The listening socket uses SO_REUSEADDR and is closed on
 ``stop()``, so the port is free again at exit.
@@ -53,6 +62,8 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Callable
+
+import can
 
 from .socketcand_protocol import (DEFAULT_HOST, DEFAULT_PORT, ECHO, HI, MAX_LINE, OK, ProtocolError, format_frame,
                                   parse_send, split_messages, valid_channel)
@@ -127,6 +138,23 @@ class _Client:
                            self.dropped, len(self.out), time.monotonic() - self.t0, self.reason)
 
 
+class _Bridge:
+    """A python-can bus joined to a hub channel (see the module docstring)."""
+    __slots__ = ("bus", "channel", "frames_in", "frames_out", "errors", "closed")
+
+    def __init__(self, bus, channel: str):
+        self.bus = bus
+        self.channel = channel
+        self.frames_in = 0          # frames read from the bus (fanned out to the clients)
+        self.frames_out = 0         # client frames sent on the bus
+        self.errors = 0             # sends the bus refused
+        self.closed = False
+
+    def stats(self) -> dict:
+        return {"channel": self.channel, "bus": str(getattr(self.bus, "channel_info", self.bus)),
+                "frames_in": self.frames_in, "frames_out": self.frames_out, "errors": self.errors}
+
+
 def _set_thread_timer_slack(ns: int) -> bool:
     """prctl(PR_SET_TIMERSLACK) for the calling thread (Linux); False where unavailable."""
     try:
@@ -141,7 +169,7 @@ class Hub:
 
     def __init__(self, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, *, queue_frames: int = 65536,
                  settle_s: float = 0.1, max_line: int = MAX_LINE, clock: Callable[[], float] = time.time,
-                 keep_closed: int = 100, bitrate: int | None = None):
+                 keep_closed: int = 100, bitrate: int | None = None, bridges: dict | None = None):
         if not 0 <= port <= 65535:
             raise ValueError(f"hub port {port} is out of range (allowed 0 .. 65535)")
         if queue_frames < 1:
@@ -182,6 +210,10 @@ class Hub:
         self.clients_total = 0
         self.clients_rejected = 0
         self.error: BaseException | None = None
+        for ch in bridges or {}:
+            if not valid_channel(ch.encode("ascii", "replace")):
+                raise ValueError(f"bridge hub channel {ch!r} is not a valid socketcand channel name")
+        self._bridges: dict[str, _Bridge] = {ch: _Bridge(b, ch) for ch, b in (bridges or {}).items()}
 
     # -- life cycle ---------------------------------------------------------
     @property
@@ -210,6 +242,8 @@ class Hub:
         self._wake_w.setblocking(False)
         self._sel.register(ls, selectors.EVENT_READ, "listener")
         self._sel.register(self._wake_r, selectors.EVENT_READ, "wake")
+        for br in self._bridges.values():
+            self._sel.register(br.bus.fileno(), selectors.EVENT_READ, br)
         return self._port
 
     def start(self) -> int:
@@ -301,6 +335,8 @@ class Hub:
                 obj = key.data
                 if obj == "listener":
                     self._accept()
+                elif obj.__class__ is _Bridge:
+                    self._read_bridge(obj)
                 elif obj == "wake":
                     try:
                         self._wake_r.recv(4096)  # type: ignore[union-attr]
@@ -415,9 +451,43 @@ class Hub:
         else:
             raise ProtocolError(f"unsupported command in state {c.state}: {body[:40]!r}")
 
+    def bridge_stats(self) -> list[dict]:
+        return [b.stats() for b in self._bridges.values()]
+
+    def _read_bridge(self, br: _Bridge) -> None:
+        """What the bridged bus has now (at most 256 frames a turn), fanned out as a client's batch."""
+        frames = []
+        recv = br.bus.recv
+        for _ in range(256):
+            m = recv(0)
+            if m is None:
+                break
+            if m.is_error_frame or m.is_remote_frame or m.is_fd or m.dlc > 8:
+                continue                   # the socketcand text protocol carries classic data frames
+            frames.append((m.arbitration_id, m.is_extended_id, bytes(m.data).hex().upper().encode("ascii")))
+        if frames:
+            br.frames_in += len(frames)
+            self._deliver(br, frames)
+
+    def _to_bridge(self, ch: str, src, frames) -> None:
+        br = self._bridges.get(ch)
+        if br is None or br is src:
+            return
+        send = br.bus.send
+        for can_id, ext, hexdata in frames:
+            try:
+                send(can.Message(arbitration_id=can_id, is_extended_id=ext, data=bytes.fromhex(hexdata.decode())))
+                br.frames_out += 1
+            except can.CanError as exc:
+                if br.errors == 0:
+                    log.warning("bridge %s: send failed: %s", ch, exc)
+                br.errors += 1
+
     def _deliver(self, src: _Client, frames: list[tuple[int, bool, bytes]]) -> None:
         """Step 3: fan a batch out to the channel's other raw-mode clients."""
         self.frames_in += len(frames)
+        if self._bridges:
+            self._to_bridge(src.channel or "", src, frames)
         receivers = self._channels.get(src.channel or "", ())
         if not receivers or (len(receivers) == 1 and receivers[0] is src):
             return
@@ -433,6 +503,8 @@ class Hub:
 
     def _wire_done(self, ch: str, src: _Client, can_id: int, ext: bool, hexdata: bytes, end: float) -> None:
         """The frame has left the wire; fan it out stamped with its end."""
+        if self._bridges:
+            self._to_bridge(ch, src, [(can_id, ext, hexdata)])
         receivers = self._channels.get(ch, ())
         if not receivers or (len(receivers) == 1 and receivers[0] is src):
             return

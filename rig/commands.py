@@ -12,9 +12,9 @@ from .timing import register as register_timing
 
 def register(sub) -> None:
     p = sub.add_parser(
-        "run", help="end-to-end run: hub, plant and firmware as separate processes, N press cycles",
-        description="Plans the profile if its image is missing or stale, starts the loopback hub (or uses the bus "
-                    "named by -i/-c), starts the plant and the firmware as separate processes, runs N press "
+        "run", help="end-to-end run: plant and firmware as separate processes on one bus, N press cycles",
+        description="Plans the profile if its image is missing or stale, opens a press_ipc channel of the run's "
+                    "own (the loopback hub with --hub, or the bus named by -i/-c), starts the plant and the firmware as separate processes, runs N press "
                     "cycles and collects bus log, telemetry, truth trace, summary.json and plots in "
                     "runs/<name>/.",
     )

@@ -6,8 +6,9 @@ Steps, in the order ``execute`` runs them:
      with the run's mode, so the run can be repeated from its directory).
   2. Plan the profile if its table image is missing, unreadable or stale
      (the image header carries the SHA-256 of the profile and machine files).
-  3. Bus: start the loopback hub (``press hub --port 0``) unless a bus was
-     named with ``-i/-c``; the rig joins the bus itself to record it
+  3. Bus: a ``press_ipc`` channel of the run's own (no broker process), or
+     the loopback hub (``press hub --port 0``) with ``--hub``, unless a bus
+     was named with ``-i/-c``; the rig joins the bus itself to record it
      (candump ``bus.log``) and to follow progress.
   4. Start the firmware (lockstep timers, auto start) and wait for its
      heartbeat; then start the plant with the slider at the feed-forward's
@@ -78,7 +79,8 @@ class RunSpec:
     cycles: float = 3.0
     rpm: float | None = None
     seed: int | None = None
-    bus_args: list[str] = field(default_factory=list)   # -i/-c/-b ... for the nodes; empty: start a hub
+    bus_args: list[str] = field(default_factory=list)   # -i/-c/-b ... for the nodes; empty: press_ipc
+    hub: bool = False                    # no bus_args: start a loopback hub instead of a press_ipc channel
     plots: bool = True
     progress: bool = True
     image_dir: Path = REPO_ROOT / "out" / "plan"
@@ -187,7 +189,7 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
     try:
         with ses.signals():
             # 3. bus
-            bus_args = ses.open_bus(spec.bus_args, spec.hub_args, spec.hub_client)
+            bus_args = ses.open_bus(spec.bus_args, spec.hub_args, spec.hub_client, hub=spec.hub)
             if spec.record:
                 watcher = _Watcher(ses.client(), run_dir / "bus.log", ses.wiring.frame_id("SensorFrame"),
                                    ses.heartbeat_ids, mirror=open_mirror(spec.mirror))
@@ -257,7 +259,7 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
             "controller_mode": spec.controller_mode,
             "cycles_requested": spec.cycles,
             "rpm": spec.rpm,
-            "bus": "hub" if not spec.bus_args else " ".join(spec.bus_args),
+            "bus": ses.bus_label(),
             "exit_codes": exit_codes,
             "wall_time_s": time.time() - t_start,
             "image": str(spec.image_dir / image.name),
@@ -330,16 +332,22 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("-i", "--interface", default=None,
-                   help="python-can interface for the nodes (default: start a loopback hub)")
+                   help="python-can interface for the nodes (default: a press_ipc channel of the run's own)")
     p.add_argument("-c", "--channel", default=None, help="python-can channel")
     p.add_argument("-b", "--bitrate", type=int, default=None, help="bit rate")
     p.add_argument("--bus-kwargs", nargs="+", default=None, metavar="KEY=VALUE", help="extra bus arguments")
+    add_hub_argument(p)
     add_mirror_arguments(p)
+
+
+def add_hub_argument(p) -> None:
+    p.add_argument("--hub", action="store_true",
+                   help="without -i/-c: start the loopback socketcand hub (press hub) instead of a press_ipc channel")
 
 
 def node_bus_args(args) -> list[str]:
     """The nodes' bus options from the rig's -i/-c/-b/--bus-kwargs (empty:
-    the rig starts a hub)."""
+    the session's press_ipc channel, or the hub with ``--hub``)."""
     bus_args: list[str] = []
     if args.interface:
         bus_args += ["-i", args.interface]
@@ -351,6 +359,8 @@ def node_bus_args(args) -> list[str]:
         bus_args += ["--bus-kwargs", *args.bus_kwargs]
     if bus_args and not args.interface:
         raise ConfigError("-c/-b", "", "a channel or bitrate needs -i/--interface too")
+    if bus_args and getattr(args, "hub", False):
+        raise ConfigError("--hub", "", "--hub starts a loopback hub for the nodes: not with -i/-c")
     return bus_args
 
 
@@ -362,7 +372,7 @@ def spec_from_args(args) -> RunSpec:
         name=args.name, runs_dir=Path(args.runs_dir), profile=Path(args.profile), machine=Path(args.machine),
         controller=Path(args.controller_config), mode=args.mode,
         controller_mode=getattr(args, "controller", None), cycles=args.cycles, rpm=args.rpm, seed=args.seed,
-        bus_args=bus_args, plots=not args.no_plots, progress=not args.no_progress and sys.stderr.isatty(),
+        bus_args=bus_args, hub=args.hub, plots=not args.no_plots, progress=not args.no_progress and sys.stderr.isatty(),
         mirror=bus_args_from(args),
     )
 

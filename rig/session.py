@@ -9,9 +9,11 @@ with a ``config/`` directory; then, in the order a run uses them:
   again when missing, unreadable or stale (``ensure_image``: the image
   header carries the SHA-256 of the profile and machine files), copied into
   the run directory; returns (copy, plan);
-* ``open_bus(bus_args)``: the nodes' bus options; with none, a loopback hub
-  (``press hub --port 0``) is started and its port read from its start
-  line; ``client()`` opens one more connection for the rig itself;
+* ``open_bus(bus_args, hub=False)``: the nodes' bus options; with none, a
+  ``press_ipc`` channel of the session's own (``-i press_ipc -c
+  press-<pid>-<run name>``: no broker process), or with ``hub=True`` a
+  loopback hub (``press hub --port 0``, its port read from its start line);
+  ``client()`` opens one more connection for the rig itself;
 * ``start_node(name, argv, roles, timeout_s)``: starts a node process and
   waits until the heartbeats of ``roles`` (``"controller"``, ``"amplifier"``,
   ``"plant"``: the DBC's ``<Node>Heartbeat`` messages) are on the bus: seen
@@ -29,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import os
 import re
 import shutil
 import signal
@@ -90,6 +93,13 @@ def hub_bus_args(port: int, interface: str = "socketcand") -> list[str]:
     return ["-i", interface, "-c", "can0", "--bus-kwargs", "host=127.0.0.1", f"port={port}"]
 
 
+def ipc_bus_args(run_dir: Path) -> list[str]:
+    """A press_ipc channel for one session: unique per rig process and run
+    name (press_ipc names: 1-64 of A-Z a-z 0-9 _ . -)."""
+    tail = re.sub(r"[^A-Za-z0-9_.-]", "_", run_dir.name)[-40:].lstrip(".") or "run"
+    return ["-i", "press_ipc", "-c", f"press-{os.getpid()}-{tail}"]
+
+
 def bus_namespace(bus_args: list[str]) -> argparse.Namespace:
     ap = argparse.ArgumentParser()
     add_bus_arguments(ap)
@@ -138,13 +148,20 @@ class RunSession:
         return dest, the_plan
 
     # -- the bus ------------------------------------------------------------------------
-    def open_bus(self, bus_args: list[str], hub_args: Iterable[str] = (), hub_client: str = "socketcand") -> list[str]:
+    def open_bus(self, bus_args: list[str], hub_args: Iterable[str] = (), hub_client: str = "socketcand",
+                 hub: bool = False) -> list[str]:
         if bus_args:
             self.bus_args = list(bus_args)
+        elif not hub:
+            self.bus_args = ipc_bus_args(self.run_dir)
         else:
             self.hub_port = self._start_hub(list(hub_args))
             self.bus_args = hub_bus_args(self.hub_port, hub_client)
         return self.bus_args
+
+    def bus_label(self) -> str:
+        """The bus as the summaries name it: ``hub 127.0.0.1:PORT`` or the nodes' bus options."""
+        return f"hub 127.0.0.1:{self.hub_port}" if self.hub_port is not None else " ".join(self.bus_args)
 
     def _start_hub(self, extra: list[str]) -> int:
         hub = self.nodes.start("hub", press_argv("hub", "--port", "0", "-q", "--stats-json",

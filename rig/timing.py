@@ -307,7 +307,7 @@ def run_timing(spec: TimingSpec, log=print) -> tuple[Path, dict]:
             name = f"rpm{rpm:g}" if len(buses) == 1 else f"{tag}-rpm{rpm:g}"
             rs = RunSpec(name=name, runs_dir=root, profile=spec.profile, machine=spec.machine,
                          controller=spec.controller, mode="realtime", cycles=spec.cycles, rpm=rpm, seed=spec.seed,
-                         bus_args=list(bus_args or []), plots=False, progress=False,
+                         bus_args=list(bus_args or []), hub=bus_args is None, plots=False, progress=False,
                          firmware_args=_node_args(spec, "firmware", plan),
                          plant_args=_node_args(spec, "plant", plan),
                          hub_args=hub_args, record=spec.record, hub_client=spec.client)

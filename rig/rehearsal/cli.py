@@ -7,7 +7,7 @@ from pathlib import Path
 from bus.mirror import add_mirror_arguments, bus_args_from
 from core.schema import ConfigError
 
-from ..run import node_bus_args
+from ..run import add_hub_argument, node_bus_args
 from ..scenario import load_scenario
 from .job import rehearse
 from .steps import Options
@@ -27,10 +27,11 @@ def register(sub) -> None:
     p.add_argument("--junit", default=None, help="JUnit XML report path (default: RUN_DIR/report.xml)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--check", action="store_true", help="only validate the scenario file and exit")
-    p.add_argument("-i", "--interface", default=None, help="python-can interface (default: start a loopback hub)")
+    p.add_argument("-i", "--interface", default=None, help="python-can interface (default: a press_ipc channel of the run's own)")
     p.add_argument("-c", "--channel", default=None, help="python-can channel")
     p.add_argument("-b", "--bitrate", type=int, default=None, help="bit rate")
     p.add_argument("--bus-kwargs", nargs="+", default=None, metavar="KEY=VALUE", help="extra bus arguments")
+    add_hub_argument(p)
     add_mirror_arguments(p)
     p.set_defaults(func=cmd_rehearse)
 
@@ -44,7 +45,8 @@ def cmd_rehearse(args) -> int:
     if not 0.1 <= args.external_timeout <= 3600:
         raise ConfigError("--external-timeout", "", f"{args.external_timeout} is out of range (allowed 0.1 .. 3600 s)")
     opts = Options(runs_dir=Path(args.runs_dir), name=args.name, external=args.external, bus_args=bus_args,
-                   mode=args.mode, external_timeout_s=args.external_timeout, mirror=bus_args_from(args),
+                   hub=args.hub, mode=args.mode, external_timeout_s=args.external_timeout,
+                   mirror=bus_args_from(args),
                    plots=not args.no_plots, junit=Path(args.junit) if args.junit else None)
     _, summary = rehearse(sc, opts, log=lambda s: print(s, flush=True))
     return 0 if summary["rehearsal"]["passed"] else 1

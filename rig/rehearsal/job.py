@@ -55,7 +55,7 @@ def prepare(sc: RehearsalScenario, opts: Options, log) -> Rehearsal:
             raise ScenarioError(sc.path, st.line, st.label, f"injects into the {opts.external}, which is external "
                                 f"(--external {opts.external}): only an emulated node's bus can be wrapped")
     if opts.external and not opts.bus_args:
-        log("note: no -i/-c given: the external side must join the loopback hub started here")
+        log("note: no -i/-c given: the external side must join the bus started here (printed below)")
     name = opts.name or f"{slug(sc.name)}-{time.strftime('%Y%m%d-%H%M%S')}"
     ses = RunSession.create(opts.runs_dir, name, log)
     profile = sc.profile or DEFAULT_PROFILE
@@ -81,11 +81,14 @@ def drive(rh: Rehearsal, log) -> tuple[dict, dict, object, bool]:
     try:
         with ses.signals():
             try:
-                ses.open_bus(opts.bus_args)
+                ses.open_bus(opts.bus_args, hub=opts.hub)
                 if ses.hub_port is not None:
                     who = f"the external {opts.external}" if opts.external else "a monitor (cantools monitor, can.viewer)"
                     log(f"bus: loopback hub on 127.0.0.1:{ses.hub_port}; connect {who} with "
                         f"-i socketcand -c can0 --bus-kwargs host=127.0.0.1 port={ses.hub_port}")
+                elif not opts.bus_args:
+                    who = f"the external {opts.external}" if opts.external else "a monitor (cantools monitor, can.viewer)"
+                    log(f"bus: connect {who} with {' '.join(ses.bus_args)}")
                 mirror = open_mirror(opts.mirror)
                 rx = ses.client()
                 # socketcand (hub or daemon): send on a second connection so the
@@ -122,7 +125,7 @@ def drive(rh: Rehearsal, log) -> tuple[dict, dict, object, bool]:
 def report(rh: Rehearsal, status: dict, exit_codes: dict, mirror, interrupted: bool, t_start: float, log) -> dict:
     sc, opts, run_dir = rh.sc, rh.opts, rh.run_dir
     summary: dict = {**status, "run_dir": str(run_dir), "scenario": str(sc.path), "name": sc.name, "seed": rh.seed,
-                     "mode": rh.mode, "external": opts.external, "bus": " ".join(opts.bus_args) or "hub",
+                     "mode": rh.mode, "external": opts.external, "bus": rh.ses.bus_label(),
                      "exit_codes": exit_codes, "wall_time_s": time.time() - t_start,
                      "image": str(opts.image_dir / rh.image_path.name)}
     try:

@@ -49,6 +49,7 @@ class Options:
     name: str | None = None
     external: str | None = None           # None, "firmware" or "plant"
     bus_args: list[str] = field(default_factory=list)
+    hub: bool = False                     # no bus_args: the loopback hub instead of a press_ipc channel
     mode: str | None = None               # overrides the scenario's
     external_timeout_s: float = 10.0
     mirror: dict | None = None            # bus.mirror open_bus kwargs

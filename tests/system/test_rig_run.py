@@ -1,4 +1,4 @@
-"""End-to-end: `press run` with plant and firmware as separate processes over the hub."""
+"""End-to-end: `press run` with plant and firmware as separate processes (on press_ipc, the default bus)."""
 
 import json
 import os
@@ -61,12 +61,14 @@ def test_log_has_one_sensor_and_one_command_frame_per_pulse_and_decodes(one_cycl
     assert sensors == echoes
 
 
-def test_same_seed_same_frames(tmp_path):
+@pytest.mark.parametrize("hub", [False, True], ids=["press_ipc", "hub"])
+def test_same_seed_same_frames(tmp_path, hub):
     logs = []
     for name in ("a", "b"):
         run_dir, s = execute(RunSpec(name=name, runs_dir=tmp_path, cycles=0.7, seed=7, progress=False,
-                                     plots=False), log=lambda s: None)
+                                     plots=False, hub=hub), log=lambda s: None)
         assert s["status"] == "completed"
+        assert s["bus"].startswith("hub" if hub else "-i press_ipc -c press-")
         logs.append(frames(run_dir / "bus.log"))
     assert len(logs[0]) > 14000
     # Each sender's frames are identical, payload for payload; how two
