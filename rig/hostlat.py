@@ -112,15 +112,17 @@ def due_offsets_us(lat_us: np.ndarray, interval_us: int) -> np.ndarray:
     anchor; after each wake-up (due + latency) the next is due one interval
     later, and intervals already past at the wake-up are skipped (``while
     now > next: next += interval``), so a stall of several intervals yields
-    one sample, not several."""
+    one sample, not several: the next sample is due ``lat // interval + 1``
+    intervals later.  ``-u`` prints the latency truncated to whole µs, so a
+    printed exact multiple ``m * interval`` was really a little more: the
+    wake-up was past the m-th due time, which was skipped too (taking it as
+    not skipped loses an interval per such sample: 16 in 40 s at 200 µs on
+    this host, 3.2 ms of drift against the nodes' clock)."""
     out = np.empty(len(lat_us), dtype=np.int64)
     d = interval_us
     for i, lat in enumerate(lat_us.tolist()):
         out[i] = d
-        wake = d + lat
-        d += interval_us
-        if wake > d:
-            d += -(-(wake - d) // interval_us) * interval_us
+        d += (max(lat, 0) // interval_us + 1) * interval_us
     return out
 
 

@@ -52,7 +52,7 @@ from firmware.config import load_controller
 from .analysis import analyse, print_table, write_plots
 from .procs import press_argv
 from .scenario import CONTROLLER_MODES
-from .session import RunFailed, RunSession, ensure_image  # noqa: F401 (ensure_image, RunFailed: re-exported)
+from .session import RunFailed, RunSession, ensure_image, realtime_args, resolve_fifo  # noqa: F401 (re-exports)
 
 DEFAULT_CONTROLLER = REPO_ROOT / "config" / "controller.yaml"
 #: controller modes, the DBC's OperatorCommand.Mode value table in the YAML spelling (open_loop, p, ...)
@@ -81,6 +81,11 @@ class RunSpec:
     seed: int | None = None
     bus_args: list[str] = field(default_factory=list)   # -i/-c/-b ... for the nodes; empty: press_ipc
     hub: bool = False                    # no bus_args: start a loopback hub instead of a press_ipc channel
+    # real time: the nodes' set-up (rig/session.py realtime_args) with SCHED_FIFO
+    # at fifo (None: 80 where permitted; 0: normal scheduling); off for callers
+    # that pass their own set-up in firmware_args / plant_args (press timing)
+    fifo: int | None = None
+    rt_setup: bool = True
     plots: bool = True
     progress: bool = True
     image_dir: Path = REPO_ROOT / "out" / "plan"
@@ -190,6 +195,12 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
         with ses.signals():
             # 3. bus
             bus_args = ses.open_bus(spec.bus_args, spec.hub_args, spec.hub_client, hub=spec.hub)
+            rt = {"firmware": [], "plant": []}
+            if spec.mode == "realtime" and spec.rt_setup:
+                fifo = resolve_fifo(spec.fifo)
+                rt = {who: realtime_args(who, fifo) for who in rt}
+                log(f"real time: SCHED_FIFO {fifo or 'off'}; firmware {' '.join(rt['firmware'])}; "
+                    f"plant {' '.join(rt['plant'])}")
             if spec.record:
                 watcher = _Watcher(ses.client(), run_dir / "bus.log", ses.wiring.frame_id("SensorFrame"),
                                    ses.heartbeat_ids, mirror=open_mirror(spec.mirror))
@@ -200,7 +211,8 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
                 "firmware", "--config", str(controller_file), "--image", str(image),
                 "--machine", str(spec.machine),
                 "--out", str(run_dir / "firmware"), "--auto-start",
-                *(["--lockstep"] if spec.mode == "lockstep" else []), *bus_args, *spec.firmware_args,
+                *(["--lockstep"] if spec.mode == "lockstep" else []), *bus_args, *rt["firmware"],
+                *spec.firmware_args,
                 *inject_argv.get("firmware", []),
             )
             ses.start_node("firmware", fw_argv, ["controller"], spec.startup_timeout_s)
@@ -208,7 +220,7 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
                 "plant", "--machine", str(spec.machine), "--mode", spec.mode, "--cycles", f"{spec.cycles:g}",
                 "--seed", str(seed), "--slider-mm", f"{start_slider:.6f}", "--out", str(run_dir / "plant"),
                 "--deadline-ms", f"{spec.deadline_ms:g}", "--linger",
-                *(["--rpm", f"{spec.rpm:g}"] if spec.rpm else []), *bus_args, *spec.plant_args,
+                *(["--rpm", f"{spec.rpm:g}"] if spec.rpm else []), *bus_args, *rt["plant"], *spec.plant_args,
                 *inject_argv.get("plant", []),
             )
             plant = ses.start_node("plant", plant_argv)
@@ -337,7 +349,14 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("-b", "--bitrate", type=int, default=None, help="bit rate")
     p.add_argument("--bus-kwargs", nargs="+", default=None, metavar="KEY=VALUE", help="extra bus arguments")
     add_hub_argument(p)
+    add_fifo_argument(p)
     add_mirror_arguments(p)
+
+
+def add_fifo_argument(p) -> None:
+    p.add_argument("--fifo", type=int, default=None, metavar="PRIO",
+                   help="real time: the nodes SCHED_FIFO at PRIO, 0: normal scheduling (default: 80 where "
+                        "permitted, as root or with RLIMIT_RTPRIO)")
 
 
 def add_hub_argument(p) -> None:
@@ -366,13 +385,15 @@ def node_bus_args(args) -> list[str]:
 
 def spec_from_args(args) -> RunSpec:
     bus_args = node_bus_args(args)
+    if args.fifo is not None:
+        resolve_fifo(args.fifo)            # validated before anything starts
     if not args.cycles > 0 or args.cycles > 1000:
         raise ConfigError("--cycles", "", f"{args.cycles} is out of range (allowed 0 .. 1000)")
     return RunSpec(
         name=args.name, runs_dir=Path(args.runs_dir), profile=Path(args.profile), machine=Path(args.machine),
         controller=Path(args.controller_config), mode=args.mode,
         controller_mode=getattr(args, "controller", None), cycles=args.cycles, rpm=args.rpm, seed=args.seed,
-        bus_args=bus_args, hub=args.hub, plots=not args.no_plots, progress=not args.no_progress and sys.stderr.isatty(),
+        bus_args=bus_args, hub=args.hub, fifo=args.fifo, plots=not args.no_plots, progress=not args.no_progress and sys.stderr.isatty(),
         mirror=bus_args_from(args),
     )
 

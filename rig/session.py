@@ -20,6 +20,15 @@ with a ``config/`` directory; then, in the order a run uses them:
   by the rig's listener (``listener.heartbeat_first``, the recorder or the
   operator station), or, without one, by a probe connection opened for the
   wait only; a node that exits first, or the timeout, raises ``RunFailed``;
+* ``realtime_args(who, fifo)``: a real-time run's set-up options for the
+  firmware or the plant (core/rtsetup): the collector frozen and off in the
+  loop, plant and firmware each pinned to a CPU of its own where there are
+  two, the firmware polling for the expected frame (``--rt-spin``), and
+  SCHED_FIFO at ``fifo``; ``resolve_fifo(None)`` is ``DEFAULT_FIFO`` where
+  this process may use it (root, or RLIMIT_RTPRIO), else 0 (normal
+  scheduling).  A shared host preempts a normal-priority node for
+  milliseconds at a time under load (other jobs' processes), which no
+  300 µs loop survives; SCHED_FIFO leaves only the host's own stalls.
 * ``signals()``: while inside, SIGTERM raises KeyboardInterrupt (the rig's
   Ctrl-C path), restored on exit;
 * ``stop(names, grace_s)``: SIGTERM, then SIGKILL after the grace, per node
@@ -51,6 +60,7 @@ from firmware.table_image import ImageError, TableImage
 from .procs import Node, NodeSet, press_argv
 
 HUB_START_TIMEOUT_S = 15.0
+DEFAULT_FIFO = 80               # a real-time run's SCHED_FIFO priority where permitted (cyclictest's usual)
 
 
 class RunFailed(RuntimeError):
@@ -81,6 +91,63 @@ def ensure_image(profile_path: Path, machine_path: Path, image_dir: Path, log=pr
         p.image(profile_path, machine_path).write(path)
         log(f"planned {profile.name} ({reason}): {path}")
     return path, p
+
+
+def fifo_permitted(prio: int) -> bool:
+    """Whether this process (and so its children) may set SCHED_FIFO at ``prio``."""
+    if os.geteuid() == 0:
+        return True
+    try:
+        import resource
+
+        soft, _ = resource.getrlimit(resource.RLIMIT_RTPRIO)
+    except (ImportError, AttributeError, OSError):
+        return False
+    return soft == resource.RLIM_INFINITY or soft >= prio
+
+
+def resolve_fifo(fifo: int | None) -> int:
+    """The SCHED_FIFO priority of a real-time run's nodes: ``fifo`` as given
+    (0: normal scheduling), None: ``DEFAULT_FIFO`` where permitted, else 0."""
+    if fifo is None:
+        return DEFAULT_FIFO if fifo_permitted(DEFAULT_FIFO) else 0
+    if not 0 <= fifo <= 99:
+        raise ConfigError("--fifo", "", f"{fifo} is out of range (allowed 0 = normal scheduling, 1 .. 99)")
+    return fifo
+
+
+def affinity_plan(spec: str, ncpu: int) -> dict[str, str]:
+    """CPU lists per process ('firmware', 'plant', 'hub') for an affinity spec."""
+    if spec == "none" or ncpu < 2:
+        return {}
+    if spec == "auto":
+        if ncpu >= 3:
+            return {"plant": "0", "firmware": "1", "hub": "2"}
+        return {"plant": "0", "firmware": "1"}          # the hub floats
+    plan = {}
+    for part in spec.split(","):
+        name, _, cpus = part.partition("=")
+        if name not in ("firmware", "plant", "hub") or not cpus:
+            raise ConfigError("--affinity", "", f"{part!r}: expected none, auto or e.g. firmware=1,plant=0,hub=0")
+        plan[name] = cpus.replace("+", ",")
+    return plan
+
+
+def available_cpus() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def realtime_args(who: str, fifo: int) -> list[str]:
+    """A real-time run's set-up options for ``who`` (see the module docstring)."""
+    a = ["--rt-gc", "freeze"]
+    if who == "firmware":
+        a += ["--rt-spin"]
+    cpus = affinity_plan("auto", available_cpus()).get(who)
+    if cpus is not None:
+        a += ["--rt-cpus", cpus]
+    if fifo:
+        a += ["--rt-fifo", str(fifo)]
+    return a
 
 
 def check_run_name(name: str) -> str:

@@ -67,6 +67,7 @@ from plant.summary import PlantSummary
 
 from .analysis import load_telemetry
 from .run import DEFAULT_CONTROLLER, RunSpec, execute
+from .session import affinity_plan, resolve_fifo
 
 DEFAULT_RPMS = (10.0, 20.0, 30.0, 40.0, 60.0)
 FIGURES = (
@@ -107,23 +108,6 @@ class TimingSpec:
 
 # -- step 1: conditions ----------------------------------------------------------
 
-def affinity_plan(spec: str, ncpu: int) -> dict[str, str]:
-    """CPU lists per process ('firmware', 'plant', 'hub') for an affinity spec."""
-    if spec == "none" or ncpu < 2:
-        return {}
-    if spec == "auto":
-        if ncpu >= 3:
-            return {"plant": "0", "firmware": "1", "hub": "2"}
-        return {"plant": "0", "firmware": "1"}          # the hub floats
-    plan = {}
-    for part in spec.split(","):
-        name, _, cpus = part.partition("=")
-        if name not in ("firmware", "plant", "hub") or not cpus:
-            raise ConfigError("--affinity", "", f"{part!r}: expected none, auto or e.g. firmware=1,plant=0,hub=0")
-        plan[name] = cpus.replace("+", ",")
-    return plan
-
-
 def _node_args(spec: TimingSpec, who: str, plan: dict[str, str]) -> list[str]:
     a = ["--rt-gc", spec.gc]
     if who == "firmware" and spec.fw_spin:
@@ -132,7 +116,7 @@ def _node_args(spec: TimingSpec, who: str, plan: dict[str, str]) -> list[str]:
         a += ["--rt-timer-slack-ns", str(spec.timer_slack_ns)]
     if who in plan:
         a += ["--rt-cpus", plan[who]]
-    if spec.fifo is not None:
+    if spec.fifo:
         a += ["--rt-fifo", str(spec.fifo)]
     return a
 
@@ -307,7 +291,7 @@ def run_timing(spec: TimingSpec, log=print) -> tuple[Path, dict]:
             name = f"rpm{rpm:g}" if len(buses) == 1 else f"{tag}-rpm{rpm:g}"
             rs = RunSpec(name=name, runs_dir=root, profile=spec.profile, machine=spec.machine,
                          controller=spec.controller, mode="realtime", cycles=spec.cycles, rpm=rpm, seed=spec.seed,
-                         bus_args=list(bus_args or []), hub=bus_args is None, plots=False, progress=False,
+                         bus_args=list(bus_args or []), hub=bus_args is None, rt_setup=False, plots=False, progress=False,
                          firmware_args=_node_args(spec, "firmware", plan),
                          plant_args=_node_args(spec, "plant", plan),
                          hub_args=hub_args, record=spec.record, hub_client=spec.client)
@@ -652,7 +636,9 @@ def register(sub) -> None:
     p.add_argument("--affinity", default="auto",
                    help="none, auto (plant and firmware on CPUs of their own where there are enough) or e.g. "
                         "firmware=1,plant=0,hub=0 (default: auto)")
-    p.add_argument("--fifo", type=int, default=None, metavar="PRIO", help="run the nodes SCHED_FIFO at PRIO")
+    p.add_argument("--fifo", type=int, default=None, metavar="PRIO",
+                   help="run the nodes (and cyclictest) SCHED_FIFO at PRIO; 0: normal scheduling (default: 80 "
+                        "where permitted, i.e. as root or with RLIMIT_RTPRIO, else 0)")
     p.add_argument("--record", action="store_true", help="also record the bus (bus.log) from the rig")
     p.add_argument("--client", choices=("socketcand", "press_socketcand"), default="socketcand",
                    help="the nodes' socketcand client on the hub: python-can's (default) or bus/socketcand.py's")
@@ -712,7 +698,7 @@ def cmd_timing(args) -> int:
                           "100000)")
     spec = TimingSpec(name=args.name, runs_dir=Path(args.runs_dir), rpms=_rpm_list(args.rpms), cycles=args.cycles,
                       wire_bitrate=args.wire_bitrate, bus_args=bus_args, gc=args.gc,
-                      timer_slack_ns=args.timer_slack_ns, affinity=args.affinity, fifo=args.fifo,
+                      timer_slack_ns=args.timer_slack_ns, affinity=args.affinity, fifo=resolve_fifo(args.fifo),
                       record=args.record, plots=not args.no_plots, seed=args.seed, client=args.client,
                       buses=buses, hostlat=not args.no_hostlat, stall_us=args.stall_us,
                       hostlat_interval_us=args.hostlat_interval_us, fw_spin=not args.no_fw_spin)

@@ -7,8 +7,9 @@ from pathlib import Path
 from bus.mirror import add_mirror_arguments, bus_args_from
 from core.schema import ConfigError
 
-from ..run import add_hub_argument, node_bus_args
+from ..run import add_fifo_argument, add_hub_argument, node_bus_args
 from ..scenario import load_scenario
+from ..session import resolve_fifo
 from .job import rehearse
 from .steps import Options
 
@@ -32,6 +33,7 @@ def register(sub) -> None:
     p.add_argument("-b", "--bitrate", type=int, default=None, help="bit rate")
     p.add_argument("--bus-kwargs", nargs="+", default=None, metavar="KEY=VALUE", help="extra bus arguments")
     add_hub_argument(p)
+    add_fifo_argument(p)
     add_mirror_arguments(p)
     p.set_defaults(func=cmd_rehearse)
 
@@ -42,10 +44,12 @@ def cmd_rehearse(args) -> int:
         print(f"{args.scenario}: {len(sc.steps)} steps, {len(sc.expect)} expectations: valid")
         return 0
     bus_args = node_bus_args(args)
+    if args.fifo is not None:
+        resolve_fifo(args.fifo)            # validated before anything starts
     if not 0.1 <= args.external_timeout <= 3600:
         raise ConfigError("--external-timeout", "", f"{args.external_timeout} is out of range (allowed 0.1 .. 3600 s)")
     opts = Options(runs_dir=Path(args.runs_dir), name=args.name, external=args.external, bus_args=bus_args,
-                   hub=args.hub, mode=args.mode, external_timeout_s=args.external_timeout,
+                   hub=args.hub, fifo=args.fifo, mode=args.mode, external_timeout_s=args.external_timeout,
                    mirror=bus_args_from(args),
                    plots=not args.no_plots, junit=Path(args.junit) if args.junit else None)
     _, summary = rehearse(sc, opts, log=lambda s: print(s, flush=True))

@@ -35,7 +35,7 @@ from .. import junit
 from ..operator import OperatorStation
 from ..procs import press_argv
 from ..scenario import RehearsalScenario, Step
-from ..session import RunFailed, RunSession
+from ..session import RunFailed, RunSession, realtime_args, resolve_fifo
 
 ALIGN_COUNTS = 500          # a run step starting within this many counts after the index counts that cycle
 AT_COUNT_TIMEOUT_S = 120.0  # a step's at_count: at most one revolution away, in lockstep on a busy machine too
@@ -50,6 +50,7 @@ class Options:
     external: str | None = None           # None, "firmware" or "plant"
     bus_args: list[str] = field(default_factory=list)
     hub: bool = False                     # no bus_args: the loopback hub instead of a press_ipc channel
+    fifo: int | None = None               # real time: the nodes' SCHED_FIFO (None: 80 where permitted; 0: off)
     mode: str | None = None               # overrides the scenario's
     external_timeout_s: float = 10.0
     mirror: dict | None = None            # bus.mirror open_bus kwargs
@@ -169,7 +170,7 @@ class Rehearsal:
         return press_argv("firmware", "--config", str(self.controller_file), "--image", str(self.image_path),
                           "--out", str(self.run_dir / "firmware"),
                           *(["--lockstep"] if self.mode == "lockstep" else []), *self.bus_args,
-                          *self._inject_args("firmware"))
+                          *self._rt_args("firmware"), *self._inject_args("firmware"))
 
     def _plant_argv(self) -> list[str]:
         sc = self.sc
@@ -180,7 +181,13 @@ class Rehearsal:
                           "--seed", str(self.seed), "--slider-mm", f"{slider:.6f}", "--out",
                           str(self.run_dir / "plant"), "--deadline-ms", f"{self.opts.deadline_ms:g}", "--linger",
                           *(["--rpm", f"{sc.rpm:g}"] if sc.rpm else []), *self.bus_args,
-                          *self._inject_args("plant"))
+                          *self._rt_args("plant"), *self._inject_args("plant"))
+
+    def _rt_args(self, who: str) -> list[str]:
+        """Real time: the node's set-up (rig/session.py realtime_args)."""
+        if self.mode != "realtime":
+            return []
+        return realtime_args(who, resolve_fifo(self.opts.fifo))
 
     def _external_heartbeat(self, ids: dict[int, str], role: str, bus_desc: str) -> None:
         t = self.opts.external_timeout_s

@@ -82,5 +82,7 @@ def test_intervals_past_at_a_late_wake_are_skipped():
 
     # due 200 (late 450 -> wakes 650: 400 and 600 passed, next due 800), 800 (late 0), 1000
     assert due_offsets_us(np.array([450, 0, 10]), 200).tolist() == [200, 800, 1000]
-    # a wake exactly at the next due time does not skip it
-    assert due_offsets_us(np.array([200, 5]), 200).tolist() == [200, 400]
+    # -u truncates to whole us: a printed 200 woke a fraction past the next
+    # due time (400), which cyclictest skipped too (now > next in ns)
+    assert due_offsets_us(np.array([200, 5]), 200).tolist() == [200, 600]
+    assert due_offsets_us(np.array([199, 5]), 200).tolist() == [200, 400]

@@ -55,3 +55,26 @@ def test_hub_flag_and_bus_options_exclude_each_other():
     assert spec_from_args(_parse([])).hub is False and spec_from_args(_parse([])).bus_args == []
     with pytest.raises(ConfigError, match="--hub"):
         spec_from_args(_parse(["--hub", "-i", "press_ipc", "-c", "x"]))
+
+
+def test_realtime_set_up_per_node(monkeypatch):
+    from rig import session
+
+    monkeypatch.setattr(session, "available_cpus", lambda: 2)
+    assert session.realtime_args("firmware", 80) == ["--rt-gc", "freeze", "--rt-spin", "--rt-cpus", "1",
+                                                     "--rt-fifo", "80"]
+    assert session.realtime_args("plant", 0) == ["--rt-gc", "freeze", "--rt-cpus", "0"]
+    monkeypatch.setattr(session, "available_cpus", lambda: 1)
+    assert session.realtime_args("plant", 5) == ["--rt-gc", "freeze", "--rt-fifo", "5"]
+
+
+def test_fifo_default_follows_the_permission(monkeypatch):
+    from rig import session
+
+    monkeypatch.setattr(session, "fifo_permitted", lambda prio: True)
+    assert session.resolve_fifo(None) == session.DEFAULT_FIFO
+    monkeypatch.setattr(session, "fifo_permitted", lambda prio: False)
+    assert session.resolve_fifo(None) == 0
+    assert session.resolve_fifo(0) == 0 and session.resolve_fifo(99) == 99
+    with pytest.raises(ConfigError, match="--fifo"):
+        session.resolve_fifo(100)
