@@ -1,23 +1,25 @@
-"""Closed-loop lockstep across processes over the hub, beside the transport floor, in the same run.
+"""Closed-loop lockstep across processes, beside the transport floor and the nodes' own work, in the same run.
 
 Rows:
-  * ``cross-process lockstep``: ``press run``'s lockstep loop -- the hub,
-    the firmware and the plant as three processes (rig/run.py, without the
-    rig's recorder) -- crank pulses per second, from the firmware's receive
+  * ``cross-process lockstep`` on ``press_ipc`` (the default bus: no broker,
+    the firmware and the plant as two processes, rig/run.py without the
+    rig's recorder): crank pulses per second from the firmware's receive
     stamps of the sensor frames over the steady part of the run
-    (``--measure``);
-  * baseline, the transport floor: a bare python-can ping-pong over the same
-    hub (``python -m benchmarks.bench_loop ping|pong``, two processes with
-    the same python-can client as the loop): one 8-byte frame out, one back,
-    nothing else -- the most lockstep round trips per second this transport
-    allows.  The ratio says how close the loop comes to it (target: within
-    1.5x, ratio >= 0.67);
-  * both once with python-can's stock ``socketcand`` client and once with
-    ``press_socketcand`` (bus/socketcand.py);
-  * the loop's time per pulse beyond the floor (the nodes' own work: ISR,
-    physics, codec, E2E, status frames) as a note.
+    (``--measure``).  Baseline: what a bare ping-pong on the same bus plus
+    the plant's and the ISR's own time per pulse allows,
+    ``1 / (round trip + plant step + ISR)``: the round trip from
+    benchmarks/bench_ipc.py (two python-can processes on press_ipc), the
+    plant step from benchmarks/bench_plant.py (in-process, the default
+    plant), the ISR median from the same lockstep run's firmware timing;
+    target: within 3x (ratio >= 0.33) and >= 10,000 pulses/s;
+  * the same loop over the hub (three processes), once with python-can's
+    stock ``socketcand`` client and once with ``press_socketcand``
+    (bus/socketcand.py), each against a bare python-can ping-pong over the
+    same hub and client (``python -m benchmarks.bench_loop ping|pong``): one
+    8-byte frame out, one back, nothing else;
+  * the loop's time per pulse beyond the floor as a note.
 
-The two are run alternately, twice each; each keeps its best (other jobs
+Each figure is measured alternately, twice; each keeps its best (other jobs
 share this 2-core machine).
 """
 
@@ -77,27 +79,68 @@ def floor_rate(n: int, interface: str = "socketcand") -> float:
 
 
 def lockstep_rate(cycles: float, interface: str = "socketcand") -> tuple[float, dict]:
-    """Pulses per second of the cross-process lockstep loop (steady part)."""
+    """Pulses per second of the cross-process lockstep loop (steady part);
+    ``interface`` press_ipc: the run's own press_ipc channel, else the hub
+    with that client."""
     from rig.run import RunSpec, execute
 
     with tempfile.TemporaryDirectory(prefix="bench-loop-") as tmp:
         spec = RunSpec(name="loop", runs_dir=Path(tmp), mode="lockstep", cycles=cycles, plots=False, progress=False,
-                       record=False, firmware_args=["--measure"], hub_client=interface)
+                       record=False, firmware_args=["--measure"], hub=interface != "press_ipc",
+                       hub_client=interface if interface != "press_ipc" else "socketcand")
         run_dir, s = execute(spec, log=lambda *a: None)
         if s.get("status") != "completed":
             raise RuntimeError(f"lockstep run {s.get('status')}: {s.get('reason')}")
         with np.load(run_dir / "firmware" / "timing.npz") as z:
             rx = z["rx_s"]
+            isr = z["isr_ns"]
         lo, hi = len(rx) // 10, len(rx) - 1          # skip the start (connection, first frames)
         rate = (hi - lo) / (rx[hi] - rx[lo])
-        return rate, {"missed": (s.get("plant") or {}).get("missed_deadlines"), "ticks": len(rx)}
+        return rate, {"missed": (s.get("plant") or {}).get("missed_deadlines"), "ticks": len(rx),
+                      "isr_median_us": float(np.median(isr[lo:hi][isr[lo:hi] > 0])) / 1e3}
 
 
 CLIENTS = (("socketcand", "python-can's socketcand client"), ("press_socketcand", "bus/socketcand.py client"))
 
 
+def _ipc_floor(n: int) -> float:
+    """Mean round trip (µs) of a bare python-can ping-pong on press_ipc (benchmarks/bench_ipc.py)."""
+    from .bench_ipc import ipc_round_trip
+
+    rtts = ipc_round_trip(n)
+    return sum(rtts) / len(rtts)
+
+
+def _plant_step_us(n: int) -> float:
+    from .bench_plant import _plant_rate, _tables
+
+    machine, _, uc = _tables()
+    return 1e6 / _plant_rate(machine, uc, n, True)
+
+
 def run(quick: bool = False) -> list[dict]:
     n_floor, cycles, reps = (3000, 0.3, 1) if quick else (10000, 1.0, 2)
+    rows = []
+    # press_ipc: the loop against ping-pong + plant step + ISR, all from this run
+    rtt = plant_us = None
+    ipc = {"loop": 0.0, "info": {}}
+    for _ in range(reps):
+        f = _ipc_floor(n_floor)
+        rtt = f if rtt is None else min(rtt, f)
+        pu = _plant_step_us(n_floor)
+        plant_us = pu if plant_us is None else min(plant_us, pu)
+        r, info = lockstep_rate(cycles, "press_ipc")
+        if r > ipc["loop"]:
+            ipc["loop"], ipc["info"] = r, info
+    loop, isr_us = ipc["loop"], ipc["info"]["isr_median_us"]
+    bound = 1e6 / (rtt + plant_us + isr_us)
+    rows.append(
+        {"benchmark": "cross-process lockstep", "figure": "pulses/s on press_ipc (2 processes, no broker)",
+         "value": loop, "unit": "pulses/s", "baseline": "1 / (bare press_ipc round trip + plant step + ISR)",
+         "baseline_value": bound, "ratio": loop / bound,
+         "note": f"{1e6 / loop:.0f} us per pulse vs {rtt:.0f} us round trip + {plant_us:.0f} us plant step + "
+                 f"{isr_us:.0f} us ISR = {1e6 / bound:.0f} us (targets: >= 10,000 pulses/s, ratio >= 0.33); "
+                 f"{loop / REAL_TIME_PULSES_S:.2f}x real time at 20 r/min; plant missed {ipc['info'].get('missed')}"})
     best = {c: {"loop": 0.0, "floor": 0.0, "info": {}} for c, _ in CLIENTS}
     for _ in range(reps):
         for c, _ in CLIENTS:             # alternate: the machine's load hits all alike
@@ -106,7 +149,6 @@ def run(quick: bool = False) -> list[dict]:
             r, info = lockstep_rate(cycles, c)
             if r > b["loop"]:
                 b["loop"], b["info"] = r, info
-    rows = []
     for c, label in CLIENTS:
         b = best[c]
         loop, floor = b["loop"], b["floor"]
@@ -116,7 +158,7 @@ def run(quick: bool = False) -> list[dict]:
              "value": loop, "unit": "pulses/s", "baseline": f"bare ping-pong, same hub and client (floor)",
              "baseline_value": floor, "ratio": loop / floor,
              "note": f"{label}: {1e6 / loop:.0f} us per pulse vs {1e6 / floor:.0f} us per bare round trip, the nodes' "
-                     f"own work adds {extra_us:.0f} us (target: ratio >= 0.67, within 1.5x of the floor); "
+                     f"own work adds {extra_us:.0f} us; "
                      f"{loop / REAL_TIME_PULSES_S:.2f}x real time at 20 r/min; plant missed {b['info'].get('missed')}"})
     return rows
 

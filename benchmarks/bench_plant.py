@@ -109,7 +109,7 @@ def run(quick: bool = False) -> list[dict]:
         rows.append({"benchmark": "plant + firmware lockstep", "figure": "crank pulses/s, one process, virtual bus",
                      "value": rate, "unit": "pulses/s", "baseline": "real time at 20 r/min",
                      "baseline_value": REAL_TIME_PULSES_S, "ratio": rate / REAL_TIME_PULSES_S,
-                     "note": f"missed deadlines {s['missed_deadlines']}, rejected {s['commands']['rejected_total']}; "
+                     "note": f"missed deadlines {s.missed_deadlines}, rejected {s.commands.rejected_total}; "
                              "includes codec, E2E and python-can's virtual bus (a deepcopy per frame)"})
         rate2, s2 = _lockstep_rate(machine, plan_, 3000 if quick else 20000, transport="inproc")
         per_pulse = 1e6 / rate2
@@ -118,5 +118,5 @@ def run(quick: bool = False) -> list[dict]:
                      "baseline_value": REAL_TIME_PULSES_S, "ratio": rate2 / REAL_TIME_PULSES_S,
                      "note": f"the same node code without python-can's deepcopy/queue: {per_pulse:.0f} us per pulse, "
                              f"of which the plant's physics is {1e6 / fast:.0f} us (step_pulse row); virtual bus "
-                             f"costs {1e6 / rate - per_pulse:.0f} us per pulse more; missed {s2['missed_deadlines']}"})
+                             f"costs {1e6 / rate - per_pulse:.0f} us per pulse more; missed {s2.missed_deadlines}"})
     return rows

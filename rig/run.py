@@ -52,7 +52,8 @@ from firmware.config import load_controller
 from .analysis import analyse, print_table, write_plots
 from .procs import press_argv
 from .scenario import CONTROLLER_MODES
-from .session import RunFailed, RunSession, ensure_image, realtime_args, resolve_fifo  # noqa: F401 (re-exports)
+from .session import (RunFailed, RunSession, boost_listener, ensure_image, realtime_args,  # noqa: F401 (re-exports)
+                      resolve_fifo)
 
 DEFAULT_CONTROLLER = REPO_ROOT / "config" / "controller.yaml"
 #: controller modes, the DBC's OperatorCommand.Mode value table in the YAML spelling (open_loop, p, ...)
@@ -205,6 +206,8 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
                 watcher = _Watcher(ses.client(), run_dir / "bus.log", ses.wiring.frame_id("SensorFrame"),
                                    ses.heartbeat_ids, mirror=open_mirror(spec.mirror))
                 ses.listener = watcher
+                if rt["firmware"]:
+                    boost_listener(watcher._notifier, fifo)   # real time: the recorder keeps reading
 
             # 4. firmware (up when its heartbeat is on the bus), then plant
             fw_argv = press_argv(

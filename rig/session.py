@@ -22,7 +22,7 @@ with a ``config/`` directory; then, in the order a run uses them:
   wait only; a node that exits first, or the timeout, raises ``RunFailed``;
 * ``realtime_args(who, fifo)``: a real-time run's set-up options for the
   firmware or the plant (core/rtsetup): the collector frozen and off in the
-  loop, plant and firmware each pinned to a CPU of its own where there are
+  loop, a timer slack of 1 ns, plant and firmware each pinned to a CPU of its own where there are
   two, the firmware polling for the expected frame (``--rt-spin``), and
   SCHED_FIFO at ``fifo``; ``resolve_fifo(None)`` is ``DEFAULT_FIFO`` where
   this process may use it (root, or RLIMIT_RTPRIO), else 0 (normal
@@ -139,7 +139,7 @@ def available_cpus() -> int:
 
 def realtime_args(who: str, fifo: int) -> list[str]:
     """A real-time run's set-up options for ``who`` (see the module docstring)."""
-    a = ["--rt-gc", "freeze"]
+    a = ["--rt-gc", "freeze", "--rt-timer-slack-ns", "1"]
     if who == "firmware":
         a += ["--rt-spin"]
     cpus = affinity_plan("auto", available_cpus()).get(who)
@@ -148,6 +148,32 @@ def realtime_args(who: str, fifo: int) -> list[str]:
     if fifo:
         a += ["--rt-fifo", str(fifo)]
     return a
+
+
+LISTENER_FIFO_BELOW = 10       # the rig's receive thread: this much below the nodes' priority
+
+
+def boost_listener(notifier, fifo: int) -> list[int]:
+    """Real time: the receive threads of a ``can.Notifier`` (the rig's
+    recorder / operator station) to SCHED_FIFO ``fifo - LISTENER_FIFO_BELOW``
+    (at least 1), so that on a loaded host the rig keeps reading while the
+    nodes, above it, keep their pace; a press_ipc receive queue holds 77 ms
+    at 20 r/min, and a normal-priority reader at a load of 17 on 2 CPUs lost
+    half the frames.  Returns the thread ids changed ([] with fifo 0)."""
+    if not fifo:
+        return []
+    prio = max(1, fifo - LISTENER_FIFO_BELOW)
+    done = []
+    for t in getattr(notifier, "_readers", ()):
+        tid = getattr(t, "native_id", None)
+        if tid is None:
+            continue
+        try:
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(prio))
+            done.append(tid)
+        except (OSError, AttributeError):
+            pass
+    return done
 
 
 def check_run_name(name: str) -> str:

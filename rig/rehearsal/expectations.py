@@ -9,7 +9,8 @@ after a step, within ``within_ms``: crank pulses times the nominal period in
 lockstep, receive stamps in real time), ``crank_stop`` (the SensorFrames end
 within ``within_deg`` of crank angle after a step), ``servo_peak_torque``
 (the plant's truth trace when the plant is emulated, else ServoStatus) and
-``deadline_misses``.  An evaluation that raises is a failed expectation
+``deadline_misses`` (in real time with cyclictest beside the run: the
+misses not inside a host stall; those inside one are reported).  An evaluation that raises is a failed expectation
 with the exception as its message, never a crash of the rehearsal.
 """
 
@@ -22,7 +23,9 @@ import numpy as np
 from firmware.faults import NAMES, decode
 
 from .. import junit
+from ..hostlat import attribution
 from ..scenario import Expectation, RehearsalScenario
+from ..timing import miss_windows
 from .evidence import Evidence
 from .steps import Rehearsal
 
@@ -151,12 +154,52 @@ def _x_torque(e, o, rh, ev, analysis, cycles, by_name, period_s):
 
 
 def _x_misses(e, o, rh, ev, analysis, cycles, by_name, period_s):
+    """Real time with the host probe (rig/hostlat.py cyclictest beside the
+    rehearsal): a miss inside a host stall is reported, not counted; the
+    rest, and every miss without a probe, count against ``max``."""
     fw = int(ev.status_misses.max()) if len(ev.status_misses) else 0
     plant = (analysis.get("plant") or {}).get("missed_deadlines") if "plant" in rh.emulates else None
-    total = fw + (plant or 0)
+    split = _host_split(rh, period_s, fw, plant)
+    if split is None:
+        total = fw + (plant or 0)
+        ok = total <= o["max"]
+        return ok, (f"{total} deadline miss(es) {'<=' if ok else '>'} {o['max']}: controller DeadlineMisses {fw}"
+                    + (f", plant missed pulses {plant}" if plant is not None else ""))
+    fw_host, plant_host = split
+    total = fw - fw_host + (plant or 0) - plant_host
     ok = total <= o["max"]
-    return ok, (f"{total} deadline miss(es) {'<=' if ok else '>'} {o['max']}: controller DeadlineMisses {fw}"
-                + (f", plant missed pulses {plant}" if plant is not None else ""))
+    return ok, (f"{total} deadline miss(es) not in a host stall {'<=' if ok else '>'} {o['max']}: controller "
+                f"DeadlineMisses {fw} ({fw_host} in host stalls)"
+                + (f", plant missed pulses {plant} ({plant_host} in host stalls)" if plant is not None else "")
+                + f"; cyclictest beside the run ({rh.run_dir / 'hostlat'})")
+
+
+def _host_split(rh, period_s, fw: int, plant: int | None) -> tuple[int, int] | None:
+    """(controller misses, plant missed pulses) that overlap a host stall
+    window (threshold half the period), or None without a probe.  The
+    plant's misses: the pulse's due time to the next one's (rig.timing
+    miss_windows); the controller's: its ``fw`` latest ticks (receive stamp
+    to send, firmware/timing.npz, wall clock put on the plant's monotonic
+    clock)."""
+    tl = getattr(rh, "hostlat", None)
+    if tl is None or not len(tl):
+        return None
+    thr = 0.5 * period_s * 1e6
+    plant_host = 0
+    if plant:
+        _, t0, t1 = miss_windows(rh.run_dir, period_s * 1e6)
+        plant_host = int(attribution(t0, t1, tl, thr)["host_stall"] or 0)
+    fw_host = 0
+    if fw:
+        try:
+            with np.load(rh.run_dir / "firmware" / "timing.npz") as z, \
+                    np.load(rh.run_dir / "plant" / "timing.npz") as p:
+                rx, tx, off = z["rx_s"], z["tx_s"], float(p["wall_minus_clock"])
+        except (OSError, KeyError, ValueError):
+            return None
+        worst = np.argsort(tx - rx)[-fw:]
+        fw_host = int(attribution(rx[worst] - off, tx[worst] - off, tl, thr)["host_stall"] or 0)
+    return fw_host, plant_host
 
 
 _EXPECT = {"dwell_accuracy": _x_dwell, "no_fault": _x_no_fault, "fault": _x_fault,

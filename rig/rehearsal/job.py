@@ -30,7 +30,9 @@ from ..analysis import analyse, load_trace, write_plots
 from ..operator import OperatorStation
 from ..run import DEFAULT_CONTROLLER
 from ..scenario import RehearsalScenario, ScenarioError, load_scenario
-from ..session import RunFailed, RunSession, bus_namespace
+from ..hostlat import Probe
+from ..session import (RunFailed, RunSession, affinity_plan, available_cpus, boost_listener, bus_namespace,
+                       resolve_fifo)
 from .evidence import Evidence
 from .expectations import evaluate, not_evaluated, slug
 from .steps import Options, Rehearsal
@@ -72,12 +74,30 @@ def prepare(sc: RehearsalScenario, opts: Options, log) -> Rehearsal:
     return rh
 
 
+def _start_probe(rh: Rehearsal, log):
+    """Real time: cyclictest beside the rehearsal (rig/hostlat.py) on the
+    nodes' CPUs at their priority, so deadline misses inside a host stall are
+    told apart; None in lockstep or where cyclictest is not installed (make
+    rt-packages)."""
+    if rh.mode != "realtime":
+        return None
+    exe = shutil.which("cyclictest")
+    if exe is None:
+        log("note: cyclictest not installed (make rt-packages): deadline misses are not attributed to host stalls")
+        return None
+    cpus = sorted({int(c) for who in ("firmware", "plant") for c in
+                   (affinity_plan("auto", available_cpus()).get(who) or "").split(",") if c}) or [0]
+    probe = Probe(rh.run_dir / "hostlat", cpus, fifo=resolve_fifo(rh.opts.fifo) or None, exe=exe)
+    probe.start()
+    return probe
+
+
 def drive(rh: Rehearsal, log) -> tuple[dict, dict, object, bool]:
     """(status, exit codes, mirror, interrupted)."""
     ses, opts = rh.ses, rh.opts
     status = {"status": "running", "reason": None}
     interrupted = False
-    mirror = None
+    mirror = probe = None
     try:
         with ses.signals():
             try:
@@ -96,6 +116,9 @@ def drive(rh: Rehearsal, log) -> tuple[dict, dict, object, bool]:
                 tx = ses.client() if bus_namespace(ses.bus_args).interface in SOCKETCAND else None
                 rh.station = OperatorStation(rx, ses.db, rh.run_dir / "bus.log", mirror=mirror, tx_bus=tx)
                 ses.listener = rh.station
+                if rh.mode == "realtime":
+                    boost_listener(rh.station._notifier, resolve_fifo(opts.fifo))
+                probe = _start_probe(rh, log)
                 rh.run_steps()
                 rh.end_pos = rh.station.position()
                 failed = [r for r in rh.results if r.status == junit.FAILED]
@@ -115,6 +138,8 @@ def drive(rh: Rehearsal, log) -> tuple[dict, dict, object, bool]:
         if rh.end_pos is None and rh.station is not None:
             rh.end_pos = rh.station.position()
         exit_codes = rh.teardown()
+        if probe is not None:
+            rh.hostlat = probe.stop()
         if rh.station is not None:
             time.sleep(0.2)     # let the last frames reach the recorder
             rh.station.close()

@@ -97,6 +97,7 @@ class Rehearsal:
         self.image_path: Path | None = None
         self.controller_file: Path | None = None
         self.seed = 0
+        self.hostlat = None          # real time: rig.hostlat Timeline of the cyclictest beside the run
         self.end_pos: int | None = None
         self.injections: list[dict] = []
 

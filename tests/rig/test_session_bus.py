@@ -61,11 +61,11 @@ def test_realtime_set_up_per_node(monkeypatch):
     from rig import session
 
     monkeypatch.setattr(session, "available_cpus", lambda: 2)
-    assert session.realtime_args("firmware", 80) == ["--rt-gc", "freeze", "--rt-spin", "--rt-cpus", "1",
+    assert session.realtime_args("firmware", 80) == ["--rt-gc", "freeze", "--rt-timer-slack-ns", "1", "--rt-spin", "--rt-cpus", "1",
                                                      "--rt-fifo", "80"]
-    assert session.realtime_args("plant", 0) == ["--rt-gc", "freeze", "--rt-cpus", "0"]
+    assert session.realtime_args("plant", 0) == ["--rt-gc", "freeze", "--rt-timer-slack-ns", "1", "--rt-cpus", "0"]
     monkeypatch.setattr(session, "available_cpus", lambda: 1)
-    assert session.realtime_args("plant", 5) == ["--rt-gc", "freeze", "--rt-fifo", "5"]
+    assert session.realtime_args("plant", 5) == ["--rt-gc", "freeze", "--rt-timer-slack-ns", "1", "--rt-fifo", "5"]
 
 
 def test_fifo_default_follows_the_permission(monkeypatch):
