@@ -187,6 +187,16 @@ class FaultyBus(can.BusABC):
             if end is not None and time.monotonic() >= end:
                 return None, False
 
+    def fileno(self) -> int:
+        """The wrapped bus's descriptor (readable when it has a frame), so a
+        node's precise waits (bus/waiting.py) and selectors work through the
+        injector; without one a real-time node falls back to ``recv`` timeouts,
+        whole milliseconds on press_ipc.  Frames the injector holds (delay
+        faults) come out of the next ``recv`` call, not by waking the
+        descriptor: every real-time node polls ``recv(0)`` at least once a
+        pulse."""
+        return self.inner.fileno()
+
     def shutdown(self) -> None:
         if self._is_shutdown:
             return

@@ -339,3 +339,30 @@ def test_node_commands_take_the_options():
     for cmd in ("firmware", "plant"):
         a = p.parse_args([cmd, "--inject", "x.yaml", "--inject-seed", "3", "--inject-rule", "drop"])
         assert a.inject == "x.yaml" and a.inject_seed == 3 and a.inject_rule == ["drop"]
+
+
+def test_faulty_bus_passes_the_inner_descriptor_through():
+    import selectors
+    import uuid
+
+    import can
+
+    from bus.inject.faulty_bus import FaultyBus
+
+    ch = f"fb-{uuid.uuid4().hex[:10]}"
+    inner, peer = can.Bus(interface="press_ipc", channel=ch), can.Bus(interface="press_ipc", channel=ch)
+    fb = FaultyBus(inner)
+    try:
+        assert fb.fileno() == inner.fileno()
+        sel = selectors.DefaultSelector()
+        sel.register(fb.fileno(), selectors.EVENT_READ)
+        assert fb.recv(0.2) is None            # the join handled (a pending accept is readable too)
+        assert sel.select(0) == []
+        peer.send(can.Message(arbitration_id=0x20, is_extended_id=False, data=b"\x01"))
+        assert sel.select(5.0)
+        m = fb.recv(0)
+        assert m is not None and m.arbitration_id == 0x20
+        sel.close()
+    finally:
+        fb.shutdown()
+        peer.shutdown()
