@@ -75,7 +75,7 @@ import numpy as np
 
 from bus import e2e
 from bus.node_runner import TimingLog, atomic_write_json, run_node, wrap32
-from bus.waiting import readable_waiter
+from bus.waiting import ReaderBackpressure, readable_waiter
 from bus.wiring import Wiring
 from core.pacing import Pacer
 
@@ -112,6 +112,7 @@ class PlantNode:
             raise ValueError(f"mode {mode!r} (allowed: {LOCKSTEP}, {REALTIME})")
         self.bus, self.plant, self.db, self.mode = bus, plant, db, mode
         self.lockstep = mode == LOCKSTEP
+        self._backpressure = ReaderBackpressure(bus) if self.lockstep else None
         self.deadline_s = deadline_s
         self.max_pulses = None if cycles is None else int(round(cycles * plant.N))
         self.out_dir = Path(out_dir) if out_dir else None
@@ -320,6 +321,7 @@ class PlantNode:
         if self.plant.step_pulse(target, enable, quick_stop) is None:
             self._crank_stood()
             return
+        self._backpressure.hold()       # a slow reader (the rig's recorder) slows the run, loses nothing
         self._after_advance()
 
     # -- the crank stopped by the clutch-brake ----------------------------------
@@ -721,6 +723,8 @@ class PlantNode:
         drop = (self.idle_rpm - self.min_crank_rpm) / self.idle_rpm * 100.0
         rise = (self.max_crank_rpm - self.idle_rpm) / self.idle_rpm * 100.0
         a = p.amp
+        if self._backpressure is not None and self._backpressure.waits:
+            self.meta["reader_backpressure"] = self._backpressure.stats()
         return PlantSummary(
             mode=self.mode,
             seed=P.seed,

@@ -1,0 +1,53 @@
+"""bus/waiting.py ReaderBackpressure on a fake bus and a fake clock."""
+
+from __future__ import annotations
+
+from bus.waiting import ReaderBackpressure
+
+
+class _Bus:
+    def __init__(self, backlog):
+        self.backlog = backlog          # peer -> bytes, a list consumed per unread_bytes() call
+        self.stats = {"queue_frames": 100}
+
+    def unread_bytes(self):
+        return {p: (v.pop(0) if len(v) > 1 else v[0]) for p, v in self.backlog.items()}
+
+
+def _bp(bus, **kw):
+    t = [0.0]
+
+    def sleep(dt):
+        t[0] += dt
+
+    return ReaderBackpressure(bus, every=2, step_s=0.01, give_up_s=1.0, sleep=sleep, clock=lambda: t[0], **kw), t
+
+
+def test_holds_while_a_reader_is_more_than_half_its_queue_behind():
+    limit = 100 * 768 // 2
+    bus = _Bus({"rec": [limit + 1, limit + 1, limit + 1, 0], "fw": [0]})
+    bp, t = _bp(bus)
+    bp.hold()                          # not a check call (every 2)
+    assert t[0] == 0.0
+    bp.hold()
+    assert bp.waits == 1 and abs(t[0] - 0.03) < 1e-9 and bp.given_up == []
+
+
+def test_gives_up_on_a_reader_that_never_reads():
+    bus = _Bus({"stuck": [10**6]})
+    bp, t = _bp(bus)
+    bp.hold(), bp.hold()
+    assert bp.given_up == ["stuck"] and t[0] > 1.0
+    t0 = t[0]
+    bp.hold(), bp.hold()               # left to drop from then on: no more waiting
+    assert t[0] == t0
+
+
+def test_a_bus_without_backlog_figures_never_holds():
+    class Plain:
+        pass
+
+    bp, t = _bp(Plain())
+    for _ in range(10):
+        bp.hold()
+    assert t[0] == 0.0 and bp.waits == 0
