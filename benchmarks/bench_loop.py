@@ -34,6 +34,12 @@ import time
 from pathlib import Path
 
 import numpy as np
+import can
+
+from benchmarks.bench_ipc import ipc_round_trip
+from benchmarks.bench_plant import _plant_rate, _tables
+from rig.run import RunSpec, execute
+from bus.transport import open_bus
 
 REPO = Path(__file__).resolve().parent.parent
 REAL_TIME_PULSES_S = 10000 * 20.0 / 60.0
@@ -82,7 +88,6 @@ def lockstep_rate(cycles: float, interface: str = "socketcand") -> tuple[float, 
     """Pulses per second of the cross-process lockstep loop (steady part);
     ``interface`` press_ipc: the run's own press_ipc channel, else the hub
     with that client."""
-    from rig.run import RunSpec, execute
 
     with tempfile.TemporaryDirectory(prefix="bench-loop-") as tmp:
         spec = RunSpec(name="loop", runs_dir=Path(tmp), mode="lockstep", cycles=cycles, plots=False, progress=False,
@@ -105,15 +110,11 @@ CLIENTS = (("socketcand", "python-can's socketcand client"), ("press_socketcand"
 
 def _ipc_floor(n: int) -> float:
     """Mean round trip (µs) of a bare python-can ping-pong on press_ipc (benchmarks/bench_ipc.py)."""
-    from .bench_ipc import ipc_round_trip
-
     rtts = ipc_round_trip(n)
     return sum(rtts) / len(rtts)
 
 
 def _plant_step_us(n: int) -> float:
-    from .bench_plant import _plant_rate, _tables
-
     machine, _, uc = _tables()
     return 1e6 / _plant_rate(machine, uc, n, True)
 
@@ -166,10 +167,6 @@ def run(quick: bool = False) -> list[dict]:
 # -- the two ends of the ping-pong (run as processes) ------------------------------
 
 def _main(argv=None) -> int:
-    import can
-
-    from bus.transport import open_bus
-
     ap = argparse.ArgumentParser(prog="python -m benchmarks.bench_loop")
     ap.add_argument("role", choices=("ping", "pong"))
     ap.add_argument("--port", type=int, required=True)

@@ -17,8 +17,12 @@ Per received frame (``handle(msg, now_us)``):
   pick-up and send times (wall clock, s) and the ISR time in
   ``timing.npz`` (``rx_s``, ``pick_s``, ``tx_s``, ``isr_ns``) for
   ``press timing``.
-* ServoStatus 0x182 (E2E checked), ServoPosition 0x282, AmplifierHeartbeat
-  0x702, OperatorCommand 0x030 (E2E checked) -> the supervisor / ISR.
+* ServoStatus 0x182 (E2E checked), ServoPosition 0x282 (E2E checked, then
+  ``Isr.on_servo_position``'s plausibility check: soft limits, agreement
+  with the commanded target; every rejection counted by reason, and the
+  largest deviation from the commanded target, in the summary's
+  ``servo_position``), AmplifierHeartbeat 0x702, OperatorCommand
+  0x030 (E2E checked) -> the supervisor / ISR.
 * ControllerParameter 0x040 (E2E checked) -> firmware/param_store.py: validated
   and staged at once, answered by ControllerParameterAck 0x041 (Accepted or
   the rejection); when the ISR has swapped the change in (loop open), a
@@ -76,19 +80,21 @@ import can
 import numpy as np
 
 from bus import e2e
+from bus.node_runner import NodeBase, TimingLog, atomic_savez, atomic_write_json, monotonic_us, run_node
 from bus.waiting import readable_waiter
-from bus.node_runner import TimingLog, atomic_savez, atomic_write_json, monotonic_us, run_node
 from bus.wiring import Wiring
+from core.pacing import calibrate
+from core.units import pulse_period_us
 
 from . import faults as F
 from . import telemetry as T
 from .params import MODE_NAMES, ControllerParams
 from .fixed import sat16, satu, wrap32
 from . import param_store as PR
-from .isr import Isr, make_controller
+from .isr import POS_DISAGREE, POS_RANGE, POS_UNCONFIRMED, Isr, make_controller
 from .ports import sensor_ports
-from .summary import CommandTarget, FirmwareSummary, InterArrival, TelemetryInfo, TimeStats
-from .supervisor import ARMED, FAULT, RUNNING, STATE_NAMES
+from .summary import CommandTarget, FirmwareSummary, InterArrival, ServoPositionInfo, TelemetryInfo, TimeStats
+from .supervisor import ARM_BLOCKERS, ARMED, FAULT, RUNNING, STATE_NAMES
 
 NMT_BOOTUP, NMT_OPERATIONAL, NMT_PREOP = 0, 5, 127
 DRAIN_EVERY = 4096          # records between telemetry drains to disk
@@ -100,7 +106,7 @@ def nominal_period_us(image) -> int:
     """Crank-pulse period at the image's planned speed, µs (integer)."""
     if image is None or image.crank_speed_mrpm <= 0:
         return 300
-    return max(1, (60_000_000 * 1000) // (image.crank_speed_mrpm * image.n))
+    return pulse_period_us(image.crank_speed_mrpm, image.n)
 
 
 class _Stats:
@@ -120,7 +126,7 @@ class _Stats:
             self.worst = v
 
 
-class FirmwareNode:
+class FirmwareNode(NodeBase):
     """The controller node around an Isr (see the module docstring)."""
 
     def __init__(self, bus: can.BusABC, image, params: ControllerParams, db, *, lockstep: bool = False,
@@ -128,7 +134,7 @@ class FirmwareNode:
                  image_error: str | None = None, meta: dict | None = None,
                  clock_us: Callable[[], int] | None = None, perf_ns: Callable[[], int] = time.perf_counter_ns,
                  wall_s: Callable[[], float] = time.time, spin: bool = False) -> None:
-        self.bus = bus
+        super().__init__(bus, meta)
         self.spin = spin and not lockstep
         self.db = db
         w = self.wiring = Wiring(db)
@@ -138,7 +144,6 @@ class FirmwareNode:
         self.image_error = image_error
         self.lockstep = lockstep
         self.measure = (not lockstep) if measure is None else measure
-        self.meta = dict(meta or {})
         self.isr: Isr = make_controller(image, params, sensor_ports(db, self.codec,
                                                                     max_delta_counter=params.e2e_max_delta))
         self.sup = self.isr.sup
@@ -155,6 +160,8 @@ class FirmwareNode:
         self._plant_hb_id = w.frame_id("PlantHeartbeat")
         self._status_prot = w.protector("ControllerStatus")
         self._servo_check = w.checker("ServoStatus")
+        self._pos_check = w.checker("ServoPosition")
+        self._pos_actual = self._servo_pos.index["ActualPosition"]
         self._op_check = w.checker("OperatorCommand")
         self._param = w.packer("ControllerParameter")
         self._param_ack = w.packer("ControllerParameterAck")
@@ -202,21 +209,16 @@ class FirmwareNode:
         self.stamp_fallbacks = 0    # ticks whose latency was measured from the pick-up (no usable stamp)
         # per tick: receive stamp, pick-up and send (wall s), ISR time (ns)
         self.timing = TimingLog(TIMING_LIMIT, rx_s="d", pick_s="d", tx_s="d", isr_ns="q") if self.measure else None
-        # frames counted by message name; the SensorFrames received and the
-        # ServoCommands answering them are the tick counter (folded in by
-        # rx_counts / tx_counts), not counted per tick
-        self.rx: dict[str, int] = {}
-        self.tx: dict[str, int] = {}
         self._last_pick_ns = 0
         self._flags_seen = 0
         self.fault_ticks: dict[str, int] = {}   # fault -> SensorFrames handled when it was first seen latched
-        self.ignored = 0
         self.operator_rejected_e2e = 0
         self.servo_status_rejected_e2e = 0
+        self.servo_position_rejected = {"e2e": 0, "range": 0, "disagree": 0}
+        self.servo_position_unconfirmed = 0     # plausible, not confirmed (disabled: moved from the previous one)
+        self.servo_position_max_dev_cu = 0      # largest |ActualPosition - commanded target| seen while enabled
         self.plant_nmt: int | None = None
         self.servo_fault_codes: set[int] = set()
-        self.stop_requested = False
-        self.closed = False
         # telemetry on disk
         self.out_dir = Path(out_dir) if out_dir else None
         self._bin = None
@@ -243,9 +245,6 @@ class FirmwareNode:
             self._count(self.rejected_dlc, want[0])
             return
         fn(msg, now_us)
-
-    def _count(self, table: dict, name: str) -> None:
-        table[name] = table.get(name, 0) + 1
 
     def rx_counts(self) -> dict[str, int]:
         """Frames received by message name (the SensorFrames: the ticks)."""
@@ -323,9 +322,22 @@ class FirmwareNode:
                                  v[ix["QuickStopActive"]])
 
     def _on_servo_position(self, msg, now_us):
+        now_us = self.now_us() if now_us is None else now_us
         self._count(self.rx, "ServoPosition")
-        v = self._servo_pos.unpack(msg.data)
-        self.isr.on_servo_position(v[self._servo_pos.index["ActualPosition"]])
+        if self._pos_check.check(msg.data) > e2e.OK_SOME_LOST:
+            self.servo_position_rejected["e2e"] += 1
+            return
+        isr = self.isr
+        actual = self._servo_pos.unpack(msg.data)[self._pos_actual]
+        if isr.cmd_enabled and abs(actual - isr.up_prev) > self.servo_position_max_dev_cu:
+            self.servo_position_max_dev_cu = abs(actual - isr.up_prev)
+        res = isr.on_servo_position(actual, now_us)
+        if res == POS_RANGE:
+            self.servo_position_rejected["range"] += 1
+        elif res == POS_DISAGREE:
+            self.servo_position_rejected["disagree"] += 1
+        elif res == POS_UNCONFIRMED:
+            self.servo_position_unconfirmed += 1
 
     def _on_amp_heartbeat(self, msg, now_us):
         now_us = self.now_us() if now_us is None else now_us
@@ -406,7 +418,7 @@ class FirmwareNode:
         el = wrap32(now_us - self._last_cmd_us)
         if el < 2 * self.period_us:
             return
-        out = isr.safe_command(min(el // self.period_us, 1000))
+        out = isr.safe_command(min(el // self.period_us, 1000), now_us)
         m = self._cmd_msg
         m.data = bytearray(out)
         m.timestamp = 0.0
@@ -459,10 +471,6 @@ class FirmwareNode:
             nxt = wrap32(now + period)
         return nxt
 
-    def _send(self, packer, data: bytes) -> None:
-        self.bus.send(can.Message(arbitration_id=packer.frame_id, is_extended_id=False, data=data))
-        self._count(self.tx, packer.name)
-
     @property
     def crank_stop_request(self) -> int:
         """1 in FAULT with a fault of ``supervisor.crank_stop_faults`` latched:
@@ -507,11 +515,6 @@ class FirmwareNode:
             n += 1
         self.timers(self.now_us() if now_us is None else now_us)
         return n
-
-    def request_stop(self, why: str) -> None:
-        """End ``run()`` at its next turn (SIGINT/SIGTERM, or a caller)."""
-        self.stop_requested = True
-        self.meta["stopped_by"] = why
 
     def run(self, duration_s: float | None = None, max_ticks: int | None = None,
             hooks: Mapping[int, Callable[[str], None]] | None = None) -> int:
@@ -566,8 +569,6 @@ class FirmwareNode:
         period past the expected time (then it blocks again).  So the frame
         is picked up within a poll of its arrival instead of one wake-up
         latency after it, for the CPU of the spin (``spin_stats``)."""
-        from core.pacing import calibrate
-
         perf_ns = self._perf_ns
         cal = calibrate(clock=lambda: perf_ns() * 1e-9)
         margin = int(cal["margin_us"] * 1000)
@@ -669,8 +670,14 @@ class FirmwareNode:
                                             soft_limits=[isr.smin, isr.smax] if self.image is not None else None,
                                             retract=isr.retract_cu if isr.retract else None),
             operator_commands_rejected=self.sup.rejected,
+            arm_refused={n: c for n, c in zip(ARM_BLOCKERS[1:], self.sup.arm_refused[1:])},
+            arm_blocker=ARM_BLOCKERS[self.sup.arm_blocker(self.now_us())],
             operator_e2e_rejected=self.operator_rejected_e2e,
             servo_status_e2e_rejected=self.servo_status_rejected_e2e,
+            servo_position=ServoPositionInfo(rejected=dict(self.servo_position_rejected),
+                                             unconfirmed=self.servo_position_unconfirmed,
+                                             max_deviation_cu=self.servo_position_max_dev_cu,
+                                             window_cu=self.params.servo_pos_window_cu),
             parameters={**self.parameters.summary(), "e2e_rejected": self.param_rejected_e2e},
             sensor_e2e_counts=dict(zip([s.name for s in e2e.E2EStatus], self._sensor_counts())),
             telemetry=TelemetryInfo(records=int(len(recs)), dropped=isr.ring.dropped, fields=list(T.NAMES)),

@@ -30,6 +30,7 @@ stopped the controller, so the end of a run latches nothing.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import shutil
 import sys
@@ -54,6 +55,7 @@ from .procs import press_argv
 from .scenario import CONTROLLER_MODES
 from .session import (RunFailed, RunSession, boost_listener, ensure_image, realtime_args,  # noqa: F401 (re-exports)
                       resolve_fifo)
+from .sweep.overrides import parse_sets, write_overridden
 
 DEFAULT_CONTROLLER = REPO_ROOT / "config" / "controller.yaml"
 #: controller modes, the DBC's OperatorCommand.Mode value table in the YAML spelling (open_loop, p, ...)
@@ -106,6 +108,10 @@ class RunSpec:
     inject_firmware: Path | None = None
     inject_plant: Path | None = None
     inject_seed: int | None = None
+    # --set KEY=VALUE overrides of the machine, profile and controller files
+    # (rig/sweep/overrides.py: validated (target, value) pairs); the overridden
+    # files are written into the run directory and the image is planned there
+    overrides: list = field(default_factory=list)
 
 
 # -- helpers ---------------------------------------------------------------------
@@ -173,6 +179,10 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
     log(f"run {run_dir} (seed {seed}, {spec.mode}, {spec.cycles:g} cycles)")
 
     # 1. configuration copies
+    if spec.overrides:
+        files = {"machine": spec.machine, "profile": spec.profile, "controller": spec.controller}
+        spec = dataclasses.replace(spec, **write_overridden(spec.overrides, files, run_dir / "set"),
+                                   image_dir=run_dir / "plan")
     ses.copy_config(spec.profile, spec.machine)
     controller_file = _write_controller(spec, ses.cfg_dir)
     inject_argv = {}
@@ -356,6 +366,20 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     add_mirror_arguments(p)
 
 
+def add_override_arguments(p: argparse.ArgumentParser) -> None:
+    """`press run`'s --set and fault-plan options (the rerun of a `press sweep` case)."""
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one value of the machine, profile or controller file by its key path, e.g. "
+                        "machine.ballscrew.backlash_mm=0.012 or controller.pid.segments[0].kp=2.5 (repeatable; "
+                        "validated by the file's schema)")
+    p.add_argument("--inject-firmware", default=None, metavar="PLAN.yaml",
+                   help="fault-injection plan (bus/inject/) for the firmware's bus")
+    p.add_argument("--inject-plant", default=None, metavar="PLAN.yaml",
+                   help="fault-injection plan (bus/inject/) for the plant's bus")
+    p.add_argument("--inject-seed", type=int, default=None, metavar="N",
+                   help="the injectors' seed (default: the plans')")
+
+
 def add_fifo_argument(p) -> None:
     p.add_argument("--fifo", type=int, default=None, metavar="PRIO",
                    help="real time: the nodes SCHED_FIFO at PRIO, 0: normal scheduling (default: 80 where "
@@ -392,12 +416,24 @@ def spec_from_args(args) -> RunSpec:
         resolve_fifo(args.fifo)            # validated before anything starts
     if not args.cycles > 0 or args.cycles > 1000:
         raise ConfigError("--cycles", "", f"{args.cycles} is out of range (allowed 0 .. 1000)")
+    overrides = []
+    if getattr(args, "set", None):
+        overrides = parse_sets(args.set, {"machine": Path(args.machine), "profile": Path(args.profile),
+                                          "controller": Path(args.controller_config)})
+    inject = {}
+    for node in ("firmware", "plant"):
+        plan = getattr(args, f"inject_{node}", None)
+        if plan is not None:
+            load_plan(plan)              # validate before anything starts
+            inject[f"inject_{node}"] = Path(plan)
     return RunSpec(
         name=args.name, runs_dir=Path(args.runs_dir), profile=Path(args.profile), machine=Path(args.machine),
         controller=Path(args.controller_config), mode=args.mode,
         controller_mode=getattr(args, "controller", None), cycles=args.cycles, rpm=args.rpm, seed=args.seed,
-        bus_args=bus_args, hub=args.hub, fifo=args.fifo, plots=not args.no_plots, progress=not args.no_progress and sys.stderr.isatty(),
-        mirror=bus_args_from(args),
+        bus_args=bus_args, hub=args.hub, fifo=args.fifo, plots=not args.no_plots,
+        progress=not args.no_progress and sys.stderr.isatty(),
+        mirror=bus_args_from(args), overrides=overrides, inject_seed=getattr(args, "inject_seed", None),
+        **inject,
     )
 
 

@@ -42,6 +42,7 @@ import argparse
 import contextlib
 import os
 import re
+import resource
 import shutil
 import signal
 import time
@@ -98,10 +99,8 @@ def fifo_permitted(prio: int) -> bool:
     if os.geteuid() == 0:
         return True
     try:
-        import resource
-
         soft, _ = resource.getrlimit(resource.RLIMIT_RTPRIO)
-    except (ImportError, AttributeError, OSError):
+    except (AttributeError, OSError):
         return False
     return soft == resource.RLIM_INFINITY or soft >= prio
 

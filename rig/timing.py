@@ -66,6 +66,7 @@ from firmware.summary import FirmwareSummary
 from plant.summary import PlantSummary
 
 from .analysis import load_telemetry
+from .hostlat import Probe, attribution, ensure_cyclictest, stall_summary, write_json
 from .run import DEFAULT_CONTROLLER, RunSpec, execute
 from .session import affinity_plan, resolve_fifo
 
@@ -258,7 +259,6 @@ def run_timing(spec: TimingSpec, log=print) -> tuple[Path, dict]:
     buses = _bus_list(spec)
     ct = None
     if spec.hostlat:
-        from .hostlat import ensure_cyclictest
         ct = ensure_cyclictest(log=log)
     root.mkdir(parents=True, exist_ok=True)
     machine = load_machine(spec.machine)
@@ -300,7 +300,6 @@ def run_timing(spec: TimingSpec, log=print) -> tuple[Path, dict]:
             log(f"--- {rpm:g} r/min (period {period_us:.1f} us) on {bus_name}, load {cond['loadavg']}")
             probe = None
             if ct:
-                from .hostlat import Probe
                 probe = Probe(root / "hostlat" / name, probe_cpus, spec.hostlat_interval_us, spec.fifo, exe=ct)
                 probe.start()
             try:
@@ -356,8 +355,6 @@ def miss_windows(run_dir: Path, period_us: float) -> tuple[np.ndarray, np.ndarra
 
 
 def _attribution(run_dir: Path, tl, spec: TimingSpec, period_us: float, probe) -> tuple[dict, dict | None]:
-    from .hostlat import attribution, stall_summary, write_json
-
     thr = spec.stall_us if spec.stall_us is not None else 0.5 * period_us
     idx, t0, t1 = miss_windows(run_dir, period_us)
     covered = (probe.start_s, probe.stopped_s) if probe is not None and probe.start_s else None
