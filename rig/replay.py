@@ -20,7 +20,10 @@ Steps, in the order ``replay`` runs them:
      firmware --lockstep`` runs them (and once before the first), so a
      lockstep recording replays bit for bit: the firmware's time is its
      sensor-frame count, and the log's order is the order the firmware
-     received its frames in (the hub fans out one order to every client).
+     received its frames in (the hub fans out one order to every client;
+     on press_ipc each sender's frames keep their order, which is what the
+     firmware's inputs need, and the SensorFrame the last command answers
+     is fed even when the recorder logged it after that answer).
   4. Compare the n-th ServoCommand produced with the n-th in the log (and
      the ControllerStatus frames likewise, as a second opinion): the first
      difference with the signals that differ, the sensor frame it answered
@@ -180,6 +183,22 @@ def replay(log: str | Path, *, config: str | Path | None = None, image: str | Pa
     # that had already stopped (the rig stops it first; the plant's NMT
     # Stopped heartbeats come after): they are not fed.
     end = max((i for i, m in enumerate(frames) if m.arbitration_id in own and not m.is_error_frame), default=-1) + 1
+    # ... except the SensorFrame the last logged command answers: on a bus
+    # without one global order (press_ipc: every receiver gets each sender's
+    # frames in order, the interleaving of two senders is its own) the
+    # recorder may log an answer before the frame it answers
+    last_cmd = next((m for m in reversed(frames[:end]) if m.arbitration_id == cmd.frame_id
+                     and not (m.is_error_frame or m.is_remote_frame) and len(m.data) == cmd.length), None)
+    if last_cmd is not None:
+        echo = cmd.unpack(bytes(last_cmd.data))[cmd.index["CrankCountEcho"]]
+        for j in range(end, len(frames)):
+            m = frames[j]
+            if m.arbitration_id in own:
+                break
+            if (m.arbitration_id == sensor.frame_id and len(m.data) == 8
+                    and sensor.unpack(bytes(m.data))[sensor.index["CrankCount"]] == echo):
+                end = j + 1
+                break
     res.inputs_after_the_controller_stopped = sum(
         1 for m in frames[end:] if m.arbitration_id not in own and not (m.is_error_frame or m.is_remote_frame))
     for i, msg in enumerate(frames[:end]):
