@@ -15,7 +15,7 @@ from core import rtsetup
 from core.config import REPO_ROOT, load_machine
 from core.schema import ConfigError
 
-from . import golden
+from . import c_isr, golden
 from .config import DEFAULT_CONTROLLER, build_params, check_against_image, load_controller
 from .node import FirmwareNode
 from .table_image import ImageError, TableImage
@@ -33,12 +33,18 @@ def register(sub) -> None:
     p.add_argument("--image", default=DEFAULT_IMAGE, help="table image from `press plan` (default: %(default)s)")
     p.add_argument("--machine", default=None,
                    help="machine file the image must fit (encoder, lead, soft limits); a mismatch is a bad image")
+    p.add_argument("--rpm", type=float, default=None,
+                   help="the press's crank speed, r/min (the run configuration: `press run` passes the plant's); "
+                        "an image planned for another speed is a bad image")
     p.add_argument("--dbc", default=None, help="DBC file (default: config/press.dbc)")
     p.add_argument("--out", default="runs/firmware", help="telemetry and summary directory (default: %(default)s)")
     p.add_argument("--lockstep", action="store_true",
                    help="timers from the crank tick count, not the clock (bit-for-bit reproducible)")
     p.add_argument("--measure", action="store_true", help="measure ISR time and latency in lockstep mode too")
     p.add_argument("--auto-start", action="store_true", help="arm and start without an operator station")
+    p.add_argument("--impl", choices=("python", "c"), default="python",
+                   help="ISR implementation: the Python firmware or its C port (firmware/c, built on first use); "
+                        "default %(default)s")
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     p.add_argument("--max-ticks", type=int, default=None, help="stop after this many sensor frames")
     p.add_argument("--rt-spin", action="store_true",
@@ -60,10 +66,11 @@ def register(sub) -> None:
     g.set_defaults(func=cmd_golden)
 
 
-def load_image(path: str, machine=None):
+def load_image(path: str, machine=None, rpm: float | None = None):
     """(image, error message): a bad image is not fatal -- the node runs in
     INIT with BadImage and refuses to arm.  With a machine (a loaded
-    machine file) an image planned for another machine is bad too."""
+    machine file) an image planned for another machine is bad too, and with
+    the press's crank speed (``rpm``) one planned for another speed."""
     try:
         img = TableImage.load(path)
     except ImageError as exc:
@@ -72,22 +79,36 @@ def load_image(path: str, machine=None):
         bad = img.machine_mismatches(machine)
         if bad:
             return None, f"{path}: planned for another machine: " + "; ".join(bad)
+    if rpm is not None:
+        bad_speed = img.speed_mismatch(rpm)
+        if bad_speed:
+            return None, f"{path}: {bad_speed}"
     return img, None
 
 
 def cmd_firmware(args) -> int:
     cfg = load_controller(args.config)
-    params = build_params(cfg, source=args.config)
+    # the gain schedule and the smoothing rates at the press's speed (--rpm)
+    params = build_params(cfg, source=args.config, rpm=args.rpm)
     if args.auto_start:
         params = dataclasses.replace(params, auto_start=True)
     machine = None
     if args.machine:
         machine = load_machine(args.machine)
-    image, err = load_image(args.image, machine)
+    if args.rpm is not None and not 1.0 <= args.rpm <= 120.0:
+        raise ConfigError("--rpm", "", f"{args.rpm:g} is out of range (allowed 1 .. 120 r/min)")
+    image, err = load_image(args.image, machine, args.rpm)
     if err:
         print(f"press firmware: table image rejected, staying in INIT: {err}", file=sys.stderr)
     else:
         check_against_image(params, image.n)
+    if args.impl == "c":      # build (make is incremental) and load the C controller before the bus opens
+        try:
+            c_isr.lib()
+        except c_isr.BuildError as exc:
+            print(f"press firmware: --impl c: {str(exc).splitlines()[0]} (see make -C firmware/c host)",
+                  file=sys.stderr)
+            return 2 if isinstance(exc, c_isr.ImplError) else 1
     db = load_database(args.dbc or DEFAULT_DBC)
     plan = plan_from_args(args, db)
     bus = bus_from_args(args)
@@ -98,7 +119,8 @@ def cmd_firmware(args) -> int:
     try:
         node = FirmwareNode(bus, image, params, db, lockstep=args.lockstep, spin=args.rt_spin,
                             measure=True if args.measure else None, out_dir=args.out, image_error=err,
-                            meta={"config": args.config, "image": args.image, "argv": sys.argv[1:]})
+                            meta={"config": args.config, "image": args.image, "argv": sys.argv[1:]},
+                            impl=args.impl)
         if plan is not None:
             bus.clock = lambda: node.now_us() * 1e-6      # injector events in the node's time base
             node.meta["inject"] = {"seed": bus.seed, "plan": plan.source, "rules": plan.describe()}

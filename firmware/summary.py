@@ -65,6 +65,7 @@ class TelemetryInfo(Record):
 @dataclass
 class FirmwareSummary(Record):
     state: str = "INIT"
+    impl: str = "python"                  # the ISR that ran: python, or c (firmware/c)
     inter_arrival: InterArrival | None = None
     mode: str = ""
     faults: dict[str, Any] = field(default_factory=dict)

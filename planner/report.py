@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .criterion import three_accels
 from .plan import Plan
 from .servo import RAD, timing
 
@@ -17,7 +18,9 @@ def text_report(p: Plan) -> str:
     lim = prof.servo_limits
     lines = [
         f"profile {prof.name}: {prof.description}",
-        f"crank {prof.crank_speed_rpm:g} r/min, {prof.segments} segments ({360 / prof.segments:g} deg, "
+        f"crank {p.rpm:g} r/min" + ("" if p.rpm == prof.crank_speed_rpm else
+                                    f" (the profile's {prof.crank_speed_rpm:g} overridden)")
+        + f", {prof.segments} segments ({360 / prof.segments:g} deg, "
         f"{p.dt * 1e3:.1f} ms apart), window {prof.window_deg.start:g}..{prof.window_deg.end:g} deg",
         "",
         "via points            angle deg   punch mm   velocity mm/s",
@@ -55,7 +58,17 @@ def text_report(p: Plan) -> str:
             f"  revised point {r.point} ({r.angle_deg:.2f} deg): {r.before_mm:.3f} -> {r.after_mm:.3f} mm "
             f"(between {r.neighbours_mm[0]:.3f} and {r.neighbours_mm[1]:.3f}; pass {r.pass_no})"
         )
-    lines.append(f"criterion box after revision:  {len(f['violators_after'])} violators ({p.passes} passes)")
+    lines.append(f"criterion box after revision:  {len(f['violators_after'])} violators ({p.passes} passes, "
+                 f"method {prof.revision.method})")
+    lines += ["", "machine checks                              value        limit       margin"]
+    for c in p.checks:
+        where = ""
+        if c["where"]:
+            where = "  at " + ", ".join(
+                (f"point {w['point']}" if "point" in w else f"pulse {w['pulse']}") + f" ({w['angle_deg']:.2f} deg)"
+                for w in c["where"])
+        lines.append(f"  {'pass' if c['ok'] else 'FAIL'} {c['check']:<36} {c['value']:10.4g} {c['limit']:10.4g} "
+                     f"{c['margin']:+10.4g} {c['unit']} ({c['margin_pct']:+.1f} %){where}")
     lines.append(f"planning time {p.planning_time_s * 1e3:.0f} ms")
     return "\n".join(lines)
 
@@ -139,6 +152,30 @@ def write_plots(p: Plan, out: Path) -> list[Path]:
     paths.append(out / "criterion_box.png")
     fig.savefig(paths[-1], dpi=110)
     plt.close(fig)
+
+    # 3b. The paper's revision of each moved point (Figs. 9-10): the three
+    # accelerations its position sets, over the candidates between its neighbours.
+    if p.profile.revision.method == "paper" and p.revisions:
+        revs = p.revisions[:4]
+        k = 2.0 * np.pi / lead
+        fig, axes = plt.subplots(1, len(revs), figsize=(5.2 * len(revs), 4.2), squeeze=False)
+        for ax, r in zip(axes[0], revs):
+            cand = np.linspace(r.neighbours_mm[0], r.neighbours_mm[1], p.profile.revision.candidates)
+            acc = three_accels(p.s_rev, r.index, cand, p.dt, k)
+            for col, lab in enumerate((f"point {r.point - 1}", f"point {r.point}", f"point {r.point + 1}")):
+                ax.plot(cand, acc[:, col], ".-", ms=3, label=f"|a| {lab}")
+            ax.axhline(lim.max_accel_rad_s2, color="r", ls="--", label="a_max")
+            ax.axvline(r.before_mm, color="0.5", ls=":", label=f"before {r.before_mm:.3f} mm")
+            ax.axvline(r.after_mm, color="k", ls="-", lw=1, label=f"after {r.after_mm:.3f} mm")
+            ax.set_title(f"revision of point {r.point} ({r.angle_deg:.2f} deg)")
+            ax.set_xlabel("candidate slider position (mm)")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7)
+        axes[0][0].set_ylabel("servo acceleration (rad/s^2)")
+        fig.tight_layout()
+        paths.append(out / "revision.png")
+        fig.savefig(paths[-1], dpi=110)
+        plt.close(fig)
 
     # 4. Torque (Fig. 7).
     fig, ax = plt.subplots(figsize=(9, 4))

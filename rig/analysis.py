@@ -28,6 +28,8 @@ from firmware.summary import FirmwareSummary
 from firmware.table_image import TableImage
 from plant.summary import PlantSummary
 
+from .control_figures import torque_figures
+
 STATE_RUNNING = 2
 
 
@@ -130,6 +132,8 @@ def analyse(run_dir: Path, plan) -> dict:
         tq = float(np.abs(trace["servo_torque_nm"][after]).max())
         out["servo_peak_torque_nm"] = tq
         out["servo_peak_torque_pct_rated"] = tq / rated * 100.0
+        if img is not None:
+            out["servo_effort"] = torque_figures(trace, img, machine, plan)
         out["crank_rpm_min"] = float(trace["crank_rpm"].min())
         out["crank_rpm_max"] = float(trace["crank_rpm"].max())
         out["forming_force_peak_kn"] = float(trace["forming_force_n"].max()) / 1e3
@@ -171,18 +175,20 @@ def analyse(run_dir: Path, plan) -> dict:
     out["bus_log"] = bus
     pulses = pl_sum.pulses if pl_sum is not None else None
     if bus.get("frames_by_id") and pulses:
-        fb = bus["frames_by_id"]
-        out["bus_log"]["sensor_frames_per_pulse"] = fb.get("0x010", 0) / pulses
-        out["bus_log"]["command_frames_per_pulse"] = fb.get("0x020", 0) / pulses
+        fb, db = bus["frames_by_id"], load_database()
+        hex_id = {n: f"0x{db.get_message_by_name(n).frame_id:03X}" for n in ("SensorFrame", "ServoCommand")}
+        out["bus_log"]["sensor_frames_per_pulse"] = fb.get(hex_id["SensorFrame"], 0) / pulses
+        out["bus_log"]["command_frames_per_pulse"] = fb.get(hex_id["ServoCommand"], 0) / pulses
     out["bus_load"] = _busload(machine, plan)
     return out
 
 
 def _busload(machine, plan) -> dict | None:
     try:
-        a = analyse_database(load_database(), bitrate=1_000_000, crank_speed_rpm=plan.profile.crank_speed_rpm,
+        a = analyse_database(load_database(), bitrate=1_000_000, crank_speed_rpm=plan.rpm,
                              pulses_per_rev=machine.crank_encoder.pulses_per_rev)
-        return {"utilisation": float(a.utilisation), "bitrate": 1_000_000, "loop_ok": bool(a.loop_ok)}
+        return {"utilisation": float(a.utilisation), "bitrate": 1_000_000, "loop_ok": bool(a.loop_ok),
+                "crank_speed_rpm": plan.rpm}
     except Exception as exc:
         return {"error": f"{type(exc).__name__}: {exc}"}
 
@@ -198,6 +204,11 @@ def print_table(s: dict, log=print) -> None:
     if "servo_peak_speed_rpm" in s:
         rows.append(("servo peak speed", f"{s['servo_peak_speed_rpm']:.0f} r/min"))
         rows.append(("servo peak torque", f"{s['servo_peak_torque_nm']:.1f} N*m = {s['servo_peak_torque_pct_rated']:.0f} % of rated"))
+        se = s.get("servo_effort") or {}
+        if se:
+            rows.append(("servo on torque clamp", f"{se['clamp_pulses']} pulses (|T| >= {se['clamp_threshold_nm']:.1f} N*m); "
+                         f"plan predicts {se.get('plan_peak_torque_nm', float('nan')):.1f} N*m"))
+            rows.append(("torque chatter in window", f"{se['chatter_nm']:.2f} N*m rms tick to tick"))
     pl = s.get("plant") or {}
     if pl.get("flywheel_drop_percent") is not None:
         rows.append(("flywheel speed drop", f"{pl['flywheel_drop_percent']:.2f} %"))
@@ -279,7 +290,16 @@ def write_plots(run_dir: Path, plan) -> list[Path]:
     if trace is not None and len(trace.get("pulse", [])):
         fig, (a1, a2) = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
         t = trace["t_s"]
-        a1.plot(t, trace["servo_torque_nm"] / plan.machine.servo.rated_torque_nm * 100, lw=0.8)
+        rated = plan.machine.servo.rated_torque_nm
+        a1.plot(t, trace["servo_torque_nm"] / rated * 100, lw=0.8, label="servo torque")
+        for lvl, name in ((100.0, "rated"), (plan.machine.servo.max_torque_nm / rated * 100, "maximum (300 %)")):
+            a1.axhline(lvl, color="k", ls="--", lw=0.8)
+            a1.axhline(-lvl, color="k", ls="--", lw=0.8)
+            a1.text(t[0], lvl, f" {name}", va="bottom", fontsize=7)
+        # the plan's kineto-static prediction at the run's speed, by crank angle of each pulse
+        pred = plan.torque_pulse_nm[np.asarray(trace["pulse"], np.int64) % plan.machine.crank_encoder.pulses_per_rev]
+        a1.plot(t, pred / rated * 100, "r:", lw=1.0, label="plan (kineto-static)")
+        a1.legend(fontsize=7, loc="lower right")
         a1.set_ylabel("servo torque (% rated)")
         a1.grid(alpha=0.3)
         a2.plot(t, trace["servo_rpm"], lw=0.8)

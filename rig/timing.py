@@ -32,10 +32,16 @@ Steps, in the order ``run_timing`` runs them:
      against the bit rate (and, with wire emulation, the wire's busy share),
      beside the analysis' utilisation;
    * dwell accuracy per cycle (rig/analysis.py).
-4. Beside the measured response times: ``press busload``'s analysis
+4. The C port's budget on the target: the golden scenario on the Cortex-M4
+   build under QEMU (firmware/pil.py: instructions per ISR call, median and
+   worst), as time on a 168 MHz Cortex-M4 (one instruction per cycle
+   assumed) and as a share of each speed's period; skipped with a note when
+   arm-none-eabi-gcc or qemu-system-arm is missing (``make pil``).
+   ``--impl c`` runs the sweep itself with the C ISR in the firmware node.
+5. Beside the measured response times: ``press busload``'s analysis
    (bus/busload.py) at the same speed and bit rate, with the measured worst
    ISR time as the loop chain's ISR time.
-5. Write ``runs/<name>/timing.json`` (everything, for tooling),
+6. Write ``runs/<name>/timing.json`` (everything, for tooling),
    ``timing.txt`` (a table per speed: median, p99, p99.9, max; misses as a
    count and a rate; the response-time comparison; the highest speed with
    zero misses) and histograms ``hist_*.png``.
@@ -62,7 +68,9 @@ from bus.dbc import load_database
 from bus.transport import af_can_available
 from core.config import DEFAULT_MACHINE, DEFAULT_PROFILE, load_machine
 from core.schema import ConfigError
+from firmware import pil
 from firmware.summary import FirmwareSummary
+from planner.errors import RevisionError
 from plant.summary import PlantSummary
 
 from .analysis import load_telemetry
@@ -105,6 +113,8 @@ class TimingSpec:
     controller: Path = DEFAULT_CONTROLLER
     seed: int | None = None
     analysis_bitrate: int = 1_000_000
+    impl: str = "python"                  # the firmware node's ISR: python or c
+    target: bool = True                   # measure the C ISR on the Cortex-M4 build (QEMU)
 
 
 # -- step 1: conditions ----------------------------------------------------------
@@ -235,6 +245,31 @@ def _read_json(p: Path) -> dict | None:
         return None
 
 
+def target_budget(rpms, ppr: int) -> dict:
+    """The C ISR's instructions per call on the Cortex-M4 build (QEMU) and
+    their share of each speed's period at 168 MHz (firmware/pil.py)."""
+    missing = pil.missing_tools()
+    if missing:
+        return {"skipped": f"{', '.join(missing)} missing (make pil installs them)"}
+    t = pil.measure_target()
+    return {"insns": t, "worst": pil.budget(t["max"], rpms, ppr), "median": pil.budget(t["median"], rpms, ppr)}
+
+
+def format_budget(b: dict, rpms) -> list[str]:
+    if "skipped" in b:
+        return [f"C ISR on a 168 MHz Cortex-M4: not measured ({b['skipped']})"]
+    t, w, m = b["insns"], b["worst"], b["median"]
+    rows = [f"C ISR on a 168 MHz Cortex-M4 (qemu mps2-an386 -icount, golden scenario, {t['calls']} calls, "
+            f"{'bit-exact' if t['bit_exact'] else 'NOT bit-exact'}; 1 instruction/cycle assumed): "
+            f"median {t['median']:.0f} instructions = {m['us_at_168MHz']:.2f} us, worst {t['max']:.0f} = "
+            f"{w['us_at_168MHz']:.2f} us (target <= {pil.BUDGET_INSNS} instructions)",
+            f"{'r/min':>6} {'period us':>9} {'median share':>12} {'worst share':>11}"]
+    for rpm in rpms:
+        rows.append(f"{rpm:>6g} {w[f'period_us_{rpm:g}rpm']:>9.1f} {100 * m[f'share_{rpm:g}rpm']:>11.2f}% "
+                    f"{100 * w[f'share_{rpm:g}rpm']:>10.2f}%")
+    return rows
+
+
 # -- the sweep ------------------------------------------------------------------
 
 def _bus_list(spec: TimingSpec) -> list[tuple[str, list[str] | None]]:
@@ -274,14 +309,17 @@ def run_timing(spec: TimingSpec, log=print) -> tuple[Path, dict]:
     settings = {"bus": label, "buses": [n for n, _ in buses], "cycles": spec.cycles, "rpms": list(spec.rpms),
                 "gc": spec.gc, "timer_slack_ns": spec.timer_slack_ns, "affinity": spec.affinity,
                 "affinity_plan": plan, "fifo": spec.fifo, "recorder": spec.record,
-                "analysis_bitrate": spec.analysis_bitrate, "firmware_spin": spec.fw_spin,
+                "analysis_bitrate": spec.analysis_bitrate, "firmware_spin": spec.fw_spin, "impl": spec.impl,
                 "hostlat": {"probe": "cyclictest" if ct else None, "interval_us": spec.hostlat_interval_us,
                             "cpus": probe_cpus, "threshold_us": spec.stall_us or "half the period"},
                 "latency_from": "the transport's receive stamp of the sensor frame (press_ipc: its pick-up)",
                 "logging": "no per-frame logging in the nodes; python-can's socketcand logger at ERROR"}
-    doc = {"settings": settings, "conditions_start": conditions(), "speeds": []}
+    doc = {"settings": settings, "conditions_start": conditions(), "speeds": [],
+           "target_budget": target_budget(spec.rpms, ppr) if spec.target else {"skipped": "--no-target"}}
     log(f"press timing: {root} ({label}; {spec.cycles:g} cycles per speed; gc {spec.gc}, timer slack "
         f"{spec.timer_slack_ns} ns, affinity {plan or 'none'}, load {doc['conditions_start']['loadavg']})")
+    for line in format_budget(doc["target_budget"], spec.rpms):
+        log(line)
     arrays: dict[str, dict[str, np.ndarray]] = {}
     for rpm in spec.rpms:
         for bus_name, bus_args in buses:
@@ -294,7 +332,7 @@ def run_timing(spec: TimingSpec, log=print) -> tuple[Path, dict]:
                          bus_args=list(bus_args or []), hub=bus_args is None, rt_setup=False, plots=False, progress=False,
                          firmware_args=_node_args(spec, "firmware", plan),
                          plant_args=_node_args(spec, "plant", plan),
-                         hub_args=hub_args, record=spec.record, hub_client=spec.client)
+                         hub_args=hub_args, record=spec.record, hub_client=spec.client, impl=spec.impl)
             if bus_args and bus_args[:2] == ["-i", "press_ipc"]:
                 rs.bus_args[3] = f"timing-{os.getpid()}-{tag}-{rpm:g}"
             log(f"--- {rpm:g} r/min (period {period_us:.1f} us) on {bus_name}, load {cond['loadavg']}")
@@ -304,6 +342,11 @@ def run_timing(spec: TimingSpec, log=print) -> tuple[Path, dict]:
                 probe.start()
             try:
                 run_dir, summ = execute(rs, log=lambda s: None)
+            except RevisionError as exc:
+                # the profile cannot be planned at this speed (the run refuses it)
+                doc.setdefault("not_plannable", []).append({"rpm": rpm, "reason": str(exc)})
+                log(f"    not plannable at {rpm:g} r/min: {exc}")
+                continue
             finally:
                 tl = probe.stop() if probe is not None else None
             arr, facts = tick_figures(run_dir, period_us)
@@ -496,7 +539,8 @@ def format_speed(e: dict) -> str:
                  f"{'analysis R':>10} {'deadline':>9}")
     frames = an.get("frames") or {}
     wresp = (bl.get("wire_response") or {})
-    ids = {"SensorFrame": "0x010", "ServoCommand": "0x020"}
+    db = load_database()
+    ids = {n: f"0x{db.get_message_by_name(n).frame_id:03X}" for n in ("SensorFrame", "ServoCommand")}
     for name in ("SensorFrame", "ServoCommand", "loop chain"):
         s = e["response_measured"].get(name)
         if name == "loop chain":
@@ -527,7 +571,7 @@ def format_summary(doc: dict) -> str:
     s = doc["settings"]
     rows = [f"bus {s['bus']}; {s['cycles']:g} cycles per speed; gc {s['gc']}, timer slack {s['timer_slack_ns']} ns, "
             f"affinity {s['affinity_plan'] or 'none'}, SCHED_FIFO {s['fifo'] or 'off'}, recorder "
-            f"{'on' if s['recorder'] else 'off'}",
+            f"{'on' if s['recorder'] else 'off'}, firmware ISR {s.get('impl', 'python')}",
             f"load average at start {doc['conditions_start']['loadavg']}, at end {doc['conditions_end']['loadavg']} "
             f"({doc['conditions_start']['cpus']} CPUs)",
             f"{'bus':<10} {'r/min':>6} {'period us':>9} {'plant missed':>12} {'rate':>9} {'host':>6} {'ours':>6} "
@@ -553,6 +597,8 @@ def format_summary(doc: dict) -> str:
                     f"miss not attributed to a host stall {f'{a:g} r/min' if a is not None else 'none'}")
     rows.append("(host/ours: the plant's missed pulses overlapping a cyclictest stall window, rig/hostlat.py, or not; "
                 "lat: firmware latency, us; pub: plant pulse due -> SensorFrame sent, us)")
+    if doc.get("target_budget") is not None:
+        rows += format_budget(doc["target_budget"], s["rpms"])
     return "\n".join(rows)
 
 
@@ -653,6 +699,10 @@ def register(sub) -> None:
     p.add_argument("--hostlat-interval-us", type=int, default=200, help="cyclictest interval (default 200)")
     p.add_argument("--no-fw-spin", action="store_true",
                    help="the firmware blocks in the bus between frames instead of polling for the expected one")
+    p.add_argument("--impl", choices=("python", "c"), default="python",
+                   help="the firmware node's ISR: Python or its C port (default %(default)s)")
+    p.add_argument("--no-target", action="store_true",
+                   help="skip the C ISR's Cortex-M4 budget (the QEMU run of firmware/pil.py)")
     p.add_argument("-i", "--interface", default=None, help="python-can interface instead of the default buses")
     p.add_argument("-c", "--channel", default=None)
     p.add_argument("--bus-kwargs", nargs="+", default=None, metavar="KEY=VALUE")
@@ -698,7 +748,8 @@ def cmd_timing(args) -> int:
                       timer_slack_ns=args.timer_slack_ns, affinity=args.affinity, fifo=resolve_fifo(args.fifo),
                       record=args.record, plots=not args.no_plots, seed=args.seed, client=args.client,
                       buses=buses, hostlat=not args.no_hostlat, stall_us=args.stall_us,
-                      hostlat_interval_us=args.hostlat_interval_us, fw_spin=not args.no_fw_spin)
+                      hostlat_interval_us=args.hostlat_interval_us, fw_spin=not args.no_fw_spin,
+                      impl=args.impl, target=not args.no_target)
     affinity_plan(spec.affinity, 2)   # validate early
     root, doc = run_timing(spec, log=lambda s: print(s, file=sys.stderr, flush=True))
     print(f"press timing: wrote {root / 'timing.txt'}, {root / 'timing.json'}", file=sys.stderr)

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 from bus.mirror import add_mirror_arguments, bus_args_from
 from core.schema import ConfigError
+from planner.errors import RevisionError
 
 from ..run import add_fifo_argument, add_hub_argument, node_bus_args
 from ..scenario import load_scenario
@@ -27,6 +29,8 @@ def register(sub) -> None:
     p.add_argument("--name", default=None, help="run directory name (default: scenario name + timestamp)")
     p.add_argument("--junit", default=None, help="JUnit XML report path (default: RUN_DIR/report.xml)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument("--impl", choices=("python", "c"), default="python",
+                   help="the emulated controller's ISR: Python or its C port (default %(default)s)")
     p.add_argument("--check", action="store_true", help="only validate the scenario file and exit")
     p.add_argument("-i", "--interface", default=None, help="python-can interface (default: a press_ipc channel of the run's own)")
     p.add_argument("-c", "--channel", default=None, help="python-can channel")
@@ -51,6 +55,11 @@ def cmd_rehearse(args) -> int:
     opts = Options(runs_dir=Path(args.runs_dir), name=args.name, external=args.external, bus_args=bus_args,
                    hub=args.hub, fifo=args.fifo, mode=args.mode, external_timeout_s=args.external_timeout,
                    mirror=bus_args_from(args),
-                   plots=not args.no_plots, junit=Path(args.junit) if args.junit else None)
-    _, summary = rehearse(sc, opts, log=lambda s: print(s, flush=True))
+                   plots=not args.no_plots, junit=Path(args.junit) if args.junit else None,
+                   impl=args.impl)
+    try:
+        _, summary = rehearse(sc, opts, log=lambda s: print(s, flush=True))
+    except RevisionError as exc:        # the planner refuses the scenario's profile at its speed
+        print(f"press rehearse: {args.scenario}: {exc}", file=sys.stderr)
+        return 1
     return 0 if summary["rehearsal"]["passed"] else 1

@@ -37,7 +37,7 @@ def slug(s: str) -> str:
 
 def evaluate(sc: RehearsalScenario, rh: Rehearsal, ev: Evidence, analysis: dict) -> list[junit.Case]:
     cases = []
-    period_s = 60.0 / ((sc.rpm or rh.plan.profile.crank_speed_rpm) * rh.image.n)
+    period_s = 60.0 / (rh.rpm * rh.image.n)
     by_name = {r.step.name: r for r in rh.results}
     cycles = ev.dwell_cycles(rh.image)
     for e in sc.expect:

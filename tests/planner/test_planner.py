@@ -11,7 +11,7 @@ from scipy.interpolate import CubicSpline
 from firmware.table_image import FORMAT_VERSION, ImageError, TableImage
 from planner.criterion import RevisionError, criterion_box, revise
 from core.units import counts_from_mm
-from planner.plan import plan
+from planner.plan import plan, require_feasible
 from planner.punch import PunchPath
 from planner.servo import RAD, timing
 from planner.spline import CubicHermiteSpline, EndCondition
@@ -138,9 +138,10 @@ def test_tight_jerk_limit_names_the_points(machine, profile):
     raw = yaml.safe_load(open(DEFAULT_PROFILE))
     raw["servo_limits"]["max_jerk_rad_s3"] = 10000.0
     raw["revision"]["max_passes"] = 3
+    raw["revision"]["method"] = "paper"
     tight = load_profile(DEFAULT_PROFILE, data=raw)
     with pytest.raises(RevisionError) as exc:
-        plan(machine, tight)
+        require_feasible(plan(machine, tight))
     # The corners the clamped spline leaves at the dwell edges.
     assert {121, 131} & set(exc.value.points)
 
@@ -197,3 +198,78 @@ def test_plan_cli_writes_everything(tmp_path):
                  "torque.png"):
         assert (tmp_path / name).stat().st_size > 0
     TableImage.load(tmp_path / "sheet_forging.img")
+
+
+def test_every_check_is_reported_and_30_rpm_plans(machine, profile):
+    p = plan(machine, profile, rpm=30.0)
+    assert len(p.checks) == 6 and p.feasible
+    assert p.rpm == 30.0 and p.image(DEFAULT_PROFILE, DEFAULT_MACHINE).crank_speed_mrpm == 30000
+    box = criterion_box(p.s_rev, p.dt, machine.ballscrew.lead_mm, profile.servo_limits.max_accel_rad_s2,
+                        profile.servo_limits.max_jerk_rad_s3)
+    assert len(box.violators) == 0 and len(p.revisions) > 0
+    assert np.all(p.s_rev[p.protected] == p.s_opt[p.protected])        # the dwell never moves
+
+
+def test_soft_limit_refusal_names_where(machine, profile):
+    p = plan(machine, profile, rpm=40.0)
+    bad = [c for c in p.checks if not c["ok"]]
+    assert [c["check"] for c in bad] == ["slider below soft limit slider_max_mm"]
+    assert bad[0]["value"] > machine.servo_command.slider_max_mm and bad[0]["where"]
+    with pytest.raises(RevisionError, match="slider_max_mm"):
+        require_feasible(p)
+
+
+def test_paper_revision_profile_acts_on_points_120_and_132(machine):
+    from core.config import CONFIG_DIR
+    p = plan(machine, load_profile(CONFIG_DIR / "profiles" / "paper_revision.yaml"))
+    assert [r.point for r in p.revisions] == [120, 132]
+    assert p.box_before.violators.size and not p.feasible       # acceleration-only: jerk stays
+    assert abs(p.revisions[1].after_mm - 43.69) < 0.01           # the paper's 43.69 mm
+
+
+def test_plan_cli_rpm_refusal_exit_1(tmp_path, capsys):
+    from planner.cli import run
+    import argparse
+    args = argparse.Namespace(profile=str(DEFAULT_PROFILE), machine=str(DEFAULT_MACHINE), out=str(tmp_path),
+                              no_plots=True, rpm=40.0)
+    assert run(args) == 1
+    out = capsys.readouterr()
+    assert "FAIL slider below soft limit" in out.out and "pulse" in out.err
+    assert not list(tmp_path.glob("*.img"))
+
+
+def test_paper_revision_report_and_figs_8_to_11(tmp_path, capsys):
+    """press plan on the paper's box: exit 1 (jerk stays), the report names
+    both revisions, and the plots show the box before/after and each revision."""
+    from core.config import CONFIG_DIR
+    from rig.cli import main
+
+    assert main(["plan", str(CONFIG_DIR / "profiles" / "paper_revision.yaml"), "--out", str(tmp_path)]) == 1
+    text = capsys.readouterr().out
+    assert "revised point 120 (171.36 deg)" in text and "revised point 132 (188.64 deg)" in text
+    assert "criterion box before revision" in text and "criterion box after revision" in text
+    for name in ("criterion_box.png", "revision.png", "window.png", "torque.png"):
+        assert (tmp_path / name).stat().st_size > 0
+    assert not list(tmp_path.glob("*.img"))
+
+
+def test_forming_load_is_gone_once_the_punch_rises():
+    from planner.torque import forming_force_n, rising_after_lowest
+
+    y = np.array([-780.0, -783.5, -784.0, -784.0, -784.0, -783.5, -780.0])
+    up = rising_after_lowest(y)
+    assert up.tolist() == [False, False, False, False, False, True, True]
+    f = forming_force_n(y, -783.1, -784.0, 40.0, up)
+    assert f[2:5].tolist() == [40e3] * 3 and f[5] == 0.0
+    assert f[1] == pytest.approx(40e3 * 0.4 / 0.9)                  # loading on the way down
+
+
+def test_torque_estimate_sees_the_reversal_after_a_long_dwell(machine, tmp_path):
+    """A 30 deg dwell at 10 r/min: the slider reverses as the punch leaves the
+    blank; with the load gone the estimate's peak is the reversal's inertia
+    (the bench measured -32.5 N*m there; the load-held estimate said 21.5)."""
+    from rig.profile_family import write_family_profile
+
+    p = plan(machine, load_profile(write_family_profile(30.0, -784.0, tmp_path)), rpm=10.0)
+    after = (p.grid_deg > 195.0) & (p.grid_deg < 200.0)
+    assert np.abs(p.torque_nm[after]).max() > 20.0
