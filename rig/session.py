@@ -11,15 +11,26 @@ with a ``config/`` directory; then, in the order a run uses them:
   header carries the SHA-256 of the profile and machine files and the speed
   it was planned for), copied into the run directory; returns (copy, plan);
   a plan the machine cannot run raises with the planner's message;
-* ``open_bus(bus_args)``: the nodes' bus options; with none, a loopback hub
-  (``press hub --port 0``) is started and its port read from its start
-  line; ``client()`` opens one more connection for the rig itself;
+* ``open_bus(bus_args, hub=False)``: the nodes' bus options; with none, a
+  ``press_ipc`` channel of the session's own (``-i press_ipc -c
+  press-<pid>-<run name>``: no broker process), or with ``hub=True`` a
+  loopback hub (``press hub --port 0``, its port read from its start line);
+  ``client()`` opens one more connection for the rig itself;
 * ``start_node(name, argv, roles, timeout_s)``: starts a node process and
   waits until the heartbeats of ``roles`` (``"controller"``, ``"amplifier"``,
   ``"plant"``: the DBC's ``<Node>Heartbeat`` messages) are on the bus: seen
   by the rig's listener (``listener.heartbeat_first``, the recorder or the
   operator station), or, without one, by a probe connection opened for the
   wait only; a node that exits first, or the timeout, raises ``RunFailed``;
+* ``realtime_args(who, fifo)``: a real-time run's set-up options for the
+  firmware or the plant (core/rtsetup): the collector frozen and off in the
+  loop, a timer slack of 1 ns, plant and firmware each pinned to a CPU of its own where there are
+  two, the firmware polling for the expected frame (``--rt-spin``), and
+  SCHED_FIFO at ``fifo``; ``resolve_fifo(None)`` is ``DEFAULT_FIFO`` where
+  this process may use it (root, or RLIMIT_RTPRIO), else 0 (normal
+  scheduling).  A shared host preempts a normal-priority node for
+  milliseconds at a time under load (other jobs' processes), which no
+  300 µs loop survives; SCHED_FIFO leaves only the host's own stalls.
 * ``signals()``: while inside, SIGTERM raises KeyboardInterrupt (the rig's
   Ctrl-C path), restored on exit;
 * ``stop(names, grace_s)``: SIGTERM, then SIGKILL after the grace, per node
@@ -31,7 +42,9 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import os
 import re
+import resource
 import shutil
 import signal
 import time
@@ -50,6 +63,7 @@ from firmware.table_image import ImageError, TableImage
 from .procs import Node, NodeSet, press_argv
 
 HUB_START_TIMEOUT_S = 15.0
+DEFAULT_FIFO = 80               # a real-time run's SCHED_FIFO priority where permitted (cyclictest's usual)
 
 
 class RunFailed(RuntimeError):
@@ -99,6 +113,87 @@ def ensure_image(profile_path: Path, machine_path: Path, image_dir: Path, log=pr
     return path, p
 
 
+def fifo_permitted(prio: int) -> bool:
+    """Whether this process (and so its children) may set SCHED_FIFO at ``prio``."""
+    if os.geteuid() == 0:
+        return True
+    try:
+        soft, _ = resource.getrlimit(resource.RLIMIT_RTPRIO)
+    except (AttributeError, OSError):
+        return False
+    return soft == resource.RLIM_INFINITY or soft >= prio
+
+
+def resolve_fifo(fifo: int | None) -> int:
+    """The SCHED_FIFO priority of a real-time run's nodes: ``fifo`` as given
+    (0: normal scheduling), None: ``DEFAULT_FIFO`` where permitted, else 0."""
+    if fifo is None:
+        return DEFAULT_FIFO if fifo_permitted(DEFAULT_FIFO) else 0
+    if not 0 <= fifo <= 99:
+        raise ConfigError("--fifo", "", f"{fifo} is out of range (allowed 0 = normal scheduling, 1 .. 99)")
+    return fifo
+
+
+def affinity_plan(spec: str, ncpu: int) -> dict[str, str]:
+    """CPU lists per process ('firmware', 'plant', 'hub') for an affinity spec."""
+    if spec == "none" or ncpu < 2:
+        return {}
+    if spec == "auto":
+        if ncpu >= 3:
+            return {"plant": "0", "firmware": "1", "hub": "2"}
+        return {"plant": "0", "firmware": "1"}          # the hub floats
+    plan = {}
+    for part in spec.split(","):
+        name, _, cpus = part.partition("=")
+        if name not in ("firmware", "plant", "hub") or not cpus:
+            raise ConfigError("--affinity", "", f"{part!r}: expected none, auto or e.g. firmware=1,plant=0,hub=0")
+        plan[name] = cpus.replace("+", ",")
+    return plan
+
+
+def available_cpus() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def realtime_args(who: str, fifo: int) -> list[str]:
+    """A real-time run's set-up options for ``who`` (see the module docstring)."""
+    a = ["--rt-gc", "freeze", "--rt-timer-slack-ns", "1"]
+    if who == "firmware":
+        a += ["--rt-spin"]
+    cpus = affinity_plan("auto", available_cpus()).get(who)
+    if cpus is not None:
+        a += ["--rt-cpus", cpus]
+    if fifo:
+        a += ["--rt-fifo", str(fifo)]
+    return a
+
+
+LISTENER_FIFO_BELOW = 10       # the rig's receive thread: this much below the nodes' priority
+
+
+def boost_listener(notifier, fifo: int) -> list[int]:
+    """Real time: the receive threads of a ``can.Notifier`` (the rig's
+    recorder / operator station) to SCHED_FIFO ``fifo - LISTENER_FIFO_BELOW``
+    (at least 1), so that on a loaded host the rig keeps reading while the
+    nodes, above it, keep their pace; a press_ipc receive queue holds 77 ms
+    at 20 r/min, and a normal-priority reader at a load of 17 on 2 CPUs lost
+    half the frames.  Returns the thread ids changed ([] with fifo 0)."""
+    if not fifo:
+        return []
+    prio = max(1, fifo - LISTENER_FIFO_BELOW)
+    done = []
+    for t in getattr(notifier, "_readers", ()):
+        tid = getattr(t, "native_id", None)
+        if tid is None:
+            continue
+        try:
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(prio))
+            done.append(tid)
+        except (OSError, AttributeError):
+            pass
+    return done
+
+
 def check_run_name(name: str) -> str:
     if not re.fullmatch(r"[A-Za-z0-9._-]+", name):
         raise ConfigError("--name", "", f"{name!r} is not a valid run name (letters, digits, . _ -)")
@@ -107,6 +202,13 @@ def check_run_name(name: str) -> str:
 
 def hub_bus_args(port: int, interface: str = "socketcand") -> list[str]:
     return ["-i", interface, "-c", "can0", "--bus-kwargs", "host=127.0.0.1", f"port={port}"]
+
+
+def ipc_bus_args(run_dir: Path) -> list[str]:
+    """A press_ipc channel for one session: unique per rig process and run
+    name (press_ipc names: 1-64 of A-Z a-z 0-9 _ . -)."""
+    tail = re.sub(r"[^A-Za-z0-9_.-]", "_", run_dir.name)[-40:].lstrip(".") or "run"
+    return ["-i", "press_ipc", "-c", f"press-{os.getpid()}-{tail}"]
 
 
 def bus_namespace(bus_args: list[str]) -> argparse.Namespace:
@@ -162,13 +264,20 @@ class RunSession:
         return dest
 
     # -- the bus ------------------------------------------------------------------------
-    def open_bus(self, bus_args: list[str], hub_args: Iterable[str] = (), hub_client: str = "socketcand") -> list[str]:
+    def open_bus(self, bus_args: list[str], hub_args: Iterable[str] = (), hub_client: str = "socketcand",
+                 hub: bool = False) -> list[str]:
         if bus_args:
             self.bus_args = list(bus_args)
+        elif not hub:
+            self.bus_args = ipc_bus_args(self.run_dir)
         else:
             self.hub_port = self._start_hub(list(hub_args))
             self.bus_args = hub_bus_args(self.hub_port, hub_client)
         return self.bus_args
+
+    def bus_label(self) -> str:
+        """The bus as the summaries name it: ``hub 127.0.0.1:PORT`` or the nodes' bus options."""
+        return f"hub 127.0.0.1:{self.hub_port}" if self.hub_port is not None else " ".join(self.bus_args)
 
     def _start_hub(self, extra: list[str]) -> int:
         hub = self.nodes.start("hub", press_argv("hub", "--port", "0", "-q", "--stats-json",
