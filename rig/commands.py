@@ -1,4 +1,4 @@
-"""The rig's subcommands: `press run`, `press experiment`, `press timing`, `press rehearse`, `press replay`, `press faults`."""
+"""The rig's subcommands: `press run`, `press experiment`, `press timing`, `press rehearse`, `press replay`, `press faults`, `press soak`."""
 
 from __future__ import annotations
 
@@ -6,6 +6,7 @@ from .experiment import register as register_experiment
 from .fault_table import register as register_faults
 from .rehearsal import register as register_rehearse
 from .replay import register as register_replay
+from .soak import register as register_soak
 from .run import MODES, add_run_arguments, cmd_run, controller_mode
 from .timing import register as register_timing
 
@@ -29,3 +30,4 @@ def register(sub) -> None:
     register_rehearse(sub)
     register_replay(sub)
     register_faults(sub)
+    register_soak(sub)
