@@ -6,7 +6,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: run test test-all bench timing setup clean test-vcan vm-packages
+.PHONY: run test test-all bench timing setup clean test-vcan vm-packages fuzz fuzz-coverage soak
 
 setup: $(STAMP)
 
@@ -27,6 +27,37 @@ test: $(STAMP)
 # property test with its full example count (hypothesis profile ci)
 test-all: $(STAMP)
 	$(BIN)/python -m pytest -q --hypothesis-profile=ci
+
+# fuzzing (not part of `make test`): every target of fuzz/targets.py, one
+# process each, FUZZ_INPUTS inputs (default 1e6), niced; results in
+# runs/fuzz/<target>/stats.json, findings in runs/fuzz/<target>/crashes/
+# (copy them to tests/fuzz_corpus/<target>/: the fast tier replays them)
+FUZZ_INPUTS  ?= 1000000
+FUZZ_ENGINE  ?= atheris
+FUZZ_TARGETS ?= $(shell $(BIN)/python -m fuzz list 2>/dev/null)
+FUZZ_STAMP   := $(VENV)/.fuzz-installed
+
+$(FUZZ_STAMP): pyproject.toml $(STAMP)
+	$(BIN)/python -m pip install --quiet -e '.[dev,fuzz]'
+	@touch $(FUZZ_STAMP)
+
+fuzz: $(FUZZ_STAMP)
+	@for t in $(FUZZ_TARGETS); do \
+	  nice -n 10 $(BIN)/python -m fuzz run $$t --inputs $(FUZZ_INPUTS) --engine $(FUZZ_ENGINE) || exit 1; \
+	done
+	$(BIN)/python -m fuzz summary
+
+# coverage of the firmware node and the parsers over the fuzzers' corpora
+fuzz-coverage: $(FUZZ_STAMP)
+	$(BIN)/python -m coverage erase
+	@for t in $(FUZZ_TARGETS); do \
+	  test -d runs/fuzz/$$t/corpus && $(BIN)/python -m coverage run -a -m fuzz replay $$t runs/fuzz/$$t/corpus; \
+	done; true
+	$(BIN)/python -m coverage report --include='firmware/*,bus/hub.py,bus/socketcand_protocol.py,bus/ipc.py,bus/e2e.py,bus/inject/*,core/*,rig/scenario.py,plant/node.py,plant/amplifier.py'
+
+# the soak (default 1 h): SOAK_ARGS="--duration 600 --seed 5"
+soak: $(STAMP)
+	nice -n 10 $(BIN)/press soak $(SOAK_ARGS)
 
 bench: $(STAMP)
 	$(BIN)/python -m benchmarks

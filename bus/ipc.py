@@ -31,7 +31,9 @@ Contract
   u8 len, u8 pad, u8 res0, u8 len8_dlc = 0, 8 data) or ``struct canfd_frame``
   (72 bytes: u8 flags BRS 0x01 / ESI 0x02 / FDF 0x04 instead of pad, 64
   data), little-endian (host order on x86).  A remote frame carries its DLC
-  in len and no data; an error frame keeps its 29-bit class bits.
+  in len and no data (a len above 8 reads as 8; the RTR bit on an FD or an
+  error frame is ignored: neither can be remote); an error frame keeps its
+  29-bit class bits.
 * The sequence number counts the sender's ``send`` calls (one number for all
   its peers); a receiver counts a jump as ``rx_dropped`` (the first frame on
   a connection sets the start).
@@ -454,10 +456,10 @@ class PressIpcBus(can.BusABC):
                 m.is_extended_id = ext = can_id >= CAN_EFF_FLAG
                 m.is_error_frame = err = bool(can_id & CAN_ERR_FLAG)
                 m.arbitration_id = can_id & CAN_EFF_MASK if ext or err else can_id & CAN_SFF_MASK
-                if can_id & CAN_RTR_FLAG:
+                if can_id & CAN_RTR_FLAG and not (err or kind):    # classic only; an error frame is none
                     m.is_remote_frame = True
                     m.data = bytearray()
-                    m.dlc = n
+                    m.dlc = n if n <= 8 else 8
                 else:
                     m.is_remote_frame = False
                     if n > 8 and not kind:

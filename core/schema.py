@@ -209,18 +209,43 @@ def _join(path: str, key: str) -> str:
 def read_yaml(file: str | Path) -> Any:
     """Parse a YAML file, turning every I/O or syntax problem into ConfigError."""
     p = Path(file)
+    text = read_text(p)
     try:
-        text = p.read_text(encoding="utf-8")
+        return yaml.load(text, Loader=_Loader)
+    except yaml.YAMLError as exc:
+        line, problem = yaml_problem(exc, text)
+        where = f"line {line}, column {problem[1]}: " if line else ""
+        raise ConfigError(p, "", f"not valid YAML: {where}{problem[0]}") from None
+
+
+def read_text(p: Path) -> str:
+    """The file's UTF-8 text; a missing, unreadable or non-UTF-8 file is a ConfigError."""
+    try:
+        return p.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise ConfigError(p, "", "file not found") from None
     except OSError as exc:
         raise ConfigError(p, "", f"cannot read: {exc.strerror}") from None
-    try:
-        return yaml.load(text, Loader=_Loader)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark else ""
-        raise ConfigError(p, "", f"not valid YAML: {where}{getattr(exc, 'problem', exc)}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(p, "", f"not UTF-8 text: byte {exc.object[exc.start]:#04x} at offset {exc.start} "
+                                 f"({exc.reason})") from None
+
+
+def yaml_problem(exc: yaml.YAMLError, text: str) -> tuple[int | None, tuple[str, int]]:
+    """(line, (problem on one line, column)) of a YAML error; line None when unknown."""
+    mark = getattr(exc, "problem_mark", None)
+    problem = getattr(exc, "problem", None)
+    if isinstance(exc, yaml.reader.ReaderError):        # a character YAML does not allow
+        pos = exc.position
+        line = text.count("\n", 0, pos) + 1
+        col = pos - (text.rfind("\n", 0, pos) + 1) + 1
+        ch = exc.character
+        what = f"#x{ch:04x}" if isinstance(ch, int) else repr(ch)
+        return line, (f"character {what} is not allowed ({exc.reason})", col)
+    msg = " ".join(str(problem if problem else exc).split())
+    if mark is None:
+        return None, (msg, 0)
+    return mark.line + 1, (msg, mark.column + 1)
 
 
 def load(file: str | Path, schema: Node, *, data: Any = _MISSING) -> Any:

@@ -14,8 +14,8 @@ so a soak or a fuzz campaign counts them and goes on.  The checks:
 * ``transition``: a state change that is not an edge of the supervisor's
   diagram (``EDGES``, supervisor.py's module docstring): INIT->ARMED,
   ARMED->RUNNING, RUNNING->ARMED, ARMED/RUNNING->FAULT, FAULT->ARMED,
-  FAULT->INIT; a step may take a path of at most ``max_edges`` edges (one
-  frame or one timer call can close the loop and latch a fault at once).
+  FAULT->INIT; one step (a frame, a timer call) takes at most ``max_edges``
+  edges (default 1).
 * ``armed_without_image``: ARMED or RUNNING with a table image that did not
   verify (BadImage keeps the controller in INIT).
 
@@ -59,7 +59,7 @@ class Violation:
 class Invariants:
     """Frame-by-frame checks of one firmware node (module docstring)."""
 
-    def __init__(self, db, image, *, max_edges: int = 2) -> None:
+    def __init__(self, db, image, *, max_edges: int = 1) -> None:
         w = Wiring(db)
         p = self._cmd = w.packer("ServoCommand")
         self.cmd_id = p.frame_id

@@ -52,7 +52,7 @@ import yaml
 from bus.dbc import load_database
 from bus.inject import load_plan
 from bus.wiring import Wiring
-from core.schema import Bool, ConfigError, Int, List, Map, Node, Num, Str, _Loader
+from core.schema import Bool, ConfigError, Int, List, Map, Node, Num, Str, _Loader, read_text, yaml_problem
 from firmware.faults import NAMES as FAULT_NAMES
 
 # the DBC's value tables: OperatorCommand.Mode (YAML spelling) and ControllerStatus.State
@@ -266,18 +266,15 @@ def load_scenario(path: str | Path) -> RehearsalScenario:
     p = Path(path)
     file = str(path)
     try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ScenarioError(file, None, "", "file not found") from None
-    except OSError as exc:
-        raise ScenarioError(file, None, "", f"cannot read: {exc.strerror}") from None
+        text = read_text(p)
+    except ConfigError as exc:
+        raise ScenarioError(file, None, "", exc.detail) from None
     try:
         node = yaml.compose(text, Loader=_Loader)
         data = yaml.load(text, Loader=_Loader)
     except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        raise ScenarioError(file, mark.line + 1 if mark else None, "",
-                            f"not valid YAML: {getattr(exc, 'problem', None) or exc}") from None
+        line, (problem, _col) = yaml_problem(exc, text)
+        raise ScenarioError(file, line, "", f"not valid YAML: {problem}") from None
     lines = _Lines()
     if node is not None:
         lines.walk(node)

@@ -155,7 +155,7 @@ class RunSession:
             if m:
                 return int(m.group(1))
             if not hub.alive():
-                raise RunFailed(f"the hub exited at start-up: {hub.tail()}")
+                raise RunFailed(f"the hub exited at start-up (status {hub.returncode}): {hub.tail()}")
             time.sleep(0.02)
         raise RunFailed(f"the hub did not report its port within {HUB_START_TIMEOUT_S:g} s")
 

@@ -190,7 +190,7 @@ class _RuleNode(Node):
         if not isinstance(value, dict):
             raise ConfigError(file, path, f"expected a mapping (a rule), got {type(value).__name__}")
         action = value.get("action")
-        if action not in _RULE_MAPS:
+        if not isinstance(action, str) or action not in _RULE_MAPS:
             raise ConfigError(file, f"{path}.action" if path else "action",
                               f"{action!r} is not allowed (allowed: {', '.join(ACTIONS)})"
                               if action is not None else f"missing required key (one of {', '.join(ACTIONS)})")

@@ -339,3 +339,9 @@ def test_node_commands_take_the_options():
     for cmd in ("firmware", "plant"):
         a = p.parse_args([cmd, "--inject", "x.yaml", "--inject-seed", "3", "--inject-rule", "drop"])
         assert a.inject == "x.yaml" and a.inject_seed == 3 and a.inject_rule == ["drop"]
+
+
+@pytest.mark.parametrize("action", [["drop"], {"a": 1}, 3, None])
+def test_an_action_that_is_not_a_name_is_a_config_error(action):
+    with pytest.raises(ConfigError, match="action"):
+        plan_from_data({"rules": [{"action": action}]}, "plan.yaml")

@@ -100,6 +100,31 @@ def test_wire_layout_is_socketcan_can_frame(channel):
         a.shutdown()
 
 
+def test_a_raw_peer_cannot_make_an_invalid_message(channel):
+    """A remote frame's len above 8, and the RTR bit on an error or an FD
+    frame, decode to frames python-can's own validation accepts."""
+    a = _bus(channel)
+    raw = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    try:
+        raw.connect(str(ipc.channel_dir(channel) / a.node_name))
+        raw.send(struct.pack("<HHI", 1, 2, 0) + b"raw")
+        _wait(lambda: a.stats["peers"] == 1)
+        raw.send(struct.pack("<HHI", 1, 0, 0) + struct.pack("<IBBBB8s", 0x40000123, 15, 0, 0, 0, b""))
+        raw.send(struct.pack("<HHI", 1, 0, 1) + struct.pack("<IBBBB8s", 0x60000004, 8, 0, 0, 0, bytes(8)))
+        raw.send(struct.pack("<HHI", 1, 1, 2) + struct.pack("<IBBBB64s", 0x40000321, 12, 0x04, 0, 0, bytes(64)))
+        got = [a.recv(2.0) for _ in range(3)]
+        assert (got[0].is_remote_frame, got[0].dlc) == (True, 8)
+        assert (got[1].is_error_frame, got[1].is_remote_frame) == (True, False)
+        assert (got[2].is_fd, got[2].is_remote_frame, got[2].dlc) == (True, False, 12)
+        for m in got:
+            can.Message(arbitration_id=m.arbitration_id, is_extended_id=m.is_extended_id,
+                        is_remote_frame=m.is_remote_frame, is_error_frame=m.is_error_frame, dlc=m.dlc,
+                        data=m.data, is_fd=m.is_fd, check=True)
+    finally:
+        raw.close()
+        a.shutdown()
+
+
 def test_filters_standard_and_extended(channel):
     filters = [{"can_id": 0x120, "can_mask": 0x7F0, "extended": False},
                {"can_id": 0x1ABCDE00, "can_mask": 0x1FFFFF00, "extended": True}]

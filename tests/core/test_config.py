@@ -77,6 +77,18 @@ def test_yaml_errors_and_missing_file(tmp_path):
         load_machine(tmp_path / "none.yaml")
 
 
+def test_a_file_that_is_not_utf8_or_holds_a_control_character_is_a_one_line_error(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_bytes(b"servo:\n  gain: 1\xff2\n")
+    with pytest.raises(ConfigError, match=r"bad\.yaml: not UTF-8 text: byte 0xff at offset 16") as e:
+        load_machine(bad)
+    assert "\n" not in str(e.value)
+    bad.write_bytes(b"servo:\n  gain: 1\x142\n")
+    with pytest.raises(ConfigError, match=r"bad\.yaml: not valid YAML: line 2, column 10: character #x0014") as e:
+        load_machine(bad)
+    assert "\n" not in str(e.value)
+
+
 def test_yaml12_floats_are_numbers(tmp_path):
     f = tmp_path / "p.yaml"
     f.write_text(open(DEFAULT_PROFILE).read().replace("max_jerk_rad_s3: 40000.0", "max_jerk_rad_s3: 4.0e4"))

@@ -1,6 +1,6 @@
 """The packages form layers: each imports only the ones below it.
 
-core <- bus <- firmware, plant <- planner <- rig <- benchmarks.  Every
+core <- bus <- firmware, plant <- planner <- rig <- benchmarks, fuzz.  Every
 import statement counts, function-level ones included (the walk is over the
 whole syntax tree).  firmware and plant share a layer and do not import each
 other: they are separate processes that meet only on the bus.
@@ -17,7 +17,7 @@ import pytest
 
 from core.config import REPO_ROOT
 
-RANK = {"core": 0, "bus": 1, "firmware": 2, "plant": 2, "planner": 3, "rig": 4, "benchmarks": 5}
+RANK = {"core": 0, "bus": 1, "firmware": 2, "plant": 2, "planner": 3, "rig": 4, "benchmarks": 5, "fuzz": 5}
 
 
 def imports(pkg: str):

@@ -1,0 +1,66 @@
+"""`python -m fuzz`: list | run TARGET... | replay TARGET FILE... (see fuzz/engine.py)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from .engine import REPO, replay, run, summary_line
+from .names import TARGETS
+
+
+def _count(text: str) -> int:
+    v = int(float(text))
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected an input count >= 1")
+    return v
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m fuzz", description=__doc__)
+    sub = p.add_subparsers(dest="cmd", required=True)
+    sub.add_parser("list", help="the targets")
+    r = sub.add_parser("run", help="fuzz targets, one after the other in this process (atheris: one target)")
+    r.add_argument("targets", nargs="+", choices=list(TARGETS) + ["all"])
+    r.add_argument("--inputs", type=_count, default=1_000_000, help="inputs per target (default 1e6)")
+    r.add_argument("--engine", choices=("atheris", "random"), default="atheris")
+    r.add_argument("--seed", type=int, default=1)
+    r.add_argument("--max-len", type=int, default=1024, help="longest input, bytes (default 1024)")
+    r.add_argument("--rss-limit-mib", type=int, default=64, help="RSS growth that is a finding (default 64 MiB)")
+    r.add_argument("--out", type=Path, default=REPO / "runs" / "fuzz")
+    r.add_argument("--max-seconds", type=float, default=None, help="stop a target after this long (default: none)")
+    rp = sub.add_parser("replay", help="run files through a target; exit 1 on any failure")
+    rp.add_argument("target", choices=list(TARGETS))
+    rp.add_argument("files", nargs="+", type=Path)
+    s = sub.add_parser("summary", help="one line per target from <out>/<target>/stats.json")
+    s.add_argument("--out", type=Path, default=REPO / "runs" / "fuzz")
+    a = p.parse_args(argv)
+    if a.cmd == "list":
+        for name, f in TARGETS.items():
+            print(name)
+        return 0
+    if a.cmd == "summary":
+        for st in sorted(a.out.glob("*/stats.json")):
+            print(summary_line(json.loads(st.read_text())))
+        return 0
+    if a.cmd == "replay":
+        files = [f for d in a.files for f in (sorted(x for x in d.iterdir() if x.suffix != ".txt")
+                                               if d.is_dir() else [d])]
+        bad = replay(a.target, files)
+        for f, sig in bad:
+            print(f"{f}: {sig}")
+        print(f"replay {a.target}: {len(files)} inputs, {len(bad)} failing")
+        return 1 if bad else 0
+    names = list(TARGETS) if "all" in a.targets else a.targets
+    if a.engine == "atheris" and len(names) > 1:
+        p.error("atheris runs one target per process (libFuzzer ends it): give one target")
+    rc = 0
+    for name in names:
+        rc |= run(name, a.inputs, a.engine, a.seed, a.out, a.max_len, a.rss_limit_mib, a.max_seconds)
+    return rc
+
+
+if __name__ == "__main__":
+    sys.exit(main())

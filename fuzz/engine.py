@@ -1,0 +1,251 @@
+"""Running a target: the coverage-guided engine (atheris / libFuzzer) or a seeded random one.
+
+``run(target_name, inputs, engine, seed, out)``:
+
+1. builds the target (fuzz/targets.py) and, for a target with
+   ``self_check``, runs that many seeded inputs twice each and compares
+   what they did (``Target.digest``): the per-input reset must be exact;
+2. fuzzes ``inputs`` inputs: ``atheris`` instruments the project's modules
+   as they are imported (``atheris.instrument_imports``: the targets are
+   imported only then) and lets libFuzzer mutate towards new
+   coverage (``-runs``, ``-seed``, ``-max_len``; the inputs that added
+   coverage are kept in ``<out>/<target>/corpus``); ``random`` draws
+   lengths and bytes from ``random.Random(seed)`` (no extra dependency);
+3. on every input: an exception escaping the target (a ``Finding`` or any
+   other) is caught, its input written to ``<out>/<target>/crashes/<sha1>``
+   with the traceback beside it (``.txt``), and counted by signature
+   (exception type and innermost frame in the project); the campaign goes on.
+   Every ``RSS_EVERY`` inputs the process's RSS is sampled; growth past
+   ``rss_limit_mib`` over the sample at 10 % of the run is a finding
+   (``memory``);
+4. writes ``<out>/<target>/stats.json`` (inputs, seconds, inputs/s, load
+   average before and after, findings, RSS, the target's own counters) at
+   the end, every ``STATS_EVERY`` inputs and every 10 s (libFuzzer ends the
+   process itself after ``-runs`` or ``-max_total_time``: ``max_seconds``).
+
+``replay(target_name, paths)`` runs files (a regression corpus) through a
+target and returns the failures.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import random
+import re
+import sys
+import time
+import traceback
+from pathlib import Path
+
+from .snapshot import PACKAGES
+
+RSS_EVERY = 4096
+STATS_EVERY = 1 << 15
+MAX_SIGNATURES = 20
+REPO = Path(__file__).resolve().parent.parent
+
+
+def rss_kib() -> int:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * (os.sysconf("SC_PAGE_SIZE") // 1024)
+
+
+def signature(exc: BaseException) -> str:
+    tb = traceback.extract_tb(exc.__traceback__)
+    ours = [f for f in tb if str(REPO) in f.filename and "/fuzz/" not in f.filename] or tb[-1:]
+    f = ours[-1] if ours else None
+    where = f"{Path(f.filename).relative_to(REPO) if str(REPO) in f.filename else f.filename}:{f.lineno}" if f else "?"
+    head = re.sub(r"-?\b(0x)?[0-9a-f]*\d[0-9a-f]*\b", "N", str(exc).split("\n")[0].split(";")[0])[:100]
+    kind = type(exc).__name__
+    return f"{kind} at {where}" + (f": {head}" if kind == "Finding" else "")
+
+
+class Campaign:
+    def __init__(self, name: str, inputs: int, engine: str, seed: int, out: Path, max_len: int,
+                 rss_limit_mib: int) -> None:
+        self.name, self.inputs, self.engine, self.seed = name, inputs, engine, seed
+        self.dir = out / name
+        self.crashes = self.dir / "crashes"
+        self.corpus = self.dir / "corpus"
+        for d in (self.crashes, self.corpus):
+            d.mkdir(parents=True, exist_ok=True)
+        self.max_len = max_len
+        self.rss_limit = rss_limit_mib * 1024
+        if engine == "atheris":
+            import atheris   # the coverage-guided engine: only `make fuzz` needs it (pyproject extra "fuzz")
+
+            # instrument the project's modules only (imported here, first): libraries
+            # (numpy, yaml, cantools) would cost minutes to instrument and slow every input
+            with atheris.instrument_imports(include=list(PACKAGES) + ["core", "planner"]):
+                from . import targets
+        else:
+            from . import targets
+        self.target = targets.make(name)
+        self.done = 0
+        self.findings: dict[str, int] = {}
+        self.examples: dict[str, str] = {}
+        self.rss: list[tuple[int, int]] = []
+        self.rss_base: int | None = None
+        self.memory_finding = False
+        self.load0 = os.getloadavg()
+        self.t0 = time.monotonic()
+        self.self_check: dict | None = None
+        self._written = self.t0
+        self.max_seconds: float | None = None
+
+    # -- the reset self-check ---------------------------------------------------
+    def check_reset(self) -> bool:
+        n = self.target.self_check
+        if not n:
+            return True
+        rng = random.Random(f"self-check:{self.seed}")
+        bad = 0
+        for _ in range(n):
+            data = rng.randbytes(rng.randint(0, min(self.max_len, 600)))
+            out = []
+            for _ in range(2):
+                try:
+                    self.target(data)
+                    out.append(self.target.digest())
+                except Exception as exc:   # noqa: BLE001 -- compared like any outcome
+                    out.append(("exception", signature(exc)))
+            if out[0] != out[1]:
+                bad += 1
+        self.self_check = {"inputs": n, "differing": bad}
+        return bad == 0
+
+    # -- one input --------------------------------------------------------------------
+    def one(self, data: bytes) -> None:
+        try:
+            self.target(data)
+        except Exception as exc:   # noqa: BLE001 -- every escaped exception is a finding
+            self._record(exc, data)
+        self.done += 1
+        d = self.done
+        if d % RSS_EVERY == 0:
+            self._memory(d)
+        if d % STATS_EVERY == 0 or d == self.inputs:
+            self.write_stats()
+        elif d % 256 == 0 and time.monotonic() - self._written > 10.0:
+            self.write_stats()
+
+    def _record(self, exc: BaseException, data: bytes) -> None:
+        sig = signature(exc)
+        first = sig not in self.findings
+        self.findings[sig] = self.findings.get(sig, 0) + 1
+        if first and len(self.findings) <= MAX_SIGNATURES:
+            h = hashlib.sha1(data).hexdigest()
+            (self.crashes / h).write_bytes(data)
+            (self.crashes / f"{h}.txt").write_text(sig + "\n\n" + "".join(traceback.format_exception(exc)))
+            self.examples[sig] = h
+            print(f"fuzz {self.name}: finding after {self.done} inputs: {sig} (input {self.crashes / h})",
+                  file=sys.stderr, flush=True)
+
+    def _memory(self, d: int) -> None:
+        v = rss_kib()
+        self.rss.append((d, v))
+        if self.rss_base is None and d >= max(RSS_EVERY, self.inputs // 10):
+            self.rss_base = v
+        if self.rss_base is not None and v - self.rss_base > self.rss_limit and not self.memory_finding:
+            self.memory_finding = True
+            self.findings["memory"] = 1
+            print(f"fuzz {self.name}: RSS grew {v - self.rss_base} KiB after {d} inputs", file=sys.stderr)
+
+    def write_stats(self) -> dict:
+        dt = time.monotonic() - self.t0
+        base = self.rss_base
+        last = self.rss[-1][1] if self.rss else rss_kib()
+        st = {
+            "target": self.name, "engine": self.engine, "seed": self.seed, "inputs": self.done,
+            "inputs_planned": self.inputs, "seconds": round(dt, 1),
+            "inputs_per_s": round(self.done / dt, 1) if dt > 0 else None,
+            "load_avg_start": list(self.load0), "load_avg_now": list(os.getloadavg()),
+            "findings": dict(sorted(self.findings.items())), "finding_inputs": self.examples,
+            "escaped": sum(v for k, v in self.findings.items() if not k.startswith("Finding") and k != "memory"),
+            "violations": sum(v for k, v in self.findings.items() if k.startswith("Finding")),
+            "rss_kib": {"base": base, "last": last, "growth": (last - base) if base is not None else None,
+                        "limit_kib": self.rss_limit, "samples": len(self.rss)},
+            "self_check": self.self_check, "max_seconds": self.max_seconds,
+            "target_stats": self.target.stats(),
+            "nice": os.nice(0),
+        }
+        tmp = self.dir / "stats.json.tmp"
+        tmp.write_text(json.dumps(st, indent=1, default=str) + "\n")
+        tmp.replace(self.dir / "stats.json")
+        self._written = time.monotonic()
+        return st
+
+    # -- the engines -----------------------------------------------------------------------
+    def run_random(self) -> dict:
+        rng = random.Random(f"fuzz:{self.name}:{self.seed}")
+        end = None if self.max_seconds is None else self.t0 + self.max_seconds
+        for _ in range(self.inputs):
+            self.one(rng.randbytes(rng.randint(0, self.max_len)))
+            if end is not None and self.done % 256 == 0 and time.monotonic() > end:
+                break
+        st = self.write_stats()
+        close = getattr(self.target, "close", None)
+        if close:
+            close()
+        return st
+
+    def run_atheris(self) -> None:
+        import atheris
+
+        args = [sys.argv[0], f"-runs={self.inputs}", f"-seed={self.seed or 1}", f"-max_len={self.max_len}",
+                "-rss_limit_mb=4096", "-print_final_stats=1", "-reload=0", "-len_control=0", str(self.corpus)]
+        if self.max_seconds is not None:
+            args.insert(1, f"-max_total_time={int(self.max_seconds)}")
+        done = self.inputs
+
+        def one(data: bytes) -> None:
+            self.one(data)
+            if self.done >= done:
+                self.write_stats()
+
+        atheris.Setup(args, one)
+        self.t0 = self._written = time.monotonic()      # the rate counts fuzzing, not instrumenting
+        atheris.Fuzz()
+
+
+def run(name: str, inputs: int, engine: str = "atheris", seed: int = 1, out: Path | None = None,
+        max_len: int = 1024, rss_limit_mib: int = 64, max_seconds: float | None = None) -> int:
+    out = out or REPO / "runs" / "fuzz"
+    c = Campaign(name, inputs, engine, seed, out, max_len, rss_limit_mib)
+    c.max_seconds = max_seconds
+    print(f"fuzz {name}: {inputs} inputs, engine {engine}, seed {seed}, out {c.dir}", flush=True)
+    if not c.check_reset():
+        c.write_stats()
+        print(f"fuzz {name}: the per-input reset is not exact ({c.self_check})", file=sys.stderr)
+        return 1
+    if engine == "atheris":
+        c.run_atheris()         # does not return: libFuzzer exits after -runs
+        return 0
+    st = c.run_random()
+    print(summary_line(st))
+    return 1 if st["findings"] else 0
+
+
+def summary_line(st: dict) -> str:
+    return (f"fuzz {st['target']}: {st['inputs']} inputs in {st['seconds']} s = {st['inputs_per_s']} inputs/s, "
+            f"{st['violations']} violations, {st['escaped']} escaped exceptions, "
+            f"RSS growth {st['rss_kib']['growth']} KiB, findings {st['findings'] or 'none'}")
+
+
+def replay(name: str, paths) -> list[tuple[str, str]]:
+    """Run every file through target ``name``: [(file, signature)] of the failures."""
+    from .targets import make
+
+    t = make(name)
+    bad = []
+    for p in paths:
+        try:
+            t(Path(p).read_bytes())
+        except Exception as exc:   # noqa: BLE001 -- reported to the caller
+            bad.append((str(p), signature(exc)))
+    close = getattr(t, "close", None)
+    if close:
+        close()
+    return bad

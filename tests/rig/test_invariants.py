@@ -1,0 +1,54 @@
+"""rig/invariants.py: the checks the soak and the fuzzers apply to a firmware node."""
+
+from __future__ import annotations
+
+from bus.codec import Codec
+from bus.dbc import load_database
+from firmware.supervisor import ARMED, FAULT, INIT, RUNNING
+from firmware.synthetic import synthetic_image
+from rig.invariants import Invariants, reachable
+
+DB = load_database()
+CMD = Codec(DB).packer("ServoCommand")
+IMAGE = synthetic_image()
+
+
+def cmd(enable: int, target: int, quick_stop: int = 0) -> bytes:
+    return CMD.pack(0, 0, enable, quick_stop, 0, target)
+
+
+def test_an_enabled_command_outside_the_soft_limits_is_a_violation():
+    inv = Invariants(DB, IMAGE)
+    inv.on_command(cmd(1, IMAGE.slider_min_cu), RUNNING)
+    inv.on_command(cmd(1, IMAGE.slider_max_cu), FAULT)
+    inv.on_command(cmd(0, IMAGE.slider_max_cu + 10**6), RUNNING)      # not enabled: no check
+    assert inv.count == 0
+    inv.on_command(cmd(1, IMAGE.slider_max_cu + 1), FAULT)
+    inv.on_command(cmd(1, IMAGE.slider_min_cu - 1, quick_stop=1), ARMED)
+    assert inv.by_kind == {"enabled_outside_soft_limits": 2}
+    assert inv.enabled_commands == 4 and inv.commands == 5
+
+
+def test_enable_in_init_is_a_violation():
+    inv = Invariants(DB, IMAGE)
+    inv.on_command(cmd(0, 0), INIT)
+    inv.on_command(cmd(1, IMAGE.uc[0]), INIT)
+    assert inv.by_kind == {"enabled_in_init": 1}
+
+
+def test_only_the_diagrams_edges_pass():
+    inv = Invariants(DB, IMAGE)
+    for a, b in [(INIT, ARMED), (ARMED, RUNNING), (RUNNING, ARMED), (ARMED, FAULT), (RUNNING, FAULT),
+                 (FAULT, ARMED), (FAULT, INIT), (INIT, INIT)]:
+        inv.on_state(a, b)
+    assert inv.count == 0 and inv.transitions == 7
+    for a, b in [(INIT, RUNNING), (INIT, FAULT), (RUNNING, INIT), (ARMED, INIT), (FAULT, RUNNING)]:
+        inv.on_state(a, b)
+    assert inv.by_kind == {"transition": 5}
+    assert reachable(INIT, RUNNING, 2) and not reachable(INIT, RUNNING, 1)
+
+
+def test_armed_without_a_verified_image_is_a_violation():
+    inv = Invariants(DB, None)
+    inv.on_state(INIT, ARMED)
+    assert inv.by_kind == {"armed_without_image": 1}
