@@ -43,6 +43,19 @@ class CommandTarget(Record):
 
 
 @dataclass
+class ServoPositionInfo(Record):
+    """ServoPosition frames rejected (E2E, outside the soft limits, away from
+    the commanded target), those plausible but not confirmed (the servo
+    disabled and moved from the previous one: not used), the largest |ActualPosition -
+    commanded target| seen while the controller commanded, and the window
+    it is held to, cu."""
+    rejected: dict[str, int] = field(default_factory=dict)
+    unconfirmed: int = 0
+    max_deviation_cu: int = 0
+    window_cu: int = 0
+
+
+@dataclass
 class TelemetryInfo(Record):
     records: int = 0
     dropped: int = 0
@@ -72,8 +85,13 @@ class FirmwareSummary(Record):
     safe_commands: int = 0
     command_target_cu: CommandTarget = field(default_factory=CommandTarget)
     operator_commands_rejected: int = 0
+    #: refused Arm commands and FaultReset re-arms by reason (supervisor.ARM_BLOCKERS),
+    #: and what would refuse one at the end of the run ("ok": nothing)
+    arm_refused: dict[str, int] = field(default_factory=dict)
+    arm_blocker: str = "ok"
     operator_e2e_rejected: int = 0
     servo_status_e2e_rejected: int = 0
+    servo_position: ServoPositionInfo = field(default_factory=ServoPositionInfo)
     parameters: dict[str, Any] = field(default_factory=dict)
     sensor_e2e_counts: dict[str, int] = field(default_factory=dict)
     telemetry: TelemetryInfo = field(default_factory=TelemetryInfo)

@@ -51,7 +51,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 import uuid
 from dataclasses import dataclass, field
 from typing import Any, Callable
@@ -62,8 +61,9 @@ import numpy as np
 from bus.dbc import load_database
 from bus.inject import FaultyBus, InjectPlan, Rule
 from core.config import DEFAULT_MACHINE, DEFAULT_PROFILE, load_machine
+from core.units import crank_angle_rad, mm_from_counts
 from firmware import faults as F
-from firmware.config import load_params
+from firmware.config import DEFAULT_CONTROLLER, check_against_image, load_params
 from firmware.node import FirmwareNode
 from firmware.supervisor import STATE_NAMES
 from firmware.table_image import ImageError, TableImage
@@ -99,6 +99,12 @@ class BenchSpec:
     hook: Callable[["Bench"], None] | None = None    # called after every pass
     # the amplifier's ALM output in the safety chain (clutch_brake.stop_on_amplifier_alarm)
     amplifier_alarm_stops_crank: bool = True
+    # the files (None: config/press.yaml, the default profile, config/controller.yaml)
+    # and the plant's idle crank speed (None: the machine's); `press sweep` sets them
+    machine_path: str | None = None
+    profile_path: str | None = None
+    controller_path: str | None = None
+    rpm: float | None = None
 
 
 @dataclass
@@ -156,12 +162,12 @@ class Bench:
 
     def __init__(self, spec: BenchSpec):
         self.spec = spec
-        plan, image, machine, mech = setup()
+        plan, image, machine, mech = setup(spec.machine_path, spec.profile_path)
         self.plan, self.image, self.machine, self.mech = plan, image, machine, mech
         db = _db()
         n = machine.crank_encoder.pulses_per_rev
         start_pulse = (spec.start_k + machine.crank_encoder.index_offset_pulses) % n
-        self.plant = PressPlant.from_machine(machine, start_pulse=start_pulse, seed=spec.noise_seed,
+        self.plant = PressPlant.from_machine(machine, start_pulse=start_pulse, seed=spec.noise_seed, rpm=spec.rpm,
                                              # as `press run` passes it (--slider-mm, 6 decimals)
                                              slider_mm=float(f"{float(plan.s_pulse[start_pulse]):.6f}"))
         if not spec.amplifier_alarm_stops_crank:
@@ -175,7 +181,9 @@ class Bench:
         self.pl_bus = FaultyBus(can.Bus(interface="virtual", channel=ch),
                                 InjectPlan(rules=list(spec.plant_rules)), spec.seed, clock=clock, db=db,
                                 name="plant")
-        params = dataclasses.replace(load_params(), auto_start=True, **spec.controller)
+        params = dataclasses.replace(load_params(spec.controller_path or DEFAULT_CONTROLLER), auto_start=True,
+                                     **spec.controller)
+        check_against_image(params, image.n)       # as `press firmware` does
         self.realtime = spec.mode == REALTIME
         fw_image, self.image_error = image, None
         if spec.image_edit is not None:
@@ -291,7 +299,8 @@ def evaluate(b: Bench) -> Outcome:
     fs = fw.summary().to_dict()
     out.firmware = {k: fs[k] for k in ("state", "faults", "rejected_dlc", "ignored", "safe_commands",
                                         "command_target_cu", "sensor_e2e_counts", "servo_fault_codes", "ticks",
-                                        "rx", "tx")}
+                                        "rx", "tx", "servo_position", "arm_refused",
+                                        "arm_blocker")}
     ps = pn.summary().to_dict()
     out.plant = {k: ps[k] for k in ("pulses", "commands", "missed_deadlines", "amplifier", "ignored", "rx")}
     out.inject = {"firmware": b.fw_bus.stats(), "plant": b.pl_bus.stats()}
@@ -357,7 +366,7 @@ def invariant(b: Bench, trace: dict) -> dict:
     if safe and len(s):
         rpm = abs(b.plant.servo_speed_rpm)
         s_end = float(b.plant.slider_mm)
-        th = np.arange(0, m.crank_encoder.pulses_per_rev, 5) * (2 * math.pi / m.crank_encoder.pulses_per_rev)
+        th = crank_angle_rad(np.arange(0, m.crank_encoder.pulses_per_rev, 5), m.crank_encoder.pulses_per_rev)
         y_next = float(b.mech.forward(th, np.full(len(th), s_end)).min())
         stopped = b.plant.crank_stopped
         out.update(rest={"slider_mm": s_end, "servo_rpm": rpm, "at_rest": rpm < REST_RPM,
@@ -420,6 +429,6 @@ def _truth_passages(image, trace, machine, n_dwell) -> list[float]:
     for g in np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1):
         if not _whole(tk[g], image.dwell_start_k, image.dwell_end_k):
             continue
-        err = (ref[tk[g]] * le.mm_per_count + le.zero_position_mm - trace["punch_y_mm"][g]) / le.mm_per_count
+        err = (mm_from_counts(ref[tk[g]], le.zero_position_mm, le.mm_per_count) - trace["punch_y_mm"][g]) / le.mm_per_count
         out.append(float(np.abs(err).max()))
     return out
