@@ -38,7 +38,7 @@ def main(argv=None) -> int:
     s.add_argument("--out", type=Path, default=REPO / "runs" / "fuzz")
     a = p.parse_args(argv)
     if a.cmd == "list":
-        for name, f in TARGETS.items():
+        for name in TARGETS:
             print(name)
         return 0
     if a.cmd == "summary":

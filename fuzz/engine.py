@@ -15,9 +15,9 @@
    other) is caught, its input written to ``<out>/<target>/crashes/<sha1>``
    with the traceback beside it (``.txt``), and counted by signature
    (exception type and innermost frame in the project); the campaign goes on.
-   Every ``RSS_EVERY`` inputs the process's RSS is sampled; growth past
-   ``rss_limit_mib`` over the sample at 10 % of the run is a finding
-   (``memory``);
+   Every ``RSS_EVERY`` inputs and every 10 s the process's RSS is sampled;
+   growth past ``rss_limit_mib`` over the first sample after the warm-up
+   (4096 inputs or 30 s) is a finding (``memory``);
 4. writes ``<out>/<target>/stats.json`` (inputs, seconds, inputs/s, load
    average before and after, findings, RSS, the target's own counters) at
    the end, every ``STATS_EVERY`` inputs and every 10 s (libFuzzer ends the
@@ -74,15 +74,18 @@ class Campaign:
         self.max_len = max_len
         self.rss_limit = rss_limit_mib * 1024
         if engine == "atheris":
-            import atheris   # the coverage-guided engine: only `make fuzz` needs it (pyproject extra "fuzz")
+            # the coverage-guided engine: only `make fuzz` needs it (pyproject extra "fuzz")
+            import atheris
 
             # instrument the project's modules only (imported here, first): libraries
             # (numpy, yaml, cantools) would cost minutes to instrument and slow every input
             with atheris.instrument_imports(include=list(PACKAGES) + ["core", "planner"]):
-                from . import targets
+                # heavy: the code under test, imported under the instrumentation
+                from .targets import make
         else:
-            from . import targets
-        self.target = targets.make(name)
+            # heavy: the code under test (not imported by `list` or `summary`)
+            from .targets import make
+        self.target = make(name)
         self.done = 0
         self.findings: dict[str, int] = {}
         self.examples: dict[str, str] = {}
@@ -129,6 +132,7 @@ class Campaign:
         if d % STATS_EVERY == 0 or d == self.inputs:
             self.write_stats()
         elif d % 256 == 0 and time.monotonic() - self._written > 10.0:
+            self._memory(d)
             self.write_stats()
 
     def _record(self, exc: BaseException, data: bytes) -> None:
@@ -146,8 +150,8 @@ class Campaign:
     def _memory(self, d: int) -> None:
         v = rss_kib()
         self.rss.append((d, v))
-        if self.rss_base is None and d >= max(RSS_EVERY, self.inputs // 10):
-            self.rss_base = v
+        if self.rss_base is None and (d >= RSS_EVERY or time.monotonic() - self.t0 >= 30.0):
+            self.rss_base = v           # after the warm-up: 4096 inputs or 30 s, whichever first
         if self.rss_base is not None and v - self.rss_base > self.rss_limit and not self.memory_finding:
             self.memory_finding = True
             self.findings["memory"] = 1
@@ -192,6 +196,7 @@ class Campaign:
         return st
 
     def run_atheris(self) -> None:
+        # the coverage-guided engine (pyproject extra "fuzz")
         import atheris
 
         args = [sys.argv[0], f"-runs={self.inputs}", f"-seed={self.seed or 1}", f"-max_len={self.max_len}",
@@ -236,6 +241,7 @@ def summary_line(st: dict) -> str:
 
 def replay(name: str, paths) -> list[tuple[str, str]]:
     """Run every file through target ``name``: [(file, signature)] of the failures."""
+    # heavy: the code under test
     from .targets import make
 
     t = make(name)

@@ -17,6 +17,8 @@ records the input as a crash).  Checked on every input:
 * hub: the same byte stream split anywhere gives the same frames and the
   same verdict as whole, and every frame delivered parses back to what
   was sent; the per-client buffer stays bounded;
+* the YAML loaders (machine, profile, controller, injection plan,
+  scenario, sweep): only a one-line ``ConfigError`` naming the file;
 * press_ipc: every datagram is either a valid python-can Message (its own
   ``check=True`` validation) or counted (HELLO, invalid);
 * memory: the engine samples RSS (fuzz/engine.py).
@@ -29,9 +31,9 @@ from __future__ import annotations
 
 import collections
 import copy
+import logging
 import dataclasses
 import math
-import os
 import shutil
 import struct
 import tempfile
@@ -45,10 +47,12 @@ from bus import e2e
 from bus.dbc import e2e_data_id, load_database
 from bus.hub import Hub, _Client
 from bus.inject.plan import load_plan, plan_from_data
+from bus.ipc import PressIpcBus
 from bus.socketcand_protocol import parse_frame, split_messages
 from bus.wiring import Wiring
 from core.config import CONFIG_DIR, DEFAULT_MACHINE, DEFAULT_PROFILE, load_machine, load_profile
 from core.schema import ConfigError
+from firmware import faults as F
 from firmware.config import DEFAULT_CONTROLLER, build_params, load_controller, load_params
 from firmware.isr import make_controller
 from firmware.node import FirmwareNode
@@ -62,6 +66,7 @@ from plant.press import PressPlant
 from rig.bench import setup
 from rig.invariants import Invariants
 from rig.scenario import load_scenario
+from rig.sweep.spec import load_sweep
 
 from .names import TARGETS as NAMES
 from .snapshot import Snapshot
@@ -379,8 +384,11 @@ class FirmwareTarget(Target):
             elif op == 13 and w.realtime:       # time passes
                 w.t_us += r.pick((r.int(0, 1000), r.int(0, 100_000), r.int(0, 3_000_000)))
                 self._step(w, lambda: node.timers(node.now_us()))
-            elif op == 14:                      # arm and start
+            elif op == 14:                      # arm and start (the servo at the plan, reported twice)
                 self._handle(w, self.msgs.frame(self.ids["AmplifierHeartbeat"], bytes([5])))
+                for _ in range(2):
+                    self._handle(w, self.msgs.frame(self.ids["ServoPosition"], w.msgs.payload(
+                        "ServoPosition", r, seal=1, ActualPosition=self.image.uc[w.k % self.n], PositionError=0)))
                 self._operator(w, 5)
                 self._operator(w, 1)
             elif op == 15:                      # a run of ticks on the plan
@@ -415,7 +423,6 @@ class FirmwareTarget(Target):
         return self._digest
 
     def stats(self) -> dict:
-        from firmware import faults as F
         return {"frames": self.frames, "states_reached": dict(sorted(self.states_reached.items())),
                 "edges": dict(sorted(self.edges.items())),
                 "faults_latched": {F.NAMES[i] if i < len(F.NAMES) else str(i): v
@@ -587,7 +594,6 @@ class HubTarget(Target):
     name = "hub"
 
     def __init__(self) -> None:
-        import logging
         logging.getLogger("bus.hub").setLevel(logging.CRITICAL)
         self.inputs = 0
         self.dropped = 0
@@ -669,7 +675,6 @@ class IpcTarget(Target):
     name = "ipc"
 
     def __init__(self) -> None:
-        from bus.ipc import PressIpcBus
         self.dir = tempfile.mkdtemp(prefix="fuzz-ipc-")
         self.a = PressIpcBus(channel="fuzz", ipc_dir=self.dir)
         self.b = PressIpcBus(channel="fuzz", ipc_dir=self.dir)
@@ -965,18 +970,17 @@ def _DB():
     return _db_cache[0]
 
 
-class ScenarioTarget(YamlTarget):
-    """rig/scenario.py ``load_scenario`` (text only: it reads the file for its
-    line numbers): the shipped readiness scenario mutated as a tree (dumped
-    back to YAML) or as text, in a copy of config/ so its relative paths
-    (profile, machine, injection plans) resolve."""
+class FileTarget(YamlTarget):
+    """A loader that reads its file itself (line numbers, relative paths):
+    the shipped file mutated as a tree (dumped back to YAML) or as text,
+    written into a copy of config/ so its relative paths (profile, machine,
+    injection plans) resolve."""
 
-    def __init__(self) -> None:
-        src = CONFIG_DIR / "scenarios" / "sheet_forging_readiness.yaml"
-        super().__init__("scenario", src, None, load_scenario, text_only=True)
+    def __init__(self, name: str, src: Path, load_file) -> None:
+        super().__init__(name, src, None, load_file, text_only=True)
         root = self.tmp / "config"
         shutil.copytree(CONFIG_DIR, root)
-        self.file = root / "scenarios" / "fuzz.yaml"
+        self.file = root / src.parent.relative_to(CONFIG_DIR) / "fuzz.yaml"
 
 
 def yaml_targets() -> list[Target]:
@@ -986,7 +990,8 @@ def yaml_targets() -> list[Target]:
         YamlTarget("profile", DEFAULT_PROFILE, lambda p, d: load_profile(p, data=d), load_profile),
         YamlTarget("controller", DEFAULT_CONTROLLER, _controller_data, _controller_file),
         YamlTarget("inject_plan", plan, _plan_data, _plan_file),
-        ScenarioTarget(),
+        FileTarget("scenario", CONFIG_DIR / "scenarios" / "sheet_forging_readiness.yaml", load_scenario),
+        FileTarget("sweep", CONFIG_DIR / "sweeps" / "tolerance.yaml", load_sweep),
     ]
 
 
@@ -998,7 +1003,7 @@ TARGETS = {
     "ipc": IpcTarget,
     "image": ImageTarget,
     **{t: (lambda t=t: next(x for x in yaml_targets() if x.name == t))
-       for t in ("machine", "profile", "controller", "inject_plan", "scenario")},
+       for t in ("machine", "profile", "controller", "inject_plan", "scenario", "sweep")},
 }
 
 

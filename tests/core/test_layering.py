@@ -37,7 +37,8 @@ def imports(pkg: str):
 
 
 #: what may be imported inside a function (heavy, and off the common path)
-HEAVY = ("matplotlib", "planner.plan", "planner.criterion", "planner.report", "dask", "distributed", "pyarrow")
+HEAVY = ("matplotlib", "planner.plan", "planner.criterion", "planner.report", "dask", "distributed", "pyarrow",
+         "atheris", "fuzz.targets")
 
 
 def function_level(pkg: str) -> list[str]:

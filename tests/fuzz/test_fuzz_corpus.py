@@ -20,7 +20,7 @@ from fuzz.targets import TARGETS, Finding, make
 CORPUS = Path(__file__).resolve().parents[1] / "fuzz_corpus"
 FILES = sorted(p for p in CORPUS.glob("*/*") if p.is_file() and p.suffix not in (".txt", ".md"))
 #: inputs that reproduce a defect whose fix is not merged yet (they must fail until it is)
-PENDING = {"firmware/soft-limit-lockstep", "firmware/soft-limit-realtime"}
+PENDING: set[str] = set()
 
 
 @functools.lru_cache(maxsize=None)
@@ -46,7 +46,7 @@ def test_corpus_input_passes(path):
     target(path.parent.name)(path.read_bytes())
 
 
-@pytest.mark.parametrize("name", [n for n in TARGETS if n != "firmware"])
+@pytest.mark.parametrize("name", list(TARGETS))
 def test_seeded_inputs_find_nothing(name):
     t = target(name)
     rng = random.Random(f"fast-tier:{name}")
