@@ -836,18 +836,18 @@ def _mutate_tree(base, r: Reader):
         op = r.int(0, 5)
         if not path:
             if op == 0:
-                data = r.pick(_VALUES)
+                data = copy.deepcopy(r.pick(_VALUES))
             continue
         parent = data
         for p in path[:-1]:
             parent = parent[p]
         key = path[-1]
         if op <= 1:
-            parent[key] = r.pick(_VALUES)
+            parent[key] = copy.deepcopy(r.pick(_VALUES))
         elif op == 2:
             del parent[key]
         elif op == 3 and isinstance(parent, dict):
-            parent[r.pick(("extra", "x_unknown", 1, None, True))] = r.pick(_VALUES)
+            parent[r.pick(("extra", "x_unknown", 1, None, True))] = copy.deepcopy(r.pick(_VALUES))
         elif op == 4:
             v = parent[key]
             if isinstance(v, bool):
