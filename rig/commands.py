@@ -1,5 +1,5 @@
 """The rig's subcommands: `press run`, `press experiment`, `press timing`, `press rehearse`, `press replay`, `press faults`,
-`press sweep`."""
+`press sweep`, `press soak`."""
 
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ from .fault_table import register as register_faults
 from .rehearsal import register as register_rehearse
 from .replay import register as register_replay
 from .run import MODES, add_override_arguments, add_run_arguments, cmd_run, controller_mode
+from .soak import register as register_soak
 from .sweep.cli import register as register_sweep
 from .timing import register as register_timing
 
@@ -33,3 +34,4 @@ def register(sub) -> None:
     register_replay(sub)
     register_faults(sub)
     register_sweep(sub)
+    register_soak(sub)

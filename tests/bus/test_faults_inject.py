@@ -366,3 +366,9 @@ def test_faulty_bus_passes_the_inner_descriptor_through():
     finally:
         fb.shutdown()
         peer.shutdown()
+
+
+@pytest.mark.parametrize("action", [["drop"], {"a": 1}, 3, None])
+def test_an_action_that_is_not_a_name_is_a_config_error(action):
+    with pytest.raises(ConfigError, match="action"):
+        plan_from_data({"rules": [{"action": action}]}, "plan.yaml")
