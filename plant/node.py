@@ -62,6 +62,8 @@ trace behind.
 from __future__ import annotations
 
 import math
+from array import array
+import os
 import signal
 import sys
 import time
@@ -73,7 +75,9 @@ import numpy as np
 
 from bus import e2e
 from bus.node_runner import NodeBase, TimingLog, atomic_write_json, run_node
+from bus.waiting import ReaderBackpressure, readable_waiter
 from bus.wiring import Wiring
+from core.pacing import Pacer
 from core.units import sat, wrap32
 
 from .amplifier import ENABLED, FAULT_COMMAND_REJECTED, QUICK_STOP
@@ -88,6 +92,8 @@ DEFAULT_DEADLINE_S = 0.2        # lockstep: wall time to wait for the answer to 
 LOCKSTEP, REALTIME = "lockstep", "realtime"
 TIMING_LIMIT = 4_000_000        # pulses kept in timing.npz (40 bytes each)
 START_WAIT_S = 2.0              # real time: wait this long at most for a first frame before pulse 0
+MIN_BUDGET_S = 20e-6            # real time: the least time kept before a due time to compute the pulse
+BUDGET_WINDOW = 128             # real time: compute times the cut-off is taken from
 _RPM = 60.0 / (2.0 * math.pi)
 
 
@@ -97,12 +103,14 @@ class PlantNode(NodeBase):
     def __init__(self, bus: can.BusABC, plant: PressPlant, db, *, mode: str = LOCKSTEP,
                  cycles: float | None = None, deadline_s: float = DEFAULT_DEADLINE_S,
                  out_dir: str | Path | None = None, meta: dict | None = None,
-                 clock: Callable[[], float] = time.monotonic, wall_s: Callable[[], float] = time.time) -> None:
+                 clock: Callable[[], float] = time.monotonic, wall_s: Callable[[], float] = time.time,
+                 pacer: Pacer | None = None) -> None:
         if mode not in (LOCKSTEP, REALTIME):
             raise ValueError(f"mode {mode!r} (allowed: {LOCKSTEP}, {REALTIME})")
         super().__init__(bus, meta)
         self.plant, self.db, self.mode = plant, db, mode
         self.lockstep = mode == LOCKSTEP
+        self._backpressure = ReaderBackpressure(bus) if self.lockstep else None
         self.deadline_s = deadline_s
         self.max_pulses = None if cycles is None else int(round(cycles * plant.N))
         self.out_dir = Path(out_dir) if out_dir else None
@@ -127,8 +135,10 @@ class PlantNode(NodeBase):
                                        data=bytearray(8))
         self._ok = int(e2e.E2EStatus.OK_SOME_LOST)
         self.trace = TruthTrace()
-        # per published pulse (real time): k, due, sent, command handled (clock s), command stamp (wall s)
-        self.timing = TimingLog(TIMING_LIMIT, k="l", due_s="d", sent_s="d", cmd_s="d", cmd_stamp_s="d")
+        # per published pulse (real time): k, due, sent, command handled (clock s), command stamp (wall s),
+        # ready (clock s: when its physics was done and its frame packed)
+        self.timing = TimingLog(TIMING_LIMIT, k="l", due_s="d", sent_s="d", cmd_s="d", cmd_stamp_s="d",
+                                ready_s="d")
         self._tm_k = self.timing.column("k")
         self._tm_cmd = self.timing.column("cmd_s")
         self._tm_stamp = self.timing.column("cmd_stamp_s")
@@ -138,6 +148,22 @@ class PlantNode(NodeBase):
         self.done = False
         self.finish_requested = False   # SIGUSR1 (run): end the cycles now
         self._answered = False          # the published pulse got its command
+        self._published_k = -1          # CrankCount of the pulse last published
+        # real time: the next pulse computed ahead of its due time
+        self.pacer = pacer
+        self._ready = False             # its frame is packed, waiting for its due time
+        self._ready_data = bytearray(8)
+        self._ready_at = math.nan       # when it became ready (clock s)
+        self._budget_s = 50e-6          # time kept before a due time to compute the pulse (adapted)
+        self._prep_s = array("d")       # the last BUDGET_WINDOW compute times (ring)
+        self._prep_i = 0
+        self._send_s = 10e-6            # moving average of a SensorFrame's send call
+        self._send_lead_s = 0.0         # the send starts this much before the due time
+        self.after_cutoff = 0           # commands for a pulse that came after its physics was computed
+        self.epilogue = False           # real time, linger: publishing on after the cycles, nothing recorded
+        self.epilogue_pulses = 0
+        self._readable = None           # bus/waiting.py, set by the real-time loop
+        self._final: PlantSummary | None = None  # the summary at the end of the cycles (linger)
         self._row_cmd = CMD_NONE
         self._wait_since = 0.0
         self._t0_wall: float | None = None
@@ -174,18 +200,25 @@ class PlantNode(NodeBase):
         return sum(self.rejected.values()) + self.stale + self.rejected_range
 
     # -- sending ----------------------------------------------------------------
-    def _publish(self) -> None:
+    def _frame(self) -> bytearray:
         rd = self.plant.reading
         raw = self._sensor.pack(0, 0, rd.index_seen, rd.encoder_fault, rd.crank_count, rd.rev_counter,
                                 rd.linear_count)
+        return self._sensor_prot.protect(bytearray(raw))
+
+    def _publish(self, data: bytearray | None = None) -> None:
         m = self._sensor_msg
-        m.data = self._sensor_prot.protect(bytearray(raw))
+        m.data = self._frame() if data is None else data
         self.bus.send(m)
         self._answered = False
         self._row_cmd = CMD_NONE
         self._wait_since = self.clock()
-        if not self.lockstep:
-            self.timing.append(rd.crank_count, self._t0_wall + self.plant.t, self._wait_since, math.nan, math.nan)
+        self._published_k = k = self.plant.reading.crank_count
+        if self.epilogue:
+            self.epilogue_pulses += 1
+        elif not self.lockstep:
+            self.timing.append(k, self._t0_wall + self.plant.t, self._wait_since, math.nan, math.nan,
+                               self._ready_at if data is not None else self._wait_since)
         self._count(self.tx, "SensorFrame")
 
     def _send_status(self) -> None:
@@ -236,6 +269,8 @@ class PlantNode(NodeBase):
     def _finish_pulse(self) -> None:
         """Record the pulse just answered (or missed) and the flywheel statistics."""
         p = self.plant
+        if self.epilogue:
+            return
         self.trace.record(p, p.last_target_cu if p.last_target_cu is not None else 0, self._row_cmd)
         if self._row_cmd == CMD_NONE:
             self.missed += 1
@@ -273,6 +308,7 @@ class PlantNode(NodeBase):
         if self.plant.step_pulse(target, enable, quick_stop) is None:
             self._crank_stood()
             return
+        self._backpressure.hold()       # a slow reader (the rig's recorder) slows the run, loses nothing
         self._after_advance()
 
     # -- the crank stopped by the clutch-brake ----------------------------------
@@ -304,6 +340,8 @@ class PlantNode(NodeBase):
 
     def _stand_row(self) -> None:
         p = self.plant
+        if self.epilogue:
+            return
         self.trace.record(p, p.last_target_cu if p.last_target_cu is not None else 0, CMD_NONE)
         self._servo_peaks(p)
 
@@ -370,7 +408,7 @@ class PlantNode(NodeBase):
         self._last_taken = bytes(data)
         if self.done or not self.started:
             return
-        k = self.plant.reading.crank_count
+        k = self._published_k
         if self.lockstep:
             if echo != k or self._answered:
                 self.stale += 1
@@ -381,6 +419,8 @@ class PlantNode(NodeBase):
             self._lockstep_step(target, enable, quick_stop)
             return
         # real time: hand it to the amplifier at the simulated time it arrived
+        # (not before the pulse computed last: once the next pulse is ready,
+        # from its time on)
         now = self.clock() if now is None else now
         self.plant.command(target, enable, quick_stop, arrival_s=now - self._t0_wall)
         tk, tc = self._tm_k, self._tm_cmd
@@ -395,9 +435,12 @@ class PlantNode(NodeBase):
             self.late += 1
             if self._row_cmd == CMD_NONE:
                 self._row_cmd = CMD_LATE
-        elif self._row_cmd == CMD_NONE:
-            self._row_cmd = CMD_TAKEN
-        self._answered = True
+        else:
+            if self._ready and not self._answered:
+                self.after_cutoff += 1
+            if self._row_cmd == CMD_NONE:
+                self._row_cmd = CMD_TAKEN
+            self._answered = True
 
     # -- driving ------------------------------------------------------------------
     def poll(self, now: float | None = None) -> int:
@@ -439,24 +482,162 @@ class PlantNode(NodeBase):
         self.meta["start_waited_s"] = None
 
     def _next_pulse_due(self) -> float:
-        """Wall time at which the next pulse is due (real time): the current
+        """Wall time at which the next pulse is due (real time): the pulse
+        computed ahead (``_ready``) at its simulated time, else the current
         pulse's simulated time plus the period at the current crank speed."""
         p = self.plant
         if p.crank_stopped:
             return self._t0_wall + p.t + self._stand_dt
+        if self._ready:
+            return self._t0_wall + p.t
         return self._t0_wall + p.t + p.dtheta / p.crank.omega
 
-    def _pace(self, now: float) -> None:
+    # -- real time: compute ahead, publish on time ------------------------------
+    def _rt_prepare(self) -> None:
+        """The published pulse is answered (or its cut-off passed): record it,
+        compute the next pulse's physics and pack its frame, to be sent at its
+        due time (``_rt_send``).  The cut-off before the due time (``_budget_s``)
+        is 1.5 times the 0.9 quantile of the last ``BUDGET_WINDOW`` compute
+        times plus the send lead, at least ``MIN_BUDGET_S``, at most a third
+        of the period (a quantile, not a mean: one host stall inside a
+        computation must not move the cut-off for the next hundred pulses)."""
         p = self.plant
-        while not self.done and now >= self._next_pulse_due():
+        c0 = self.clock()
+        self._finish_pulse()
+        if p.advance() is None:
+            self._crank_stood()
+            return
+        if not self.epilogue and self.max_pulses is not None and p.pulses_stepped >= self.max_pulses:
+            self.done = True            # its frame is still made ready: the epilogue's first
+        self._ready_data = self._frame()
+        self._ready = True
+        rpm = p.crank.omega * _RPM
+        if not p.clutch.coupled:
+            pass
+        elif rpm < self.min_crank_rpm:
+            self.min_crank_rpm = rpm
+        elif rpm > self.max_crank_rpm:
+            self.max_crank_rpm = rpm
+        self._servo_peaks(p)
+        if p.forming_force_n > self.peak_force:
+            self.peak_force = p.forming_force_n
+        self._ready_at = c1 = self.clock()
+        w = self._prep_s
+        if len(w) < BUDGET_WINDOW:
+            w.append(c1 - c0)
+        else:
+            w[self._prep_i] = c1 - c0
+        self._prep_i = i = (self._prep_i + 1) % BUDGET_WINDOW
+        if i % 32 == 0:
+            q = sorted(w)[int(0.9 * (len(w) - 1))]
+            self._budget_s = min(max(1.5 * q + self._send_lead_s, MIN_BUDGET_S), p.dtheta / p.crank.omega / 3.0)
+
+    def _rt_send(self) -> None:
+        """The ready pulse at its due time: the frame first, the status frames
+        after it.  The send is called ``_send_lead_s`` before the due time,
+        the moving average of how long the send call takes (at most 30 µs),
+        so the frame leaves at its due time rather than a send after it."""
+        self._ready = False
+        c0 = self.clock()
+        self._publish(self._ready_data)
+        d = self._wait_since - c0
+        self._send_s = s = 0.95 * self._send_s + 0.05 * min(d, 200e-6)
+        self._send_lead_s = min(s, 30e-6)
+        self._timers()
+
+    def _pace(self, now: float) -> None:
+        """Non-blocking pacing (``poll``): compute ahead once answered or at
+        the cut-off, publish when due, catching up pulse by pulse when behind."""
+        p = self.plant
+        while not self.done:
             if p.crank_stopped:
+                if now < self._next_pulse_due():
+                    break
                 self._stand_step()
+            elif not self._ready:
+                if not (self._answered or now >= self._next_pulse_due() - self._budget_s):
+                    break
+                self._rt_prepare()
+            elif now >= self._next_pulse_due():
+                self._rt_send()
+            else:
+                break
+
+    def _drain(self) -> bool:
+        recv = self.bus.recv
+        while True:
+            msg = recv(0)
+            if msg is None:
+                return self._answered
+            self.handle(msg)
+
+    def _rx_wait(self, dt: float) -> bool:
+        if self._readable is not None:       # microseconds (recv's timeout may be whole ms)
+            if self._readable(min(dt, 0.05)):
+                self._drain()
+            return self._answered
+        msg = self.bus.recv(timeout=min(dt, 0.05))
+        if msg is not None:
+            self.handle(msg)
+            self._drain()
+        return self._answered
+
+    def _rx_idle(self, dt: float) -> bool:
+        self._rx_wait(dt)
+        return self.stop_requested
+
+    def _rx_poll(self) -> bool:
+        if self._drain():
+            return True
+        os.sched_yield()
+        return False
+
+    def _run_realtime(self, end: float | None, linger: bool) -> None:
+        """The real-time loop (see ``run``): wait for the answer to the
+        published pulse until its cut-off (polling the bus in the last
+        stretch), compute the next pulse, wait precisely for its due time,
+        send it.  After the cycles, with ``linger``, the summary and trace are
+        written (``cycles done``) and the press runs on, publishing, taking
+        commands, recording nothing (``epilogue``), until SIGINT/SIGTERM: the
+        rig stops the controller first, which so never sees the frames stop."""
+        if self.pacer is None:
+            self.pacer, self.meta["pacer_calibration"] = Pacer.calibrated(clock=self.clock)
+        pacer = self.pacer
+        self._readable = readable_waiter(self.bus)
+        p = self.plant
+        while not self.stop_requested:
+            if self.finish_requested and not self.done:
+                self.done = True
+                self.meta.setdefault("stopped_by", "finish (SIGUSR1)")
+            if end is not None and self.clock() >= end:
+                self.meta.setdefault("stopped_by", "duration")
+                break
+            if self.done and not self.epilogue:
+                self.meta.setdefault("stopped_by", "cycles")
+                if not linger:
+                    break
+                # a copy of the counters now; the trace and timing arrays are
+                # no longer appended to, and are written at close (nothing
+                # slow here: the next frame is due within a period)
+                self._final = PlantSummary.from_json(self.summary(realtime=False).to_json())
+                print("press plant: cycles done", file=sys.stderr, flush=True)
+                self.epilogue = True
                 continue
-            self._finish_pulse()
-            if p.advance() is None:
-                self._crank_stood()
-                continue
-            self._after_advance()
+            if p.crank_stopped:
+                if self.epilogue and p.t >= self._stand_end - 1e-12:
+                    self._rx_idle(0.05)             # the press stands; only the bus is left
+                    continue
+                pacer.wait_until(self._next_pulse_due(), coarse=self._rx_idle)
+                self._stand_step()
+            elif not self._ready:
+                if not self._answered:
+                    pacer.wait_until(self._next_pulse_due() - self._budget_s, coarse=self._rx_wait,
+                                     spin=self._rx_poll)
+                self._drain()
+                self._rt_prepare()
+            else:
+                pacer.wait_until(self._next_pulse_due() - self._send_lead_s, coarse=self._rx_idle)
+                self._rt_send()
 
     def request_stop(self, why: str) -> None:
         """End ``run()`` at its next turn (SIGINT/SIGTERM, or a caller)."""
@@ -491,8 +672,13 @@ class PlantNode(NodeBase):
     def _loop(self, duration_s: float | None, linger: bool) -> None:
         if not self.lockstep:
             self._await_bus()
+            if self.pacer is None:
+                self.pacer, self.meta["pacer_calibration"] = Pacer.calibrated(clock=self.clock)
         self.start()
         end = None if duration_s is None else self.wall_start + duration_s
+        if not self.lockstep:
+            self._run_realtime(end, linger)
+            return
         recv = self.bus.recv
         while not (self.done or self.stop_requested):
             if self.finish_requested:
@@ -503,10 +689,7 @@ class PlantNode(NodeBase):
             if end is not None and now >= end:
                 self.meta.setdefault("stopped_by", "duration")
                 break
-            if self.lockstep:
-                wait = self._wait_since + self.deadline_s - now
-            else:
-                wait = self._next_pulse_due() - now
+            wait = self._wait_since + self.deadline_s - now
             msg = recv(timeout=min(max(wait, 0.0), 0.05))
             if msg is not None:
                 self.handle(msg)
@@ -520,13 +703,15 @@ class PlantNode(NodeBase):
                     self.bus.recv(timeout=0.05)  # drain; the press is stopped
 
     # -- the end ----------------------------------------------------------------
-    def summary(self) -> PlantSummary:
+    def summary(self, realtime: bool = True) -> PlantSummary:
         p = self.plant
         P = p.params
         wall = (self.wall_end or self.clock()) - (self.wall_start or self.clock())
         drop = (self.idle_rpm - self.min_crank_rpm) / self.idle_rpm * 100.0
         rise = (self.max_crank_rpm - self.idle_rpm) / self.idle_rpm * 100.0
         a = p.amp
+        if self._backpressure is not None and self._backpressure.waits:
+            self.meta["reader_backpressure"] = self._backpressure.stats()
         return PlantSummary(
             mode=self.mode,
             seed=P.seed,
@@ -554,8 +739,26 @@ class PlantNode(NodeBase):
             rx=self.rx, tx=self.tx, ignored=self.ignored,
             controller_status_rejected=self.controller_status_rejected,
             trace_rows=len(self.trace),
+            realtime=None if self.lockstep or not realtime else self._rt_summary(),
             meta=self.meta,
         )
+
+    def _rt_summary(self) -> dict[str, Any]:
+        a = self.timing.arrays()
+        late = (a["sent_s"] - a["due_s"]) * 1e6
+        ahead = (a["due_s"] - a["ready_s"]) * 1e6
+        p = self.plant
+        period_us = p.dtheta / (p.params.idle_rpm * 2.0 * math.pi / 60.0) * 1e6
+
+        def st(x):
+            return None if len(x) == 0 else {"median": float(np.median(x)), "p99": float(np.percentile(x, 99)),
+                                             "max": float(x.max()), "n": int(len(x))}
+        wall = (self.wall_end or self.clock()) - (self.wall_start or self.clock())
+        return {"publish_late_us": st(late), "ready_ahead_us": st(ahead),
+                "published_late_half_period": int((late > 0.5 * period_us).sum()),
+                "commands_after_cutoff": self.after_cutoff, "budget_us": round(self._budget_s * 1e6, 1),
+                "send_call_us": round(self._send_s * 1e6, 1), "send_lead_us": round(self._send_lead_s * 1e6, 1),
+                "pacer": self.pacer.stats.as_dict(wall) if self.pacer else None}
 
     def close(self) -> PlantSummary | None:
         """NMT Stopped heartbeats, trace.npz and summary.json (idempotent)."""
@@ -568,6 +771,14 @@ class PlantNode(NodeBase):
                 self._send_heartbeats(NMT_STOPPED)
         except Exception as exc:  # the bus may be gone; the trace must still be written
             self.meta["final_heartbeat_error"] = f"{type(exc).__name__}: {exc}"
+        if self._final is not None:         # lingered: the cycles' summary, with how it ended
+            summary = self._final
+            summary.realtime = self._rt_summary()
+            summary.meta = self.meta
+            summary.epilogue = {"pulses": self.epilogue_pulses, "sensor_frames_total": self.tx.get("SensorFrame"),
+                                "wall_s": self.wall_end - self.wall_start - summary.wall_s}
+            self._write_outputs(summary)
+            return summary
         summary = self.summary()
         self._write_outputs(summary)
         return summary
@@ -578,7 +789,9 @@ class PlantNode(NodeBase):
             d = summary.to_dict()
             self.trace.write(self.out_dir / "trace.npz", meta={k: v for k, v in d.items() if k not in ("rx", "tx")})
             if len(self.timing):
-                self.timing.save(self.out_dir / "timing.npz", wall_minus_clock=np.array(self._wall_minus_clock))
+                t = self.timing.arrays()
+                self.timing.save(self.out_dir / "timing.npz", publish_late_s=t["sent_s"] - t["due_s"],
+                                 wall_minus_clock=np.array(self._wall_minus_clock))
             atomic_write_json(self.out_dir / "summary.json", d, trailing_newline=False)
 
     def __enter__(self) -> "PlantNode":

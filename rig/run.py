@@ -6,8 +6,9 @@ Steps, in the order ``execute`` runs them:
      with the run's mode, so the run can be repeated from its directory).
   2. Plan the profile if its table image is missing, unreadable or stale
      (the image header carries the SHA-256 of the profile and machine files).
-  3. Bus: start the loopback hub (``press hub --port 0``) unless a bus was
-     named with ``-i/-c``; the rig joins the bus itself to record it
+  3. Bus: a ``press_ipc`` channel of the run's own (no broker process), or
+     the loopback hub (``press hub --port 0``) with ``--hub``, unless a bus
+     was named with ``-i/-c``; the rig joins the bus itself to record it
      (candump ``bus.log``) and to follow progress.
   4. Start the firmware (lockstep timers, auto start) and wait for its
      heartbeat; then start the plant with the slider at the feed-forward's
@@ -19,7 +20,11 @@ Steps, in the order ``execute`` runs them:
      (``rig.analysis``) into ``summary.json``, print the summary table and
      write the plots.
 Whatever happens, the run directory ends with a ``summary.json`` saying how
-the run ended (``completed``, ``failed`` with the reason, ``interrupted``).
+the run ended (``completed``: the cycles ran and the controller latched no
+fault; ``faulted``: they ran, but it did, the faults are the reason;
+``failed`` with the reason; ``interrupted``).  In real time the plant keeps
+publishing after its cycles (its epilogue, recorded nowhere) until the rig has
+stopped the controller, so the end of a run latches nothing.
 """
 
 from __future__ import annotations
@@ -49,7 +54,8 @@ from planner.errors import RevisionError
 from .analysis import analyse, print_table, write_plots
 from .procs import press_argv
 from .scenario import CONTROLLER_MODES
-from .session import RunFailed, RunSession, ensure_image, run_rpm  # noqa: F401 (ensure_image, RunFailed: re-exported)
+from .session import (RunFailed, RunSession, boost_listener, ensure_image, realtime_args,  # noqa: F401 (re-exports)
+                      resolve_fifo, run_rpm)
 from .sweep.overrides import parse_sets, write_overridden
 
 DEFAULT_CONTROLLER = REPO_ROOT / "config" / "controller.yaml"
@@ -77,7 +83,13 @@ class RunSpec:
     cycles: float = 3.0
     rpm: float | None = None
     seed: int | None = None
-    bus_args: list[str] = field(default_factory=list)   # -i/-c/-b ... for the nodes; empty: start a hub
+    bus_args: list[str] = field(default_factory=list)   # -i/-c/-b ... for the nodes; empty: press_ipc
+    hub: bool = False                    # no bus_args: start a loopback hub instead of a press_ipc channel
+    # real time: the nodes' set-up (rig/session.py realtime_args) with SCHED_FIFO
+    # at fifo (None: 80 where permitted; 0: normal scheduling); off for callers
+    # that pass their own set-up in firmware_args / plant_args (press timing)
+    fifo: int | None = None
+    rt_setup: bool = True
     plots: bool = True
     progress: bool = True
     image_dir: Path = REPO_ROOT / "out" / "plan"
@@ -203,18 +215,27 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
     try:
         with ses.signals():
             # 3. bus
-            bus_args = ses.open_bus(spec.bus_args, spec.hub_args, spec.hub_client)
+            bus_args = ses.open_bus(spec.bus_args, spec.hub_args, spec.hub_client, hub=spec.hub)
+            rt = {"firmware": [], "plant": []}
+            if spec.mode == "realtime" and spec.rt_setup:
+                fifo = resolve_fifo(spec.fifo)
+                rt = {who: realtime_args(who, fifo) for who in rt}
+                log(f"real time: SCHED_FIFO {fifo or 'off'}; firmware {' '.join(rt['firmware'])}; "
+                    f"plant {' '.join(rt['plant'])}")
             if spec.record:
                 watcher = _Watcher(ses.client(), run_dir / "bus.log", ses.wiring.frame_id("SensorFrame"),
                                    ses.heartbeat_ids, mirror=open_mirror(spec.mirror))
                 ses.listener = watcher
+                if rt["firmware"]:
+                    boost_listener(watcher._notifier, fifo)   # real time: the recorder keeps reading
 
             # 4. firmware (up when its heartbeat is on the bus), then plant
             fw_argv = press_argv(
                 "firmware", "--config", str(controller_file), "--image", str(image),
                 "--machine", str(spec.machine), "--rpm", f"{rpm:g}",
                 "--out", str(run_dir / "firmware"), "--auto-start", "--impl", spec.impl,
-                *(["--lockstep"] if spec.mode == "lockstep" else []), *bus_args, *spec.firmware_args,
+                *(["--lockstep"] if spec.mode == "lockstep" else []), *bus_args, *rt["firmware"],
+                *spec.firmware_args,
                 *inject_argv.get("firmware", []),
             )
             ses.start_node("firmware", fw_argv, ["controller"], spec.startup_timeout_s)
@@ -222,7 +243,7 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
                 "plant", "--machine", str(spec.machine), "--mode", spec.mode, "--cycles", f"{spec.cycles:g}",
                 "--seed", str(seed), "--slider-mm", f"{start_slider:.6f}", "--out", str(run_dir / "plant"),
                 "--deadline-ms", f"{spec.deadline_ms:g}", "--linger",
-                "--rpm", f"{rpm:g}", *bus_args, *spec.plant_args,
+                "--rpm", f"{rpm:g}", *bus_args, *rt["plant"], *spec.plant_args,
                 *inject_argv.get("plant", []),
             )
             plant = ses.start_node("plant", plant_argv)
@@ -274,7 +295,7 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
             "cycles_requested": spec.cycles,
             "rpm": rpm,
             "rpm_source": "--rpm" if spec.rpm else "profile",
-            "bus": "hub" if not spec.bus_args else " ".join(spec.bus_args),
+            "bus": ses.bus_label(),
             "exit_codes": exit_codes,
             "wall_time_s": time.time() - t_start,
             "image": str(spec.image_dir / image.name),
@@ -287,6 +308,8 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
             summary.update(analyse(run_dir, the_plan))
         except Exception as exc:  # analysis must never cost the run its summary
             summary["analysis_error"] = f"{type(exc).__name__}: {exc}"
+        if summary["status"] == "completed":
+            summary.update(_fault_status(summary))
         atomic_write_json(run_dir / "summary.json", summary, trailing_newline=False)
     if spec.plots and "analysis_error" not in summary:
         try:
@@ -298,6 +321,19 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
     if interrupted:
         raise KeyboardInterrupt
     return run_dir, summary
+
+
+def _fault_status(summary: dict) -> dict:
+    """``completed`` means the cycles ran and no fault was latched: a
+    controller that ended in FAULT (or with a latched fault) makes the run
+    ``faulted``, with the faults as the reason."""
+    fw = summary.get("firmware") or {}
+    faults = fw.get("faults")
+    active = (faults.get("active") if isinstance(faults, dict) else faults) or []
+    if fw.get("state") == "FAULT" or active:
+        return {"status": "faulted",
+                "reason": f"the controller ended in {fw.get('state')} with faults {', '.join(active) or 'none'}"}
+    return {}
 
 
 def _inject_summary(run_dir: Path, spec: RunSpec) -> dict:
@@ -335,10 +371,12 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("-i", "--interface", default=None,
-                   help="python-can interface for the nodes (default: start a loopback hub)")
+                   help="python-can interface for the nodes (default: a press_ipc channel of the run's own)")
     p.add_argument("-c", "--channel", default=None, help="python-can channel")
     p.add_argument("-b", "--bitrate", type=int, default=None, help="bit rate")
     p.add_argument("--bus-kwargs", nargs="+", default=None, metavar="KEY=VALUE", help="extra bus arguments")
+    add_hub_argument(p)
+    add_fifo_argument(p)
     add_mirror_arguments(p)
 
 
@@ -356,9 +394,20 @@ def add_override_arguments(p: argparse.ArgumentParser) -> None:
                    help="the injectors' seed (default: the plans')")
 
 
+def add_fifo_argument(p) -> None:
+    p.add_argument("--fifo", type=int, default=None, metavar="PRIO",
+                   help="real time: the nodes SCHED_FIFO at PRIO, 0: normal scheduling (default: 80 where "
+                        "permitted, as root or with RLIMIT_RTPRIO)")
+
+
+def add_hub_argument(p) -> None:
+    p.add_argument("--hub", action="store_true",
+                   help="without -i/-c: start the loopback socketcand hub (press hub) instead of a press_ipc channel")
+
+
 def node_bus_args(args) -> list[str]:
     """The nodes' bus options from the rig's -i/-c/-b/--bus-kwargs (empty:
-    the rig starts a hub)."""
+    the session's press_ipc channel, or the hub with ``--hub``)."""
     bus_args: list[str] = []
     if args.interface:
         bus_args += ["-i", args.interface]
@@ -370,11 +419,15 @@ def node_bus_args(args) -> list[str]:
         bus_args += ["--bus-kwargs", *args.bus_kwargs]
     if bus_args and not args.interface:
         raise ConfigError("-c/-b", "", "a channel or bitrate needs -i/--interface too")
+    if bus_args and getattr(args, "hub", False):
+        raise ConfigError("--hub", "", "--hub starts a loopback hub for the nodes: not with -i/-c")
     return bus_args
 
 
 def spec_from_args(args) -> RunSpec:
     bus_args = node_bus_args(args)
+    if args.fifo is not None:
+        resolve_fifo(args.fifo)            # validated before anything starts
     if args.rpm is not None and not 1.0 <= args.rpm <= 120.0:
         raise ConfigError("--rpm", "", f"{args.rpm:g} is out of range (allowed 1 .. 120 r/min)")
     if not args.cycles > 0 or args.cycles > 1000:
@@ -393,8 +446,9 @@ def spec_from_args(args) -> RunSpec:
         name=args.name, runs_dir=Path(args.runs_dir), profile=Path(args.profile), machine=Path(args.machine),
         controller=Path(args.controller_config), mode=args.mode,
         controller_mode=getattr(args, "controller", None), cycles=args.cycles, rpm=args.rpm, seed=args.seed,
-        bus_args=bus_args, plots=not args.no_plots, progress=not args.no_progress and sys.stderr.isatty(),
-        mirror=bus_args_from(args), impl=getattr(args, "impl", "python"), overrides=overrides, inject_seed=getattr(args, "inject_seed", None),
+        bus_args=bus_args, hub=args.hub, fifo=args.fifo, plots=not args.no_plots,
+        progress=not args.no_progress and sys.stderr.isatty(), mirror=bus_args_from(args),
+        impl=getattr(args, "impl", "python"), overrides=overrides, inject_seed=getattr(args, "inject_seed", None),
         **inject,
     )
 

@@ -30,7 +30,9 @@ from ..analysis import analyse, load_trace, write_plots
 from ..operator import OperatorStation
 from ..run import DEFAULT_CONTROLLER
 from ..scenario import RehearsalScenario, ScenarioError, load_scenario
-from ..session import RunFailed, RunSession, bus_namespace, run_rpm
+from ..hostlat import Probe
+from ..session import (RunFailed, RunSession, affinity_plan, available_cpus, boost_listener, bus_namespace,
+                       resolve_fifo, run_rpm)
 from .evidence import Evidence
 from .expectations import evaluate, not_evaluated, slug
 from .steps import Options, Rehearsal
@@ -55,7 +57,7 @@ def prepare(sc: RehearsalScenario, opts: Options, log) -> Rehearsal:
             raise ScenarioError(sc.path, st.line, st.label, f"injects into the {opts.external}, which is external "
                                 f"(--external {opts.external}): only an emulated node's bus can be wrapped")
     if opts.external and not opts.bus_args:
-        log("note: no -i/-c given: the external side must join the loopback hub started here")
+        log("note: no -i/-c given: the external side must join the bus started here (printed below)")
     name = opts.name or f"{slug(sc.name)}-{time.strftime('%Y%m%d-%H%M%S')}"
     ses = RunSession.create(opts.runs_dir, name, log)
     profile = sc.profile or DEFAULT_PROFILE
@@ -73,20 +75,41 @@ def prepare(sc: RehearsalScenario, opts: Options, log) -> Rehearsal:
     return rh
 
 
+def _start_probe(rh: Rehearsal, log):
+    """Real time: cyclictest beside the rehearsal (rig/hostlat.py) on the
+    nodes' CPUs at their priority, so deadline misses inside a host stall are
+    told apart; None in lockstep or where cyclictest is not installed (make
+    rt-packages)."""
+    if rh.mode != "realtime":
+        return None
+    exe = shutil.which("cyclictest")
+    if exe is None:
+        log("note: cyclictest not installed (make rt-packages): deadline misses are not attributed to host stalls")
+        return None
+    cpus = sorted({int(c) for who in ("firmware", "plant") for c in
+                   (affinity_plan("auto", available_cpus()).get(who) or "").split(",") if c}) or [0]
+    probe = Probe(rh.run_dir / "hostlat", cpus, fifo=resolve_fifo(rh.opts.fifo) or None, exe=exe)
+    probe.start()
+    return probe
+
+
 def drive(rh: Rehearsal, log) -> tuple[dict, dict, object, bool]:
     """(status, exit codes, mirror, interrupted)."""
     ses, opts = rh.ses, rh.opts
     status = {"status": "running", "reason": None}
     interrupted = False
-    mirror = None
+    mirror = probe = None
     try:
         with ses.signals():
             try:
-                ses.open_bus(opts.bus_args)
+                ses.open_bus(opts.bus_args, hub=opts.hub)
                 if ses.hub_port is not None:
                     who = f"the external {opts.external}" if opts.external else "a monitor (cantools monitor, can.viewer)"
                     log(f"bus: loopback hub on 127.0.0.1:{ses.hub_port}; connect {who} with "
                         f"-i socketcand -c can0 --bus-kwargs host=127.0.0.1 port={ses.hub_port}")
+                elif not opts.bus_args:
+                    who = f"the external {opts.external}" if opts.external else "a monitor (cantools monitor, can.viewer)"
+                    log(f"bus: connect {who} with {' '.join(ses.bus_args)}")
                 mirror = open_mirror(opts.mirror)
                 rx = ses.client()
                 # socketcand (hub or daemon): send on a second connection so the
@@ -94,6 +117,9 @@ def drive(rh: Rehearsal, log) -> tuple[dict, dict, object, bool]:
                 tx = ses.client() if bus_namespace(ses.bus_args).interface in SOCKETCAND else None
                 rh.station = OperatorStation(rx, ses.db, rh.run_dir / "bus.log", mirror=mirror, tx_bus=tx)
                 ses.listener = rh.station
+                if rh.mode == "realtime":
+                    boost_listener(rh.station._notifier, resolve_fifo(opts.fifo))
+                probe = _start_probe(rh, log)
                 rh.run_steps()
                 rh.end_pos = rh.station.position()
                 failed = [r for r in rh.results if r.status == junit.FAILED]
@@ -113,6 +139,8 @@ def drive(rh: Rehearsal, log) -> tuple[dict, dict, object, bool]:
         if rh.end_pos is None and rh.station is not None:
             rh.end_pos = rh.station.position()
         exit_codes = rh.teardown()
+        if probe is not None:
+            rh.hostlat = probe.stop()
         if rh.station is not None:
             time.sleep(0.2)     # let the last frames reach the recorder
             rh.station.close()
@@ -123,7 +151,7 @@ def drive(rh: Rehearsal, log) -> tuple[dict, dict, object, bool]:
 def report(rh: Rehearsal, status: dict, exit_codes: dict, mirror, interrupted: bool, t_start: float, log) -> dict:
     sc, opts, run_dir = rh.sc, rh.opts, rh.run_dir
     summary: dict = {**status, "run_dir": str(run_dir), "scenario": str(sc.path), "name": sc.name, "seed": rh.seed,
-                     "mode": rh.mode, "external": opts.external, "bus": " ".join(opts.bus_args) or "hub",
+                     "mode": rh.mode, "external": opts.external, "bus": rh.ses.bus_label(),
                      "exit_codes": exit_codes, "wall_time_s": time.time() - t_start,
                      "image": str(opts.image_dir / rh.image_path.name)}
     try:

@@ -35,12 +35,16 @@ from .. import junit
 from ..operator import OperatorStation
 from ..procs import press_argv
 from ..scenario import RehearsalScenario, Step
-from ..session import RunFailed, RunSession
+from ..session import RunFailed, RunSession, realtime_args, resolve_fifo
 
 ALIGN_COUNTS = 500          # a run step starting within this many counts after the index counts that cycle
 AT_COUNT_TIMEOUT_S = 120.0  # a step's at_count: at most one revolution away, in lockstep on a busy machine too
 FINISH_WAIT_S = 10.0        # teardown: time the plant has to finish its cycles after SIGUSR1
 STOP_GRACE_S = 10.0
+
+
+#: how long the arm step waits for ARMED before pressing ARM again
+ARM_RETRY_S = 0.5
 
 
 @dataclass
@@ -49,6 +53,8 @@ class Options:
     name: str | None = None
     external: str | None = None           # None, "firmware" or "plant"
     bus_args: list[str] = field(default_factory=list)
+    hub: bool = False                     # no bus_args: the loopback hub instead of a press_ipc channel
+    fifo: int | None = None               # real time: the nodes' SCHED_FIFO (None: 80 where permitted; 0: off)
     mode: str | None = None               # overrides the scenario's
     external_timeout_s: float = 10.0
     mirror: dict | None = None            # bus.mirror open_bus kwargs
@@ -97,6 +103,7 @@ class Rehearsal:
         self.image_path: Path | None = None
         self.controller_file: Path | None = None
         self.seed = 0
+        self.hostlat = None          # real time: rig.hostlat Timeline of the cyclictest beside the run
         self.end_pos: int | None = None
         self.injections: list[dict] = []
 
@@ -161,8 +168,10 @@ class Rehearsal:
             self._external_heartbeat(self._hb_names("amplifier", "plant"), "plant", bus_desc)
         if "firmware" not in self.emulates:
             self._external_heartbeat(self._hb_names("controller"), "firmware", bus_desc)
-        self._wait(lambda s: s.sensor_frames > 0 and s.status_frames > 0, o["timeout_s"],
-                   "the first SensorFrame and ControllerStatus")
+        # the controller arms only on a ServoPosition confirmed by the next one
+        # (docs/command-invariant.md): an Arm before the second is refused
+        self._wait(lambda s: s.sensor_frames > 0 and s.status_frames > 0 and s.servo_positions >= 2, o["timeout_s"],
+                   "the first SensorFrame and ControllerStatus and two ServoPositions")
         return (f"controller {self.station.state_name()}, crank count {self.station.k}; "
                 f"emulated: {', '.join(sorted(self.emulates)) or 'none'}")
 
@@ -170,7 +179,7 @@ class Rehearsal:
         return press_argv("firmware", "--config", str(self.controller_file), "--image", str(self.image_path),
                           "--out", str(self.run_dir / "firmware"), "--rpm", f"{self.rpm:g}", "--impl", self.opts.impl,
                           *(["--lockstep"] if self.mode == "lockstep" else []), *self.bus_args,
-                          *self._inject_args("firmware"))
+                          *self._rt_args("firmware"), *self._inject_args("firmware"))
 
     def _plant_argv(self) -> list[str]:
         sc = self.sc
@@ -181,7 +190,13 @@ class Rehearsal:
                           "--seed", str(self.seed), "--slider-mm", f"{slider:.6f}", "--out",
                           str(self.run_dir / "plant"), "--deadline-ms", f"{self.opts.deadline_ms:g}", "--linger",
                           "--rpm", f"{self.rpm:g}", *self.bus_args,
-                          *self._inject_args("plant"))
+                          *self._rt_args("plant"), *self._inject_args("plant"))
+
+    def _rt_args(self, who: str) -> list[str]:
+        """Real time: the node's set-up (rig/session.py realtime_args)."""
+        if self.mode != "realtime":
+            return []
+        return realtime_args(who, resolve_fifo(self.opts.fifo))
 
     def _external_heartbeat(self, ids: dict[int, str], role: str, bus_desc: str) -> None:
         t = self.opts.external_timeout_s
@@ -194,9 +209,29 @@ class Rehearsal:
                 f"sending its heartbeat as config/press.dbc says?")
 
     def step_arm(self, st: Step, o: dict) -> str:
-        self.station.command("arm")
-        self._expect_state("ARMED", o["timeout_s"])
-        return "ARMED"
+        """Press ARM, and again every ARM_RETRY_S while the controller stays in
+        INIT, as an operator does: the firmware refuses to arm until it holds a
+        confirmed servo position (two ServoPosition frames that agree), which
+        right after bring-up it may not have yet."""
+        end = time.monotonic() + o["timeout_s"]
+        init, armed, fault = self._state("INIT"), self._state("ARMED"), self._state("FAULT")
+        presses = 0
+        while True:
+            self.station.command("arm")
+            presses += 1
+            left = end - time.monotonic()
+            if self._wait_quiet(lambda s: s.state in (armed, fault), min(ARM_RETRY_S, max(left, 0.0))):
+                break
+            if self.station.state != init or time.monotonic() >= end:
+                break
+        self._expect_state("ARMED", max(end - time.monotonic(), 0.0))
+        return "ARMED" if presses == 1 else f"ARMED (ARM pressed {presses} times)"
+
+    def _wait_quiet(self, pred, timeout_s: float) -> bool:
+        try:
+            return self.station.wait_for(pred, timeout_s, self._alive)
+        except RuntimeError as exc:
+            raise StepFailed(str(exc)) from None
 
     def step_start(self, st: Step, o: dict) -> str:
         self.station.command("start")
