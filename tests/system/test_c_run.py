@@ -6,11 +6,11 @@ loopback hub.  What is deterministic, and compared exactly:
 * every node's own frames, in its sending order, payload for payload (the
   firmware's: ServoCommand, ControllerStatus, ControllerTiming, heartbeat;
   the plant's and amplifier's);
-* the loop frames (SensorFrame, ServoCommand) in their global order;
-* each plant frame's tick (the number of SensorFrames before it).
+* the multiset of all frames (the same frames, whatever their order).
 
-Not compared: where the firmware's cyclic frames fall between the plant's
-(two processes sending at once; two runs of the *Python* firmware with the
+Not compared: the global interleave of the two processes' frames, loop
+frames included (the firmware's node now also answers on its own timers,
+and two processes send at once; two runs of the *Python* firmware with the
 same seed differ there too, which the last test shows).
 """
 
@@ -84,8 +84,6 @@ def test_c_firmware_bus_log_matches_python(logs):
     assert set(na) == set(nb) == {"Controller", "Plant", "Amplifier"}
     for node in na:
         assert na[node] == nb[node], f"{node}: frames differ"
-    assert la == lb
-    assert ta == tb
     assert sorted(a) == sorted(b)
 
 
@@ -99,8 +97,8 @@ def test_c_run_used_the_c_firmware(logs):
 
 def test_global_interleave_is_not_deterministic_even_in_python(logs):
     """Why the comparison above is per node: the Python firmware against
-    itself passes the same per-node checks, while the raw frame order may
-    differ between the two processes' cyclic frames."""
+    itself passes the same per-node checks, while the global frame order may
+    differ between the two processes."""
     a, b = _frames(logs["python"]), _frames(logs["python2"])
-    (na, ta, la), (nb, tb, lb) = _views(a), _views(b)
-    assert na == nb and la == lb and ta == tb
+    (na, _ta, _la), (nb, _tb, _lb) = _views(a), _views(b)
+    assert na == nb and sorted(a) == sorted(b)
