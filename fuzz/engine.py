@@ -200,7 +200,8 @@ class Campaign:
         import atheris
 
         args = [sys.argv[0], f"-runs={self.inputs}", f"-seed={self.seed or 1}", f"-max_len={self.max_len}",
-                "-rss_limit_mb=4096", "-print_final_stats=1", "-reload=0", "-len_control=0", str(self.corpus)]
+                "-rss_limit_mb=4096", "-print_final_stats=1", "-reload=0", "-len_control=0",
+                f"-artifact_prefix={self.crashes}/", str(self.corpus)]
         if self.max_seconds is not None:
             args.insert(1, f"-max_total_time={int(self.max_seconds)}")
         done = self.inputs
