@@ -18,14 +18,14 @@ from rig.sweep.store import read_parquet
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(1500)]
 REPO = Path(__file__).resolve().parents[2]
 
-# 4 cases of 1 cycle: rpm 24 cannot be planned (the criterion box fails:
-# a RevisionError inside the case), the other three run
+# 4 cases of 1 cycle: rpm 35 cannot be planned (the slider would pass its
+# 62 mm soft limit: PlanInfeasible inside the case), the other two run
 SWEEP = """
 name: t
 seed: 5
 cycles: 1
 parameters:
-  rpm: {values: [20, 24]}
+  rpm: {values: [20, 35]}
   controller.pid.segments[0].kp: {values: [1.5, 2.5]}
   machine.ballscrew.backlash_mm: {uniform: {low: 0.005, high: 0.015}}
 """
@@ -65,13 +65,13 @@ def test_serial_and_two_workers_give_identical_rows(tmp_path, serial):
     by_rpm = {}
     for r in serial:
         by_rpm.setdefault(r["rpm"], []).append(r)
-    assert all(r["status"] == "failed" and "RevisionError" in r["error"] and r["within"] is False
-               for r in by_rpm[24.0])
+    assert all(r["status"] == "failed" and "PlanInfeasible" in r["error"] and "slider_max_mm" in r["error"]
+               and r["within"] is False for r in by_rpm[35.0])
     assert all(r["status"] == "ok" and r["dwell_max_counts"] is not None for r in by_rpm[20.0])
     assert info["failed"] == 2 and info["rows"] == 4
     # the report lists the failures first, each with its rerun command
     report = (tmp_path / "dask" / "report.txt").read_text()
-    assert "FAILED: RevisionError" in report and "press run --name t-c000" in report
+    assert "FAILED: PlanInfeasible" in report and "press run --name t-c000" in report
     assert (tmp_path / "dask" / "report.png").stat().st_size > 10_000
     assert (tmp_path / "dask" / "results.csv").read_text().count("\n") == 5
 
@@ -158,7 +158,7 @@ def test_rerun_command_reproduces_the_case_as_press_run(tmp_path):
     import shlex
     argv = shlex.split(rerun_command(sw, sw.cases[0]))
     assert argv[:2] == ["press", "run"]
-    r = subprocess.run([sys.executable, "-m", "rig.cli", *argv[2:], "--runs-dir", str(tmp_path / "runs"),
+    r = subprocess.run([sys.executable, "-m", "rig.cli", *argv[1:], "--runs-dir", str(tmp_path / "runs"),
                         "--no-progress"], capture_output=True, text=True, cwd=REPO, timeout=600)
     assert r.returncode == 0, r.stderr
     s = json.loads((tmp_path / "runs" / f"one-{row['case']}" / "summary.json").read_text())
