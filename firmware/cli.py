@@ -15,7 +15,7 @@ from core import rtsetup
 from core.config import REPO_ROOT, load_machine
 from core.schema import ConfigError
 
-from . import golden
+from . import c_isr, golden
 from .config import DEFAULT_CONTROLLER, build_params, check_against_image, load_controller
 from .node import FirmwareNode
 from .table_image import ImageError, TableImage
@@ -42,6 +42,9 @@ def register(sub) -> None:
                    help="timers from the crank tick count, not the clock (bit-for-bit reproducible)")
     p.add_argument("--measure", action="store_true", help="measure ISR time and latency in lockstep mode too")
     p.add_argument("--auto-start", action="store_true", help="arm and start without an operator station")
+    p.add_argument("--impl", choices=("python", "c"), default="python",
+                   help="ISR implementation: the Python firmware or its C port (firmware/c, built on first use); "
+                        "default %(default)s")
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     p.add_argument("--max-ticks", type=int, default=None, help="stop after this many sensor frames")
     add_bus_arguments(p)
@@ -96,6 +99,13 @@ def cmd_firmware(args) -> int:
         print(f"press firmware: table image rejected, staying in INIT: {err}", file=sys.stderr)
     else:
         check_against_image(params, image.n)
+    if args.impl == "c":      # build (make is incremental) and load the C controller before the bus opens
+        try:
+            c_isr.lib()
+        except c_isr.BuildError as exc:
+            print(f"press firmware: --impl c: {str(exc).splitlines()[0]} (see make -C firmware/c host)",
+                  file=sys.stderr)
+            return 2 if isinstance(exc, c_isr.ImplError) else 1
     db = load_database(args.dbc or DEFAULT_DBC)
     plan = plan_from_args(args, db)
     bus = bus_from_args(args)
@@ -106,7 +116,8 @@ def cmd_firmware(args) -> int:
     try:
         node = FirmwareNode(bus, image, params, db, lockstep=args.lockstep,
                             measure=True if args.measure else None, out_dir=args.out, image_error=err,
-                            meta={"config": args.config, "image": args.image, "argv": sys.argv[1:]})
+                            meta={"config": args.config, "image": args.image, "argv": sys.argv[1:]},
+                            impl=args.impl)
         if plan is not None:
             bus.clock = lambda: node.now_us() * 1e-6      # injector events in the node's time base
             node.meta["inject"] = {"seed": bus.seed, "plan": plan.source, "rules": plan.describe()}

@@ -49,6 +49,7 @@ Steps of ``run_bench``, in order:
 
 from __future__ import annotations
 
+import contextvars
 import dataclasses
 import functools
 import uuid
@@ -65,17 +66,22 @@ from core.units import crank_angle_rad, mm_from_counts
 from firmware import faults as F
 from firmware.config import DEFAULT_CONTROLLER, check_against_image, load_params
 from firmware.node import FirmwareNode
+from firmware.summary import FirmwareSummary
 from firmware.supervisor import STATE_NAMES
 from firmware.table_image import ImageError, TableImage
 from firmware.telemetry import F_USED
 from plant.mechanism import as_built_mechanism
 from plant.node import LOCKSTEP as PL_LOCK, REALTIME as PL_RT, PlantNode
 from plant.press import PressPlant
+from plant.summary import PlantSummary
 
 LOCKSTEP, REALTIME = "lockstep", "realtime"
 QUICK_STOP = 2
 #: |servo speed| below this (r/min) at the end of a run counts as at rest
 REST_RPM = 1.0
+#: the firmware's ISR in every bench (and separate-process run) of this
+#: context: "python" or "c" (`press faults --impl c` sets it for its scenarios)
+FIRMWARE_IMPL: contextvars.ContextVar[str] = contextvars.ContextVar("firmware_impl", default="python")
 
 
 @dataclass
@@ -122,8 +128,8 @@ class Outcome:
     latency_ms: float | None = None
     invariant: dict = field(default_factory=dict)
     dwell: list[dict] = field(default_factory=list)
-    firmware: dict = field(default_factory=dict)
-    plant: dict = field(default_factory=dict)
+    firmware: FirmwareSummary = field(default_factory=FirmwareSummary)
+    plant: PlantSummary = field(default_factory=PlantSummary)
     inject: dict = field(default_factory=dict)
     trace: dict = field(default_factory=dict)
     telemetry: Any = None
@@ -160,6 +166,11 @@ def _db():
     return load_database()
 
 
+def frame_id(message: str) -> int:
+    """The DBC's identifier of a message (config/press.dbc)."""
+    return _db().get_message_by_name(message).frame_id
+
+
 class Bench:
     """The two nodes, their injectors and the observations of one run."""
 
@@ -192,6 +203,7 @@ class Bench:
         if spec.image_edit is not None:
             fw_image, self.image_error = verify_image(spec.image_edit(image), machine)
         self.fw = FirmwareNode(self.fw_bus, fw_image, params, db, lockstep=not self.realtime, measure=False,
+                               impl=FIRMWARE_IMPL.get(),
                                image_error=self.image_error)
         self.pn = PlantNode(self.pl_bus, self.plant, db, mode=PL_RT if self.realtime else PL_LOCK,
                             deadline_s=spec.deadline_s, clock=lambda: self.t_wall)
@@ -299,13 +311,8 @@ def evaluate(b: Bench) -> Outcome:
         first = min(names, key=lambda n: (snap["first"].get(n, {}).get("t_us", 0), n)) if names else None
         out.first_fault = {"names": names, "name": first, **(snap["first"].get(first) or {}),
                            "pulse": b.detected_at[0], "t_s": b.detected_at[1]}
-    fs = fw.summary().to_dict()
-    out.firmware = {k: fs[k] for k in ("state", "faults", "rejected_dlc", "ignored", "safe_commands",
-                                        "command_target_cu", "sensor_e2e_counts", "servo_fault_codes", "ticks",
-                                        "rx", "tx", "servo_position", "arm_refused",
-                                        "arm_blocker")}
-    ps = pn.summary().to_dict()
-    out.plant = {k: ps[k] for k in ("pulses", "commands", "missed_deadlines", "amplifier", "ignored", "rx")}
+    out.firmware = fw.summary()
+    out.plant = pn.summary()
     out.inject = {"firmware": b.fw_bus.stats(), "plant": b.pl_bus.stats()}
     anchor = b.spec.anchor(out) if b.spec.anchor else first_injection(out)
     out.injected_at = anchor

@@ -97,6 +97,7 @@ class RunSpec:
     inject_firmware: Path | None = None
     inject_plant: Path | None = None
     inject_seed: int | None = None
+    impl: str = "python"                  # the firmware's ISR: python, or c (firmware/c, via firmware/c_isr.py)
     # --set KEY=VALUE overrides of the machine, profile and controller files
     # (rig/sweep/overrides.py: validated (target, value) pairs); the overridden
     # files are written into the run directory and the image is planned there
@@ -177,7 +178,7 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
     status = {"status": "running", "reason": None}
     summary: dict = {}
     seed = spec.seed if spec.seed is not None else int(load_machine(spec.machine).simulation.noise_seed)
-    log(f"run {run_dir} (seed {seed}, {spec.mode}, {spec.cycles:g} cycles, {rpm:g} r/min)")
+    log(f"run {run_dir} (seed {seed}, {spec.mode}, {spec.cycles:g} cycles, {rpm:g} r/min, firmware {spec.impl})")
 
     # 1. configuration copies
     ses.copy_config(spec.profile, spec.machine)
@@ -212,7 +213,7 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
             fw_argv = press_argv(
                 "firmware", "--config", str(controller_file), "--image", str(image),
                 "--machine", str(spec.machine), "--rpm", f"{rpm:g}",
-                "--out", str(run_dir / "firmware"), "--auto-start",
+                "--out", str(run_dir / "firmware"), "--auto-start", "--impl", spec.impl,
                 *(["--lockstep"] if spec.mode == "lockstep" else []), *bus_args, *spec.firmware_args,
                 *inject_argv.get("firmware", []),
             )
@@ -328,6 +329,8 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
                    "speed re-plans the profile, or fails with the planner's message)")
     p.add_argument("--seed", type=int, default=None, help="plant noise seed (default: the machine file's)")
     p.add_argument("--runs-dir", default="runs", help="parent of the run directories (default: %(default)s)")
+    p.add_argument("--impl", choices=("python", "c"), default="python",
+                   help="firmware ISR implementation: python or its C port (default %(default)s)")
     p.add_argument("--name", default=None, help="run directory name (default: a timestamp)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -391,7 +394,7 @@ def spec_from_args(args) -> RunSpec:
         controller=Path(args.controller_config), mode=args.mode,
         controller_mode=getattr(args, "controller", None), cycles=args.cycles, rpm=args.rpm, seed=args.seed,
         bus_args=bus_args, plots=not args.no_plots, progress=not args.no_progress and sys.stderr.isatty(),
-        mirror=bus_args_from(args), overrides=overrides, inject_seed=getattr(args, "inject_seed", None),
+        mirror=bus_args_from(args), impl=getattr(args, "impl", "python"), overrides=overrides, inject_seed=getattr(args, "inject_seed", None),
         **inject,
     )
 

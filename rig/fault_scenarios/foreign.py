@@ -6,7 +6,7 @@ import tracemalloc
 
 from bus.inject import Rule
 
-from ..bench import BenchSpec, run_bench
+from ..bench import BenchSpec, frame_id, run_bench
 from .common import DWELL_END, Result, START_K, _dwell_ok, _dwell_text, _events, _result
 
 
@@ -19,15 +19,15 @@ def dlc_and_unknown(seed: int) -> Result:
                             plant_rules=[Rule.make("dlc", probability=0.01, dlc=[0, 8])]))
     fw = o.inject["firmware"]["rules"]
     fw_dlc, fw_unknown = fw[0]["applied"], fw[1]["applied"]
-    pl_dlc_cmd = len(_events(o, "plant", 0x020))
-    rej = sum(o.firmware["rejected_dlc"].values())
+    pl_dlc_cmd = len(_events(o, "plant", frame_id("ServoCommand")))
+    rej = sum(o.firmware.rejected_dlc.values())
     checks = {"completed_without_exception": o.pulses == DWELL_END + 100,
               "wrong_dlc_counted_controller": rej == fw_dlc,
-              "wrong_dlc_counted_amplifier": o.plant["commands"]["rejected_e2e"].get("CRC_ERROR") == pl_dlc_cmd,
-              "unknown_ids_counted": o.firmware["ignored"] >= fw_unknown and o.plant["ignored"] >= fw_unknown,
+              "wrong_dlc_counted_amplifier": o.plant.commands.rejected_e2e.get("CRC_ERROR") == pl_dlc_cmd,
+              "unknown_ids_counted": o.firmware.ignored >= fw_unknown and o.plant.ignored >= fw_unknown,
               "no_trip": not o.safe_state, "invariant": o.ok}
     return _result("wrong DLC and unknown identifiers", "1 % of frames with a wrong DLC; 1 unknown id per pulse",
-                   o, checks, notes=f"controller rejected_dlc {o.firmware['rejected_dlc']}; {pl_dlc_cmd} short/long "
+                   o, checks, notes=f"controller rejected_dlc {o.firmware.rejected_dlc}; {pl_dlc_cmd} short/long "
                                     f"commands rejected; {fw_unknown} unknown frames ignored by both; "
                                     f"{_dwell_text(o)}")
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 from typing import Callable
 
 from bus.inject import Rule
+from firmware.summary import ServoPositionInfo
 from firmware.telemetry import F_ENABLE
 
 from ..bench import BenchSpec, run_bench
@@ -29,8 +30,8 @@ DISAGREE_ADD_CU = -450_000
 RUNNING_AT = 300
 
 
-def _pos(o) -> dict:
-    return o.firmware["servo_position"]
+def _pos(o) -> ServoPositionInfo:
+    return o.firmware.servo_position
 
 
 def before_arming(kind: str) -> Callable[[int], Result]:
@@ -49,19 +50,19 @@ def before_arming(kind: str) -> Callable[[int], Result]:
         o = run_bench(BenchSpec(name=f"position-{kind}", start_k=START_K, seed=seed, pulses=600, settle_pulses=None,
                                 firmware_rules=[rule]))
         n = _applied(o, "firmware")
-        rej = _pos(o)["rejected"]
+        rej = _pos(o).rejected
         # a corrupted frame the CRC misses (3 bits: about 1 in 256) is inside
         # the soft limits and used, but not confirmed by the next (rejected) one
-        counted = rej["range"] if kind == "garbage" else rej["e2e"] + _pos(o)["unconfirmed"]
+        counted = rej["range"] if kind == "garbage" else rej["e2e"] + _pos(o).unconfirmed
         checks = {"altered_frames_seen": n > 10, "every_one_rejected_or_unconfirmed": counted == n,
                   "never_armed": o.state == "INIT" and o.pulses == 600 and not o.faults,
                   "enable_0_throughout": len(o.telemetry) >= 600 and not (o.telemetry["flags"] & F_ENABLE).any(),
-                  "reason_in_summary": o.firmware["arm_blocker"] == "servo_position",
+                  "reason_in_summary": o.firmware.arm_blocker == "servo_position",
                   "invariant": o.ok}
         return _result(f"ServoPosition {kind} before arming", injected, o, checks,
-                       notes=f"{n} altered, rejected {rej}, unconfirmed {_pos(o)['unconfirmed']}; arming blocked by {o.firmware['arm_blocker']}; "
-                             f"controller targets {o.firmware['command_target_cu']['min']}.."
-                             f"{o.firmware['command_target_cu']['max']} cu, Enable 0 throughout")
+                       notes=f"{n} altered, rejected {rej}, unconfirmed {_pos(o).unconfirmed}; arming blocked by {o.firmware.arm_blocker}; "
+                             f"controller targets {o.firmware.command_target_cu.min}.."
+                             f"{o.firmware.command_target_cu.max} cu, Enable 0 throughout")
     return fn
 
 
@@ -78,12 +79,12 @@ def while_running(kind: str) -> Callable[[int], Result]:
         o = run_bench(BenchSpec(name=f"position-{kind}-running", start_k=START_K, seed=seed, pulses=DWELL_END + 100,
                                 settle_pulses=None, firmware_rules=[rule]))
         n = _applied(o, "firmware")
-        rej = _pos(o)["rejected"]
+        rej = _pos(o).rejected
         checks = {"all_applied": n == 20, "every_one_rejected": rej["range"] + rej["disagree"] == n,
                   "no_trip": o.state == "RUNNING" and not o.faults, "invariant": o.ok}
         if kind == "disagree":
             checks["rejected_as_disagreeing"] = rej["disagree"] > 0
         return _result(f"ServoPosition {kind} while running", f"20 ServoPositions {add:+,} cu, CRC resealed", o,
-                       checks, notes=f"rejected {rej} (window {_pos(o)['window_cu']} cu, largest deviation "
-                                     f"{_pos(o)['max_deviation_cu']} cu); {_dwell_text(o)}")
+                       checks, notes=f"rejected {rej} (window {_pos(o).window_cu} cu, largest deviation "
+                                     f"{_pos(o).max_deviation_cu} cu); {_dwell_text(o)}")
     return fn
