@@ -11,8 +11,15 @@ Rows:
   * ``sweep engine overhead``: end-to-end time per case on one worker
     (wall / cases) beside the case's own time inside the worker (run_case's
     wall_s, mean); the overhead, their difference as a share of the case's
-    time, is the row's ratio - 1 and in the note (target <= 5 %), for two
-    workers too (wall x 2 / cases against the mean case time).
+    time, is in the note (target <= 5 %), for two workers too (wall x 2 /
+    cases against the mean case time);
+  * ``sweep engine cpu``: the processor time the engine spends per case
+    beside the case's own (the workers' processes over the run, from
+    ``Client.run(time.process_time)``, plus this process: client and the
+    LocalCluster's scheduler, minus the cases' cpu_s), against the case's
+    processor time.  Most of it is Dask's periodic work (heartbeats,
+    monitors), which grows with the wall time, so a loaded machine inflates
+    it too; the note scales it by the case's cpu/wall to an unloaded one.
 Both figures need the cores to themselves: every row's note has the load
 average (1 min) before and after each phase, the core count, and the
 case's processor time beside its wall time (on a loaded machine the wall
@@ -53,8 +60,11 @@ def _run(cases, workers: int) -> dict:
     case_s = sum(r["wall_s"] for r in res.rows) / n
     cpu_s = sum(r["cpu_s"] for r in res.rows) / n
     e2e = res.wall_s * workers / n           # the time a worker spent per case, end to end
+    # processor time the engine spent beside the cases (workers and this process), per case
+    engine_cpu = (res.worker_cpu_s - cpu_s * n + res.client_cpu_s) / n
     return {"res": res, "rate": n / res.wall_s, "case_s": case_s, "cpu_s": cpu_s, "e2e_s": e2e,
-            "overhead_pct": (e2e - case_s) / case_s * 100.0, "load": (load0, os.getloadavg()[0])}
+            "overhead_pct": (e2e - case_s) / case_s * 100.0, "engine_cpu_s": engine_cpu,
+            "cpu_overhead_pct": engine_cpu / cpu_s * 100.0, "load": (load0, os.getloadavg()[0])}
 
 
 def _verdict(ok: bool) -> str:
@@ -82,6 +92,18 @@ def run(quick: bool = False) -> list[dict]:
          "note": f"overhead {one['overhead_pct']:.1f} % of the case's time with 1 worker, "
                  f"{two['overhead_pct']:.1f} % with 2 (target <= {OVERHEAD_TARGET_PCT:g} %: "
                  f"{_verdict(max(one['overhead_pct'], two['overhead_pct']) <= OVERHEAD_TARGET_PCT)}); {loads}"},
+        {"benchmark": "sweep engine cpu", "figure": "engine processor time per case, 2 workers",
+         "value": two["engine_cpu_s"], "unit": "s", "baseline": "the case's own processor time",
+         "baseline_value": two["cpu_s"], "ratio": two["cpu_s"] / two["engine_cpu_s"] if two["engine_cpu_s"] > 0
+         else None,
+         "note": f"engine cpu {one['cpu_overhead_pct']:.1f} % of the case's cpu with 1 worker, "
+                 f"{two['cpu_overhead_pct']:.1f} % with 2 (workers' and client's processor time beside the cases'). "
+                 f"Most of it is Dask's periodic work (heartbeats, monitors), which grows with the wall time: "
+                 f"scaled by the case's cpu/wall ({one['cpu_s'] / one['case_s']:.2f} / "
+                 f"{two['cpu_s'] / two['case_s']:.2f}) to an unloaded machine it is "
+                 f"{one['cpu_overhead_pct'] * one['cpu_s'] / one['case_s']:.1f} % / "
+                 f"{two['cpu_overhead_pct'] * two['cpu_s'] / two['case_s']:.1f} % (target <= "
+                 f"{OVERHEAD_TARGET_PCT:g} %)"},
     ]
 
 

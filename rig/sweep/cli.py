@@ -143,7 +143,7 @@ def execute(sweep, run_dir: Path, *, scheduler=None, workers=None, resume=False,
         return info
 
     try:
-        eng = run_cases(todo, scheduler=scheduler, workers=workers, on_row=on_row, log=None if quiet else log,
+        eng = run_cases(todo, scheduler=scheduler, workers=workers, on_row=on_row, log=log, case_lines=not quiet,
                         progress=progress)
         status = "completed"
     except ConfigError:

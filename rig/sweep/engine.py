@@ -11,7 +11,12 @@
 * ``scheduler="tcp://HOST:8786"``: an existing cluster (``dask scheduler`` /
   ``dask worker``, each worker with this package installed); ``workers`` then
   waits for that many workers.  A case carries its file contents, so a
-  worker needs no files.
+  worker needs no files; it needs this package installed, which the
+  start-up checks: every worker imports rig.sweep.case (the bench) before
+  the first case is sent, so that import is start-up time, not a case's.
+``EngineRun`` has the start-up time, the wall time from the first
+submission to the last result, and the processor time of the workers and
+of this process over that span (the engine's cost beside the cases').
 
 Results come back in completion order; each is handed to ``on_row`` at once
 (the journal) and the rows are returned in case order.  A case that raises
@@ -24,6 +29,7 @@ cluster; the rows already handed to ``on_row`` are kept.
 
 from __future__ import annotations
 
+import importlib
 import logging
 import os
 import sys
@@ -46,6 +52,13 @@ class EngineRun:
     dashboard: str | None = None
     start_s: float = 0.0          # cluster start-up and connection
     wall_s: float = 0.0           # first submission to last result
+    # processor time over the same span: the workers' processes (cases and
+    # Dask's own work there) and this process (client; a LocalCluster's
+    # scheduler runs here too).  Unlike wall_s, other jobs on the machine do
+    # not inflate them: the engine's overhead is what is left beside the
+    # cases' own cpu_s.
+    worker_cpu_s: float | None = None
+    client_cpu_s: float | None = None
 
 
 def default_workers() -> int:
@@ -53,8 +66,10 @@ def default_workers() -> int:
 
 
 def run_cases(cases: list[dict], *, scheduler: str | None = None, workers: int | None = None,
-              on_row: Callable[[dict], None] = lambda r: None, log=print, progress: bool = False) -> EngineRun:
+              on_row: Callable[[dict], None] = lambda r: None, log=print, case_lines: bool = True,
+              progress: bool = False) -> EngineRun:
     res = EngineRun()
+    say = log or (lambda s: None)       # log=None: nothing printed (the cluster line included)
     bar = None
     if progress and cases:
         bar = tqdm(total=len(cases), unit="case", desc="press sweep", file=sys.stderr, dynamic_ncols=True)
@@ -65,19 +80,21 @@ def run_cases(cases: list[dict], *, scheduler: str | None = None, workers: int |
         line = _line(row)
         if bar is not None:
             bar.update(1)
-            bar.write(line, file=sys.stderr)
-        elif log:
-            log(line)
+            if case_lines:
+                bar.write(line, file=sys.stderr)
+        elif case_lines:
+            say(line)
 
     try:
         if workers == 0 and scheduler is None:
             res.workers, res.where = 1, "serial (this process)"
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             for c in cases:
                 take(run_case(c))
             res.wall_s = time.perf_counter() - t0
+            res.worker_cpu_s, res.client_cpu_s = time.process_time() - c0, 0.0
         else:
-            _run_dask(cases, scheduler, workers, take, res, log)
+            _run_dask(cases, scheduler, workers, take, res, say)
     finally:
         if bar is not None:
             bar.close()
@@ -121,9 +138,18 @@ def _run_dask(cases, scheduler, workers, take, res: EngineRun, log) -> None:
     try:
         res.workers = len(client.nthreads()) if scheduler else n
         res.dashboard = client.dashboard_link
+        # every worker imports the bench now, as part of the start-up (not inside
+        # the first case's time); on an existing cluster this also finds a worker
+        # without this package installed before any case is sent
+        try:
+            client.run(importlib.import_module, "rig.sweep.case")
+        except ImportError as exc:
+            raise ConfigError("--scheduler", "", f"a worker of {res.where} cannot import rig.sweep.case ({exc}); "
+                                                 "allowed: workers with this package installed") from None
         res.start_s = time.perf_counter() - t0
         log(f"dask: {res.where}, {res.workers} workers; dashboard {res.dashboard}")
-        t1 = time.perf_counter()
+        cpu0 = client.run(time.process_time)
+        t1, c1 = time.perf_counter(), time.process_time()
         futures = client.map(run_case, cases, pure=False)
         by_key = {f.key: c for f, c in zip(futures, cases)}
         try:
@@ -144,6 +170,9 @@ def _run_dask(cases, scheduler, workers, take, res: EngineRun, log) -> None:
             client.cancel(futures)
             raise
         res.wall_s = time.perf_counter() - t1
+        res.client_cpu_s = time.process_time() - c1
+        cpu1 = client.run(time.process_time)
+        res.worker_cpu_s = sum(cpu1[w] - cpu0[w] for w in cpu0 if w in cpu1)
     finally:
         client.close()
         if cluster is not None:
