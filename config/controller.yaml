@@ -42,6 +42,25 @@ pid:
   # |correction| bound (anti-windup acts here) and its rate limit per tick.
   output_limit_counts: 100
   rate_limit_counts_per_tick: 1.0
+  # The gains and the rate limit above are per tick at this crank speed (the
+  # paper's 20 r/min); at another speed firmware/config.py build_params
+  # scales ki and the rate limit with the tick period, kd with its inverse,
+  # so the loop means the same in time at every speed.
+  schedule: {reference_rpm: 20.0}
+  # Smooth engagement and output (firmware/isr.py step 3), in time units.
+  smoothing:
+    engage_bleed_counts_per_s: 500.0   # the open-loop offset at engagement is removed at this rate
+    # the correction leaves after the window at this rate: a constant-rate fade
+    # starts with a slider speed step (rate x g(k), 100 counts/s ~ 6.6 mm/s of
+    # slider) that the amplifier's speed feed-forward turns into a torque spike
+    # (+10 N*m at 200 deg on the shipped profile at 30 r/min); 15 counts/s keeps
+    # it within a few N*m and still clears a 4-count correction within ~0.3 s
+    fade_counts_per_s: 15.0
+    correction_filter_ms: 1.5          # each of the two correction filter stages
+    # The amplifier's position loop trails a moving target by (1 - FF) v / Kp
+    # (config/press.yaml amplifier: Kp 70 rad/s, FF 0.5 -> 7.14 ms): the
+    # feed-forward leads by it, so the open loop sits on the plan.
+    amplifier_lag_ms: 7.14
 
 slider:
   # |u_p(k) - u_p(k-1)| bound per crank pulse: 1600 cu/tick is 2440 r/min of
@@ -59,6 +78,19 @@ supervisor:
   encoder_jump: {max_counts_per_tick: 20}
   following_error: {limit_counts: 50, time_ms: 20}
   servo_heartbeat_timeout_ms: 300
+  # ServoPosition (0x282, E2E protected) seeds the slider target: INIT holds
+  # it and the first enabled command ramps from it.  Accepted only inside the
+  # image's soft limits and, while the controller commands (Enable = 1), within
+  # window_cu of the commanded target: the servo's following-error window.
+  # 400000 cu (3.05 motor rev, 30.5 mm of slider) is about twice the largest
+  # droop on the fault bench (218,000 cu, the full-rate FAULT retract at
+  # 20 r/min; 12,700 cu in a clean run); the amplifier's own alarm is at
+  # 10 rev.  While the servo is disabled (on its brake) a position is
+  # confirmed only within still_cu (13107 cu: 1 mm) of the previous one, so
+  # one corrupted or spoofed frame cannot arm the controller.  Arming (and a
+  # FaultReset's re-arm) needs a confirmed one at most max_age_ms old (the
+  # amplifier sends it every 10 ms).
+  servo_position: {window_cu: 400000, still_cu: 13107, max_age_ms: 50}
   # Faults whose safe state also asks the press to stop the crank
   # (ControllerStatus CrankStopRequest -> the safety relay of the
   # clutch-brake, plant/clutch_brake.py): those where the slider may not obey

@@ -20,15 +20,39 @@ returns the ServoCommand payload that answers it.  Steps, in code order:
    output fades to 0 at its rate limit.  The output u (Q16 PID units,
    2**-S counts of punch correction) becomes slider command units with
    g(k) = ∂s/∂y: corr = u·g / 2**(32+S), one rounded 64-bit product.
+   Smoothing (each off when its parameter is 0, params.py):
+   - engagement from the open-loop offset: at engagement the error found
+     there, e0, becomes an offset ``off`` (Q16 counts) that moves to 0 by
+     ``engage_bleed`` per tick; the PID acts on e - round(off), so it starts
+     on zero error and the open-loop offset is removed at a bounded rate
+     instead of at the output's rate limit (the old engagement stepped the
+     slider by up to 1 count x g, ~870 cu, per tick);
+   - the fade outside the loop runs at ``fade_limit`` (pid.py);
+   - the correction passes two first-order stages, c += (x - c)·a >> 16
+     (a = ``corr_filter``, Q16; states cf1, cf2 in Q8 cu, the products in
+     64 bits): the ±1-count dither of y and the PID's per-tick steps reach
+     the amplifier as ramps, not as steps its speed feed-forward turns into
+     torque.  The filter runs on every used tick, also with the loop open.
+   - amplifier-lag lead (``ff_lead``, Q16 ticks; ``lead_table``, built once
+     at configuration time, not in the interrupt): the amplifier's position
+     loop (gain Kp, speed feed-forward FF) trails a target moving at v by
+     (1 - FF) v / Kp, so the flash records carry u_c(k) + lead(k), lead(k) =
+     ff_lead x (u_c(k+m) - u_c(k-m)) / 2m (the table is known ahead: a
+     central difference over 2m = 16 pulses, no lag and 1/16 of the rounding
+     noise of a one-pulse difference), ff_lead = (1 - FF) / (Kp T).  The open
+     loop then sits on the plan and the PID engages on a small offset.
 4. u_p(k) = u_c(k) + corr (ARMED feed-forward, RUNNING) or the held target
    (ARMED hold, FAULT safe state), limited to the slider rate (per crank
    pulse elapsed) and clamped to the image's soft limits (a clamp latches
    SoftLimit).  The clamp direction is fed back to the PID's anti-windup.
    Following error |e| > limit for longer than the time latches a fault
    (RUNNING only).
-5. Pack and E2E-protect the ServoCommand: Enable, QuickStop, CrankCountEcho
-   = the frame's CrankCount (every frame is answered; the plant's lockstep
-   waits for the echo), TargetPosition = u_p(k).
+5. Pack and E2E-protect the ServoCommand (``Isr.command``, the only place
+   one is built, also for ``safe_command``): Enable, QuickStop,
+   CrankCountEcho = the frame's CrankCount (every frame is answered; the
+   plant's lockstep waits for the echo), TargetPosition = u_p(k).  By
+   construction an enabled command's target is inside the soft limits: one
+   outside is clamped to the limit and latches SoftLimit (FAULT).
 6. One telemetry record (telemetry.py) with one ``pack_into``.
 
 Parameter changes (firmware/param_store.py): the node stages a ``Shadow``
@@ -36,6 +60,13 @@ Parameter changes (firmware/param_store.py): the node stages a ``Shadow``
 ``stage``; step 3 swaps it in at the first tick whose loop is open, before
 a pending mode change, by reference assignments only, and counts the swap
 in ``param_swaps``.
+
+ServoPosition (``on_servo_position``, after the node's E2E check) seeds the
+target: it is used only when inside the soft limits and, while the last
+command sent was enabled, within ``servo_pos_window_cu`` of that command's
+target; while disabled (the servo held by its brake) it is confirmed, and
+used, only within ``servo_pos_still_cu`` of the plausible one before.  The
+supervisor arms only on a fresh confirmed one.
 
 Output per state: INIT Enable 0 (target: the servo's reported position, so
 the first enable is bumpless); ARMED Enable, feed-forward or hold; RUNNING
@@ -76,6 +107,10 @@ RECORD_SIZE = T.SIZE
 F_USED, F_LOOP, F_SLIDER_RATE = T.F_USED, T.F_LOOP, T.F_SLIDER_RATE
 F_SOFT_MAX, F_SOFT_MIN, F_ENABLE, F_QUICKSTOP = T.F_SOFT_MAX, T.F_SOFT_MIN, T.F_ENABLE, T.F_QUICKSTOP
 F_E2E, F_PLAUS, F_JUMP, F_FERR, F_SOFT = F.E2E, F.SENSOR_PLAUSIBILITY, F.ENCODER_JUMP, F.FOLLOWING_ERROR, F.SOFT_LIMIT
+
+#: on_servo_position results: confirmed and used, outside the soft limits, away from the
+#: commanded target, not confirmed (disabled: moved from the previous one; not used)
+POS_OK, POS_RANGE, POS_DISAGREE, POS_UNCONFIRMED = 0, 1, 2, 3
 
 
 class Ports:
@@ -152,7 +187,10 @@ class Isr:
         # state
         "mode", "seq", "k_prev", "y_prev", "ky_prev", "have_prev", "up_prev", "up_valid", "loop_was_on",
         "ext_sat", "e2e_hist", "ferr_on", "ferr_t0", "servo_actual", "servo_actual_valid",
-        "last_e", "last_arrival", "image_ok",
+        "last_e", "last_arrival", "image_ok", "cmd_enabled", "pos_window", "pos_still",
+        "pos_candidate", "pos_candidate_valid",
+        # smoothing (step 3): offset bleed, correction filter
+        "bleed", "filt", "off", "cf1", "cf2",
         # parameter changes (firmware/param_store.py): staged shadow, swaps done
         "shadow", "param_swaps",
     )
@@ -181,7 +219,7 @@ class Isr:
         self.seg = segment_table(params, n)
         # one flash record per crank count: r, u_c, g, and 0 outside the
         # window / 1 + piecewise segment inside (C: struct of 3 int32 + uint8)
-        self.tab = tuple(zip(self.ref, self.uc, self.gain,
+        self.tab = tuple(zip(self.ref, lead_table(self.uc, params.ff_lead), self.gain,
                              (self.seg[k] + 1 if self.win[k] else 0 for k in range(n)))) if image is not None \
             else ((0, 0, 0, 0),)
         self.tables = {m: gain_tables(params, m) for m in MODES.values()}
@@ -197,7 +235,12 @@ class Isr:
         self.quick_stop = 1 if params.safe_quick_stop else 0
         self.retract = 1 if params.safe_retract and image is not None else 0
         self.retract_cu = retract_target(image) if image is not None else 0
-        self.pid = Pid(params.u_limit, params.du_limit)
+        self.pid = Pid(params.u_limit, params.du_limit, params.fade_limit)
+        self.bleed = params.engage_bleed
+        self.filt = params.corr_filter
+        self.off = 0            # Q16 counts: the engagement offset still to remove
+        self.cf1 = 0            # Q8 cu: correction filter stages
+        self.cf2 = 0
         self.set_mode(params.mode)
         self.seq = 0
         self.k_prev = 0
@@ -213,6 +256,11 @@ class Isr:
         self.ferr_t0 = 0
         self.servo_actual = 0
         self.servo_actual_valid = False
+        self.cmd_enabled = 0          # the last ServoCommand sent had Enable = 1
+        self.pos_window = params.servo_pos_window_cu
+        self.pos_still = params.servo_pos_still_cu
+        self.pos_candidate = 0        # the last plausible ServoPosition (confirmed or not)
+        self.pos_candidate_valid = False
         self.last_e = 0
         self.last_arrival = 0
         self.shadow = None
@@ -247,7 +295,8 @@ class Isr:
     def retract_step(self, up: int, steps: int) -> int:
         """The FAULT retract: from ``up`` towards ``retract_cu`` by at most
         ``steps`` slider-rate steps (int32: both ends are inside the soft
-        limits, so no sum leaves them)."""
+        limits -- ``up`` is a target ``command`` sent or a servo position
+        ``on_servo_position`` range-checked -- so no sum leaves them)."""
         goal = self.retract_cu
         lim = self.rate * steps
         if goal - up > lim:
@@ -256,7 +305,7 @@ class Isr:
             return up - lim
         return goal
 
-    def safe_command(self, steps: int):
+    def safe_command(self, steps: int, now_us: int):
         """The FAULT safe state without a sensor frame (the node's timer when
         frames stop): the target moves ``steps`` slider-rate steps towards
         ``retract_cu`` (retract) or holds, with the configured QuickStop,
@@ -264,17 +313,69 @@ class Isr:
         (the mailbox, as on_sensor_frame); no telemetry record (no tick)."""
         up = self.up_prev if self.up_valid else (self.servo_actual if self.servo_actual_valid else self.retract_cu)
         target = self.retract_step(up, steps) if self.retract else up
-        self.up_prev = target
-        self.up_valid = True
-        out = self.tx
-        out[:] = self.pack(0, 0, 1, self.quick_stop, self.k_prev, target)
-        self.protect(out)
-        return out
+        self.command(1, self.quick_stop, self.k_prev, target, now_us)
+        return self.tx
 
-    def on_servo_position(self, actual_cu: int) -> None:
-        """ServoPosition (0x282) ActualPosition: where INIT holds the target."""
+    def command(self, enable: int, qs: int, k: int, target: int, now_us: int) -> int:
+        """Build the ServoCommand in the mailbox ``tx`` -- the one place a
+        command is built -- and return the target it carries.
+
+        Invariant, by construction: an enabled command's target is inside
+        the image's soft limits.  A target outside them is clamped to the
+        limit it crossed and latches SoftLimit (ARMED/RUNNING -> FAULT, with
+        the configured QuickStop from this command on).  The tick's own
+        clamp (step 4) keeps every planned target inside and every held
+        target was sent, so this fires only for a target seeded from outside
+        that slipped past its checks.  The target sent becomes ``up_prev``;
+        an enabled one is where the next rate limit, hold or retract starts,
+        after a disabled one (INIT) the next enabled command starts from the
+        servo position confirmed last (``up_valid`` False: bumpless)."""
+        if enable and (target > self.smax or target < self.smin):
+            target = self.smax if target > self.smax else self.smin
+            self.sup.latch(F_SOFT, k, now_us)
+            if self.sup.state == FAULT:
+                qs = self.quick_stop
+        self.up_prev = target
+        self.up_valid = enable == 1
+        self.cmd_enabled = enable
+        out = self.tx
+        out[:] = self.pack(0, 0, enable, qs, k, target)
+        self.protect(out)
+        return target
+
+    def on_servo_position(self, actual_cu: int, now_us: int) -> int:
+        """A ServoPosition (0x282) ActualPosition that passed its E2E check
+        (the node's), arriving at now_us.  Plausible: inside the image's
+        soft limits and, while the last command sent was enabled, within
+        ``servo_pos_window_cu`` of its target (the servo follows what it is
+        commanded).  Confirmed: commanded and in agreement, or, the servo
+        disabled (on its brake: it stands still), within
+        ``servo_pos_still_cu`` of the plausible one before -- so one
+        corrupted or spoofed frame is never used.  A confirmed one becomes
+        the servo position (where INIT holds the target and the first enabled
+        command starts) and the supervisor's freshness stamp, which arming
+        needs; an unconfirmed one only withdraws the stamp; a rejected one
+        changes nothing.  Returns POS_OK, POS_RANGE, POS_DISAGREE or
+        POS_UNCONFIRMED."""
+        if actual_cu > self.smax or actual_cu < self.smin:
+            return POS_RANGE
+        if self.cmd_enabled:
+            d = actual_cu - self.up_prev
+            if d > self.pos_window or -d > self.pos_window:
+                return POS_DISAGREE
+            confirmed = True
+        else:
+            d = actual_cu - self.pos_candidate
+            confirmed = self.pos_candidate_valid and -self.pos_still <= d <= self.pos_still
+        self.pos_candidate = actual_cu
+        self.pos_candidate_valid = True
+        if not confirmed:
+            self.sup.withdraw_servo_position()
+            return POS_UNCONFIRMED
         self.servo_actual = actual_cu
         self.servo_actual_valid = True
+        self.sup.on_servo_position(now_us)
+        return POS_OK
 
     # -- the interrupt -------------------------------------------------------------
     def on_sensor_frame(self, data, now_us: int):
@@ -358,11 +459,21 @@ class Isr:
             if w and state == RUNNING and self.mode != MODE_OPEN:
                 if self.mode == MODE_PIECEWISE:
                     seg = w - 1
+                ee = e
+                if self.bleed:
+                    if not self.loop_was_on:
+                        # engage on the open-loop offset (|e| <= ferr limit: fits Q16)
+                        self.off = (e if -32767 <= e <= 32767 else (32767 if e > 0 else -32767)) << 16
+                    off = self.off
+                    b = self.bleed
+                    off = off - b if off > b else (off + b if off < -b else 0)
+                    self.off = off
+                    ee = e - ((off + 0x8000) >> 16)
                 if not self.loop_was_on:
-                    pid.start(e)
+                    pid.start(ee)
                     self.loop_was_on = True
                 kp, ki, kd, eps = self.gains[seg]
-                u = pid.step(e, kp, ki, kd, eps, self.ext_sat)
+                u = pid.step(ee, kp, ki, kd, eps, self.ext_sat)
                 flags |= pid.flags | F_LOOP
             else:
                 self.loop_was_on = False
@@ -387,6 +498,16 @@ class Isr:
                 if not INT32_MIN <= c <= INT32_MAX:
                     c = INT32_MAX if c > 0 else INT32_MIN
                 corr = c
+            a = self.filt
+            if a:
+                # two first-order stages in Q8 cu (|corr| < 2**23: u_limit x g), 64-bit products
+                c1 = self.cf1
+                c1 += ((corr << 8) - c1) * a >> 16
+                c2 = self.cf2
+                c2 += (c1 - c2) * a >> 16
+                self.cf1 = c1
+                self.cf2 = c2
+                corr = (c2 + 0x80) >> 8
             # following error (RUNNING only)
             if state == RUNNING and (e > self.ferr_limit or -e > self.ferr_limit):
                 if not self.ferr_on:
@@ -399,8 +520,9 @@ class Isr:
                 self.ferr_on = False
         # 4. the slider target
         if not self.up_valid:
-            # Nothing sent yet (armed before the first tick): the rate limit
-            # starts where the servo is, else on the plan -- never at 0.
+            # Nothing enabled sent yet, or the last command was disabled
+            # (INIT): the rate limit starts where the servo is, else on the
+            # plan -- never at 0.
             up_prev = self.servo_actual if self.servo_actual_valid else uc
         enable = 1
         qs = 0
@@ -437,8 +559,9 @@ class Isr:
                 qs = self.quick_stop
                 ext = 0
         elif state == ARMED or state == FAULT:
-            # ARMED hold, or the FAULT safe state: the last target sent, which
-            # was inside the soft limits (every target passes the clamp above)
+            # ARMED hold, or the FAULT safe state: the last target sent, inside
+            # the soft limits (an enabled one by Isr.command, the INIT one a
+            # range-checked servo position)
             target = up_prev
             if state == FAULT:
                 qs = self.quick_stop
@@ -458,16 +581,17 @@ class Isr:
             sup.go_running()
         # anti-windup feedback in PID direction: g < 0 flips it
         self.ext_sat = -ext if g < 0 else ext
-        self.up_prev = target
-        self.up_valid = True
         if enable:
             flags |= F_ENABLE
         if qs:
             flags |= F_QUICKSTOP
-        # 5. the answer, echoing the frame's crank count
+        # 5. the answer, echoing the frame's crank count (Isr.command: the
+        # soft limits hold by construction)
+        sent = self.command(enable, qs, k, target, now_us)
+        if sent != target:
+            flags |= (F_SOFT_MAX if target > sent else F_SOFT_MIN) | (F_QUICKSTOP if self.quick_stop else 0)
+            target = sent
         out = self.tx
-        out[:] = self.pack(0, 0, enable, qs, k, target)
-        self.protect(out)
         # 6. telemetry
         ring = self.ring
         head = ring.head
@@ -480,6 +604,20 @@ class Isr:
         ring.written = (ring.written + 1) & 0x7FFFFFFF
         self.seq = seq + 1 if seq < INT32_MAX else 0
         return out
+
+
+LEAD_HALF_SPAN = 8
+
+
+def lead_table(uc, ff_lead: int) -> tuple[int, ...]:
+    """u_c(k) + lead(k) (configuration time, module step 3): lead(k) =
+    ff_lead (Q16 ticks) x (u_c(k+m) - u_c(k-m)) / 2m, rounded half up,
+    m = LEAD_HALF_SPAN, cyclic.  ff_lead = 0: u_c unchanged."""
+    if not ff_lead:
+        return tuple(uc)
+    n, m = len(uc), LEAD_HALF_SPAN
+    den = 2 * m << 16
+    return tuple(uc[k] + (((uc[(k + m) % n] - uc[(k - m) % n]) * ff_lead + den // 2) // den) for k in range(n))
 
 
 def retract_target(image) -> int:

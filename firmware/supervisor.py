@@ -10,7 +10,11 @@ States (DBC ControllerState):
 
 * INIT: the ISR answers every sensor frame with Enable = 0.  Arm is accepted
   when the table image verified (no BadImage), an amplifier heartbeat is
-  alive and no fault flag is set.
+  alive, a ServoPosition the ISR accepted and confirmed (E2E-valid,
+  plausible and, the servo disabled, within ``servo_pos_still_cu`` of the one
+  before: ``Isr.on_servo_position``) is at most ``servo_pos_max_age_us`` old -- the
+  held target starts there -- and no fault flag is set.  The same conditions
+  decide whether a FaultReset re-arms.
 * ARMED: Enable with the open-loop feed-forward u_c(k) and zero correction
   (``armed_output: feedforward``), or hold the last target (``hold``).  A
   hybrid press's crank keeps turning while armed, so the slider follows the
@@ -56,6 +60,10 @@ INIT, ARMED, RUNNING, FAULT = 0, 1, 2, 3
 STATE_NAMES = ("INIT", "ARMED", "RUNNING", "FAULT")
 
 CMD_NONE, CMD_START, CMD_STOP, CMD_RESET, CMD_SETMODE, CMD_ARM = 0, 1, 2, 3, 4, 5
+#: why arming is refused (``arm_blocker``), in the order checked; the node's
+#: summary counts refused Arm commands and re-arms by these names
+ARM_OK, ARM_BAD_IMAGE, ARM_FAULTS, ARM_HEARTBEAT, ARM_SERVO_POSITION = 0, 1, 2, 3, 4
+ARM_BLOCKERS = ("ok", "bad_image", "faults", "heartbeat", "servo_position")
 NMT_BOOTUP, NMT_STOPPED, NMT_OPERATIONAL, NMT_PREOP = 0, 4, 5, 127
 
 
@@ -70,11 +78,11 @@ class Supervisor:
 
     __slots__ = (
         "state", "faults", "image_ok", "auto_pending", "start_pending", "mode_request",
-        "hb_seen", "hb_last_us", "hb_nmt", "hb_timeout_us",
+        "hb_seen", "hb_last_us", "hb_nmt", "hb_timeout_us", "pos_seen", "pos_last_us", "pos_max_age_us",
         "servo_fault_code", "servo_ready", "servo_enabled_seen",
         "timeout_pulses", "timeout_max_us",
         "sensor_seen", "sensor_last_us", "period_us", "last_k",
-        "rejected", "transitions",
+        "rejected", "transitions", "arm_refused",
     )
 
     def __init__(self, params, registry: F.FaultRegistry, image_ok: bool) -> None:
@@ -88,6 +96,9 @@ class Supervisor:
         self.hb_last_us = 0
         self.hb_nmt = -1
         self.hb_timeout_us = params.servo_hb_timeout_us
+        self.pos_seen = False             # an accepted ServoPosition (the ISR's check) ...
+        self.pos_last_us = 0              # ... and when it arrived
+        self.pos_max_age_us = params.servo_pos_max_age_us
         self.servo_fault_code = 0
         self.servo_ready = False
         self.servo_enabled_seen = False   # ServoStatus Enabled seen since arming
@@ -99,6 +110,7 @@ class Supervisor:
         self.last_k = -1
         self.rejected = 0
         self.transitions = 0
+        self.arm_refused = [0] * len(ARM_BLOCKERS)   # refused Arm / re-arm, by ARM_BLOCKERS reason
         if not image_ok:
             registry.latch(F.BAD_IMAGE, -1, 0)
 
@@ -111,10 +123,28 @@ class Supervisor:
             self.start_pending = False
             self.transitions += 1
 
+    def arm_blocker(self, now_us: int) -> int:
+        """What keeps the controller from arming now (ARM_OK: nothing): the
+        image, a fault flag, the amplifier's heartbeat (none, too old or
+        Stopped), or no accepted ServoPosition at most ``pos_max_age_us`` old."""
+        if not self.image_ok:
+            return ARM_BAD_IMAGE
+        if self.faults.flags != 0:
+            return ARM_FAULTS
+        if (not self.hb_seen or _wrapdiff(now_us, self.hb_last_us) > self.hb_timeout_us
+                or self.hb_nmt == NMT_STOPPED):
+            return ARM_HEARTBEAT
+        if not self.pos_seen or _wrapdiff(now_us, self.pos_last_us) > self.pos_max_age_us:
+            return ARM_SERVO_POSITION
+        return ARM_OK
+
     def can_arm(self, now_us: int) -> bool:
-        return (self.image_ok and self.faults.flags == 0 and self.hb_seen
-                and _wrapdiff(now_us, self.hb_last_us) <= self.hb_timeout_us
-                and self.hb_nmt != NMT_STOPPED)
+        return self.arm_blocker(now_us) == ARM_OK
+
+    def _refuse_arm(self, now_us: int) -> None:
+        why = self.arm_blocker(now_us)
+        if self.arm_refused[why] < INT32_MAX:
+            self.arm_refused[why] += 1
 
     # -- inputs -------------------------------------------------------------
     def on_servo_heartbeat(self, nmt: int, now_us: int) -> None:
@@ -125,6 +155,17 @@ class Supervisor:
         self.hb_nmt = nmt
         if (nmt == NMT_BOOTUP or nmt == NMT_STOPPED) and (self.state == ARMED or self.state == RUNNING):
             self.latch(F.SERVO_HEARTBEAT, self.last_k, now_us)
+
+    def on_servo_position(self, now_us: int) -> None:
+        """A ServoPosition passed the ISR's checks and was confirmed at now_us
+        (arming needs a fresh one)."""
+        self.pos_seen = True
+        self.pos_last_us = now_us
+
+    def withdraw_servo_position(self) -> None:
+        """A plausible ServoPosition the ISR could not confirm (the disabled
+        servo moved from the previous one): arming waits for a confirmed one."""
+        self.pos_seen = False
 
     def on_servo_status(self, ready: int, fault: int, fault_code: int, now_us: int,
                         enabled: int = 1, quick_stop: int = 0) -> None:
@@ -162,6 +203,11 @@ class Supervisor:
             return True
         elif cmd == CMD_ARM and st == INIT and self.can_arm(now_us):
             self._arm(now_us)
+        elif cmd == CMD_ARM and st == INIT:
+            self._refuse_arm(now_us)
+            if self.rejected < INT32_MAX:
+                self.rejected += 1
+            return False
         elif cmd == CMD_RESET and (st == FAULT or st == INIT):
             self.faults.clear()
             if not self.image_ok:
@@ -169,6 +215,8 @@ class Supervisor:
             if st == FAULT and self.can_arm(now_us):
                 self._arm(now_us)
             else:
+                if st == FAULT:
+                    self._refuse_arm(now_us)
                 self.state = INIT
         elif cmd == CMD_SETMODE and 0 <= mode <= 4:
             self.mode_request = mode

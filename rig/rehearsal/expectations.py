@@ -19,6 +19,7 @@ import time
 
 import numpy as np
 
+from core.units import crank_angle_deg
 from firmware.faults import NAMES, decode
 
 from .. import junit
@@ -33,7 +34,7 @@ def slug(s: str) -> str:
 
 def evaluate(sc: RehearsalScenario, rh: Rehearsal, ev: Evidence, analysis: dict) -> list[junit.Case]:
     cases = []
-    period_s = 60.0 / ((sc.rpm or rh.plan.profile.crank_speed_rpm) * rh.image.n)
+    period_s = 60.0 / (rh.rpm * rh.image.n)
     by_name = {r.step.name: r for r in rh.results}
     cycles = ev.dwell_cycles(rh.image)
     for e in sc.expect:
@@ -128,7 +129,7 @@ def _x_crank_stop(e, o, rh, ev, analysis, cycles, by_name, period_s):
     if stood is None or stood.status != junit.PASSED:
         return False, "the crank was not seen to stand (wait_crank_stop did not pass)"
     pulses = int((ev.sensor_pos >= r.pos_action).sum())
-    deg = pulses * 360.0 / rh.image.n
+    deg = crank_angle_deg(pulses, rh.image.n)
     ok = deg <= o["within_deg"]
     cb = (analysis.get("plant") or {}).get("clutch_brake") or {} if "plant" in rh.emulates else {}
     by = f"; the plant's clutch-brake, asked by {', '.join(cb['requests'])}" if cb.get("requests") else ""

@@ -169,7 +169,7 @@ def _outputs(case: dict, out) -> dict:
     if "faults" in want:
         row["faults_latched"] = ",".join(out.faults)
         row["state"] = out.state
-        row["amp_fault"] = int(out.plant["amplifier"]["fault_code"])
+        row["amp_fault"] = int(out.plant.amplifier.fault_code)
         row["crank_stopped"] = (out.invariant.get("clutch_brake") or {}).get("stopped_at_s") is not None
         row["invariant_ok"] = bool(out.ok)
     y = case["yield"]
