@@ -235,7 +235,7 @@ def plot(sweep, rows: list[dict], path: Path) -> Path:
     for ax in axes[i:]:
         ax.axis("off")
     fig.suptitle(f"sweep {sweep.name}: {total} cases, {sweep.cycles} cycles each, seed {sweep.seed}", fontsize=10)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 1, 0.97))         # room for the title
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path

@@ -22,14 +22,15 @@ from tests.helpers import wait_until
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(1500)]
 REPO = Path(__file__).resolve().parents[2]
 
-# 4 cases of 1 cycle: rpm 24 cannot be planned (the criterion box fails:
-# a RevisionError inside the case), the other three run
+# 4 cases of 1 cycle: a gain switch at crank count 12000 is past the image's
+# 10000 pulses (the firmware's check_against_image raises inside the case:
+# the two cases fail), the other two run
 SWEEP = """
 name: t
 seed: 5
 cycles: 1
 parameters:
-  rpm: {values: [20, 24]}
+  controller.pid.segments[1].from_count: {values: [6300, 12000]}
   controller.pid.segments[0].kp: {values: [1.5, 2.5]}
   machine.ballscrew.backlash_mm: {uniform: {low: 0.005, high: 0.015}}
 """
@@ -66,16 +67,17 @@ def test_serial_and_two_workers_give_identical_rows(tmp_path, serial):
     info = json.loads((tmp_path / "dask" / "sweep.json").read_text())
     assert info["workers"] == 2 and info["dashboard"].startswith("http://127.0.0.1:")
     # the failing case: recorded with its error, the others ran
-    by_rpm = {}
+    by_switch = {}
     for r in serial:
-        by_rpm.setdefault(r["rpm"], []).append(r)
-    assert all(r["status"] == "failed" and "RevisionError" in r["error"] and r["within"] is False
-               for r in by_rpm[24.0])
-    assert all(r["status"] == "ok" and r["dwell_max_counts"] is not None for r in by_rpm[20.0])
+        by_switch.setdefault(r["controller.pid.segments[1].from_count"], []).append(r)
+    assert all(r["status"] == "failed" and r["error"].startswith("ConfigError") and r["within"] is False
+               and "pid.segments[1].from_count" in r["error"] and "allowed integer 0 .. 9999" in r["error"]
+               for r in by_switch[12000])
+    assert all(r["status"] == "ok" and r["dwell_max_counts"] is not None for r in by_switch[6300])
     assert info["failed"] == 2 and info["rows"] == 4
     # the report lists the failures first, each with its rerun command
     report = (tmp_path / "dask" / "report.txt").read_text()
-    assert "FAILED: RevisionError" in report and "press run --name t-c000" in report
+    assert "FAILED: ConfigError" in report and "press run --name t-c000" in report
     assert (tmp_path / "dask" / "report.png").stat().st_size > 10_000
     assert (tmp_path / "dask" / "results.csv").read_text().count("\n") == 5
 
