@@ -6,7 +6,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: run test test-all bench timing setup clean test-vcan vm-packages sil pil
+.PHONY: run test test-all bench timing setup clean test-vcan vm-packages rt-packages sil pil fuzz fuzz-coverage soak
 
 setup: $(STAMP)
 
@@ -28,12 +28,49 @@ test: $(STAMP)
 test-all: $(STAMP)
 	$(BIN)/python -m pytest -q --hypothesis-profile=ci
 
+# fuzzing (not part of `make test`): every target of fuzz/targets.py, one
+# process each, FUZZ_INPUTS inputs (default 1e6), niced; results in
+# runs/fuzz/<target>/stats.json, findings in runs/fuzz/<target>/crashes/
+# (copy them to tests/fuzz_corpus/<target>/: the fast tier replays them)
+FUZZ_INPUTS  ?= 1000000
+FUZZ_ENGINE  ?= atheris
+FUZZ_TARGETS ?= $(shell $(BIN)/python -m fuzz list 2>/dev/null)
+FUZZ_STAMP   := $(VENV)/.fuzz-installed
+
+$(FUZZ_STAMP): pyproject.toml $(STAMP)
+	$(BIN)/python -m pip install --quiet -e '.[dev,fuzz]'
+	@touch $(FUZZ_STAMP)
+
+fuzz: $(FUZZ_STAMP)
+	@for t in $(FUZZ_TARGETS); do \
+	  nice -n 10 $(BIN)/python -m fuzz run $$t --inputs $(FUZZ_INPUTS) --engine $(FUZZ_ENGINE) || exit 1; \
+	done
+	$(BIN)/python -m fuzz summary
+
+# coverage of the firmware node and the parsers over the fuzzers' corpora
+fuzz-coverage: $(FUZZ_STAMP)
+	$(BIN)/python -m coverage erase
+	@for t in $(FUZZ_TARGETS); do \
+	  test -d runs/fuzz/$$t/corpus && $(BIN)/python -m coverage run -a -m fuzz replay $$t runs/fuzz/$$t/corpus; \
+	done; true
+	$(BIN)/python -m coverage report --include='firmware/*,bus/hub.py,bus/socketcand_protocol.py,bus/ipc.py,bus/e2e.py,bus/inject/*,core/*,rig/scenario.py,plant/node.py,plant/amplifier.py'
+
+# the soak (default 1 h): SOAK_ARGS="--duration 600 --seed 5"
+soak: $(STAMP)
+	nice -n 10 $(BIN)/press soak $(SOAK_ARGS)
+
 bench: $(STAMP)
 	$(BIN)/python -m benchmarks
 
-# real-time timing sweep (10..60 r/min, 10 cycles each, ~3 min): runs/timing-*/timing.txt
-timing: $(STAMP)
+# real-time timing sweep (10..60 r/min, 10 cycles each, on press_ipc and the
+# hub): runs/timing-*/timing.txt; cyclictest (Debian rt-tests) runs beside
+# every speed to tell host stalls from the emulator's own misses
+timing: $(STAMP) rt-packages
 	$(BIN)/press timing
+
+# cyclictest for press timing and tests/system/test_hostlat_probe.py
+rt-packages:
+	@command -v cyclictest >/dev/null || $(MAKE) --no-print-directory vm-packages VM_PKGS=rt-tests
 
 # The vcan suite (tests/vcan): the nodes on a real SocketCAN vcan0.  This
 # machine has no AF_CAN, so by default it runs in a QEMU guest with the stock

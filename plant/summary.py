@@ -76,5 +76,9 @@ class PlantSummary(Record):
     ignored: int = 0
     controller_status_rejected: int = 0
     trace_rows: int = 0
+    # real time: publish lateness, commands after the cut-off, the pacer (plant/node.py _rt_summary)
+    realtime: dict[str, Any] | None = None
+    # real time with --linger: the pulses published after the cycles until the rig stopped the press
+    epilogue: dict[str, Any] | None = None
     meta: dict[str, Any] = field(default_factory=dict)
     extra: dict[str, Any] = field(default_factory=dict)
