@@ -78,7 +78,7 @@ SOURCES = [
      (18.0, 18.0, 18.0)),
     ("controller kp", "controller.pid.segments[0].kp", 2.5, lambda s: s.ctl.segments[0].kp, round(2.5 * 65536)),
     ("controller ki", "controller.pid.segments[1].ki", 0.25, lambda s: s.ctl.segments[1].ki, round(0.25 * 65536)),
-    ("epsilon", "controller.pid.segments[0].epsilon_counts", 5, lambda s: s.ctl.segments[0].eps, 5),
+    ("epsilon", "controller.pid.segments[0].epsilon_counts", 1, lambda s: s.ctl.segments[0].eps, 1),
     ("gain-switch count", "controller.pid.segments[1].from_count", 6000,
      lambda s: s.ctl.segments[1].from_count, 6000),
     ("fault plan (plant)", "faults", "{plant: %s}" % PLAN,
