@@ -24,6 +24,7 @@ import sys
 import threading
 from pathlib import Path
 
+from core.cliargs import existing_file, number
 from core.schema import ConfigError
 
 from .config import DEFAULT_BUS_CONFIG, load_bus_config
@@ -178,7 +179,7 @@ def _cmd_record(args: argparse.Namespace) -> int:
     path = Path(args.output) if args.output else default_log_path()
     flush = _pick(args.flush_interval, cfg.record.flush_interval_s)
     with stop_signals():
-        bus = bus_from_args(args)
+        bus = bus_from_args(args, probe=True)
         try:
             print(f"press record: recording {bus.channel_info} into {path}", file=sys.stderr, flush=True)
             s = record(bus, path, duration=args.duration, max_frames=args.max_frames,
@@ -214,21 +215,22 @@ def _cmd_decode(args: argparse.Namespace) -> int:
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     common = argparse.ArgumentParser(add_help=False)
-    common.add_argument("--bus-config", default=str(DEFAULT_BUS_CONFIG), metavar="YAML",
+    common.add_argument("--bus-config", type=existing_file, default=str(DEFAULT_BUS_CONFIG), metavar="YAML",
                         help="CAN layer settings (default: config/bus.yaml)")
 
     p = subparsers.add_parser("hub", parents=[common], help="loopback CAN hub speaking the socketcand protocol",
                               description="Fan frames out between python-can socketcand clients (no SocketCAN "
                                           "needed).  Binds to loopback unless --host says otherwise.")
     p.add_argument("--host", default=None, help="address to bind (default 127.0.0.1)")
-    p.add_argument("--port", type=int, default=None, help="TCP port (default 29536; 0 picks a free one)")
-    p.add_argument("--queue-frames", type=int, default=None, help="per-client backlog before frames are dropped")
-    p.add_argument("--settle", type=float, default=None, metavar="S",
+    p.add_argument("--port", type=number(0, 65535, integer=True), default=None,
+                   help="TCP port (default 29536; 0 picks a free one)")
+    p.add_argument("--queue-frames", type=number(1, integer=True), default=None, help="per-client backlog before frames are dropped")
+    p.add_argument("--settle", type=number(0, 60, "s"), default=None, metavar="S",
                    help="hold a new client's frames this long after its rawmode ok (default 0.1 s)")
-    p.add_argument("--stats-interval", type=float, default=None, metavar="S",
+    p.add_argument("--stats-interval", type=number(0, unit="s"), default=None, metavar="S",
                    help="print counters every S seconds (0: only at exit)")
     p.add_argument("-q", "--quiet", action="store_true", help="log only warnings (drops, rejected clients)")
-    p.add_argument("--bitrate", type=int, default=None, metavar="BIT/S",
+    p.add_argument("--bitrate", type=number(1000, 1_000_000, "bit/s", integer=True), default=None, metavar="BIT/S",
                    help="emulate a classic CAN wire at this bit rate: frames delivered after their worst-case "
                         "stuffed transmission time, pending frames arbitrated by identifier (default: off)")
     p.add_argument("--stats-json", default=None, metavar="FILE",
@@ -241,9 +243,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                               description="Per message: worst-case stuffed length, rate, bus share and "
                                           "response time (Davis et al. 2007); a table of control dividers.  "
                                           "Exit 2 if the loop frames cannot meet their deadline.")
-    p.add_argument("--dbc", default=None, help="message database (default: config/press.dbc)")
-    p.add_argument("--machine", default=None, help="machine file for pulses/rev (default: config/press.yaml)")
-    p.add_argument("--rpm", type=float, default=None, help="crank speed, r/min (default 20)")
+    p.add_argument("--dbc", type=existing_file, default=None, help="message database (default: config/press.dbc)")
+    p.add_argument("--machine", type=existing_file, default=None, help="machine file for pulses/rev (default: config/press.yaml)")
+    p.add_argument("--rpm", type=number(0, unit="r/min", lo_open=True), default=None,
+                   help="crank speed, r/min (default 20)")
     p.add_argument("--pulses-per-rev", type=int, default=None, help="crank encoder pulses per revolution")
     p.add_argument("-b", "--bitrate", type=int, default=None, help="bit/s (default 1000000)")
     p.add_argument("-N", "--divider", type=int, default=None, help="control divider N (default 1)")
@@ -258,18 +261,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                                           "exit, Ctrl-C, SIGTERM and when the bus connection closes.")
     add_bus_arguments(p)
     p.add_argument("-o", "--output", default=None, help="log file (default runs/bus-YYYYmmdd-HHMMSS.log)")
-    p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
-    p.add_argument("--max-frames", type=int, default=None, help="stop after this many frames")
-    p.add_argument("--idle-timeout", type=float, default=None, metavar="S", help="stop after S s without frames")
-    p.add_argument("--flush-interval", type=float, default=None, metavar="S", help="flush at least every S s")
+    p.add_argument("--duration", type=number(0, unit="s", lo_open=True), default=None, metavar="S", help="stop after S seconds")
+    p.add_argument("--max-frames", type=number(1, integer=True), default=None, help="stop after this many frames")
+    p.add_argument("--idle-timeout", type=number(0, unit="s", lo_open=True), default=None, metavar="S",
+                   help="stop after S s without frames")
+    p.add_argument("--flush-interval", type=number(0, unit="s", lo_open=True), default=None, metavar="S",
+                   help="flush at least every S s")
     p.set_defaults(func=_cmd_record)
 
     p = subparsers.add_parser("decode", parents=[common], help="decode a CAN log into a CSV of DBC signals",
                               description="Read any log python-can's LogReader reads (.log, .asc, .blf, "
                                           ".csv, .trc ...) and decode it with the DBC.")
-    p.add_argument("log", help="log file")
+    p.add_argument("log", type=existing_file, help="log file")
     p.add_argument("-o", "--output", default=None, help="CSV file (default: stdout)")
-    p.add_argument("--dbc", default=None, help="message database (default: config/press.dbc)")
+    p.add_argument("--dbc", type=existing_file, default=None, help="message database (default: config/press.dbc)")
     p.add_argument("--raw", action="store_true", help="raw integer signal values (no scale/offset)")
     p.add_argument("--choices", action="store_true", help="value-table names instead of numbers")
     p.set_defaults(func=_cmd_decode)

@@ -28,12 +28,27 @@ away (python-can's client does not notice end of stream).
 (``-i/--interface``, ``-c/--channel``, ``-b/--bitrate``, ``--fd``,
 ``--data-bitrate``, ``--timing``, ``--bus-kwargs KEY=VALUE ...``; the same
 as ``python -m can.logger``), and ``bus_from_args(args)`` opens the bus
-from the parsed namespace.
+from the parsed namespace.  ``-i`` takes any interface python-can knows
+(``can.VALID_INTERFACES``: its own and those installed through the
+``can.interface`` entry points); ``interface_name`` is that argparse type,
+shared by every subcommand, with a "did you mean" for a misspelt one.
+
+Before a bus is opened, ``check_reachable`` refuses (ConfigError, one line)
+what would otherwise fail late or obscurely: ``socketcan`` on a kernel
+without AF_CAN (python-can's ``OSError: [Errno 97]`` names neither the
+channel nor SocketCAN), and, with ``probe=True`` (the commands a user
+points at a server: ``press record``, ``press monitor``, the rig's -i), a
+socketcand address nobody listens on (python-can retries the connection for
+10 s, then raises TimeoutError).  The probe is one TCP connection closed at
+once (a hub counts it as a rejected client), so the nodes the rig starts
+on its own hub do not probe.
 """
 
 from __future__ import annotations
 
 import argparse
+import difflib
+import errno
 import logging
 import socket
 from typing import Any
@@ -43,6 +58,9 @@ import can.cli
 import can.util
 
 from core.schema import ConfigError
+
+#: seconds to wait for a socketcand server's TCP accept before calling it unreachable
+PROBE_TIMEOUT_S = 2.0
 
 DEFAULT_SOCKETCAND_HOST = "127.0.0.1"
 DEFAULT_SOCKETCAND_PORT = 29536
@@ -83,8 +101,8 @@ def resolve_bus_config(interface: str | None = None, channel: Any = None, bitrat
     return cfg
 
 
-def open_bus(interface: str | None = None, channel: Any = None, bitrate: int | None = None, **kwargs: Any
-             ) -> can.BusABC:
+def open_bus(interface: str | None = None, channel: Any = None, bitrate: int | None = None, *,
+             probe: bool = False, **kwargs: Any) -> can.BusABC:
     """Open a python-can Bus; ``None`` arguments fall back to python-can's configuration.
 
     Extra keyword arguments go to the interface (``host``/``port`` for
@@ -94,6 +112,7 @@ def open_bus(interface: str | None = None, channel: Any = None, bitrate: int | N
     cfg = resolve_bus_config(interface, channel, bitrate, **kwargs)
     cfg.pop("context", None)
     cfg.pop("config_file", None)
+    check_reachable(cfg, probe=probe)
     if cfg.get("interface") == "socketcand":
         _quiet_socketcand_client()
     try:
@@ -104,9 +123,37 @@ def open_bus(interface: str | None = None, channel: Any = None, bitrate: int | N
         if isinstance(exc, ValueError):      # a bad argument (bus.ipc.IpcArgumentError): exit 2, one line
             raise ConfigError(_ORIGIN, "channel" if "channel" in str(exc) else "bus-kwargs", str(exc)) from None
         raise
-    except TimeoutError as exc:  # socketcand: nobody listening (python-can retries for 10 s)
-        where = f"{cfg.get('host')}:{cfg.get('port')}"
-        raise ConnectionError(f"cannot reach a socketcand server at {where} (is `press hub` running?): {exc}"
+    except OSError as exc:
+        if exc.errno == errno.EAFNOSUPPORT and cfg.get("interface") == "socketcan":
+            raise ConfigError("-i socketcan", "", f"cannot open channel {cfg.get('channel')!r}: this kernel has "
+                              "no SocketCAN (AF_CAN); use `press hub` and -i socketcand, or -i press_ipc") from None
+        if isinstance(exc, TimeoutError):
+            raise _unreachable(cfg, exc) from None
+        raise
+
+
+def _unreachable(cfg: dict, exc: Exception) -> ConnectionError:
+    where = f"{cfg.get('host')}:{cfg.get('port')}"
+    return ConnectionError(f"cannot reach a socketcand server at {where} (is `press hub` running?): {exc}")
+
+
+def check_reachable(cfg: dict, probe: bool = True) -> None:
+    """ConfigError now for a bus that cannot be opened (see the module docstring)."""
+    iface = cfg.get("interface")
+    if iface == "socketcan":
+        ok, why = af_can_available()
+        if not ok:
+            raise ConfigError("-i socketcan", "", f"cannot open channel {cfg.get('channel')!r}: no SocketCAN "
+                              f"on this host ({why}); use `press hub` and -i socketcand, or -i press_ipc")
+    elif iface in SOCKETCAND_INTERFACES and probe:
+        host, port = cfg.get("host"), cfg.get("port")
+        try:
+            socket.create_connection((host, int(port)), timeout=PROBE_TIMEOUT_S).close()
+        except (TypeError, ValueError):
+            raise ConfigError(f"-i {iface}", "port", f"{port!r} is not a TCP port (allowed 1 .. 65535)") from None
+        except OSError as exc:
+            raise ConfigError(f"-i {iface}", "", f"nothing listens at {host}:{port} ({exc.strerror or exc}): "
+                              "start `press hub` first, or name the server with --bus-kwargs host=H port=P"
                               ) from None
 
 
@@ -120,20 +167,41 @@ def _quiet_socketcand_client() -> None:
         lg.setLevel(logging.ERROR)
 
 
+def interface_name(text: str) -> str:
+    """argparse ``type`` of ``-i/--interface``: a python-can interface name, else a one-line error."""
+    allowed = sorted(can.VALID_INTERFACES)
+    if text in allowed:
+        return text
+    close = difflib.get_close_matches(text, allowed, n=1, cutoff=0.6)
+    hint = f"did you mean {close[0]!r}? " if close else ""
+    raise argparse.ArgumentTypeError(f"{text!r} is not a python-can interface ({hint}allowed: {', '.join(allowed)})")
+
+
+INTERFACE_HELP = ("python-can interface: any of python-can's or an installed plug-in's (socketcand for `press "
+                  "hub`, press_ipc, virtual, socketcan, pcan, kvaser ...)")
+
+
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
-    """Add python-can's bus options (-i/-c/-b, --fd, --timing, --bus-kwargs ...)."""
+    """Add python-can's bus options (-i/-c/-b, --fd, --timing, --bus-kwargs ...); -i takes ``interface_name``."""
     can.cli.add_bus_arguments(parser)
+    for action in parser._actions:
+        if action.dest == "interface":
+            action.choices = None            # python-can's fixed list, checked by interface_name instead
+            action.type = interface_name
+            action.metavar = "INTERFACE"
+            action.help = INTERFACE_HELP + "; default: python-can's configuration (CAN_INTERFACE, ~/.canrc)"
 
 
-def bus_from_args(args: argparse.Namespace, **overrides: Any) -> can.BusABC:
-    """Open the bus described by ``add_bus_arguments``' options (absent ones fall back)."""
+def bus_from_args(args: argparse.Namespace, *, probe: bool = False, **overrides: Any) -> can.BusABC:
+    """Open the bus described by ``add_bus_arguments``' options (absent ones fall back);
+    ``probe``: refuse a socketcand server nobody runs at once (see ``check_reachable``)."""
     kw: dict[str, Any] = {}
     for key in _NAMESPACE_KEYS:
         if getattr(args, key, None) is not None:
             kw[key] = getattr(args, key)
     kw.update(getattr(args, "bus_kwargs", None) or {})
     kw.update(overrides)
-    return open_bus(**kw)
+    return open_bus(probe=probe, **kw)
 
 
 def af_can_available() -> tuple[bool, str]:

@@ -77,6 +77,8 @@ def _unwrap(v: Any) -> Any:
 # --------------------------------------------------------------------------
 
 _LENGTH = dict(unit="mm")
+#: crank speed bounds: the machine's simulation speed, a profile's speed and ``--rpm``
+CRANK_SPEED_RPM = Num(lo=1.0, hi=120.0, unit="r/min")
 
 
 def _linkage_fields(dev: bool) -> dict[str, Num]:
@@ -261,7 +263,7 @@ MACHINE_SCHEMA = Map(
         ),
         "simulation": Map(
             fields={
-                "crank_speed_rpm": Num(lo=1.0, hi=120.0, unit="r/min"),
+                "crank_speed_rpm": CRANK_SPEED_RPM,
                 "start_crank_pulse": Int(lo=0, hi=(1 << 20) - 1, unit="pulses"),
                 "start_slider_mm": Num(lo=-500.0, hi=500.0, unit="mm"),
                 "noise_seed": Int(lo=0, hi=(1 << 63) - 1),
@@ -370,7 +372,7 @@ PROFILE_SCHEMA = Check(
         fields={
             "name": Str(),
             "description": Str(optional=True, default=""),
-            "crank_speed_rpm": Num(lo=1.0, hi=120.0, unit="r/min"),
+            "crank_speed_rpm": CRANK_SPEED_RPM,
             "segments": Int(lo=36, hi=3600),
             "window_deg": Map(
                 fields={
@@ -429,5 +431,6 @@ __all__ = [
     "DEFAULT_PROFILE",
     "REPO_ROOT",
     "CONFIG_DIR",
+    "CRANK_SPEED_RPM",
     "file_sha256",
 ]

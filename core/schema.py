@@ -3,10 +3,16 @@
 Every configuration file of the project (machine, profile, controller, bus,
 scenario) is described by a schema built from the node types below.  Loading
 walks the parsed YAML against the schema and fails on the *first* problem with
-one message that names the file, the key path and what is allowed:
+one message that names the file, the line, the key path and what is allowed:
 
-    config/press.yaml: servo.max_torque_nm: 5000.0 is out of range
+    config/press.yaml:42: servo.max_torque_nm: 5000.0 is out of range
     (allowed 0.1 .. 1000 N*m)
+
+The line comes from the YAML parser's marks: ``read_yaml`` keeps the line of
+every key and list item (``Marked``), and ``load`` puts the line of the
+longest key path it knows in front of the message.  An unknown key or a
+string outside its choices names the closest allowed spelling
+(``difflib.get_close_matches``: "did you mean ...").
 
 There are no silent defaults for machine data: a key is either required, or
 the schema marks it optional and states the default it takes.  Unknown keys
@@ -15,12 +21,12 @@ are errors (a misspelt key would otherwise be ignored).
 
 from __future__ import annotations
 
+import difflib
 import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
-
-import re
+from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import yaml
 
@@ -47,12 +53,26 @@ _Loader.add_implicit_resolver(
 class ConfigError(ValueError):
     """A configuration file is missing, unreadable or holds a bad value."""
 
-    def __init__(self, file: str | Path, path: str, message: str):
+    def __init__(self, file: str | Path, path: str, message: str, line: int | None = None):
         self.file = str(file)
         self.key_path = path
         self.detail = message
-        where = f"{self.file}: {path}" if path else self.file
+        self.line = line
+        where = f"{self.file}:{line}" if line else self.file
+        where = f"{where}: {path}" if path else where
         super().__init__(f"{where}: {message}")
+
+    def at_line(self, line: int | None) -> "ConfigError":
+        """The same error with the file's line number (None: unchanged)."""
+        if line is None or self.line is not None:
+            return self
+        return ConfigError(self.file, self.key_path, self.detail, line)
+
+
+def did_you_mean(word: str, allowed: Iterable[str]) -> str:
+    """``"did you mean 'x'? "`` for the closest allowed spelling, else ``""``."""
+    close = difflib.get_close_matches(str(word), [str(a) for a in allowed], n=1, cutoff=0.6)
+    return f"did you mean {close[0]!r}? " if close else ""
 
 
 _MISSING = object()
@@ -132,7 +152,8 @@ class Str(Node):
             allowed = f" (allowed: {', '.join(self.choices)})" if self.choices else ""
             raise ConfigError(file, path, f"expected a string{allowed}, got {type(value).__name__} {value!r}")
         if self.choices and value not in self.choices:
-            raise ConfigError(file, path, f"{value!r} is not allowed (allowed: {', '.join(self.choices)})")
+            hint = did_you_mean(value, self.choices)
+            raise ConfigError(file, path, f"{value!r} is not allowed ({hint}allowed: {', '.join(self.choices)})")
         return value
 
 
@@ -151,7 +172,8 @@ class Map(Node):
         for key in value:
             if key not in self.fields:
                 known = ", ".join(self.fields)
-                raise ConfigError(file, _join(path, str(key)), f"unknown key (allowed keys here: {known})")
+                hint = did_you_mean(key, self.fields)
+                raise ConfigError(file, _join(path, str(key)), f"unknown key ({hint}allowed keys here: {known})")
         for key, node in self.fields.items():
             sub = _join(path, key)
             if key in value:
@@ -206,27 +228,87 @@ def _join(path: str, key: str) -> str:
     return f"{path}.{key}"
 
 
-def read_yaml(file: str | Path) -> Any:
-    """Parse a YAML file, turning every I/O or syntax problem into ConfigError."""
+class Marked:
+    """Parsed YAML and the line of each key path (``"a.b[0].c"`` -> 1-based line)."""
+
+    __slots__ = ("data", "lines")
+
+    def __init__(self, data: Any, lines: dict[str, int]):
+        self.data = data
+        self.lines = lines
+
+    def line_of(self, path: str) -> int | None:
+        """The line of ``path`` or of its longest known prefix (None: not known)."""
+        while True:
+            if path in self.lines:
+                return self.lines[path]
+            if not path:
+                return None
+            cut = max(path.rfind("."), path.rfind("["))
+            path = path[:cut] if cut > 0 else ""
+
+
+def _marks(node: yaml.Node, path: str, out: dict[str, int]) -> None:
+    if isinstance(node, yaml.MappingNode):
+        for k, v in node.value:
+            sub = _join(path, str(k.value))
+            out.setdefault(sub, k.start_mark.line + 1)
+            _marks(v, sub, out)
+    elif isinstance(node, yaml.SequenceNode):
+        for i, v in enumerate(node.value):
+            sub = f"{path}[{i}]"
+            out.setdefault(sub, v.start_mark.line + 1)
+            _marks(v, sub, out)
+
+
+def read_marked(file: str | Path) -> Marked:
+    """Parse a YAML file keeping the line of every key; I/O and syntax problems are ConfigError."""
     p = Path(file)
     try:
         text = p.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise ConfigError(p, "", "file not found") from None
+    except IsADirectoryError:
+        raise ConfigError(p, "", "is a directory, not a YAML file") from None
     except OSError as exc:
         raise ConfigError(p, "", f"cannot read: {exc.strerror}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(p, "", f"not a text file ({exc.reason} at byte {exc.start})") from None
+    loader = _Loader(text)
     try:
-        return yaml.load(text, Loader=_Loader)
+        node = loader.get_single_node()
+        data = loader.construct_document(node) if node is not None else None
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
-        where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark else ""
-        raise ConfigError(p, "", f"not valid YAML: {where}{getattr(exc, 'problem', exc)}") from None
+        problem = getattr(exc, "problem", None) or str(exc)
+        if mark is not None:
+            raise ConfigError(p, "", f"not valid YAML (column {mark.column + 1}): {problem}",
+                              line=mark.line + 1) from None
+        raise ConfigError(p, "", f"not valid YAML: {problem}") from None
+    finally:
+        loader.dispose()
+    lines: dict[str, int] = {}
+    if node is not None:
+        _marks(node, "", lines)
+    return Marked(data, lines)
+
+
+def read_yaml(file: str | Path) -> Any:
+    """Parse a YAML file, turning every I/O or syntax problem into ConfigError."""
+    return read_marked(file).data
 
 
 def load(file: str | Path, schema: Node, *, data: Any = _MISSING) -> Any:
-    """Read ``file`` (or validate ``data`` as if it came from ``file``)."""
-    raw = read_yaml(file) if data is _MISSING else data
-    return schema.check(raw, str(file), "")
+    """Read ``file`` (or validate ``data`` as if it came from ``file``); errors carry the line."""
+    if data is not _MISSING:
+        return schema.check(data, str(file), "")
+    marked = read_marked(file)
+    try:
+        return schema.check(marked.data, str(file), "")
+    except ConfigError as exc:
+        if exc.file != str(file):
+            raise
+        raise exc.at_line(marked.line_of(exc.key_path)) from None
 
 
 def increasing(values: Sequence[float]) -> int | None:

@@ -12,6 +12,7 @@ from bus.dbc import DEFAULT_DBC, load_database
 from bus.inject import FaultyBus, add_inject_arguments, plan_from_args
 from bus.transport import add_bus_arguments, bus_from_args
 from core import rtsetup
+from core.cliargs import existing_file, number
 from core.config import REPO_ROOT, load_machine
 from core.schema import ConfigError
 
@@ -29,18 +30,22 @@ def register(sub) -> None:
                        description="The controller node: answers every SensorFrame with a ServoCommand, "
                                    "sends ControllerStatus/Timing/Heartbeat, writes telemetry.npz and "
                                    "summary.json on exit (also on Ctrl-C / SIGTERM).")
-    p.add_argument("--config", default=str(DEFAULT_CONTROLLER), help="controller YAML (default: %(default)s)")
-    p.add_argument("--image", default=DEFAULT_IMAGE, help="table image from `press plan` (default: %(default)s)")
-    p.add_argument("--machine", default=None,
+    p.add_argument("--config", type=existing_file, default=str(DEFAULT_CONTROLLER), help="controller YAML (default: %(default)s)")
+    p.add_argument("--image", default=DEFAULT_IMAGE,
+                   help="table image from `press plan` (default: %(default)s); a missing file is refused, an "
+                        "image that fails its checks keeps the node in INIT with bad_image")
+    p.add_argument("--machine", type=existing_file, default=None,
                    help="machine file the image must fit (encoder, lead, soft limits); a mismatch is a bad image")
-    p.add_argument("--dbc", default=None, help="DBC file (default: config/press.dbc)")
+    p.add_argument("--dbc", type=existing_file, default=None, help="DBC file (default: config/press.dbc)")
     p.add_argument("--out", default="runs/firmware", help="telemetry and summary directory (default: %(default)s)")
     p.add_argument("--lockstep", action="store_true",
                    help="timers from the crank tick count, not the clock (bit-for-bit reproducible)")
     p.add_argument("--measure", action="store_true", help="measure ISR time and latency in lockstep mode too")
     p.add_argument("--auto-start", action="store_true", help="arm and start without an operator station")
-    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
-    p.add_argument("--max-ticks", type=int, default=None, help="stop after this many sensor frames")
+    p.add_argument("--duration", type=number(0, unit="s", lo_open=True), default=None,
+                   help="stop after this many seconds")
+    p.add_argument("--max-ticks", type=number(1, integer=True), default=None,
+                   help="stop after this many sensor frames")
     add_bus_arguments(p)
     add_inject_arguments(p)
     rtsetup.add_arguments(p)
@@ -49,7 +54,7 @@ def register(sub) -> None:
     v = sub.add_parser("firmware-vectors", help="export fixed-point test vectors (CSV) for a C port")
     v.add_argument("--out", default="out/firmware-vectors", help="output directory (default: %(default)s)")
     v.add_argument("--seed", type=int, default=1, help="operand seed (default: %(default)s)")
-    v.add_argument("--count", type=int, default=400, help="random operands per op (default: %(default)s)")
+    v.add_argument("--count", type=number(1, 1_000_000, integer=True), default=400, help="random operands per op (default: %(default)s)")
     v.set_defaults(func=cmd_vectors)
 
     g = sub.add_parser("firmware-golden", help="check the ISR golden trace, or regenerate it (--write)")
@@ -73,6 +78,8 @@ def load_image(path: str, machine=None):
 
 
 def cmd_firmware(args) -> int:
+    if not Path(args.image).is_file():     # a user's mistake: refused before the node starts
+        raise ConfigError("--image", "", f"{args.image}: file not found (make one with `press plan`)")
     cfg = load_controller(args.config)
     params = build_params(cfg, source=args.config)
     if args.auto_start:
@@ -81,13 +88,13 @@ def cmd_firmware(args) -> int:
     if args.machine:
         machine = load_machine(args.machine)
     image, err = load_image(args.image, machine)
-    if err:
-        print(f"press firmware: table image rejected, staying in INIT: {err}", file=sys.stderr)
-    else:
+    if not err:
         check_against_image(params, image.n)
     db = load_database(args.dbc or DEFAULT_DBC)
     plan = plan_from_args(args, db)
-    bus = bus_from_args(args)
+    bus = bus_from_args(args)            # a bus that cannot be opened: refused before the node says anything
+    if err:
+        print(f"press firmware: table image rejected, staying in INIT: {err}", file=sys.stderr)
     hooks = {}
     if plan is not None:
         bus = FaultyBus(bus, plan, plan.seed, db=db)

@@ -6,7 +6,9 @@ import argparse
 import sys
 from pathlib import Path
 
+from core.cliargs import existing_file
 from core.config import DEFAULT_MACHINE, DEFAULT_PROFILE
+from core.schema import ConfigError
 
 
 def register(sub) -> None:
@@ -16,8 +18,12 @@ def register(sub) -> None:
         description="Trajectory planning and optimisation (paper §2-3): spline, inverse kinematics, "
         "criterion box, revision, torque estimate, table image.",
     )
-    p.add_argument("profile", nargs="?", default=str(DEFAULT_PROFILE), help="profile YAML (default: %(default)s)")
-    p.add_argument("--machine", default=str(DEFAULT_MACHINE), help="machine YAML (default: %(default)s)")
+    p.add_argument("--profile", dest="profile_option", type=existing_file, default=None, metavar="YAML",
+                   help=f"motion profile (default: {DEFAULT_PROFILE})")
+    p.add_argument("profile", nargs="?", type=existing_file, default=None, metavar="PROFILE",
+                   help="the profile given positionally, as before --profile (accepted alias)")
+    p.add_argument("--machine", type=existing_file, default=str(DEFAULT_MACHINE),
+                   help="machine YAML (default: %(default)s)")
     p.add_argument("--out", default="out/plan", help="output directory (default: %(default)s)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.set_defaults(func=run)
@@ -32,6 +38,10 @@ def run(args: argparse.Namespace) -> int:
     from .plan import plan_files
     from .report import text_report, write_plots, write_summary
 
+    if args.profile and args.profile_option and args.profile != args.profile_option:
+        raise ConfigError("--profile", "", f"two profiles given ({args.profile_option} and positional "
+                                           f"{args.profile}): give one")
+    args.profile = args.profile_option or args.profile or str(DEFAULT_PROFILE)
     out = Path(args.out)
     try:
         p = plan_files(args.machine, args.profile)

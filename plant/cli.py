@@ -11,7 +11,8 @@ from bus.dbc import load_database
 from bus.inject import FaultyBus, add_inject_arguments, plan_from_args
 from bus.transport import add_bus_arguments, bus_from_args
 from core import rtsetup
-from core.config import DEFAULT_MACHINE, load_machine
+from core.cliargs import existing_file, from_node, number
+from core.config import CRANK_SPEED_RPM, DEFAULT_MACHINE, load_machine
 from core.schema import ConfigError
 
 from .node import PlantNode
@@ -27,22 +28,22 @@ def register(sub) -> None:
                     "and sensors, on a CAN bus. Lockstep (default) answers each SensorFrame's command with "
                     "exactly one crank pulse; real time paces the crank by the wall clock. Writes trace.npz "
                     "(truth per pulse) and summary.json into --out on every exit (also Ctrl-C / SIGTERM).")
-    p.add_argument("--machine", default=str(DEFAULT_MACHINE), help="machine file (default: %(default)s)")
-    p.add_argument("--dbc", default=None, help="DBC file (default: config/press.dbc)")
+    p.add_argument("--machine", type=existing_file, default=str(DEFAULT_MACHINE), help="machine file (default: %(default)s)")
+    p.add_argument("--dbc", type=existing_file, default=None, help="DBC file (default: config/press.dbc)")
     p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
                    help="lockstep: one pulse per answered frame, deterministic; realtime: wall-clock paced "
                         "(default: %(default)s)")
-    p.add_argument("--rpm", type=float, default=None,
+    p.add_argument("--rpm", type=from_node(CRANK_SPEED_RPM), default=None,
                    help="idle crank speed, r/min (default: the machine file's simulation.crank_speed_rpm)")
-    p.add_argument("--cycles", type=float, default=None, help="stop after this many crank revolutions")
-    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds of wall time")
+    p.add_argument("--cycles", type=number(0, unit="crank revolutions", lo_open=True), default=None, help="stop after this many crank revolutions")
+    p.add_argument("--duration", type=number(0, unit="s", lo_open=True), default=None, help="stop after this many seconds of wall time")
     p.add_argument("--seed", type=int, default=None, help="sensor noise seed (default: simulation.noise_seed)")
     p.add_argument("--slider-mm", type=float, default=None,
                    help="slider position at start, mm (the rig passes the feed-forward's first value; "
                         "default: simulation.start_slider_mm)")
     p.add_argument("--start-pulse", type=int, default=None,
                    help="crank pulse after TDC at start (default: simulation.start_crank_pulse)")
-    p.add_argument("--deadline-ms", type=float, default=200.0,
+    p.add_argument("--deadline-ms", type=number(0, 60000, "ms", lo_open=True), default=200.0,
                    help="lockstep: wall time to wait for a pulse's command before counting a missed "
                         "deadline (default: %(default)s)")
     p.add_argument("--ideal", action="store_true",

@@ -26,6 +26,7 @@ from __future__ import annotations
 import copy
 import math
 import random
+import re
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -197,7 +198,16 @@ def check_invalid(kind: str, rng: random.Random, directory: Path, name: str) -> 
     if exc is None:
         return False, f"{f}: {path} ({what}) was accepted"
     msg = str(exc)
-    ok = msg.startswith(f"{f}: {path}") and all(w in msg for w in want)
+    # the message names the file, the line the key is on, the key path and what is allowed
+    # (a missing key: the line of the mapping it is missing from)
+    parts = [x for x in re.split(r"[.\[]", path) if x]
+    if "missing required key" in msg:
+        parts = parts[:-1]
+    if not parts:
+        return msg.startswith(f"{f}: {path}") and all(w in msg for w in want), msg
+    ok = exc.line is not None and msg.startswith(f"{f}:{exc.line}: {path}") and all(w in msg for w in want)
+    if ok and not parts[-1].endswith("]"):
+        ok = parts[-1] in f.read_text().splitlines()[exc.line - 1]
     return ok, msg
 
 

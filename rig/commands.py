@@ -19,7 +19,7 @@ def register(sub) -> None:
                     "runs/<name>/.",
     )
     add_run_arguments(p)
-    p.add_argument("--controller", type=controller_mode, choices=MODES, default=None,
+    p.add_argument("--controller", type=controller_mode, default=None, metavar="{" + ",".join(MODES) + "}",
                    help="controller mode, the DBC's OperatorCommand.Mode spelling (default: the controller "
                         "file's, piecewise; the old spelling open-loop is still accepted)")
     p.set_defaults(func=cmd_run)

@@ -42,6 +42,7 @@ from pathlib import Path
 
 import can
 
+from core.cliargs import existing_file
 from core.schema import ConfigError
 
 
@@ -234,10 +235,10 @@ def replay(log: str | Path, *, config: str | Path | None = None, image: str | Pa
 def register(sub) -> None:
     p = sub.add_parser("replay", help="feed a recorded log's inputs to the firmware, compare its commands",
                        description=__doc__.splitlines()[0])
-    p.add_argument("log", help="candump log (or any python-can log), e.g. runs/<name>/bus.log")
-    p.add_argument("--config", default=None,
+    p.add_argument("log", type=existing_file, help="candump log (or any python-can log), e.g. runs/<name>/bus.log")
+    p.add_argument("--config", type=existing_file, default=None,
                    help="controller file (default: the run directory's config/controller.yaml)")
-    p.add_argument("--image", default=None, help="table image (default: the run directory's *.img)")
+    p.add_argument("--image", type=existing_file, default=None, help="table image (default: the run directory's *.img)")
     p.add_argument("--max-differences", type=int, default=10, help="differences listed (default: %(default)s)")
     p.add_argument("--json", default=None, help="also write the result as JSON to this file")
     p.set_defaults(func=cmd_replay)

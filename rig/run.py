@@ -20,11 +20,18 @@ Steps, in the order ``execute`` runs them:
      write the plots.
 Whatever happens, the run directory ends with a ``summary.json`` saying how
 the run ended (``completed``, ``failed`` with the reason, ``interrupted``).
+
+Before step 1, ``check_spec`` validates everything a user can get wrong --
+the profile, machine, controller and injection files, the mode, cycles,
+speed and seed ranges, the run name and the bus (interface, SocketCAN,
+socketcand server) -- and raises ConfigError (exit 2) before a directory or
+a process exists; a run refused later in steps 1-2 removes its directory.
 """
 
 from __future__ import annotations
 
 import argparse
+import difflib
 import json
 import shutil
 import sys
@@ -40,14 +47,16 @@ from bus.inject import load_plan
 from bus.mirror import add_mirror_arguments, bus_args_from, open_mirror
 from bus.node_runner import atomic_write_json
 from bus.recorder import BusLog
-from core.config import DEFAULT_MACHINE, DEFAULT_PROFILE, REPO_ROOT, load_machine
+from bus.transport import interface_name
+from core.cliargs import existing_file, from_node, number
+from core.config import CRANK_SPEED_RPM, DEFAULT_MACHINE, DEFAULT_PROFILE, REPO_ROOT, load_machine, load_profile
 from core.schema import ConfigError
 from firmware.config import load_controller
 
 from .analysis import analyse, print_table, write_plots
 from .procs import press_argv
 from .scenario import CONTROLLER_MODES
-from .session import RunFailed, RunSession, ensure_image  # noqa: F401 (ensure_image, RunFailed: re-exported)
+from .session import RunFailed, RunSession, check_bus, check_run_name, ensure_image  # noqa: F401 (re-exported)
 
 DEFAULT_CONTROLLER = REPO_ROOT / "config" / "controller.yaml"
 #: controller modes, the DBC's OperatorCommand.Mode value table in the YAML spelling (open_loop, p, ...)
@@ -56,9 +65,59 @@ MODES = CONTROLLER_MODES
 MODE_ALIASES = {"open-loop": "open_loop"}
 
 
+#: --cycles: crank revolutions, more than 0 and at most this many
+MAX_CYCLES = 1000.0
+cycles_arg = number(0.0, MAX_CYCLES, "crank revolutions", lo_open=True)
+rpm_arg = from_node(CRANK_SPEED_RPM)
+seed_arg = number(0, (1 << 63) - 1, integer=True)
+
+
 def controller_mode(text: str) -> str:
     """argparse type of ``--controller``: the mode's one spelling, or an old alias of it."""
-    return MODE_ALIASES.get(text, text)
+    mode = MODE_ALIASES.get(text, text)
+    if mode not in MODES:
+        close = difflib.get_close_matches(text, [*MODES, *MODE_ALIASES], n=1, cutoff=0.6)
+        hint = f"did you mean {MODE_ALIASES.get(close[0], close[0])!r}? " if close else ""
+        raise argparse.ArgumentTypeError(f"{text!r} is not a controller mode ({hint}allowed: {', '.join(MODES)})")
+    return mode
+
+
+def _in(value, arg_type, option: str):
+    """A RunSpec field checked with its command-line type (RunSpec is also built in code)."""
+    try:
+        return arg_type(str(value))
+    except argparse.ArgumentTypeError as exc:
+        raise ConfigError(option, "", str(exc)) from None
+
+
+def check_spec(spec: "RunSpec") -> None:
+    """Every user mistake in ``spec``, as ConfigError, before anything is made or started."""
+    for option, path in (("--profile", spec.profile), ("--machine", spec.machine),
+                         ("--controller-config", spec.controller),
+                         ("--inject-firmware", spec.inject_firmware), ("--inject-plant", spec.inject_plant)):
+        if path is not None:
+            _in(path, existing_file, option)
+    load_machine(spec.machine)
+    load_profile(spec.profile)
+    load_controller(spec.controller)
+    for plan_path in (spec.inject_firmware, spec.inject_plant):
+        if plan_path is not None:
+            load_plan(plan_path)
+    if spec.mode not in ("lockstep", "realtime"):
+        raise ConfigError("--mode", "", f"{spec.mode!r} is not allowed (allowed: lockstep, realtime)")
+    if spec.controller_mode is not None and spec.controller_mode not in MODES:
+        raise ConfigError("--controller", "", f"{spec.controller_mode!r} is not allowed (allowed: {', '.join(MODES)})")
+    _in(spec.cycles, cycles_arg, "--cycles")
+    if spec.rpm is not None:
+        _in(spec.rpm, rpm_arg, "--rpm")
+    if spec.seed is not None:
+        _in(spec.seed, seed_arg, "--seed")
+    if spec.name is not None:
+        run_dir = Path(spec.runs_dir) / check_run_name(spec.name)
+        if run_dir.exists() and any(run_dir.iterdir()):
+            raise ConfigError("--name", "", f"run directory {run_dir} already exists and is not empty "
+                                            "(choose another --name or remove it)")
+    check_bus(spec.bus_args)
 
 
 @dataclass
@@ -151,8 +210,18 @@ class _Watcher:
 # -- the run -----------------------------------------------------------------------
 
 def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
-    """Run end to end; returns (run directory, summary).  Never leaves a node running."""
+    """Run end to end; returns (run directory, summary).  Never leaves a node running.
+    Bad input raises ConfigError before anything is made (``check_spec``)."""
+    check_spec(spec)
     ses = RunSession.create(spec.runs_dir, _run_name(spec), log)
+    try:
+        return _execute(spec, ses, log)
+    except ConfigError:
+        ses.discard()       # refused at its configuration check: leave nothing behind
+        raise
+
+
+def _execute(spec: RunSpec, ses: RunSession, log) -> tuple[Path, dict]:
     run_dir = ses.run_dir
     t_start = time.time()
     status = {"status": "running", "reason": None}
@@ -175,6 +244,7 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
     # 2. image
     image, the_plan = ses.image(Path(spec.profile), Path(spec.machine), spec.image_dir)
     machine = the_plan.machine
+    # from here on the run has started: a problem is a failed run (exit 1), recorded in summary.json
     start_pulse = int(machine.simulation.start_crank_pulse)
     start_slider = float(the_plan.s_pulse[start_pulse % len(the_plan.s_pulse)])
 
@@ -202,7 +272,7 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
                 "plant", "--machine", str(spec.machine), "--mode", spec.mode, "--cycles", f"{spec.cycles:g}",
                 "--seed", str(seed), "--slider-mm", f"{start_slider:.6f}", "--out", str(run_dir / "plant"),
                 "--deadline-ms", f"{spec.deadline_ms:g}", "--linger",
-                *(["--rpm", f"{spec.rpm:g}"] if spec.rpm else []), *bus_args, *spec.plant_args,
+                *(["--rpm", f"{spec.rpm:g}"] if spec.rpm is not None else []), *bus_args, *spec.plant_args,
                 *inject_argv.get("plant", []),
             )
             plant = ses.start_node("plant", plant_argv)
@@ -297,25 +367,38 @@ def _inject_summary(run_dir: Path, spec: RunSpec) -> dict:
 # -- command line -------------------------------------------------------------------
 
 def add_run_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--profile", default=str(DEFAULT_PROFILE), help="motion profile (default: %(default)s)")
-    p.add_argument("--machine", default=str(DEFAULT_MACHINE), help="machine file (default: %(default)s)")
-    p.add_argument("--controller-config", default=str(DEFAULT_CONTROLLER),
+    p.add_argument("--profile", type=existing_file, default=str(DEFAULT_PROFILE),
+                   help="motion profile (default: %(default)s)")
+    p.add_argument("--machine", type=existing_file, default=str(DEFAULT_MACHINE),
+                   help="machine file (default: %(default)s)")
+    p.add_argument("--controller-config", type=existing_file, default=str(DEFAULT_CONTROLLER),
                    help="controller file (default: %(default)s)")
     p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
                    help="lockstep (deterministic) or realtime (paced by the wall clock); default %(default)s")
-    p.add_argument("--cycles", type=float, default=3.0, help="press cycles (crank revolutions, default 3)")
-    p.add_argument("--rpm", type=float, default=None, help="crank speed, r/min (default: the machine file's)")
-    p.add_argument("--seed", type=int, default=None, help="plant noise seed (default: the machine file's)")
+    p.add_argument("--cycles", type=cycles_arg, default=3.0,
+                   help=f"press cycles (crank revolutions, more than 0, at most {MAX_CYCLES:g}; default 3)")
+    p.add_argument("--rpm", type=rpm_arg, default=None,
+                   help=f"crank speed, {CRANK_SPEED_RPM.allowed()} (default: the machine file's)")
+    p.add_argument("--seed", type=seed_arg, default=None, help="plant noise seed (default: the machine file's)")
     p.add_argument("--runs-dir", default="runs", help="parent of the run directories (default: %(default)s)")
     p.add_argument("--name", default=None, help="run directory name (default: a timestamp)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("-i", "--interface", default=None,
-                   help="python-can interface for the nodes (default: start a loopback hub)")
-    p.add_argument("-c", "--channel", default=None, help="python-can channel")
-    p.add_argument("-b", "--bitrate", type=int, default=None, help="bit rate")
-    p.add_argument("--bus-kwargs", nargs="+", default=None, metavar="KEY=VALUE", help="extra bus arguments")
+    p.add_argument("--no-progress", action="store_true",
+                   help="no progress bar (shown in cycles only when stderr is a terminal)")
+    add_node_bus_arguments(p)
     add_mirror_arguments(p)
+
+
+def add_node_bus_arguments(p: argparse.ArgumentParser) -> None:
+    """-i/-c/-b/--bus-kwargs of the rig's commands, passed on to the nodes as given."""
+    g = p.add_argument_group("bus (default: the rig starts a loopback hub)")
+    g.add_argument("-i", "--interface", type=interface_name, default=None, metavar="INTERFACE",
+                   help="python-can interface for the nodes, any python-can knows (socketcand, press_ipc, "
+                        "virtual, socketcan, pcan ...); default: start a loopback hub")
+    g.add_argument("-c", "--channel", default=None, help="python-can channel (e.g. can0, vcan0)")
+    g.add_argument("-b", "--bitrate", type=int, default=None, help="bit rate, bit/s")
+    g.add_argument("--bus-kwargs", nargs="+", default=None, metavar="KEY=VALUE",
+                   help="extra bus arguments, e.g. host=127.0.0.1 port=29536 for socketcand")
 
 
 def node_bus_args(args) -> list[str]:
@@ -337,15 +420,15 @@ def node_bus_args(args) -> list[str]:
 
 def spec_from_args(args) -> RunSpec:
     bus_args = node_bus_args(args)
-    if not args.cycles > 0 or args.cycles > 1000:
-        raise ConfigError("--cycles", "", f"{args.cycles} is out of range (allowed 0 .. 1000)")
-    return RunSpec(
+    spec = RunSpec(
         name=args.name, runs_dir=Path(args.runs_dir), profile=Path(args.profile), machine=Path(args.machine),
         controller=Path(args.controller_config), mode=args.mode,
         controller_mode=getattr(args, "controller", None), cycles=args.cycles, rpm=args.rpm, seed=args.seed,
         bus_args=bus_args, plots=not args.no_plots, progress=not args.no_progress and sys.stderr.isatty(),
         mirror=bus_args_from(args),
     )
+    check_spec(spec)
+    return spec
 
 
 def cmd_run(args) -> int:

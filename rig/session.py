@@ -18,6 +18,9 @@ with a ``config/`` directory; then, in the order a run uses them:
   by the rig's listener (``listener.heartbeat_first``, the recorder or the
   operator station), or, without one, by a probe connection opened for the
   wait only; a node that exits first, or the timeout, raises ``RunFailed``;
+* ``discard()``: a run refused at its configuration check leaves nothing
+  behind: the directory is removed again (so the same ``--name`` can be
+  used once the mistake is fixed);
 * ``signals()``: while inside, SIGTERM raises KeyboardInterrupt (the rig's
   Ctrl-C path), restored on exit;
 * ``stop(names, grace_s)``: SIGTERM, then SIGKILL after the grace, per node
@@ -39,7 +42,7 @@ from typing import Iterable, Iterator
 import can
 
 from bus.dbc import load_database
-from bus.transport import add_bus_arguments, bus_from_args
+from bus.transport import add_bus_arguments, bus_from_args, check_reachable, resolve_bus_config
 from bus.wiring import Wiring
 from core.config import file_sha256, load_machine, load_profile
 from core.schema import ConfigError
@@ -90,10 +93,26 @@ def hub_bus_args(port: int, interface: str = "socketcand") -> list[str]:
     return ["-i", interface, "-c", "can0", "--bus-kwargs", "host=127.0.0.1", f"port={port}"]
 
 
+class _BusArgsParser(argparse.ArgumentParser):
+    def error(self, message: str):  # type: ignore[override]
+        raise ConfigError("bus options", "", message)
+
+
 def bus_namespace(bus_args: list[str]) -> argparse.Namespace:
-    ap = argparse.ArgumentParser()
+    """The nodes' bus options parsed as the nodes will parse them (a bad one: ConfigError, one line)."""
+    ap = _BusArgsParser(prog="press", add_help=False)
     add_bus_arguments(ap)
     return ap.parse_args(bus_args)
+
+
+def check_bus(bus_args: list[str]) -> None:
+    """Refuse now a bus the nodes could not open (unknown interface, SocketCAN without AF_CAN,
+    a socketcand server nobody runs): before a run directory or a process exists."""
+    if not bus_args:
+        return
+    ns = bus_namespace(bus_args)
+    kw = {k: getattr(ns, k) for k in ("interface", "channel", "bitrate") if getattr(ns, k, None) is not None}
+    check_reachable(resolve_bus_config(**kw, **(getattr(ns, "bus_kwargs", None) or {})))
 
 
 class RunSession:
@@ -116,10 +135,20 @@ class RunSession:
         run_dir = Path(runs_dir) / check_run_name(name)
         if run_dir.exists() and any(run_dir.iterdir()):
             raise ConfigError("--name", "", f"run directory {run_dir} already exists and is not empty")
+        created = not run_dir.exists()
         run_dir.mkdir(parents=True, exist_ok=True)
         s = cls(run_dir, log, db)
+        s._created = created
         s.cfg_dir.mkdir()
         return s
+
+    def discard(self) -> None:
+        """Remove what the session wrote (a run refused before any node started)."""
+        if getattr(self, "_created", False):
+            shutil.rmtree(self.run_dir, ignore_errors=True)
+        else:                       # an empty directory the user made: leave it empty
+            for p in self.run_dir.iterdir():
+                shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
 
     # -- configuration -------------------------------------------------------------
     def copy_config(self, *paths: Path | str) -> list[Path]:

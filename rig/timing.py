@@ -59,14 +59,15 @@ import numpy as np
 
 from bus.busload import BusloadError, analyse_database, frame_bits
 from bus.dbc import load_database
-from bus.transport import af_can_available
+from bus.transport import interface_name
+from core.cliargs import number
 from core.config import DEFAULT_MACHINE, DEFAULT_PROFILE, load_machine
 from core.schema import ConfigError
 from firmware.summary import FirmwareSummary
 from plant.summary import PlantSummary
 
 from .analysis import load_telemetry
-from .run import DEFAULT_CONTROLLER, RunSpec, execute
+from .run import DEFAULT_CONTROLLER, RunSpec, check_bus, cycles_arg, execute, seed_arg
 
 DEFAULT_RPMS = (10.0, 20.0, 30.0, 40.0, 60.0)
 FIGURES = (
@@ -534,26 +535,33 @@ def register(sub) -> None:
                        description=__doc__.splitlines()[0])
     p.add_argument("--rpms", default=",".join(f"{r:g}" for r in DEFAULT_RPMS),
                    help="crank speeds, r/min (default: %(default)s)")
-    p.add_argument("--cycles", type=float, default=10.0, help="press cycles per speed (default 10)")
-    p.add_argument("--wire-bitrate", type=int, default=None, metavar="BIT/S",
+    p.add_argument("--cycles", type=cycles_arg, default=10.0, help="press cycles per speed (default 10)")
+    p.add_argument("--wire-bitrate", type=number(1000, 1_000_000, "bit/s", integer=True), default=None,
+                   metavar="BIT/S",
                    help="the hub emulates a CAN wire at this bit rate (press hub --bitrate)")
-    p.add_argument("--gc", choices=("freeze", "off", "on"), default="freeze",
+    # the nodes' own spelling (press firmware/plant/hub --rt-*); the old --gc/--affinity/--fifo are aliases
+    g = p.add_argument_group("timing set-up of the nodes (the same options as press firmware/plant/hub)")
+    g.add_argument("--rt-gc", "--gc", dest="gc", choices=("freeze", "off", "on"), default="freeze",
                    help="garbage collector in the nodes' loops (default: freeze = collect, freeze, disable)")
-    p.add_argument("--timer-slack-ns", type=int, default=1, help="nodes' timer slack (default 1 ns; Linux: 50000)")
-    p.add_argument("--affinity", default="auto",
-                   help="none, auto (plant and firmware on CPUs of their own where there are enough) or e.g. "
-                        "firmware=1,plant=0,hub=0 (default: auto)")
-    p.add_argument("--fifo", type=int, default=None, metavar="PRIO", help="run the nodes SCHED_FIFO at PRIO")
+    g.add_argument("--rt-timer-slack-ns", "--timer-slack-ns", dest="timer_slack_ns", type=number(0, integer=True),
+                   default=1, metavar="NS", help="nodes' timer slack (default 1 ns; Linux: 50000)")
+    g.add_argument("--rt-cpus", "--affinity", dest="affinity", default="auto", metavar="PLAN",
+                   help="CPU affinity per node: none, auto (plant and firmware on CPUs of their own where there "
+                        "are enough) or e.g. firmware=1,plant=0,hub=0 (default: auto)")
+    g.add_argument("--rt-fifo", "--fifo", dest="fifo", type=number(1, 99, integer=True), default=None,
+                   metavar="PRIO", help="run the nodes SCHED_FIFO at PRIO (1..99)")
     p.add_argument("--record", action="store_true", help="also record the bus (bus.log) from the rig")
     p.add_argument("--client", choices=("socketcand", "press_socketcand"), default="socketcand",
                    help="the nodes' socketcand client on the hub: python-can's (default) or bus/socketcand.py's")
     p.add_argument("--name", default=None, help="directory under --runs-dir (default: timing-<timestamp>)")
-    p.add_argument("--runs-dir", default="runs")
-    p.add_argument("--seed", type=int, default=None)
-    p.add_argument("--no-plots", action="store_true")
-    p.add_argument("-i", "--interface", default=None, help="python-can interface instead of the loopback hub")
-    p.add_argument("-c", "--channel", default=None)
-    p.add_argument("--bus-kwargs", nargs="+", default=None, metavar="KEY=VALUE")
+    p.add_argument("--runs-dir", default="runs", help="parent of the timing directory (default: %(default)s)")
+    p.add_argument("--seed", type=seed_arg, default=None, help="plant noise seed (default: the machine file's)")
+    p.add_argument("--no-plots", action="store_true", help="skip the histograms (PNG)")
+    p.add_argument("-i", "--interface", type=interface_name, default=None, metavar="INTERFACE",
+                   help="python-can interface instead of the loopback hub (any python-can knows)")
+    p.add_argument("-c", "--channel", default=None, help="python-can channel (e.g. vcan0)")
+    p.add_argument("--bus-kwargs", nargs="+", default=None, metavar="KEY=VALUE",
+                   help="extra bus arguments, e.g. host=127.0.0.1 port=29536")
     p.set_defaults(func=cmd_timing)
 
 
@@ -561,18 +569,13 @@ def cmd_timing(args) -> int:
     bus_args: list[str] = []
     if args.interface:
         bus_args += ["-i", args.interface]
-        if args.interface == "socketcan":
-            ok, why = af_can_available()
-            if not ok:
-                raise ConfigError("-i socketcan", "", f"SocketCAN is not available here: {why}")
     if args.channel:
         bus_args += ["-c", args.channel]
     if args.bus_kwargs:
         bus_args += ["--bus-kwargs", *args.bus_kwargs]
     if args.wire_bitrate and bus_args:
         raise ConfigError("--wire-bitrate", "", "wire emulation is the hub's: do not combine it with -i/-c")
-    if not 0 < args.cycles <= 1000:
-        raise ConfigError("--cycles", "", f"{args.cycles} is out of range (allowed 0 .. 1000)")
+    check_bus(bus_args)
     spec = TimingSpec(name=args.name, runs_dir=Path(args.runs_dir), rpms=_rpm_list(args.rpms), cycles=args.cycles,
                       wire_bitrate=args.wire_bitrate, bus_args=bus_args, gc=args.gc,
                       timer_slack_ns=args.timer_slack_ns, affinity=args.affinity, fifo=args.fifo,

@@ -15,7 +15,7 @@ from typing import Any, Iterable
 
 import yaml
 
-from core.schema import ConfigError, read_yaml
+from core.schema import ConfigError, read_marked
 
 from .schema import _COMMON, INJECT_SCHEMA, RX, _RuleNode
 
@@ -90,7 +90,13 @@ def plan_from_data(data: Any, source: str = "<inject plan>", db=None) -> InjectP
 
 def load_plan(path: str | Path, db=None) -> InjectPlan:
     """Read and validate an injection plan YAML file."""
-    return plan_from_data(read_yaml(path), str(path), db)
+    marked = read_marked(path)
+    try:
+        return plan_from_data(marked.data, str(path), db)
+    except ConfigError as exc:
+        if exc.file != str(path):
+            raise
+        raise exc.at_line(marked.line_of(exc.key_path)) from None
 
 
 def parse_rule_arg(text: str, index: int = 0) -> dict:

@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import errno
+import socket
 from pathlib import Path
 
 from bus.mirror import add_mirror_arguments, bus_args_from
+from core.cliargs import existing_file, number
 from core.schema import ConfigError
 
-from ..run import node_bus_args
+from ..run import add_node_bus_arguments, node_bus_args
+from ..session import check_bus, check_run_name
 from ..scenario import load_scenario
 from .job import rehearse
 from .steps import Options
@@ -16,10 +20,10 @@ from .steps import Options
 def register(sub) -> None:
     p = sub.add_parser("rehearse", help="run a rehearsal scenario (steps + expectations): pass or fail, JUnit XML",
                        description="`press rehearse SCENARIO.yaml`: a scripted rehearsal with a pass or fail.")
-    p.add_argument("scenario", help="scenario YAML (e.g. config/scenarios/sheet_forging_readiness.yaml)")
+    p.add_argument("scenario", type=existing_file, help="scenario YAML (e.g. config/scenarios/sheet_forging_readiness.yaml)")
     p.add_argument("--external", choices=("firmware", "plant"), default=None,
                    help="this role is real hardware on the bus: start only the other side and the operator station")
-    p.add_argument("--external-timeout", type=float, default=10.0,
+    p.add_argument("--external-timeout", type=number(0.1, 3600, "s"), default=10.0,
                    help="seconds to wait for the external side's heartbeat (default: %(default)s)")
     p.add_argument("--mode", choices=("lockstep", "realtime"), default=None, help="override the scenario's mode")
     p.add_argument("--runs-dir", default="runs", help="parent of the run directories (default: %(default)s)")
@@ -27,10 +31,10 @@ def register(sub) -> None:
     p.add_argument("--junit", default=None, help="JUnit XML report path (default: RUN_DIR/report.xml)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--check", action="store_true", help="only validate the scenario file and exit")
-    p.add_argument("-i", "--interface", default=None, help="python-can interface (default: start a loopback hub)")
-    p.add_argument("-c", "--channel", default=None, help="python-can channel")
-    p.add_argument("-b", "--bitrate", type=int, default=None, help="bit rate")
-    p.add_argument("--bus-kwargs", nargs="+", default=None, metavar="KEY=VALUE", help="extra bus arguments")
+    p.add_argument("--port", type=number(1, 65535, integer=True), default=None,
+                   help="TCP port of the loopback hub (default: a free one), so a monitor can attach: "
+                        "press monitor -i socketcand --bus-kwargs port=PORT")
+    add_node_bus_arguments(p)
     add_mirror_arguments(p)
     p.set_defaults(func=cmd_rehearse)
 
@@ -41,10 +45,27 @@ def cmd_rehearse(args) -> int:
         print(f"{args.scenario}: {len(sc.steps)} steps, {len(sc.expect)} expectations: valid")
         return 0
     bus_args = node_bus_args(args)
-    if not 0.1 <= args.external_timeout <= 3600:
-        raise ConfigError("--external-timeout", "", f"{args.external_timeout} is out of range (allowed 0.1 .. 3600 s)")
-    opts = Options(runs_dir=Path(args.runs_dir), name=args.name, external=args.external, bus_args=bus_args,
+    if args.port is not None:
+        if bus_args:
+            raise ConfigError("--port", "", "the port is the loopback hub's: do not combine it with -i/-c")
+        _check_port_free(args.port)
+    check_bus(bus_args)
+    if args.name is not None:
+        check_run_name(args.name)
+    opts = Options(hub_port=args.port, runs_dir=Path(args.runs_dir), name=args.name, external=args.external, bus_args=bus_args,
                    mode=args.mode, external_timeout_s=args.external_timeout, mirror=bus_args_from(args),
                    plots=not args.no_plots, junit=Path(args.junit) if args.junit else None)
     _, summary = rehearse(sc, opts, log=lambda s: print(s, flush=True))
     return 0 if summary["rehearsal"]["passed"] else 1
+
+
+def _check_port_free(port: int) -> None:
+    s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)      # as the hub binds
+    try:
+        s.bind(("127.0.0.1", port))
+    except OSError as exc:
+        what = "already in use (another hub running?)" if exc.errno == errno.EADDRINUSE else exc.strerror
+        raise ConfigError("--port", "", f"{port}: {what} (allowed: a free TCP port 1 .. 65535)") from None
+    finally:
+        s.close()

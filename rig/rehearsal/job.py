@@ -81,9 +81,9 @@ def drive(rh: Rehearsal, log) -> tuple[dict, dict, object, bool]:
     try:
         with ses.signals():
             try:
-                ses.open_bus(opts.bus_args)
+                ses.open_bus(opts.bus_args, ["--port", str(opts.hub_port)] if opts.hub_port else ())
                 if ses.hub_port is not None:
-                    who = f"the external {opts.external}" if opts.external else "a monitor (cantools monitor, can.viewer)"
+                    who = f"the external {opts.external}" if opts.external else "a monitor (press monitor, can.viewer)"
                     log(f"bus: loopback hub on 127.0.0.1:{ses.hub_port}; connect {who} with "
                         f"-i socketcand -c can0 --bus-kwargs host=127.0.0.1 port={ses.hub_port}")
                 mirror = open_mirror(opts.mirror)

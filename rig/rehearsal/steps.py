@@ -56,6 +56,7 @@ class Options:
     junit: Path | None = None             # default: run_dir/report.xml
     image_dir: Path = REPO_ROOT / "out" / "plan"
     deadline_ms: float = 1000.0
+    hub_port: int | None = None           # the loopback hub's fixed TCP port (None: a free one)
 
 
 @dataclass

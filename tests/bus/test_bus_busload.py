@@ -170,5 +170,8 @@ def test_press_busload_cli_refuses_n1_and_accepts_n2(capsys):
     assert main(["busload", "-N", "2", "--dividers", "1-3", "--pulses-per-rev", "10000"]) == 0
     out, err = capsys.readouterr()
     assert "ok <" in out and "error" not in err
-    assert main(["busload", "--rpm", "0", "--pulses-per-rev", "10000"]) == 2
-    assert "crank speed" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_:       # refused by the option's type, before any analysis
+        main(["busload", "--rpm", "0", "--pulses-per-rev", "10000"])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert "argument --rpm: 0 is out of range (allowed a number above 0 r/min)" in err and len(err.splitlines()) == 1

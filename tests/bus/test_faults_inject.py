@@ -314,7 +314,7 @@ def test_plan_file_and_errors_name_file_key_and_range(tmp_path):
         p.write_text(text + "\n")
         with pytest.raises(ConfigError, match=pattern) as ei:
             load_plan(p, DB)
-        assert str(ei.value).startswith(str(p) + ": ")
+        assert str(ei.value).startswith(f"{p}:{ei.value.line}: ") and ei.value.line == 1   # every case errs on line 1
 
 
 def test_command_line_form():

@@ -55,8 +55,10 @@ def test_press_hub_process_reports_port_in_use():
 
 def test_press_firmware_process_writes_summary_on_sigterm(tmp_path):
     out = tmp_path / "fw"
+    bad = tmp_path / "corrupt.img"          # a missing file is refused (exit 2); a bad image keeps INIT
+    bad.write_bytes(b"not a table image\n" * 4)
     proc = subprocess.Popen(
-        [sys.executable, "-m", "rig.cli", "firmware", "--image", str(tmp_path / "missing.img"),
+        [sys.executable, "-m", "rig.cli", "firmware", "--image", str(bad),
          "--out", str(out), "-i", "virtual", "-c", "sigterm-test"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 30
