@@ -94,7 +94,7 @@ class ConventionalIsr:
         self.up = target
         out = bytearray(self.command.encode({
             "CommandCRC": 0, "CommandAlive": self.alive, "Enable": 1, "QuickStop": 0,
-            "CrankCountEcho": k, "TargetPosition": int(round(target))}))
+            "CrankCountEcho": k, "TargetPosition": int(round(target))}, scaling=False))   # raw servo units
         out[0] = Crc8SaeJ1850.calc(self.cid + bytes(out[1:]))
         self.alive = 0 if self.alive >= 14 else self.alive + 1
         self.log.append((k, y, target))
