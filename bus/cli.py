@@ -183,7 +183,7 @@ def _cmd_record(args: argparse.Namespace) -> int:
         try:
             print(f"press record: recording {bus.channel_info} into {path}", file=sys.stderr, flush=True)
             s = record(bus, path, duration=args.duration, max_frames=args.max_frames,
-                       idle_timeout=args.idle_timeout, flush_interval=flush)
+                       idle_timeout=args.idle_timeout, flush_interval=flush, relative=args.relative_timestamps)
         finally:
             bus.shutdown()
     print(f"press record: {s.frames} frames in {s.seconds:.1f} s -> {s.path} ({s.reason})", file=sys.stderr)
@@ -265,6 +265,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--max-frames", type=number(1, integer=True), default=None, help="stop after this many frames")
     p.add_argument("--idle-timeout", type=number(0, unit="s", lo_open=True), default=None, metavar="S",
                    help="stop after S s without frames")
+    p.add_argument("--relative-timestamps", action="store_true",
+                   help="timestamps in seconds from the first frame (default: the receive time, Unix epoch)")
     p.add_argument("--flush-interval", type=number(0, unit="s", lo_open=True), default=None, metavar="S",
                    help="flush at least every S s")
     p.set_defaults(func=_cmd_record)

@@ -16,7 +16,9 @@ Recording (``BusLog``, ``record``):
   on SIGTERM/SIGHUP (turned into ``KeyboardInterrupt`` by
   ``stop_signals()``), and at interpreter exit (``atexit``);
 * ``record`` also stops when the bus connection is closed by the other side
-  (a socketcand hub that died), instead of spinning on an empty socket.
+  (a socketcand hub that died), instead of spinning on an empty socket;
+* ``relative=True`` writes timestamps relative to the first frame (seconds
+  from 0, in every format; the frames handed to other listeners keep theirs).
 
 Decoding (``decode_log``): any format ``can.LogReader`` reads, decoded
 with cantools against the DBC into one CSV row per frame:
@@ -34,6 +36,7 @@ from __future__ import annotations
 
 import atexit
 import contextlib
+import copy
 import csv
 import signal
 import threading
@@ -62,13 +65,16 @@ class BusLog(can.Listener):
     flush timer runs.  Usable as a context manager.
     """
 
-    def __init__(self, path: str | Path, *, flush_interval: float = 0.5, **writer_kwargs: Any):
+    def __init__(self, path: str | Path, *, flush_interval: float = 0.5, relative: bool = False,
+                 **writer_kwargs: Any):
         if not flush_interval > 0:
             raise ValueError(f"flush_interval {flush_interval!r} must be > 0 s")
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.flush_interval = flush_interval
         self.frames = 0
+        self.relative = relative
+        self._t0: float | None = None
         self._lock = threading.Lock()
         self._writer = can.Logger(str(self.path), **writer_kwargs)
         self._dirty = False
@@ -84,6 +90,11 @@ class BusLog(can.Listener):
         with self._lock:
             if self._closed:
                 return
+            if self.relative:
+                if self._t0 is None:
+                    self._t0 = msg.timestamp
+                msg = copy.copy(msg)            # a Notifier hands the same object to every listener
+                msg.timestamp -= self._t0
             self._writer.on_message_received(msg)
             self.frames += 1
             self._dirty = True
@@ -165,7 +176,7 @@ class RecordSummary:
 
 def record(bus: can.BusABC, path: str | Path, *, duration: float | None = None, max_frames: int | None = None,
            idle_timeout: float | None = None, flush_interval: float = 0.5,
-           stop: threading.Event | None = None, **writer_kwargs: Any) -> RecordSummary:
+           stop: threading.Event | None = None, relative: bool = False, **writer_kwargs: Any) -> RecordSummary:
     """Record ``bus`` into ``path`` until a limit, Ctrl-C/SIGTERM, ``stop`` or the peer closing.
 
     The log is flushed every ``flush_interval`` s and closed in all cases.
@@ -173,7 +184,7 @@ def record(bus: can.BusABC, path: str | Path, *, duration: float | None = None, 
     t0 = time.monotonic()
     last_rx = t0
     reason = "stopped"
-    log = BusLog(path, flush_interval=flush_interval, **writer_kwargs)
+    log = BusLog(path, flush_interval=flush_interval, relative=relative, **writer_kwargs)
     try:
         while True:
             now = time.monotonic()

@@ -187,7 +187,11 @@ def _busload(machine, plan) -> dict | None:
 
 
 def print_table(s: dict, log=print) -> None:
-    rows = [("run", s.get("run_dir")), ("status", s.get("status") + (f": {s['reason']}" if s.get("reason") else ""))]
+    reason = (s.get("reason") or "").strip().splitlines()
+    status = s.get("status", "?") + (f": {reason[0]}" if reason else "")
+    if len(reason) > 1:
+        status += " (the node's last lines: summary.json reason, <node>.stderr.log)"
+    rows = [("run", s.get("run_dir")), ("status", status)]
     for d in s.get("dwell", []):
         rows.append((f"dwell accuracy, cycle {d['cycle']}",
                      f"max |r - y| = {d['max_abs_error_counts']} counts "
@@ -215,10 +219,12 @@ def print_table(s: dict, log=print) -> None:
     rows.append(("ISR time", f"median {isr['median']:.1f} us, worst {isr['max']:.1f} us" if isr else
                  "not measured (lockstep)"))
     fw = s.get("firmware") or {}
-    rows.append(("late ticks", f"firmware {fw.get('deadline_misses')}, plant missed {pl.get('missed_deadlines')}"))
+    late = [f"{who} {n}" for who, n in (("firmware", fw.get("deadline_misses")),
+                                        ("plant missed", pl.get("missed_deadlines"))) if n is not None]
+    rows.append(("late ticks", ", ".join(late) if late else "not known (no node summary)"))
     faults = (fw.get("faults") or {})
     active = faults.get("active") if isinstance(faults, dict) else faults
-    rows.append(("faults", f"{active or 'none'} (state {fw.get('state')})"))
+    rows.append(("faults", f"{active or 'none'} (state {fw.get('state')})" if fw else "not known (no firmware summary)"))
     w = max(len(r[0]) for r in rows)
     for a, b in rows:
         log(f"  {a.ljust(w)}  {b}")

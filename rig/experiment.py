@@ -73,8 +73,7 @@ def run_experiment(base: RunSpec, log=print) -> tuple[Path, list[dict]]:
         })
     (root / "comparison.json").write_text(json.dumps(rows, indent=2))
     text = format_table(rows)
-    (root / "comparison.txt").write_text(text + "\n")
-    log(text)
+    (root / "comparison.txt").write_text(text + "\n")     # printed once, by the caller (press experiment)
     try:
         _overlay(root, rows)
     except Exception as exc:  # the table matters more than the picture

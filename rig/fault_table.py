@@ -65,7 +65,15 @@ def _fmt_lat(r: Result) -> tuple[str, str]:
     return p, ms
 
 
-def format_table(rows: list[Result], markdown: bool = False) -> str:
+#: the plain table's width unless --wide: long cells wrap inside their column
+TABLE_COLUMNS = 100
+_NARROW_HEAD = ("scenario", "injected", "mode", "pulses", "ms", "outcome", "invariant", "checks")
+_WRAPPED = (1, 2, 5)          # injected fault, mode, outcome: share what the other columns leave
+
+
+def format_table(rows: list[Result], markdown: bool = False, width: int | None = TABLE_COLUMNS) -> str:
+    """The table: Markdown, one line per scenario (``width=None``, --wide), or at most ``width``
+    columns with long cells wrapped (latency columns: "pulses" and "ms" after the injection)."""
     head = ("scenario", "injected fault", "mode", "latency (pulses)", "latency (ms)", "outcome", "invariant",
             "checks")
     body = []
@@ -79,9 +87,35 @@ def format_table(rows: list[Result], markdown: bool = False) -> str:
         out = ["| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
         out += ["| " + " | ".join(c.replace("|", "/") for c in row) + " |" for row in body]
         return "\n".join(out)
+    if width is not None:
+        return _wrapped_table(_NARROW_HEAD, body, width)
     w = [max(len(head[i]), *(len(x[i]) for x in body)) if body else len(head[i]) for i in range(len(head))]
     out = ["  ".join(h.ljust(w[i]) for i, h in enumerate(head)), "  ".join("-" * x for x in w)]
     out += ["  ".join(c.ljust(w[i]) for i, c in enumerate(x)) for x in body]
+    return "\n".join(out)
+
+
+def _wrapped_table(head: tuple[str, ...], body: list[tuple[str, ...]], width: int) -> str:
+    import textwrap
+
+    w = [max([len(head[i])] + [len(x[i]) for x in body]) for i in range(len(head))]
+    fixed = sum(x for i, x in enumerate(w) if i not in _WRAPPED) + 2 * (len(w) - 1)
+    room = max(8 * len(_WRAPPED), width - fixed)
+    want = sum(w[i] for i in _WRAPPED)
+    if want > room:
+        # each wrapped column keeps its longest word (no word is split); the rest of the room is shared
+        # in proportion to what each would take beyond that
+        floor = {i: max([len(head[i])] + [len(word) for x in body for word in x[i].split()]) for i in _WRAPPED}
+        extra = {i: w[i] - floor[i] for i in _WRAPPED}
+        spare = max(0, room - sum(floor.values()))
+        total = sum(extra.values()) or 1
+        for i in _WRAPPED:
+            w[i] = floor[i] + spare * extra[i] // total
+    out = ["  ".join(h.ljust(w[i]) for i, h in enumerate(head)).rstrip(), "  ".join("-" * x for x in w)]
+    for row in body:
+        cells = [textwrap.wrap(c, w[i], break_on_hyphens=False) or [""] for i, c in enumerate(row)]
+        for n in range(max(len(c) for c in cells)):
+            out.append("  ".join((c[n] if n < len(c) else "").ljust(w[i]) for i, c in enumerate(cells)).rstrip())
     return "\n".join(out)
 
 
@@ -114,6 +148,9 @@ def register(sub) -> None:
     p.add_argument("--list", action="store_true", help="list the scenarios and exit")
     p.add_argument("--json", default=None, metavar="FILE", help="write every row with its details as JSON")
     p.add_argument("--markdown", action="store_true", help="print the table as Markdown")
+    p.add_argument("--wide", action="store_true",
+                   help=f"one line per scenario however wide (default: at most {TABLE_COLUMNS} columns, long "
+                        "cells wrapped; latency in crank pulses and ms)")
     p.set_defaults(func=cmd_faults)
 
 
@@ -128,9 +165,14 @@ def cmd_faults(args) -> int:
         return 2
     print(f"press faults: {len(chosen)} scenarios, seed {args.seed}", file=sys.stderr, flush=True)
     rows = run(chosen, seed=args.seed, log=lambda s: print("  " + s, file=sys.stderr, flush=True))
-    print(format_table(rows, markdown=args.markdown))
+    print(format_table(rows, markdown=args.markdown, width=None if args.wide else TABLE_COLUMNS))
     print()
-    print(format_notes(rows))
+    notes = format_notes(rows)
+    if not args.wide:
+        import textwrap
+        notes = "\n".join(textwrap.fill(line, TABLE_COLUMNS, subsequent_indent="  ") if line else ""
+                          for line in notes.splitlines())
+    print(notes)
     if args.json:
         Path(args.json).write_text(json.dumps({"seed": args.seed, "rows": [r.row() for r in rows]}, indent=2,
                                               default=str) + "\n")

@@ -24,8 +24,15 @@ Steps, in the order ``replay`` runs them:
   4. Compare the n-th ServoCommand produced with the n-th in the log (and
      the ControllerStatus frames likewise, as a second opinion): the first
      difference with the signals that differ, the sensor frame it answered
-     (crank count, revolution) and the tick; a summary with the counts and
-     the largest TargetPosition difference.
+     (crank count, and the revolution of the latest SensorFrame with that
+     count logged before the command: ``answered``) and the tick; a summary
+     with the counts and the largest TargetPosition difference.
+  5. Warnings: when the replay's controller file is not the run's own copy,
+     every difference outside the controller's parameters (``pid``) is
+     listed (``config_warnings``): e.g. ``auto_start`` (press run writes
+     ``true`` into its copy; config/controller.yaml has ``false``, so that
+     firmware waits for an operator and differs from ServoCommand #1, not
+     from the gain under test), ``mode``, ``slider``, ``supervisor``, ``node``.
 Exit status 0 when every command is identical (and the counts agree), 1
 when anything differs, 2 for bad input.
 
@@ -37,6 +44,7 @@ may fall on other ticks.
 from __future__ import annotations
 
 import json
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -96,6 +104,7 @@ class ReplayResult:
     first: Difference | None = None
     first_status: str | None = None
     differences: list[Difference] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
 
     @property
     def identical(self) -> bool:
@@ -125,6 +134,8 @@ class ReplayResult:
                          f"{self.commands_replayed} replayed)")
         if self.first_status:
             lines.append(f"  first ControllerStatus difference: {self.first_status}")
+        for w in self.warnings:
+            lines.append(f"  warning: {w}")
         lines.append("  result: " + ("identical" if self.identical else "DIFFERENT"))
         return "\n".join(lines)
 
@@ -145,6 +156,58 @@ def _defaults(log: Path, config: str | None, image: str | None) -> tuple[Path, P
             from core.config import REPO_ROOT
             image = REPO_ROOT / DEFAULT_IMAGE
     return Path(config), Path(image)
+
+
+#: controller-file sections that are the controller's parameters: a replay is meant to change them
+PARAMETER_SECTIONS = ("pid",)
+
+
+def _flat(d, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(_flat(v, key + "."))
+        else:
+            out[key] = v
+    return out
+
+
+def config_warnings(run_config: Path, replay_config: Path) -> list[str]:
+    """The differences between the run's controller file and the replay's outside ``PARAMETER_SECTIONS``."""
+    from firmware.config import load_controller
+
+    if not run_config.is_file() or run_config.resolve() == replay_config.resolve():
+        return []
+    a, b = _flat(load_controller(run_config).to_dict()), _flat(load_controller(replay_config).to_dict())
+    out = []
+    for key in sorted(set(a) | set(b)):
+        if key.split(".")[0] in PARAMETER_SECTIONS or a.get(key) == b.get(key):
+            continue
+        out.append(f"{replay_config} differs from the run's {run_config} outside the controller's parameters: "
+                   f"{key} is {b.get(key)!r} here, {a.get(key)!r} in the run"
+                   + (" (press run starts the controller itself: commands differ from the first one)"
+                      if key == "auto_start" else ""))
+    return out
+
+
+def answered(frames: list[can.Message], sensor, command) -> list[tuple[int, int | None, int | None]]:
+    """Per logged ServoCommand: (log position, CrankCountEcho, revolution of the SensorFrame it answered:
+    the latest one with that crank count logged before it)."""
+    last: dict[int, int] = {}        # crank count -> RevCounter of the latest SensorFrame with it
+    out = []
+    ki, ri = sensor.index["CrankCount"], sensor.index["RevCounter"]
+    ei = command.index["CrankCountEcho"]
+    for i, m in enumerate(frames):
+        if m.is_error_frame or m.is_remote_frame:
+            continue
+        if m.arbitration_id == sensor.frame_id and len(m.data) == sensor.length:
+            v = sensor.unpack(bytes(m.data))
+            last[v[ki]] = v[ri]
+        elif m.arbitration_id == command.frame_id and len(m.data) == command.length:
+            k = command.unpack(bytes(m.data))[ei]
+            out.append((i, k, last.get(k)))
+    return out
 
 
 def replay(log: str | Path, *, config: str | Path | None = None, image: str | Path | None = None,
@@ -174,9 +237,9 @@ def replay(log: str | Path, *, config: str | Path | None = None, image: str | Pa
     node = FirmwareNode(cap, img, params, db, lockstep=True, out_dir=None)
     node.timers(node.now_us())
     res = ReplayResult(log=str(log), config=str(cfg_path), image=str(img_path))
+    res.warnings = config_warnings(log.parent / "config" / "controller.yaml", cfg_path)
     logged_cmds: list[tuple[int, bytes]] = []
     logged_status: list[bytes] = []
-    last_sensor: dict[int, tuple[int, int]] = {}     # crank count -> (rev counter) of the latest frame
     try:
         frames = list(can.LogReader(str(log)))
     except Exception as exc:
@@ -197,13 +260,11 @@ def replay(log: str | Path, *, config: str | Path | None = None, image: str | Pa
             elif aid == status.frame_id:
                 logged_status.append(bytes(msg.data))
             continue
-        if aid == sensor.frame_id and len(msg.data) == 8:
-            v = sensor.unpack(bytes(msg.data))
-            last_sensor[v[sensor.index["CrankCount"]]] = v[sensor.index["RevCounter"]]
         node.handle(msg)
         node.timers(node.now_us())
         res.inputs += 1
     node.close()
+    revolution = {pos: rev for pos, _, rev in answered(frames[:end], sensor, cmd)}
     replayed = [d for fid, d in cap.sent if fid == cmd.frame_id]
     replayed_status = [d for fid, d in cap.sent if fid == status.frame_id]
     res.commands_logged, res.commands_replayed = len(logged_cmds), len(replayed)
@@ -219,7 +280,7 @@ def replay(log: str | Path, *, config: str | Path | None = None, image: str | Pa
         if len(res.differences) < max_differences:
             fields = {s: (x, y) for s, x, y in zip(cmd.signals, va, vb) if x != y}
             k = va[cmd.index["CrankCountEcho"]]
-            res.differences.append(Difference(n, pos, k, last_sensor.get(k), fields))
+            res.differences.append(Difference(n, pos, k, revolution.get(pos), fields))
     res.first = res.differences[0] if res.differences else None
     for n, (a, b) in enumerate(zip(logged_status, replayed_status)):
         if a != b:
@@ -248,6 +309,8 @@ def cmd_replay(args) -> int:
     if not 1 <= args.max_differences <= 100000:
         raise ConfigError("--max-differences", "", f"{args.max_differences} is out of range (allowed 1 .. 100000)")
     res = replay(args.log, config=args.config, image=args.image, max_differences=args.max_differences)
+    for w in res.warnings:
+        print(f"press replay: warning: {w}", file=sys.stderr)
     print(res.report())
     if len(res.differences) > 1:
         print("  differences:")

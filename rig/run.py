@@ -147,6 +147,7 @@ class RunSpec:
     plant_args: list[str] = field(default_factory=list)
     hub_args: list[str] = field(default_factory=list)
     record: bool = True
+    relative_timestamps: bool = False     # bus.log timestamps from the first frame (default: Unix epoch)
     hub_client: str = "socketcand"        # python-can interface the nodes use on the hub (or press_socketcand)
     # fault injection (bus/inject.py): an injection plan per node process (its
     # bus is wrapped in a FaultyBus) and the injectors' seed (None: the plans')
@@ -180,9 +181,10 @@ class _Watcher:
     notes the first heartbeat of each node (and forwards every frame to a
     mirror bus, when given)."""
 
-    def __init__(self, bus, log_path: Path, sensor_id: int, heartbeat_ids: dict[str, int], mirror=None):
+    def __init__(self, bus, log_path: Path, sensor_id: int, heartbeat_ids: dict[str, int], mirror=None,
+                 relative: bool = False):
         self.bus = bus
-        self.log = BusLog(log_path)
+        self.log = BusLog(log_path, relative=relative)
         self.sensor_frames = 0
         self.heartbeat_first: dict[int, float] = {}     # frame id -> monotonic s of its first heartbeat
         self._sensor_id = sensor_id
@@ -256,7 +258,8 @@ def _execute(spec: RunSpec, ses: RunSession, log) -> tuple[Path, dict]:
             bus_args = ses.open_bus(spec.bus_args, spec.hub_args, spec.hub_client)
             if spec.record:
                 watcher = _Watcher(ses.client(), run_dir / "bus.log", ses.wiring.frame_id("SensorFrame"),
-                                   ses.heartbeat_ids, mirror=open_mirror(spec.mirror))
+                                   ses.heartbeat_ids, mirror=open_mirror(spec.mirror),
+                                   relative=spec.relative_timestamps)
                 ses.listener = watcher
 
             # 4. firmware (up when its heartbeat is on the bus), then plant
@@ -280,8 +283,12 @@ def _execute(spec: RunSpec, ses: RunSession, log) -> tuple[Path, dict]:
             total = int(round(spec.cycles * machine.crank_encoder.pulses_per_rev))
             bar = None
             if spec.progress:
-                bar = tqdm(total=total, unit="pulse", desc="press run", file=sys.stderr, leave=False,
-                           mininterval=0.25, dynamic_ncols=True)
+                # counted in sensor frames, shown in cycles (crank revolutions)
+                ppr = machine.crank_encoder.pulses_per_rev
+                bar = tqdm(total=total, unit="cycle", unit_scale=1.0 / ppr, desc="press run", file=sys.stderr,
+                           leave=False, mininterval=0.25, dynamic_ncols=True,
+                           bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.2f}/{total:.2f} cycles "
+                                      "[{elapsed}<{remaining}]")
             shown = 0
             # The plant lingers after its last cycle: stop the controller first
             # (as an operator would), then the press.
@@ -383,6 +390,8 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--runs-dir", default="runs", help="parent of the run directories (default: %(default)s)")
     p.add_argument("--name", default=None, help="run directory name (default: a timestamp)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument("--relative-timestamps", action="store_true",
+                   help="bus.log timestamps in seconds from the first frame (default: Unix epoch)")
     p.add_argument("--no-progress", action="store_true",
                    help="no progress bar (shown in cycles only when stderr is a terminal)")
     add_node_bus_arguments(p)
@@ -424,7 +433,8 @@ def spec_from_args(args) -> RunSpec:
         name=args.name, runs_dir=Path(args.runs_dir), profile=Path(args.profile), machine=Path(args.machine),
         controller=Path(args.controller_config), mode=args.mode,
         controller_mode=getattr(args, "controller", None), cycles=args.cycles, rpm=args.rpm, seed=args.seed,
-        bus_args=bus_args, plots=not args.no_plots, progress=not args.no_progress and sys.stderr.isatty(),
+        bus_args=bus_args, plots=not args.no_plots, relative_timestamps=args.relative_timestamps,
+        progress=not args.no_progress and sys.stderr.isatty(),
         mirror=bus_args_from(args),
     )
     check_spec(spec)
