@@ -9,6 +9,7 @@
 * ``press record``   record a bus (-i/-c/-b, python-can conventions) into a
                      log (candump .log by default; .blf/.asc/... by suffix).
 * ``press decode``   a log of any python-can format -> CSV of DBC signals.
+* ``press monitor``  live decoded view of the loop on any bus (bus/monitor.py).
 
 Defaults come from config/bus.yaml (``--bus-config``); options override.
 Exit status follows rig/cli.py: 0 ok, 1 failed, 2 bad input.
@@ -213,6 +214,30 @@ def _cmd_decode(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_monitor(args: argparse.Namespace) -> int:
+    from .dbc import load_database
+    from .monitor import Monitor, run_curses, run_plain
+    from .recorder import stop_signals
+
+    cfg = _cfg(args)
+    db = load_database(args.dbc or cfg.dbc)
+    mon = Monitor(db, e2e_options=cfg.e2e.to_dict(), window_s=args.window)
+    with_curses = not args.plain and sys.stdout.isatty()
+    with stop_signals():
+        bus = bus_from_args(args, probe=True)
+        try:
+            if with_curses:
+                n = run_curses(bus, mon, interval=args.interval, duration=args.duration)
+            else:
+                n = run_plain(bus, mon, interval=args.interval, duration=args.duration)
+        except KeyboardInterrupt:
+            n = mon.frames
+        finally:
+            bus.shutdown()
+    print(f"press monitor: {n} frames", file=sys.stderr)
+    return 0
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--bus-config", type=existing_file, default=str(DEFAULT_BUS_CONFIG), metavar="YAML",
@@ -270,6 +295,23 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--flush-interval", type=number(0, unit="s", lo_open=True), default=None, metavar="S",
                    help="flush at least every S s")
     p.set_defaults(func=_cmd_record)
+
+    p = subparsers.add_parser("monitor", parents=[common], help="live decoded view of the loop frames on a bus",
+                              description="Every message of the DBC in identifier order (the loop frames first): "
+                                          "frames, rate, E2E status and the signals in engineering units, with "
+                                          "the controller's state, mode and faults, the amplifier's state and the "
+                                          "nodes' NMT states on top.  Curses when stdout is a terminal (q quits), "
+                                          "else printed every --interval s.  Listens only.")
+    add_bus_arguments(p)
+    p.add_argument("--dbc", type=existing_file, default=None, help="message database (default: config/press.dbc)")
+    p.add_argument("--interval", type=number(0.05, 60, "s"), default=1.0, metavar="S",
+                   help="refresh every S seconds (default: %(default)s)")
+    p.add_argument("--window", type=number(0.1, 60, "s"), default=1.0, metavar="S",
+                   help="rates over the last S seconds (default: %(default)s)")
+    p.add_argument("--duration", type=number(0, unit="s", lo_open=True), default=None, metavar="S",
+                   help="stop after S seconds (default: until q, Ctrl-C or SIGTERM)")
+    p.add_argument("--plain", action="store_true", help="print the screen every --interval s instead of curses")
+    p.set_defaults(func=_cmd_monitor)
 
     p = subparsers.add_parser("decode", parents=[common], help="decode a CAN log into a CSV of DBC signals",
                               description="Read any log python-can's LogReader reads (.log, .asc, .blf, "

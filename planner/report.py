@@ -74,6 +74,14 @@ def write_plots(p: Plan, out: Path) -> list[Path]:
     paths = []
     lead = p.machine.ballscrew.lead_mm
     y_opt = p.mech.forward(p.grid_deg * RAD, p.s_opt)
+    # before/after revision: when nothing was revised the two curves are one, and the plots say so
+    unrevised = not p.revisions
+    note = f"nothing revised: the optimised servo met the criterion box ({p.passes} pass(es))"
+
+    def say_unrevised(ax) -> None:
+        if unrevised:
+            ax.text(0.5, 0.03, note, transform=ax.transAxes, ha="center", va="bottom", fontsize=8,
+                    bbox=dict(boxstyle="round", fc="lightyellow", ec="0.6"))
 
     # 1. Punch and servo over the cycle (Figs. 3-6).
     fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(9, 7), sharex=True)
@@ -109,6 +117,7 @@ def write_plots(p: Plan, out: Path) -> list[Path]:
     ax1.grid(alpha=0.3)
     ax2.plot(p.grid_deg[g], p.s_opt[g], "o-", ms=3, label="before revision")
     ax2.plot(p.grid_deg[g], p.s_rev[g], "x-", ms=4, label="after revision")
+    say_unrevised(ax2)
     ax2.set_xlabel("crank angle (deg)")
     ax2.set_ylabel("slider s (mm)")
     ax2.legend(fontsize=8)
@@ -130,6 +139,7 @@ def write_plots(p: Plan, out: Path) -> list[Path]:
         ax.add_patch(plt.Rectangle((-lim.max_accel_rad_s2, -lim.max_jerk_rad_s3), 2 * lim.max_accel_rad_s2,
                                    2 * lim.max_jerk_rad_s3, fill=False, ls="--"))
         ax.set_title(f"criterion box, {w0:g}..{w1:g} deg, {title}")
+        say_unrevised(ax)
         ax.set_xlabel("servo acceleration (rad/s^2)")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
@@ -143,8 +153,14 @@ def write_plots(p: Plan, out: Path) -> list[Path]:
     fig, ax = plt.subplots(figsize=(9, 4))
     ax.plot(p.grid_deg[g], p.torque_before_nm[g], "o-", ms=3, label="before revision")
     ax.plot(p.grid_deg[g], p.torque_nm[g], "x-", ms=4, label="after revision")
-    ax.axhline(p.machine.servo.max_torque_nm, color="r", ls="--", label="max torque")
-    ax.axhline(-p.machine.servo.max_torque_nm, color="r", ls="--")
+    sv = p.machine.servo
+    ax.axhline(sv.max_torque_nm, color="r", ls="--",
+               label=f"max torque {sv.max_torque_nm:g} N*m ({sv.max_torque_nm / sv.rated_torque_nm * 100:.0f} % rated)")
+    ax.axhline(-sv.max_torque_nm, color="r", ls="--")
+    ax.axhline(sv.rated_torque_nm, color="tab:orange", ls="-.", label=f"rated {sv.rated_torque_nm:g} N*m")
+    ax.axhline(-sv.rated_torque_nm, color="tab:orange", ls="-.")
+    say_unrevised(ax)
+    ax.set_title(f"{p.profile.name}: servo torque in the working window {w0:g}..{w1:g} deg (cf. paper Fig. 7)")
     ax.set_xlabel("crank angle (deg)")
     ax.set_ylabel("servo torque (N*m)")
     ax.legend(fontsize=8)

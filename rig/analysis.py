@@ -14,6 +14,7 @@ A cycle is one revolution counted from the index pulse (crank count 0).
 
 from __future__ import annotations
 
+import json
 from collections import Counter
 from pathlib import Path
 
@@ -230,70 +231,247 @@ def print_table(s: dict, log=print) -> None:
         log(f"  {a.ljust(w)}  {b}")
 
 
+# -- plots -------------------------------------------------------------------------
+#
+# One function per figure (``punch_figure``, ``tracking_figure``, ``servo_figure``),
+# each taking the run's arrays and returning a matplotlib Figure, so a test can
+# read the axes and a change to one figure stays in one function.  Every x axis
+# is the crank angle in degrees from TDC (the plan's angle: pulse = crank count +
+# the index offset), one line per cycle (a cycle runs index to index, numbered as
+# in summary.json's dwell rows), events marked (controller state changes, faults
+# latched, rehearsal steps).  ``write_plots`` writes only the figures that have
+# data: a run that failed before its nodes ran writes none.
+
+PAPER_FIGURE = {"open_loop": "Fig. 18", "p": "Fig. 18", "pd": "Fig. 18", "pid": "Fig. 19", "piecewise": "Fig. 19"}
+
+
+class RunPlotData:
+    """What the plots need from a run directory (or, in tests, from arrays)."""
+
+    def __init__(self, plan, img: TableImage, rec: np.ndarray | None, trace: dict | None,
+                 summary: dict | None = None, name: str = "run"):
+        self.plan, self.img, self.rec, self.trace = plan, img, rec, trace
+        self.summary = summary or {}
+        self.name = name
+        m = plan.machine
+        self.n = int(m.crank_encoder.pulses_per_rev)
+        self.offset = int(m.crank_encoder.index_offset_pulses)
+        self.mm_per_count = float(m.linear_encoder.mm_per_count)
+        self.zero_mm = float(m.linear_encoder.zero_position_mm)
+        self.rated = float(m.servo.rated_torque_nm)
+
+    @classmethod
+    def load(cls, run_dir: Path, plan) -> "RunPlotData | None":
+        img_files = sorted(run_dir.glob("*.img"))
+        if not img_files:
+            return None
+        summary = None
+        try:
+            summary = json.loads((run_dir / "summary.json").read_text())
+        except (OSError, ValueError):
+            pass
+        return cls(plan, TableImage.load(img_files[0]), load_telemetry(run_dir / "firmware"),
+                   load_trace(run_dir / "plant"), summary, run_dir.name)
+
+    def angle(self, k) -> np.ndarray:
+        """Crank angle in degrees from TDC of crank counts (from the index)."""
+        return ((np.asarray(k, dtype=np.int64) + self.offset) % self.n) * (360.0 / self.n)
+
+    def mm(self, counts):
+        return np.asarray(counts, dtype=float) * self.mm_per_count + self.zero_mm
+
+    def counts(self, mm):
+        return (np.asarray(mm, dtype=float) - self.zero_mm) / self.mm_per_count
+
+    @property
+    def controller(self) -> str:
+        fw = self.summary.get("firmware") or {}
+        return str(self.summary.get("controller_mode") or fw.get("mode") or "controller file's mode").lower()
+
+    def title(self, what: str, figure: str) -> str:
+        return f"{self.name}: {what} -- controller {self.controller} (cf. paper {figure})"
+
+    @property
+    def dwell_deg(self) -> tuple[float, float]:
+        return float(self.angle(self.img.dwell_start_k)), float(self.angle(self.img.dwell_end_k))
+
+    def events(self) -> list[tuple[int, str, str]]:
+        """(crank count, kind, label): state changes and faults from the telemetry, rehearsal steps."""
+        from firmware.faults import decode as fault_names
+        from firmware.supervisor import STATE_NAMES
+
+        out: list[tuple[int, str, str]] = []
+        rec = self.rec
+        if rec is not None and len(rec):
+            k = rec["k"].astype(np.int64)
+            st = rec["state"] & 0xF
+            for i in np.flatnonzero(np.diff(st)) + 1:
+                name = STATE_NAMES[st[i]] if 0 <= st[i] < len(STATE_NAMES) else str(st[i])
+                out.append((int(k[i]), "state", name))
+            f = rec["faults"].astype(np.int64) & 0xFFFFFFFF
+            for i in np.flatnonzero(np.diff(f)) + 1:
+                new = int(f[i]) & ~int(f[i - 1])
+                if new:
+                    out.append((int(k[i]), "fault", ", ".join(fault_names(new))))
+        for step in (self.summary.get("rehearsal") or {}).get("steps", []):
+            kk = step.get("crank_count_at_action")
+            if kk is not None:
+                out.append((int(kk), "step", f"step {step.get('index')} {step.get('kind')}"))
+        return out
+
+
+_EVENT_STYLE = {"state": dict(color="tab:green", ls=":"), "fault": dict(color="tab:red", ls="-"),
+                "step": dict(color="tab:purple", ls="-.")}
+
+
+def _by_cycle(k: np.ndarray):
+    """(cycle number as in summary.json, index mask) per cycle present."""
+    cyc = cycles_of(k)
+    for c in np.unique(cyc):
+        yield int(c) + 1, cyc == c
+
+
+def _line(ax, x: np.ndarray, y: np.ndarray, **kw):
+    """Plot with a break where the angle wraps at TDC (a cycle runs index to index)."""
+    x = np.asarray(x, dtype=float)
+    y = np.asarray(y, dtype=float)
+    cut = np.flatnonzero(np.diff(x) < 0) + 1
+    return ax.plot(np.insert(x, cut, np.nan), np.insert(y, cut, np.nan), **kw)
+
+
+def _mark_events(ax, d: RunPlotData, lo: float = 0.0, hi: float = 360.0) -> None:
+    seen = set()
+    for k, kind, label in d.events():
+        a = float(d.angle(k))
+        if not lo <= a <= hi:
+            continue
+        ax.axvline(a, lw=1, alpha=0.8, label=kind if kind not in seen else None, **_EVENT_STYLE[kind])
+        seen.add(kind)
+        ax.annotate(label, (a, 1.0), xycoords=("data", "axes fraction"), rotation=90, fontsize=7, va="top",
+                    ha="right", color=_EVENT_STYLE[kind]["color"])
+
+
+def _dwell(ax, d: RunPlotData) -> None:
+    a0, a1 = d.dwell_deg
+    ax.axvspan(a0, a1, color="0.9", zorder=0, label=f"dwell {a0:.1f}..{a1:.1f} deg (plan)")
+
+
+def punch_figure(d: RunPlotData):
+    """Punch around BDC, mm absolute (counts on the right axis), one line per cycle, the reference."""
+    import matplotlib.pyplot as plt
+
+    rec, img = d.rec, d.img
+    k = rec["k"].astype(np.int64)
+    a0, a1 = d.dwell_deg
+    lo, hi = a0 - 12.0, a1 + 12.0
+    fig, ax = plt.subplots(figsize=(10, 5))
+    ang = d.angle(k)
+    for c, m in _by_cycle(k):
+        m = m & (ang >= lo) & (ang <= hi)
+        if m.any():
+            order = np.argsort(ang[m], kind="stable")
+            ax.plot(ang[m][order], d.mm(rec["y"][m][order]), lw=1, label=f"y(k), cycle {c}")
+    kr = np.arange(d.n)
+    ar = d.angle(kr)
+    sel = (ar >= lo) & (ar <= hi)
+    order = np.argsort(ar[sel])
+    ax.plot(ar[sel][order], d.mm(np.array(img.ref)[kr[sel]][order]), "k--", lw=1.5, label="r(k) reference (plan)")
+    _dwell(ax, d)
+    _mark_events(ax, d, lo, hi)
+    ax.set_xlim(lo, hi)
+    ax.set_xlabel("crank angle (deg from TDC)")
+    ax.set_ylabel("punch y (mm)")
+    sec = ax.secondary_yaxis("right", functions=(d.counts, d.mm))
+    sec.set_ylabel(f"linear-encoder counts ({d.mm_per_count:g} mm, zero at the encoder index)")
+    ax.set_title(d.title("punch around BDC", PAPER_FIGURE.get(d.controller, "Figs. 18-19")))
+    ax.legend(fontsize=8, loc="lower left")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return fig
+
+
+def tracking_figure(d: RunPlotData):
+    """e(k) = r - y over the crank angle, one line per cycle, counts (mm on the right axis)."""
+    import matplotlib.pyplot as plt
+
+    rec = d.rec
+    k = rec["k"].astype(np.int64)
+    fig, ax = plt.subplots(figsize=(10, 4.5))
+    ang = d.angle(k)
+    for c, m in _by_cycle(k):
+        _line(ax, ang[m], rec["e"][m], lw=0.8, label=f"cycle {c}")
+    _dwell(ax, d)
+    w0, w1 = d.plan.profile.window_deg.start, d.plan.profile.window_deg.end
+    ax.axvline(w0, color="0.5", lw=0.8, ls="--", label=f"working window {w0:g}..{w1:g} deg")
+    ax.axvline(w1, color="0.5", lw=0.8, ls="--")
+    _mark_events(ax, d)
+    ax.set_xlim(0, 360)
+    ax.set_xlabel("crank angle (deg from TDC)")
+    ax.set_ylabel("e(k) = r(k) - y(k) (linear-encoder counts)")
+    mpc = d.mm_per_count
+    sec = ax.secondary_yaxis("right", functions=(lambda c: c * mpc, lambda mm: mm / mpc))
+    sec.set_ylabel("e(k) (mm)")
+    ax.set_title(d.title("tracking error", PAPER_FIGURE.get(d.controller, "Figs. 18-19")))
+    ax.legend(fontsize=8, loc="upper left")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return fig
+
+
+def servo_figure(d: RunPlotData):
+    """Servo torque (% rated, rated and 300 % lines, the plan's predicted torque) and speed over the crank
+    angle, one line per cycle (paper Fig. 20)."""
+    import matplotlib.pyplot as plt
+
+    tr = d.trace
+    k = tr["k"].astype(np.int64)
+    ang = d.angle(k)
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(10, 6.5), sharex=True)
+    for c, m in _by_cycle(k):
+        _line(a1, ang[m], tr["servo_torque_nm"][m] / d.rated * 100.0, lw=0.8, label=f"cycle {c}")
+        _line(a2, ang[m], tr["servo_rpm"][m], lw=0.8, label=f"cycle {c}")
+    p = d.plan
+    a1.plot(p.grid_deg, np.asarray(p.torque_nm) / d.rated * 100.0, "k--", lw=1.2, label="plan (predicted)")
+    for level, style, label in ((100.0, dict(color="tab:orange", ls="-."), "rated"),
+                                (300.0, dict(color="tab:red", ls="--"), "300 % rated")):
+        a1.axhline(level, lw=1, label=f"{label} ({level * d.rated / 100:.1f} N*m)", **style)
+        a1.axhline(-level, lw=1, **style)
+    for ax in (a1, a2):
+        _dwell(ax, d)
+    _mark_events(a1, d)
+    a1.set_ylabel(f"servo torque (% of rated {d.rated:g} N*m)")
+    a1.legend(fontsize=7, loc="upper left", ncol=2)
+    a1.grid(alpha=0.3)
+    a2.set_ylabel("servo speed (r/min)")
+    a2.set_xlabel("crank angle (deg from TDC)")
+    a2.set_xlim(0, 360)
+    a2.legend(fontsize=7, loc="upper left")
+    a2.grid(alpha=0.3)
+    fig.suptitle(d.title("servomotor torque and speed", "Fig. 20"))
+    fig.tight_layout()
+    return fig
+
+
 def write_plots(run_dir: Path, plan) -> list[Path]:
+    """punch_bdc.png, tracking_error.png (telemetry), servo_torque_speed.png (truth trace): those with data."""
     # matplotlib is heavy and only for the plots: imported here, not at the top
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rec = load_telemetry(run_dir / "firmware")
-    trace = load_trace(run_dir / "plant")
-    img_files = sorted(run_dir.glob("*.img"))
-    if rec is None or not img_files:
+    d = RunPlotData.load(run_dir, plan)
+    if d is None:
         return []
-    img = TableImage.load(img_files[0])
+    jobs = []
+    if d.rec is not None and len(d.rec):
+        jobs += [("punch_bdc.png", punch_figure), ("tracking_error.png", tracking_figure)]
+    if d.trace is not None and len(d.trace.get("pulse", [])):
+        jobs.append(("servo_torque_speed.png", servo_figure))
     paths = []
-    k = rec["k"].astype(np.int64)
-    cyc = cycles_of(k)
-    lo, hi = img.dwell_start_k - 300, img.dwell_end_k + 300
-
-    # Punch around BDC against the reference (paper Figs. 18-19).
-    fig, ax = plt.subplots(figsize=(10, 5))
-    near = (k >= lo) & (k <= hi)
-    for c in np.unique(cyc):
-        m = near & (cyc == c)
-        if m.any():
-            ax.plot(k[m], rec["y"][m], lw=1, label=f"y(k), cycle {c + 1}")
-    kr = np.arange(lo, hi + 1)
-    ax.plot(kr, np.array(img.ref)[kr % img.n], "k--", lw=1.5, label="r(k) reference")
-    ax.axvspan(img.dwell_start_k, img.dwell_end_k, color="0.92")
-    ax.set_xlabel("crank count k (pulses from the index)")
-    ax.set_ylabel("punch, linear-encoder counts (0.02 mm)")
-    ax.set_title("punch around BDC")
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    paths.append(run_dir / "punch_bdc.png")
-    fig.savefig(paths[-1], dpi=110)
-    plt.close(fig)
-
-    # Tracking error over the run.
-    fig, ax = plt.subplots(figsize=(10, 4))
-    ax.plot(np.arange(len(rec)), rec["e"], lw=0.8)
-    ax.set_xlabel("tick")
-    ax.set_ylabel("e(k) = r - y (counts)")
-    ax.set_title("tracking error")
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    paths.append(run_dir / "tracking_error.png")
-    fig.savefig(paths[-1], dpi=110)
-    plt.close(fig)
-
-    # Servo torque and speed over the cycle (paper Fig. 20).
-    if trace is not None and len(trace.get("pulse", [])):
-        fig, (a1, a2) = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
-        t = trace["t_s"]
-        a1.plot(t, trace["servo_torque_nm"] / plan.machine.servo.rated_torque_nm * 100, lw=0.8)
-        a1.set_ylabel("servo torque (% rated)")
-        a1.grid(alpha=0.3)
-        a2.plot(t, trace["servo_rpm"], lw=0.8)
-        a2.set_ylabel("servo speed (r/min)")
-        a2.set_xlabel("time (s)")
-        a2.grid(alpha=0.3)
-        fig.suptitle("servomotor torque and speed")
-        fig.tight_layout()
-        paths.append(run_dir / "servo_torque_speed.png")
+    for name, make in jobs:
+        fig = make(d)
+        paths.append(run_dir / name)
         fig.savefig(paths[-1], dpi=110)
         plt.close(fig)
     return paths
