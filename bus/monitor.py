@@ -23,6 +23,7 @@ screen is printed every ``--interval`` s.  It only listens: nothing is sent.
 from __future__ import annotations
 
 import collections
+import curses
 import shutil
 import sys
 import time
@@ -212,8 +213,6 @@ def run_plain(bus: can.BusABC, mon: Monitor, *, interval: float = 1.0, duration:
 
 
 def run_curses(bus: can.BusABC, mon: Monitor, *, interval: float = 0.5, duration: float | None = None) -> int:
-    import curses
-
     def loop(scr) -> None:
         scr.nodelay(True)
         t_end = None if duration is None else time.monotonic() + duration

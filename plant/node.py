@@ -4,8 +4,8 @@ Two CAN nodes live in this process (config/press.dbc): the Plant (node 3:
 SensorFrame 0x010, PlantHeartbeat 0x703; consumes ControllerStatus 0x181
 for its CrankStopRequest, the controller's input to the clutch-brake's
 safety relay, plant/clutch_brake.py) and the Amplifier (node 2:
-consumes ServoCommand 0x020; sends ServoStatus 0x182 and ServoPosition 0x282
-every 10 ms, AmplifierHeartbeat 0x702 every 100 ms).  The physics is
+consumes ServoCommand 0x020; sends ServoStatus 0x182 and ServoPosition 0x282,
+both E2E protected, every 10 ms, AmplifierHeartbeat 0x702 every 100 ms).  The physics is
 ``plant.press.PressPlant``; this module only moves frames and keeps time.
 
 Per received frame (``handle(msg, now)``): a ServoCommand is E2E checked
@@ -72,7 +72,7 @@ import can
 import numpy as np
 
 from bus import e2e
-from bus.node_runner import TimingLog, atomic_write_json, run_node, wrap32
+from bus.node_runner import NodeBase, TimingLog, atomic_write_json, run_node, wrap32
 from bus.wiring import Wiring
 
 from .amplifier import ENABLED, FAULT_COMMAND_REJECTED, QUICK_STOP
@@ -94,7 +94,7 @@ def _sat(v: int, lo: int, hi: int) -> int:
     return lo if v < lo else hi if v > hi else v
 
 
-class PlantNode:
+class PlantNode(NodeBase):
     """The Plant and Amplifier nodes around a PressPlant (see the module docstring)."""
 
     def __init__(self, bus: can.BusABC, plant: PressPlant, db, *, mode: str = LOCKSTEP,
@@ -103,12 +103,12 @@ class PlantNode:
                  clock: Callable[[], float] = time.monotonic, wall_s: Callable[[], float] = time.time) -> None:
         if mode not in (LOCKSTEP, REALTIME):
             raise ValueError(f"mode {mode!r} (allowed: {LOCKSTEP}, {REALTIME})")
-        self.bus, self.plant, self.db, self.mode = bus, plant, db, mode
+        super().__init__(bus, meta)
+        self.plant, self.db, self.mode = plant, db, mode
         self.lockstep = mode == LOCKSTEP
         self.deadline_s = deadline_s
         self.max_pulses = None if cycles is None else int(round(cycles * plant.N))
         self.out_dir = Path(out_dir) if out_dir else None
-        self.meta = dict(meta or {})
         self.clock = clock
         w = self.wiring = Wiring(db)
         self.codec = w.codec
@@ -120,6 +120,7 @@ class PlantNode:
         self._amp_hb = w.packer("AmplifierHeartbeat")
         self._sensor_prot = w.protector("SensorFrame")
         self._status_prot = w.protector("ServoStatus")
+        self._pos_prot = w.protector("ServoPosition")
         self._cmd_check = w.checker("ServoCommand")
         self._ctl_status = w.packer("ControllerStatus")
         self._ctl_check = w.checker("ControllerStatus")
@@ -138,8 +139,6 @@ class PlantNode:
         # state of the exchange
         self.started = False
         self.done = False
-        self.closed = False
-        self.stop_requested = False
         self.finish_requested = False   # SIGUSR1 (run): end the cycles now
         self._answered = False          # the published pulse got its command
         self._row_cmd = CMD_NONE
@@ -160,9 +159,6 @@ class PlantNode:
         self._conflict_mask = (1 << plant.amp.p.conflict_window) - 1
         self._last_taken = b""          # bytes of the last command that passed E2E
         self.rejected = {s.name: 0 for s in e2e.E2EStatus if s > e2e.E2EStatus.OK_SOME_LOST}
-        self.rx: dict[str, int] = {}
-        self.tx: dict[str, int] = {}
-        self.ignored = 0
         self.wall_start = None
         self.wall_end = None
         # flywheel statistics over the run
@@ -180,9 +176,6 @@ class PlantNode:
     def rejected_total(self) -> int:
         return sum(self.rejected.values()) + self.stale + self.rejected_range
 
-    def _count(self, table: dict, name: str) -> None:
-        table[name] = table.get(name, 0) + 1
-
     # -- sending ----------------------------------------------------------------
     def _publish(self) -> None:
         rd = self.plant.reading
@@ -198,10 +191,6 @@ class PlantNode:
             self.timing.append(rd.crank_count, self._t0_wall + self.plant.t, self._wait_since, math.nan, math.nan)
         self._count(self.tx, "SensorFrame")
 
-    def _send(self, packer, data: bytes) -> None:
-        self.bus.send(can.Message(arbitration_id=packer.frame_id, is_extended_id=False, data=data))
-        self._count(self.tx, packer.name)
-
     def _send_status(self) -> None:
         p, a = self.plant, self.plant.amp
         rated = a.p.rated_torque
@@ -213,7 +202,8 @@ class PlantNode:
             _sat(self.rejected_total, 0, 255),
         )
         self._send(self._status, self._status_prot.seal(raw))
-        self._send(self._pos, self._pos.pack(wrap32(p.servo_position_cu), wrap32(p.position_error_cu)))
+        raw = self._pos.pack(0, 0, wrap32(p.servo_position_cu), _sat(p.position_error_cu, -32768, 32767))
+        self._send(self._pos, self._pos_prot.seal(raw))
 
     def _send_heartbeats(self, nmt: int | None = None) -> None:
         if nmt is None:

@@ -23,7 +23,10 @@ import numpy as np
 
 from bus.busload import analyse_database
 from bus.dbc import load_database
+from core.units import crank_angle_deg, mm_from_counts
 from firmware import telemetry as T
+from firmware.faults import decode as fault_names
+from firmware.supervisor import STATE_NAMES
 from firmware.summary import FirmwareSummary
 from firmware.table_image import TableImage
 from plant.summary import PlantSummary
@@ -136,7 +139,7 @@ def analyse(run_dir: Path, plan) -> dict:
         # Truth against the reference, per cycle, in counts of 0.02 mm.
         if img is not None:
             kk = trace["k"].astype(np.int64)
-            ref_mm = np.array(img.ref, dtype=float)[kk] * le.mm_per_count + le.zero_position_mm
+            ref_mm = mm_from_counts(np.array(img.ref, dtype=float)[kk], le.zero_position_mm, le.mm_per_count)
             err = (ref_mm - trace["punch_y_mm"]) / le.mm_per_count
             cyc = cycles_of(kk)
             dw = (kk >= img.dwell_start_k) & (kk <= img.dwell_end_k)
@@ -275,12 +278,12 @@ class RunPlotData:
 
     def angle(self, k) -> np.ndarray:
         """Crank angle in degrees from TDC of crank counts (from the index)."""
-        return ((np.asarray(k, dtype=np.int64) + self.offset) % self.n) * (360.0 / self.n)
+        return crank_angle_deg((np.asarray(k, dtype=np.int64) + self.offset) % self.n, self.n)
 
     def mm(self, counts):
-        return np.asarray(counts, dtype=float) * self.mm_per_count + self.zero_mm
+        return mm_from_counts(np.asarray(counts, dtype=float), self.zero_mm, self.mm_per_count)
 
-    def counts(self, mm):
+    def counts(self, mm):        # the secondary axis' inverse: continuous, not rounded to whole counts
         return (np.asarray(mm, dtype=float) - self.zero_mm) / self.mm_per_count
 
     @property
@@ -297,9 +300,6 @@ class RunPlotData:
 
     def events(self) -> list[tuple[int, str, str]]:
         """(crank count, kind, label): state changes and faults from the telemetry, rehearsal steps."""
-        from firmware.faults import decode as fault_names
-        from firmware.supervisor import STATE_NAMES
-
         out: list[tuple[int, str, str]] = []
         rec = self.rec
         if rec is not None and len(rec):
@@ -358,6 +358,7 @@ def _dwell(ax, d: RunPlotData) -> None:
 
 def punch_figure(d: RunPlotData):
     """Punch around BDC, mm absolute (counts on the right axis), one line per cycle, the reference."""
+    # matplotlib is heavy and only for the plots: imported here, not at the top
     import matplotlib.pyplot as plt
 
     rec, img = d.rec, d.img
@@ -392,6 +393,7 @@ def punch_figure(d: RunPlotData):
 
 def tracking_figure(d: RunPlotData):
     """e(k) = r - y over the crank angle, one line per cycle, counts (mm on the right axis)."""
+    # matplotlib is heavy and only for the plots: imported here, not at the top
     import matplotlib.pyplot as plt
 
     rec = d.rec
@@ -421,6 +423,7 @@ def tracking_figure(d: RunPlotData):
 def servo_figure(d: RunPlotData):
     """Servo torque (% rated, rated and 300 % lines, the plan's predicted torque) and speed over the crank
     angle, one line per cycle (paper Fig. 20)."""
+    # matplotlib is heavy and only for the plots: imported here, not at the top
     import matplotlib.pyplot as plt
 
     tr = d.trace

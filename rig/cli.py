@@ -17,6 +17,7 @@ at run time exits 1; neither prints a traceback.
 from __future__ import annotations
 
 import argparse
+import difflib
 import importlib
 import importlib.metadata
 import sys
@@ -75,8 +76,6 @@ def subcommand_parser(parser: argparse.ArgumentParser, name: str) -> argparse.Ar
 
 def _unrecognized(parser: argparse.ArgumentParser, command: str, extra: list[str]) -> None:
     """Exit 2 naming the first unknown option and the closest one the subcommand takes."""
-    import difflib
-
     sub = subcommand_parser(parser, command) or parser
     known = [o for a in sub._actions for o in a.option_strings]
     first = next((x for x in extra if x.startswith("-")), extra[0])

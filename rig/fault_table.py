@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import json
 import sys
+import textwrap
 import time
 from pathlib import Path
 
@@ -96,8 +97,6 @@ def format_table(rows: list[Result], markdown: bool = False, width: int | None =
 
 
 def _wrapped_table(head: tuple[str, ...], body: list[tuple[str, ...]], width: int) -> str:
-    import textwrap
-
     w = [max([len(head[i])] + [len(x[i]) for x in body]) for i in range(len(head))]
     fixed = sum(x for i, x in enumerate(w) if i not in _WRAPPED) + 2 * (len(w) - 1)
     room = max(8 * len(_WRAPPED), width - fixed)
@@ -169,7 +168,6 @@ def cmd_faults(args) -> int:
     print()
     notes = format_notes(rows)
     if not args.wide:
-        import textwrap
         notes = "\n".join(textwrap.fill(line, TABLE_COLUMNS, subsequent_indent="  ") if line else ""
                           for line in notes.splitlines())
     print(notes)

@@ -52,6 +52,12 @@ import can
 
 from core.cliargs import existing_file
 from core.schema import ConfigError
+from firmware.config import DEFAULT_CONTROLLER, build_params, check_against_image, load_controller
+from firmware.cli import DEFAULT_IMAGE, load_image
+from core.config import REPO_ROOT
+from bus.codec import Codec
+from bus.dbc import load_database
+from firmware.node import FirmwareNode
 
 
 class _CaptureBus:
@@ -141,8 +147,6 @@ class ReplayResult:
 
 
 def _defaults(log: Path, config: str | None, image: str | None) -> tuple[Path, Path]:
-    from firmware.config import DEFAULT_CONTROLLER
-
     run_dir = log.parent
     if config is None:
         c = run_dir / "config" / "controller.yaml"
@@ -152,8 +156,6 @@ def _defaults(log: Path, config: str | None, image: str | None) -> tuple[Path, P
         if imgs:
             image = imgs[0]
         else:
-            from firmware.cli import DEFAULT_IMAGE
-            from core.config import REPO_ROOT
             image = REPO_ROOT / DEFAULT_IMAGE
     return Path(config), Path(image)
 
@@ -175,8 +177,6 @@ def _flat(d, prefix: str = "") -> dict:
 
 def config_warnings(run_config: Path, replay_config: Path) -> list[str]:
     """The differences between the run's controller file and the replay's outside ``PARAMETER_SECTIONS``."""
-    from firmware.config import load_controller
-
     if not run_config.is_file() or run_config.resolve() == replay_config.resolve():
         return []
     a, b = _flat(load_controller(run_config).to_dict()), _flat(load_controller(replay_config).to_dict())
@@ -212,12 +212,6 @@ def answered(frames: list[can.Message], sensor, command) -> list[tuple[int, int 
 
 def replay(log: str | Path, *, config: str | Path | None = None, image: str | Path | None = None,
            max_differences: int = 10) -> ReplayResult:
-    from bus.codec import Codec
-    from bus.dbc import load_database
-    from firmware.cli import load_image
-    from firmware.config import build_params, check_against_image, load_controller
-    from firmware.node import FirmwareNode
-
     log = Path(log)
     if not log.is_file():
         raise ConfigError(log, "", "log file not found")

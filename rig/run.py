@@ -31,6 +31,7 @@ a process exists; a run refused later in steps 1-2 removes its directory.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import difflib
 import json
 import shutil
@@ -57,6 +58,7 @@ from .analysis import analyse, print_table, write_plots
 from .procs import press_argv
 from .scenario import CONTROLLER_MODES
 from .session import RunFailed, RunSession, check_bus, check_run_name, ensure_image  # noqa: F401 (re-exported)
+from .sweep.overrides import parse_sets, write_overridden
 
 DEFAULT_CONTROLLER = REPO_ROOT / "config" / "controller.yaml"
 #: controller modes, the DBC's OperatorCommand.Mode value table in the YAML spelling (open_loop, p, ...)
@@ -154,6 +156,10 @@ class RunSpec:
     inject_firmware: Path | None = None
     inject_plant: Path | None = None
     inject_seed: int | None = None
+    # --set KEY=VALUE overrides of the machine, profile and controller files
+    # (rig/sweep/overrides.py: validated (target, value) pairs); the overridden
+    # files are written into the run directory and the image is planned there
+    overrides: list = field(default_factory=list)
 
 
 # -- helpers ---------------------------------------------------------------------
@@ -232,6 +238,10 @@ def _execute(spec: RunSpec, ses: RunSession, log) -> tuple[Path, dict]:
     log(f"run {run_dir} (seed {seed}, {spec.mode}, {spec.cycles:g} cycles)")
 
     # 1. configuration copies
+    if spec.overrides:
+        files = {"machine": spec.machine, "profile": spec.profile, "controller": spec.controller}
+        spec = dataclasses.replace(spec, **write_overridden(spec.overrides, files, run_dir / "set"),
+                                   image_dir=run_dir / "plan")
     ses.copy_config(spec.profile, spec.machine)
     controller_file = _write_controller(spec, ses.cfg_dir)
     inject_argv = {}
@@ -410,6 +420,20 @@ def add_node_bus_arguments(p: argparse.ArgumentParser) -> None:
                    help="extra bus arguments, e.g. host=127.0.0.1 port=29536 for socketcand")
 
 
+def add_override_arguments(p: argparse.ArgumentParser) -> None:
+    """`press run`'s --set and fault-plan options (the rerun of a `press sweep` case)."""
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one value of the machine, profile or controller file by its key path, e.g. "
+                        "machine.ballscrew.backlash_mm=0.012 or controller.pid.segments[0].kp=2.5 (repeatable; "
+                        "validated by the file's schema)")
+    p.add_argument("--inject-firmware", default=None, metavar="PLAN.yaml",
+                   help="fault-injection plan (bus/inject/) for the firmware's bus")
+    p.add_argument("--inject-plant", default=None, metavar="PLAN.yaml",
+                   help="fault-injection plan (bus/inject/) for the plant's bus")
+    p.add_argument("--inject-seed", type=int, default=None, metavar="N",
+                   help="the injectors' seed (default: the plans')")
+
+
 def node_bus_args(args) -> list[str]:
     """The nodes' bus options from the rig's -i/-c/-b/--bus-kwargs (empty:
     the rig starts a hub)."""
@@ -429,13 +453,23 @@ def node_bus_args(args) -> list[str]:
 
 def spec_from_args(args) -> RunSpec:
     bus_args = node_bus_args(args)
+    overrides = []
+    if getattr(args, "set", None):
+        overrides = parse_sets(args.set, {"machine": Path(args.machine), "profile": Path(args.profile),
+                                          "controller": Path(args.controller_config)})
+    inject = {}
+    for node in ("firmware", "plant"):
+        plan = getattr(args, f"inject_{node}", None)
+        if plan is not None:
+            inject[f"inject_{node}"] = Path(plan)      # validated by check_spec
     spec = RunSpec(
         name=args.name, runs_dir=Path(args.runs_dir), profile=Path(args.profile), machine=Path(args.machine),
         controller=Path(args.controller_config), mode=args.mode,
         controller_mode=getattr(args, "controller", None), cycles=args.cycles, rpm=args.rpm, seed=args.seed,
         bus_args=bus_args, plots=not args.no_plots, relative_timestamps=args.relative_timestamps,
         progress=not args.no_progress and sys.stderr.isatty(),
-        mirror=bus_args_from(args),
+        mirror=bus_args_from(args), overrides=overrides, inject_seed=getattr(args, "inject_seed", None),
+        **inject,
     )
     check_spec(spec)
     return spec

@@ -166,3 +166,19 @@ def test_version(tmp_path):
 
 def test_replay_given_a_directory(tmp_path):
     refused(tmp_path, "replay", str(tmp_path), want=[str(tmp_path), "is a directory, not a file"])
+
+
+def test_rehearse_port_in_use_or_with_an_interface(tmp_path):
+    import socket
+    scenario = str(REPO_ROOT / "config/scenarios/sheet_forging_readiness.yaml")
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    s.listen()
+    port = s.getsockname()[1]
+    try:
+        refused(tmp_path, "rehearse", scenario, "--port", str(port),
+                want=[f"--port: {port}: already in use", "allowed: a free TCP port"])
+    finally:
+        s.close()
+    refused(tmp_path, "rehearse", scenario, "--port", "29999", "-i", "virtual",
+            want=["--port", "do not combine it with -i/-c"])

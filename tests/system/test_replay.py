@@ -75,3 +75,13 @@ def test_cli_exit_status_and_json(recorded, tmp_path):
 def test_missing_log_is_a_clear_error(tmp_path):
     with pytest.raises(ConfigError, match="log file not found"):
         replay(tmp_path / "nope.log")
+
+
+def test_replay_with_the_stock_controller_file_warns_about_auto_start(recorded):
+    from firmware.config import DEFAULT_CONTROLLER
+
+    res = replay(recorded / "bus.log", config=DEFAULT_CONTROLLER)
+    assert any("auto_start is False here, True in the run" in w for w in res.warnings), res.warnings
+    assert not any("pid." in w for w in res.warnings)
+    assert "warning: " in res.report()
+    assert replay(recorded / "bus.log").warnings == []           # the run's own copy: nothing to say
