@@ -77,7 +77,7 @@ def write_plots(p: Plan, out: Path) -> list[Path]:
     y_opt = p.mech.forward(p.grid_deg * RAD, p.s_opt)
     # before/after revision: when nothing was revised the two curves are one, and the plots say so
     unrevised = not p.revisions
-    note = f"nothing revised: the optimised servo met the criterion box ({p.passes} pass(es))"
+    note = "nothing revised: the optimised servo already met the criterion box"
 
     def say_unrevised(ax) -> None:
         if unrevised:

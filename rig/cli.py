@@ -20,6 +20,7 @@ import argparse
 import difflib
 import importlib
 import importlib.metadata
+import re
 import sys
 
 from core.schema import ConfigError
@@ -42,6 +43,12 @@ class PressParser(argparse.ArgumentParser):
     """argparse with one-line errors: ``press run: error: argument --rpm: ... (see press run --help)``."""
 
     def error(self, message: str):  # type: ignore[override]
+        m = re.search(r"invalid choice: '([^']*)' \(choose from (.*)\)$", message)
+        if m:
+            close = difflib.get_close_matches(m.group(1), re.findall(r"'([^']*)'", m.group(2)), n=1, cutoff=0.6)
+            if close:
+                message = message[:m.start()] + f"invalid choice: {m.group(1)!r} (did you mean {close[0]!r}? " \
+                                                f"allowed: {m.group(2).replace(chr(39), '')})"
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 

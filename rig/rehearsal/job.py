@@ -21,7 +21,8 @@ import yaml
 
 from bus.mirror import open_mirror
 from bus.node_runner import atomic_write_json
-from core.config import DEFAULT_MACHINE, DEFAULT_PROFILE, load_machine
+from core.config import DEFAULT_MACHINE, DEFAULT_PROFILE, load_machine, load_profile
+from core.schema import ConfigError
 from firmware.config import load_controller
 from firmware.table_image import TableImage
 
@@ -57,9 +58,21 @@ def prepare(sc: RehearsalScenario, opts: Options, log) -> Rehearsal:
     if opts.external and not opts.bus_args:
         log("note: no -i/-c given: the external side must join the loopback hub started here")
     name = opts.name or f"{slug(sc.name)}-{time.strftime('%Y%m%d-%H%M%S')}"
-    ses = RunSession.create(opts.runs_dir, name, log)
     profile = sc.profile or DEFAULT_PROFILE
     machine_path = sc.machine or DEFAULT_MACHINE
+    # every file checked before the run directory exists: a refused rehearsal leaves nothing behind
+    load_machine(machine_path)
+    load_profile(profile)
+    load_controller(sc.controller or DEFAULT_CONTROLLER)
+    ses = RunSession.create(opts.runs_dir, name, log)
+    try:
+        return _prepared(sc, opts, ses, profile, machine_path, log)
+    except ConfigError:
+        ses.discard()
+        raise
+
+
+def _prepared(sc: RehearsalScenario, opts: Options, ses: RunSession, profile, machine_path, log) -> Rehearsal:
     rh = Rehearsal(sc, opts, ses, log)
     rh.seed = sc.seed if sc.seed is not None else int(load_machine(machine_path).simulation.noise_seed)
     roles = "emulated firmware and plant" if not opts.external else f"external {opts.external}"

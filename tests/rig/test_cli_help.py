@@ -64,3 +64,20 @@ def test_one_controller_mode_spelling_from_the_dbc():
     assert controller_mode("open-loop") == "open_loop"       # the old spelling, still accepted
     with pytest.raises(argparse.ArgumentTypeError, match="did you mean 'open_loop'"):
         controller_mode("openloop")
+
+
+@pytest.mark.parametrize("argv,want", [
+    (["runn"], "press: error: argument COMMAND: invalid choice: 'runn' (did you mean 'run'? allowed: plan,"),
+    (["run", "--mode", "lockstepp"], "press run: error: argument --mode: invalid choice: 'lockstepp' "
+                                     "(did you mean 'lockstep'? allowed: lockstep, realtime)"),
+    (["run", "--rmp", "3"], "press run: error: unrecognized arguments: --rmp 3 (did you mean --rpm?)"),
+    (["plan", "--out"], "press plan: error: argument --out: expected one argument (see press plan --help)"),
+])
+def test_argument_errors_are_one_line_with_a_hint(capsys, argv, want):
+    from rig.cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and len(err.strip().splitlines()) == 1 and err.startswith(want), err
+    assert "usage:" not in err

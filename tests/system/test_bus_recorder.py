@@ -142,7 +142,8 @@ def test_press_decode_cli(tmp_path):
     assert "12 decoded, 1 unknown" in r.stderr
     r = subprocess.run([sys.executable, "-m", "rig.cli", "decode", str(tmp_path / "missing.log")], cwd=REPO,
                        capture_output=True, text=True, timeout=60)
-    assert r.returncode == 2 and "log file not found" in r.stderr
+    assert r.returncode == 2 and "argument log:" in r.stderr and "missing.log: file not found" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
 
 
 def _start_recorder(port: int, out: Path, *extra: str) -> subprocess.Popen:
