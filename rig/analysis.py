@@ -340,15 +340,21 @@ def _line(ax, x: np.ndarray, y: np.ndarray, **kw):
 
 
 def _mark_events(ax, d: RunPlotData, lo: float = 0.0, hi: float = 360.0) -> None:
+    """A line per event, one label per angle (events within 0.5 deg share it: steps at a cycle's start)."""
     seen = set()
+    labels: dict[float, list[tuple[str, str]]] = {}
     for k, kind, label in d.events():
         a = float(d.angle(k))
         if not lo <= a <= hi:
             continue
         ax.axvline(a, lw=1, alpha=0.8, label=kind if kind not in seen else None, **_EVENT_STYLE[kind])
         seen.add(kind)
-        ax.annotate(label, (a, 1.0), xycoords=("data", "axes fraction"), rotation=90, fontsize=7, va="top",
-                    ha="right", color=_EVENT_STYLE[kind]["color"])
+        key = next((x for x in labels if abs(x - a) < 0.5), a)
+        if label not in [t for t, _ in labels.setdefault(key, [])]:
+            labels[key].append((label, kind))
+    for a, items in labels.items():
+        ax.annotate("; ".join(t for t, _ in items), (a, 1.0), xycoords=("data", "axes fraction"), rotation=90,
+                    fontsize=7, va="top", ha="right", color=_EVENT_STYLE[items[0][1]]["color"])
 
 
 def _dwell(ax, d: RunPlotData) -> None:
