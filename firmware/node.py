@@ -88,6 +88,7 @@ from . import telemetry as T
 from .params import MODE_NAMES, ControllerParams
 from .fixed import sat16, satu, wrap32
 from . import param_store as PR
+from .c_isr import make_controller as c_make_controller
 from .isr import POS_DISAGREE, POS_RANGE, POS_UNCONFIRMED, Isr, make_controller
 from .ports import sensor_ports
 from .summary import CommandTarget, FirmwareSummary, InterArrival, ServoPositionInfo, TelemetryInfo, TimeStats
@@ -97,6 +98,7 @@ NMT_BOOTUP, NMT_OPERATIONAL, NMT_PREOP = 0, 5, 127
 DRAIN_EVERY = 4096          # records between telemetry drains to disk
 STAMP_HORIZON_S = 10.0      # a receive stamp older than this (or in the future) is not an arrival time
 TIMING_LIMIT = 4_000_000    # ticks kept in timing.npz (32 bytes each)
+IMPLS = ("python", "c")     # ISR implementations: firmware/isr.py, firmware/c (firmware/c_isr.py)
 
 
 def nominal_period_us(image) -> int:
@@ -130,7 +132,7 @@ class FirmwareNode(NodeBase):
                  measure: bool | None = None, out_dir: str | Path | None = None,
                  image_error: str | None = None, meta: dict | None = None,
                  clock_us: Callable[[], int] | None = None, perf_ns: Callable[[], int] = time.perf_counter_ns,
-                 wall_s: Callable[[], float] = time.time) -> None:
+                 wall_s: Callable[[], float] = time.time, impl: str = "python") -> None:
         super().__init__(bus, meta)
         self.db = db
         w = self.wiring = Wiring(db)
@@ -140,8 +142,12 @@ class FirmwareNode(NodeBase):
         self.image_error = image_error
         self.lockstep = lockstep
         self.measure = (not lockstep) if measure is None else measure
-        self.isr: Isr = make_controller(image, params, sensor_ports(db, self.codec,
-                                                                    max_delta_counter=params.e2e_max_delta))
+        # impl "c": the C port of the ISR (firmware/c_isr.py), same interface
+        if impl not in IMPLS:
+            raise ValueError(f"unknown firmware implementation {impl!r} (allowed: {', '.join(IMPLS)})")
+        self.impl = impl
+        make = c_make_controller if impl == "c" else make_controller
+        self.isr: Isr = make(image, params, sensor_ports(db, self.codec, max_delta_counter=params.e2e_max_delta))
         self.sup = self.isr.sup
         self.period_us = nominal_period_us(image)
         self._sensor_id = w.frame_id("SensorFrame")
@@ -541,6 +547,7 @@ class FirmwareNode(NodeBase):
         isr = self.isr
         return FirmwareSummary(
             state=STATE_NAMES[self.sup.state],
+            impl=self.impl,
             inter_arrival=inter,
             mode=MODE_NAMES[isr.mode],
             faults=isr.faults.snapshot(),

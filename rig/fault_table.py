@@ -32,6 +32,7 @@ import textwrap
 import time
 from pathlib import Path
 
+from .bench import FIRMWARE_IMPL
 from .fault_scenarios import SCENARIOS, FaultScenario, Result
 
 
@@ -150,6 +151,8 @@ def register(sub) -> None:
     p.add_argument("--wide", action="store_true",
                    help=f"one line per scenario however wide (default: at most {TABLE_COLUMNS} columns, long "
                         "cells wrapped; latency in crank pulses and ms)")
+    p.add_argument("--impl", choices=("python", "c"), default="python",
+                   help="the firmware's ISR in every scenario: Python or its C port (default %(default)s)")
     p.set_defaults(func=cmd_faults)
 
 
@@ -162,7 +165,8 @@ def cmd_faults(args) -> int:
     if not chosen:
         print("press faults: no scenario matches", file=sys.stderr)
         return 2
-    print(f"press faults: {len(chosen)} scenarios, seed {args.seed}", file=sys.stderr, flush=True)
+    print(f"press faults: {len(chosen)} scenarios, seed {args.seed}, firmware {args.impl}", file=sys.stderr, flush=True)
+    FIRMWARE_IMPL.set(args.impl)
     rows = run(chosen, seed=args.seed, log=lambda s: print("  " + s, file=sys.stderr, flush=True))
     print(format_table(rows, markdown=args.markdown, width=None if args.wide else TABLE_COLUMNS))
     print()

@@ -53,11 +53,12 @@ from core.cliargs import existing_file, from_node, number
 from core.config import CRANK_SPEED_RPM, DEFAULT_MACHINE, DEFAULT_PROFILE, REPO_ROOT, load_machine, load_profile
 from core.schema import ConfigError
 from firmware.config import load_controller
+from planner.errors import RevisionError
 
 from .analysis import analyse, print_table, write_plots
 from .procs import press_argv
 from .scenario import CONTROLLER_MODES
-from .session import RunFailed, RunSession, check_bus, check_run_name, ensure_image  # noqa: F401 (re-exported)
+from .session import RunFailed, RunSession, check_bus, check_run_name, ensure_image, run_rpm  # noqa: F401 (re-exported)
 from .sweep.overrides import parse_sets, write_overridden
 
 DEFAULT_CONTROLLER = REPO_ROOT / "config" / "controller.yaml"
@@ -156,6 +157,7 @@ class RunSpec:
     inject_firmware: Path | None = None
     inject_plant: Path | None = None
     inject_seed: int | None = None
+    impl: str = "python"                  # the firmware's ISR: python, or c (firmware/c, via firmware/c_isr.py)
     # --set KEY=VALUE overrides of the machine, profile and controller files
     # (rig/sweep/overrides.py: validated (target, value) pairs); the overridden
     # files are written into the run directory and the image is planned there
@@ -219,29 +221,39 @@ class _Watcher:
 
 def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
     """Run end to end; returns (run directory, summary).  Never leaves a node running.
-    Bad input raises ConfigError before anything is made (``check_spec``)."""
+    Bad input raises ConfigError before anything is made (``check_spec``); a run refused later in its
+    set-up removes its directory again."""
     check_spec(spec)
-    ses = RunSession.create(spec.runs_dir, _run_name(spec), log)
+    ses = None
     try:
-        return _execute(spec, ses, log)
+        if spec.overrides:
+            # the overridden files live in the run directory: it is made first
+            ses = RunSession.create(spec.runs_dir, _run_name(spec), log)
+            files = {"machine": spec.machine, "profile": spec.profile, "controller": spec.controller}
+            spec = dataclasses.replace(spec, **write_overridden(spec.overrides, files, ses.run_dir / "set"),
+                                       image_dir=ses.run_dir / "plan")
+        # 2 (first: a plan the machine cannot run stops here, before any node, and
+        # without overrides before any directory)
+        rpm = run_rpm(Path(spec.profile), spec.rpm)
+        image_src, the_plan = ensure_image(Path(spec.profile), Path(spec.machine), spec.image_dir, log, rpm=rpm)
+        if ses is None:
+            ses = RunSession.create(spec.runs_dir, _run_name(spec), log)
+        return _execute(spec, ses, log, rpm, image_src, the_plan)
     except ConfigError:
-        ses.discard()       # refused at its configuration check: leave nothing behind
+        if ses is not None:
+            ses.discard()       # refused at its configuration check: leave nothing behind
         raise
 
 
-def _execute(spec: RunSpec, ses: RunSession, log) -> tuple[Path, dict]:
+def _execute(spec: RunSpec, ses: RunSession, log, rpm: float, image_src: Path, the_plan) -> tuple[Path, dict]:
     run_dir = ses.run_dir
     t_start = time.time()
     status = {"status": "running", "reason": None}
     summary: dict = {}
     seed = spec.seed if spec.seed is not None else int(load_machine(spec.machine).simulation.noise_seed)
-    log(f"run {run_dir} (seed {seed}, {spec.mode}, {spec.cycles:g} cycles)")
+    log(f"run {run_dir} (seed {seed}, {spec.mode}, {spec.cycles:g} cycles, {rpm:g} r/min, firmware {spec.impl})")
 
     # 1. configuration copies
-    if spec.overrides:
-        files = {"machine": spec.machine, "profile": spec.profile, "controller": spec.controller}
-        spec = dataclasses.replace(spec, **write_overridden(spec.overrides, files, run_dir / "set"),
-                                   image_dir=run_dir / "plan")
     ses.copy_config(spec.profile, spec.machine)
     controller_file = _write_controller(spec, ses.cfg_dir)
     inject_argv = {}
@@ -253,8 +265,8 @@ def _execute(spec: RunSpec, ses: RunSession, log) -> tuple[Path, dict]:
             inject_argv[node_name] = ["--inject", str(dest)] + (
                 ["--inject-seed", str(spec.inject_seed)] if spec.inject_seed is not None else [])
 
-    # 2. image
-    image, the_plan = ses.image(Path(spec.profile), Path(spec.machine), spec.image_dir)
+    # 2. image (planned above)
+    image = ses.copy_image(image_src)
     machine = the_plan.machine
     # from here on the run has started: a problem is a failed run (exit 1), recorded in summary.json
     start_pulse = int(machine.simulation.start_crank_pulse)
@@ -275,8 +287,8 @@ def _execute(spec: RunSpec, ses: RunSession, log) -> tuple[Path, dict]:
             # 4. firmware (up when its heartbeat is on the bus), then plant
             fw_argv = press_argv(
                 "firmware", "--config", str(controller_file), "--image", str(image),
-                "--machine", str(spec.machine),
-                "--out", str(run_dir / "firmware"), "--auto-start",
+                "--machine", str(spec.machine), "--rpm", f"{rpm:g}",
+                "--out", str(run_dir / "firmware"), "--auto-start", "--impl", spec.impl,
                 *(["--lockstep"] if spec.mode == "lockstep" else []), *bus_args, *spec.firmware_args,
                 *inject_argv.get("firmware", []),
             )
@@ -285,7 +297,7 @@ def _execute(spec: RunSpec, ses: RunSession, log) -> tuple[Path, dict]:
                 "plant", "--machine", str(spec.machine), "--mode", spec.mode, "--cycles", f"{spec.cycles:g}",
                 "--seed", str(seed), "--slider-mm", f"{start_slider:.6f}", "--out", str(run_dir / "plant"),
                 "--deadline-ms", f"{spec.deadline_ms:g}", "--linger",
-                *(["--rpm", f"{spec.rpm:g}"] if spec.rpm is not None else []), *bus_args, *spec.plant_args,
+                "--rpm", f"{rpm:g}", *bus_args, *spec.plant_args,
                 *inject_argv.get("plant", []),
             )
             plant = ses.start_node("plant", plant_argv)
@@ -339,7 +351,8 @@ def _execute(spec: RunSpec, ses: RunSession, log) -> tuple[Path, dict]:
             "mode": spec.mode,
             "controller_mode": spec.controller_mode,
             "cycles_requested": spec.cycles,
-            "rpm": spec.rpm,
+            "rpm": rpm,
+            "rpm_source": "--rpm" if spec.rpm else "profile",
             "bus": "hub" if not spec.bus_args else " ".join(spec.bus_args),
             "exit_codes": exit_codes,
             "wall_time_s": time.time() - t_start,
@@ -395,9 +408,12 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cycles", type=cycles_arg, default=3.0,
                    help=f"press cycles (crank revolutions, more than 0, at most {MAX_CYCLES:g}; default 3)")
     p.add_argument("--rpm", type=rpm_arg, default=None,
-                   help=f"crank speed, {CRANK_SPEED_RPM.allowed()} (default: the machine file's)")
+                   help=f"crank speed, {CRANK_SPEED_RPM.allowed()} (default: the profile's crank_speed_rpm; another "
+                        "speed re-plans the profile, or fails with the planner's message)")
     p.add_argument("--seed", type=seed_arg, default=None, help="plant noise seed (default: the machine file's)")
     p.add_argument("--runs-dir", default="runs", help="parent of the run directories (default: %(default)s)")
+    p.add_argument("--impl", choices=("python", "c"), default="python",
+                   help="firmware ISR implementation: python or its C port (default %(default)s)")
     p.add_argument("--name", default=None, help="run directory name (default: a timestamp)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--relative-timestamps", action="store_true",
@@ -468,7 +484,8 @@ def spec_from_args(args) -> RunSpec:
         controller_mode=getattr(args, "controller", None), cycles=args.cycles, rpm=args.rpm, seed=args.seed,
         bus_args=bus_args, plots=not args.no_plots, relative_timestamps=args.relative_timestamps,
         progress=not args.no_progress and sys.stderr.isatty(),
-        mirror=bus_args_from(args), overrides=overrides, inject_seed=getattr(args, "inject_seed", None),
+        mirror=bus_args_from(args), impl=getattr(args, "impl", "python"), overrides=overrides,
+        inject_seed=getattr(args, "inject_seed", None),
         **inject,
     )
     check_spec(spec)
@@ -477,5 +494,9 @@ def spec_from_args(args) -> RunSpec:
 
 def cmd_run(args) -> int:
     spec = spec_from_args(args)
-    _, summary = execute(spec, log=lambda s: print(s, file=sys.stderr, flush=True))
+    try:
+        _, summary = execute(spec, log=lambda s: print(s, file=sys.stderr, flush=True))
+    except RevisionError as exc:
+        print(f"press run: {spec.profile}: {exc}", file=sys.stderr)
+        return 1
     return 0 if summary.get("status") == "completed" else 1

@@ -5,10 +5,12 @@ letters, digits, ``. _ -``; an existing non-empty directory is an error)
 with a ``config/`` directory; then, in the order a run uses them:
 
 * ``copy_config(*paths)``: copies of the configuration files used;
-* ``image(profile, machine, image_dir)``: the profile's table image, planned
+* ``image(profile, machine, image_dir, rpm)``: the profile's table image at
+  the run's crank speed (``run_rpm``: ``--rpm`` or the profile's), planned
   again when missing, unreadable or stale (``ensure_image``: the image
-  header carries the SHA-256 of the profile and machine files), copied into
-  the run directory; returns (copy, plan);
+  header carries the SHA-256 of the profile and machine files and the speed
+  it was planned for), copied into the run directory; returns (copy, plan);
+  a plan the machine cannot run raises with the planner's message;
 * ``open_bus(bus_args)``: the nodes' bus options; with none, a loopback hub
   (``press hub --port 0``) is started and its port read from its start
   line; ``client()`` opens one more connection for the rig itself;
@@ -57,16 +59,31 @@ class RunFailed(RuntimeError):
     pass
 
 
-def ensure_image(profile_path: Path, machine_path: Path, image_dir: Path, log=print) -> tuple[Path, object]:
-    """Path of an up-to-date image for the profile, planning it if needed; and the Plan
-    (always computed: the rig needs the slider's start position)."""
+def run_rpm(profile_path: Path, rpm: float | None) -> float:
+    """The run's one crank speed: ``--rpm`` if given, else the profile's."""
+    return float(rpm) if rpm else float(load_profile(profile_path).crank_speed_rpm)
+
+
+def image_name(profile_name: str, rpm: float, profile_rpm: float) -> str:
+    """``<profile>.img`` at the profile's own speed, ``<profile>@<rpm>rpm.img`` at another."""
+    return f"{profile_name}.img" if rpm == profile_rpm else f"{profile_name}@{rpm:g}rpm.img"
+
+
+def ensure_image(profile_path: Path, machine_path: Path, image_dir: Path, log=print,
+                 rpm: float | None = None) -> tuple[Path, object]:
+    """Path of an up-to-date image for the profile at the run's crank speed
+    (``rpm``, default the profile's), planning it if needed; and the Plan
+    (always computed: the rig needs the slider's start position).  A plan
+    the machine cannot run raises planner.plan.PlanInfeasible (or the
+    revision's RevisionError) with the planner's message."""
     # the planner pulls in scipy (about 2 s): imported where it is used, not by every `press` process
-    from planner.plan import plan
+    from planner.plan import plan, require_feasible
 
     machine = load_machine(machine_path)
     profile = load_profile(profile_path)
-    path = image_dir / f"{profile.name}.img"
-    p = plan(machine, profile)
+    rpm = float(profile.crank_speed_rpm if rpm is None else rpm)
+    path = image_dir / image_name(profile.name, rpm, profile.crank_speed_rpm)
+    p = require_feasible(plan(machine, profile, rpm=rpm))
     reason = None
     try:
         img = TableImage.load(path)
@@ -74,6 +91,8 @@ def ensure_image(profile_path: Path, machine_path: Path, image_dir: Path, log=pr
             reason = "profile changed"
         elif img.machine_sha256.hex() != file_sha256(machine_path):
             reason = "machine file changed"
+        elif img.crank_speed_mrpm != int(round(rpm * 1000)):
+            reason = f"planned for {img.crank_speed_mrpm / 1000:g} r/min, the run is at {rpm:g}"
     except ImageError as exc:
         reason = "missing" if not path.exists() else f"unreadable ({exc})"
     if reason:
@@ -159,12 +178,17 @@ class RunSession:
             out.append(dest)
         return out
 
-    def image(self, profile: Path, machine: Path, image_dir: Path) -> tuple[Path, object]:
-        """(the image copied into the run directory, the plan)."""
-        src, the_plan = ensure_image(Path(profile), Path(machine), image_dir, self.log)
-        dest = self.run_dir / src.name
+    def image(self, profile: Path, machine: Path, image_dir: Path,
+              rpm: float | None = None) -> tuple[Path, object]:
+        """(the image at ``rpm`` copied into the run directory, the plan)."""
+        src, the_plan = ensure_image(Path(profile), Path(machine), image_dir, self.log, rpm=rpm)
+        return self.copy_image(src), the_plan
+
+    def copy_image(self, src: Path) -> Path:
+        """A copy of an image planned beforehand (``ensure_image``) in the run directory."""
+        dest = self.run_dir / Path(src).name
         shutil.copy2(src, dest)
-        return dest, the_plan
+        return dest
 
     # -- the bus ------------------------------------------------------------------------
     def open_bus(self, bus_args: list[str], hub_args: Iterable[str] = (), hub_client: str = "socketcand") -> list[str]:

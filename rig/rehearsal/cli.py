@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import errno
 import socket
+import sys
 from pathlib import Path
 
 from bus.mirror import add_mirror_arguments, bus_args_from
 from core.cliargs import existing_file, number
 from core.schema import ConfigError
+from planner.errors import RevisionError
 
 from ..run import add_node_bus_arguments, node_bus_args
 from ..session import check_bus, check_run_name
@@ -30,6 +32,8 @@ def register(sub) -> None:
     p.add_argument("--name", default=None, help="run directory name (default: scenario name + timestamp)")
     p.add_argument("--junit", default=None, help="JUnit XML report path (default: RUN_DIR/report.xml)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument("--impl", choices=("python", "c"), default="python",
+                   help="the emulated controller's ISR: Python or its C port (default %(default)s)")
     p.add_argument("--check", action="store_true", help="only validate the scenario file and exit")
     p.add_argument("--port", type=number(1, 65535, integer=True), default=None,
                    help="TCP port of the loopback hub (default: a free one), so a monitor can attach: "
@@ -54,8 +58,13 @@ def cmd_rehearse(args) -> int:
         check_run_name(args.name)
     opts = Options(hub_port=args.port, runs_dir=Path(args.runs_dir), name=args.name, external=args.external, bus_args=bus_args,
                    mode=args.mode, external_timeout_s=args.external_timeout, mirror=bus_args_from(args),
-                   plots=not args.no_plots, junit=Path(args.junit) if args.junit else None)
-    _, summary = rehearse(sc, opts, log=lambda s: print(s, flush=True))
+                   plots=not args.no_plots, junit=Path(args.junit) if args.junit else None,
+                   impl=args.impl)
+    try:
+        _, summary = rehearse(sc, opts, log=lambda s: print(s, flush=True))
+    except RevisionError as exc:        # the planner refuses the scenario's profile at its speed
+        print(f"press rehearse: {args.scenario}: {exc}", file=sys.stderr)
+        return 1
     return 0 if summary["rehearsal"]["passed"] else 1
 
 
