@@ -6,8 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from core.cliargs import existing_file
-from core.config import DEFAULT_MACHINE, DEFAULT_PROFILE
+from core.cliargs import existing_file, from_node
+from core.config import CRANK_SPEED_RPM, DEFAULT_MACHINE, DEFAULT_PROFILE
 from core.schema import ConfigError
 
 from .errors import RevisionError
@@ -28,7 +28,7 @@ def register(sub) -> None:
                    help="machine YAML (default: %(default)s)")
     p.add_argument("--out", default="out/plan", help="output directory (default: %(default)s)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
-    p.add_argument("--rpm", type=float, default=None,
+    p.add_argument("--rpm", type=from_node(CRANK_SPEED_RPM), default=None,
                    help="crank speed to plan for, r/min (default: the profile's crank_speed_rpm)")
     p.set_defaults(func=run)
 
@@ -42,10 +42,11 @@ def run(args: argparse.Namespace) -> int:
     from .plan import infeasible_message, plan_files
     from .report import text_report, write_plots, write_summary
 
-    if args.profile and args.profile_option and args.profile != args.profile_option:
-        raise ConfigError("--profile", "", f"two profiles given ({args.profile_option} and positional "
+    option = getattr(args, "profile_option", None)     # --profile; the positional is the old spelling
+    if args.profile and option and args.profile != option:
+        raise ConfigError("--profile", "", f"two profiles given ({option} and positional "
                                            f"{args.profile}): give one")
-    args.profile = args.profile_option or args.profile or str(DEFAULT_PROFILE)
+    args.profile = option or args.profile or str(DEFAULT_PROFILE)
     out = Path(args.out)
     if args.rpm is not None and not 1.0 <= args.rpm <= 120.0:
         raise ConfigError("--rpm", "", f"{args.rpm:g} is out of range (allowed 1 .. 120 r/min)")
