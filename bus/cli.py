@@ -26,13 +26,15 @@ import threading
 from pathlib import Path
 import json
 
+import can
+
 from core.cliargs import existing_file, number
 from core.schema import ConfigError
 from core import rtsetup
 from core.config import DEFAULT_MACHINE, load_machine
 
 from .config import DEFAULT_BUS_CONFIG, load_bus_config
-from .transport import add_bus_arguments, bus_from_args
+from .transport import DEFAULT_SOCKETCAND_CHANNEL, add_bus_arguments, bus_from_args
 from .hub import Hub
 from .busload import BusloadError, check_loop_deadlines, divider_table, format_analysis, format_divider_table
 from .dbc import load_database
@@ -61,21 +63,39 @@ def _log_to_stderr(name: str, level: int) -> None:
 
 # -- press hub ---------------------------------------------------------------
 
+def _shutdown_bridges(bridges: dict) -> None:
+    for b in bridges.values():
+        if isinstance(b, can.BusABC):
+            b.shutdown()
+
+
 def _cmd_hub(args: argparse.Namespace) -> int:
     cfg = _cfg(args).hub
     host = _pick(args.host, cfg.host)
     port = _pick(args.port, cfg.port)
     interval = _pick(args.stats_interval, cfg.stats_interval_s)
     _log_to_stderr("bus.hub", logging.WARNING if args.quiet else logging.INFO)
+    bridges: dict = {}
+    for spec in args.bridge or ():
+        name, _, hub_ch = spec.partition("=")
+        try:
+            bridges[hub_ch or DEFAULT_SOCKETCAND_CHANNEL] = can.Bus(interface="press_ipc", channel=name)
+        except (ValueError, can.CanInitializationError) as exc:
+            print(f"press hub: error: --bridge {spec!r}: {exc} (allowed: a press_ipc channel name, "
+                  f"optionally =HUB_CHANNEL)", file=sys.stderr)
+            _shutdown_bridges(bridges)
+            return 2
     try:
         hub = Hub(host, port, queue_frames=_pick(args.queue_frames, cfg.queue_frames),
-                  settle_s=_pick(args.settle, cfg.settle_s), bitrate=args.bitrate)
+                  settle_s=_pick(args.settle, cfg.settle_s), bitrate=args.bitrate, bridges=bridges)
     except ValueError as exc:
         print(f"press hub: error: {exc}", file=sys.stderr)
+        _shutdown_bridges(bridges)
         return 2
     try:
         bound = hub.bind()
     except OSError as exc:
+        _shutdown_bridges(bridges)
         if exc.errno == errno.EADDRINUSE:
             print(f"press hub: error: {host}:{port} is already in use (another hub running? use --port)",
                   file=sys.stderr)
@@ -96,6 +116,8 @@ def _cmd_hub(args: argparse.Namespace) -> int:
         wire = f"; emulating a {args.bitrate:,} bit/s wire" if args.bitrate else ""
         print(f"press hub: listening on {host}:{bound} (socketcand protocol; connect with "
               f"-i socketcand -c can0 --bus-kwargs host={host} port={bound}){wire}", flush=True)
+        for hub_ch, b in bridges.items():
+            print(f"press hub: bridging press_ipc channel {b.channel} to hub channel {hub_ch}", flush=True)
         while not done.wait(interval if interval > 0 else None):
             if hub.error is not None:
                 break
@@ -104,13 +126,15 @@ def _cmd_hub(args: argparse.Namespace) -> int:
                 break
     finally:
         hub.stop()
+        _shutdown_bridges(bridges)
         for s, h in old.items():
             signal.signal(s, h)
     st = hub.stats()
     print(f"press hub: stopped; {st.summary()}", file=sys.stderr, flush=True)
     if args.stats_json:
         doc = {"frames_in": st.frames_in, "frames_out": st.frames_out, "dropped": st.dropped,
-               "clients_total": st.clients_total, "bitrate": args.bitrate, "wire": hub.wire_stats()}
+               "clients_total": st.clients_total, "bitrate": args.bitrate, "wire": hub.wire_stats(),
+               "bridges": hub.bridge_stats()}
         Path(args.stats_json).write_text(json.dumps(doc, indent=2) + "\n")
     for c in st.closed:
         if c.dropped:
@@ -247,6 +271,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--bitrate", type=number(1000, 1_000_000, "bit/s", integer=True), default=None, metavar="BIT/S",
                    help="emulate a classic CAN wire at this bit rate: frames delivered after their worst-case "
                         "stuffed transmission time, pending frames arbitrated by identifier (default: off)")
+    p.add_argument("--bridge", action="append", default=None, metavar="NAME[=HUB_CHANNEL]",
+                   help="join the press_ipc channel NAME to the hub channel HUB_CHANNEL (default can0): "
+                        "socketcand clients see its frames and theirs go to it (repeatable)")
     p.add_argument("--stats-json", default=None, metavar="FILE",
                    help="at exit write the counters and the wire's response times per identifier to FILE")
     rtsetup.add_arguments(p)

@@ -262,31 +262,23 @@ def _marks(node: yaml.Node, path: str, out: dict[str, int]) -> None:
 
 
 def read_marked(file: str | Path) -> Marked:
-    """Parse a YAML file keeping the line of every key; I/O and syntax problems are ConfigError."""
+    """Parse a YAML file keeping the line of every key; I/O and syntax problems are ConfigError
+    (``file:LINE: not valid YAML (column C): problem``)."""
     p = Path(file)
+    text = read_text(p)
+    loader = None
     try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(p, "", "file not found") from None
-    except IsADirectoryError:
-        raise ConfigError(p, "", "is a directory, not a YAML file") from None
-    except OSError as exc:
-        raise ConfigError(p, "", f"cannot read: {exc.strerror}") from None
-    except UnicodeDecodeError as exc:
-        raise ConfigError(p, "", f"not a text file ({exc.reason} at byte {exc.start})") from None
-    loader = _Loader(text)
-    try:
+        loader = _Loader(text)                  # the reader checks every character here
         node = loader.get_single_node()
         data = loader.construct_document(node) if node is not None else None
     except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        problem = getattr(exc, "problem", None) or str(exc)
-        if mark is not None:
-            raise ConfigError(p, "", f"not valid YAML (column {mark.column + 1}): {problem}",
-                              line=mark.line + 1) from None
+        line, (problem, col) = yaml_problem(exc, text)
+        if line is not None:
+            raise ConfigError(p, "", f"not valid YAML (column {col}): {problem}", line=line) from None
         raise ConfigError(p, "", f"not valid YAML: {problem}") from None
     finally:
-        loader.dispose()
+        if loader is not None:
+            loader.dispose()
     lines: dict[str, int] = {}
     if node is not None:
         _marks(node, "", lines)
@@ -296,6 +288,38 @@ def read_marked(file: str | Path) -> Marked:
 def read_yaml(file: str | Path) -> Any:
     """Parse a YAML file, turning every I/O or syntax problem into ConfigError."""
     return read_marked(file).data
+
+
+def read_text(p: Path) -> str:
+    """The file's UTF-8 text; a missing, unreadable or non-UTF-8 file is a ConfigError."""
+    try:
+        return p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(p, "", "file not found") from None
+    except IsADirectoryError:
+        raise ConfigError(p, "", "is a directory, not a YAML file") from None
+    except OSError as exc:
+        raise ConfigError(p, "", f"cannot read: {exc.strerror}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(p, "", f"not UTF-8 text: byte {exc.object[exc.start]:#04x} at offset {exc.start} "
+                                 f"({exc.reason})") from None
+
+
+def yaml_problem(exc: yaml.YAMLError, text: str) -> tuple[int | None, tuple[str, int]]:
+    """(line, (problem on one line, column)) of a YAML error; line None when unknown."""
+    mark = getattr(exc, "problem_mark", None)
+    problem = getattr(exc, "problem", None)
+    if isinstance(exc, yaml.reader.ReaderError):        # a character YAML does not allow
+        pos = exc.position
+        line = text.count("\n", 0, pos) + 1
+        col = pos - (text.rfind("\n", 0, pos) + 1) + 1
+        ch = exc.character
+        what = f"#x{ch:04x}" if isinstance(ch, int) else repr(ch)
+        return line, (f"character {what} is not allowed ({exc.reason})", col)
+    msg = " ".join(str(problem if problem else exc).split())
+    if mark is None:
+        return None, (msg, 0)
+    return mark.line + 1, (msg, mark.column + 1)
 
 
 def load(file: str | Path, schema: Node, *, data: Any = _MISSING) -> Any:

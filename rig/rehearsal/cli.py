@@ -12,9 +12,10 @@ from core.cliargs import existing_file, number
 from core.schema import ConfigError
 from planner.errors import RevisionError
 
-from ..run import add_node_bus_arguments, node_bus_args
+from ..run import add_fifo_argument, add_node_bus_arguments, node_bus_args
 from ..session import check_bus, check_run_name
 from ..scenario import load_scenario
+from ..session import resolve_fifo
 from .job import rehearse
 from .steps import Options
 
@@ -36,9 +37,10 @@ def register(sub) -> None:
                    help="the emulated controller's ISR: Python or its C port (default %(default)s)")
     p.add_argument("--check", action="store_true", help="only validate the scenario file and exit")
     p.add_argument("--port", type=number(1, 65535, integer=True), default=None,
-                   help="TCP port of the loopback hub (default: a free one), so a monitor can attach: "
-                        "press monitor -i socketcand --bus-kwargs port=PORT")
+                   help="TCP port of the loopback hub (implies --hub; default: a free one), so a monitor can "
+                        "attach: press monitor -i socketcand --bus-kwargs port=PORT")
     add_node_bus_arguments(p)
+    add_fifo_argument(p)
     add_mirror_arguments(p)
     p.set_defaults(func=cmd_rehearse)
 
@@ -56,8 +58,11 @@ def cmd_rehearse(args) -> int:
     check_bus(bus_args)
     if args.name is not None:
         check_run_name(args.name)
-    opts = Options(hub_port=args.port, runs_dir=Path(args.runs_dir), name=args.name, external=args.external, bus_args=bus_args,
-                   mode=args.mode, external_timeout_s=args.external_timeout, mirror=bus_args_from(args),
+    if args.fifo is not None:
+        resolve_fifo(args.fifo)            # validated before anything starts
+    opts = Options(hub_port=args.port, runs_dir=Path(args.runs_dir), name=args.name, external=args.external,
+                   bus_args=bus_args, hub=args.hub or args.port is not None, fifo=args.fifo, mode=args.mode,
+                   external_timeout_s=args.external_timeout, mirror=bus_args_from(args),
                    plots=not args.no_plots, junit=Path(args.junit) if args.junit else None,
                    impl=args.impl)
     try:
