@@ -156,7 +156,7 @@ def test_plan_takes_profile_as_an_option_and_positionally(tmp_path):
 
 
 def test_timing_takes_the_nodes_rt_options(tmp_path):
-    refused(tmp_path, "timing", "--rt-fifo", "0", want=["argument --rt-fifo", "0 is out of range", "1 .. 99"])
+    refused(tmp_path, "timing", "--rt-fifo", "100", want=["argument --rt-fifo", "100 is out of range", "0 .. 99"])
 
 
 def test_version(tmp_path):
