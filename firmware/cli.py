@@ -12,7 +12,8 @@ from bus.dbc import DEFAULT_DBC, load_database
 from bus.inject import FaultyBus, add_inject_arguments, plan_from_args
 from bus.transport import add_bus_arguments, bus_from_args
 from core import rtsetup
-from core.config import REPO_ROOT, load_machine
+from core.cliargs import existing_file, from_node, number
+from core.config import CRANK_SPEED_RPM, REPO_ROOT, load_machine
 from core.schema import ConfigError
 
 from . import c_isr, golden
@@ -29,14 +30,16 @@ def register(sub) -> None:
                        description="The controller node: answers every SensorFrame with a ServoCommand, "
                                    "sends ControllerStatus/Timing/Heartbeat, writes telemetry.npz and "
                                    "summary.json on exit (also on Ctrl-C / SIGTERM).")
-    p.add_argument("--config", default=str(DEFAULT_CONTROLLER), help="controller YAML (default: %(default)s)")
-    p.add_argument("--image", default=DEFAULT_IMAGE, help="table image from `press plan` (default: %(default)s)")
-    p.add_argument("--machine", default=None,
+    p.add_argument("--config", type=existing_file, default=str(DEFAULT_CONTROLLER), help="controller YAML (default: %(default)s)")
+    p.add_argument("--image", default=DEFAULT_IMAGE,
+                   help="table image from `press plan` (default: %(default)s); a missing file is refused, an "
+                        "image that fails its checks keeps the node in INIT with bad_image")
+    p.add_argument("--machine", type=existing_file, default=None,
                    help="machine file the image must fit (encoder, lead, soft limits); a mismatch is a bad image")
-    p.add_argument("--rpm", type=float, default=None,
+    p.add_argument("--rpm", type=from_node(CRANK_SPEED_RPM), default=None,
                    help="the press's crank speed, r/min (the run configuration: `press run` passes the plant's); "
                         "an image planned for another speed is a bad image")
-    p.add_argument("--dbc", default=None, help="DBC file (default: config/press.dbc)")
+    p.add_argument("--dbc", type=existing_file, default=None, help="DBC file (default: config/press.dbc)")
     p.add_argument("--out", default="runs/firmware", help="telemetry and summary directory (default: %(default)s)")
     p.add_argument("--lockstep", action="store_true",
                    help="timers from the crank tick count, not the clock (bit-for-bit reproducible)")
@@ -45,8 +48,10 @@ def register(sub) -> None:
     p.add_argument("--impl", choices=("python", "c"), default="python",
                    help="ISR implementation: the Python firmware or its C port (firmware/c, built on first use); "
                         "default %(default)s")
-    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
-    p.add_argument("--max-ticks", type=int, default=None, help="stop after this many sensor frames")
+    p.add_argument("--duration", type=number(0, unit="s", lo_open=True), default=None,
+                   help="stop after this many seconds")
+    p.add_argument("--max-ticks", type=number(1, integer=True), default=None,
+                   help="stop after this many sensor frames")
     p.add_argument("--rt-spin", action="store_true",
                    help="real time: poll the bus (yielding) from the host's wake-up margin before the next "
                         "expected SensorFrame instead of blocking (firmware/node.py _loop_spin)")
@@ -58,7 +63,7 @@ def register(sub) -> None:
     v = sub.add_parser("firmware-vectors", help="export fixed-point test vectors (CSV) for a C port")
     v.add_argument("--out", default="out/firmware-vectors", help="output directory (default: %(default)s)")
     v.add_argument("--seed", type=int, default=1, help="operand seed (default: %(default)s)")
-    v.add_argument("--count", type=int, default=400, help="random operands per op (default: %(default)s)")
+    v.add_argument("--count", type=number(1, 1_000_000, integer=True), default=400, help="random operands per op (default: %(default)s)")
     v.set_defaults(func=cmd_vectors)
 
     g = sub.add_parser("firmware-golden", help="check the ISR golden trace, or regenerate it (--write)")
@@ -87,6 +92,8 @@ def load_image(path: str, machine=None, rpm: float | None = None):
 
 
 def cmd_firmware(args) -> int:
+    if not Path(args.image).is_file():     # a user's mistake: refused before the node starts
+        raise ConfigError("--image", "", f"{args.image}: file not found (make one with `press plan`)")
     cfg = load_controller(args.config)
     # the gain schedule and the smoothing rates at the press's speed (--rpm)
     params = build_params(cfg, source=args.config, rpm=args.rpm)
@@ -95,12 +102,8 @@ def cmd_firmware(args) -> int:
     machine = None
     if args.machine:
         machine = load_machine(args.machine)
-    if args.rpm is not None and not 1.0 <= args.rpm <= 120.0:
-        raise ConfigError("--rpm", "", f"{args.rpm:g} is out of range (allowed 1 .. 120 r/min)")
     image, err = load_image(args.image, machine, args.rpm)
-    if err:
-        print(f"press firmware: table image rejected, staying in INIT: {err}", file=sys.stderr)
-    else:
+    if not err:
         check_against_image(params, image.n)
     if args.impl == "c":      # build (make is incremental) and load the C controller before the bus opens
         try:
@@ -111,7 +114,9 @@ def cmd_firmware(args) -> int:
             return 2 if isinstance(exc, c_isr.ImplError) else 1
     db = load_database(args.dbc or DEFAULT_DBC)
     plan = plan_from_args(args, db)
-    bus = bus_from_args(args)
+    bus = bus_from_args(args)            # a bus that cannot be opened: refused before the node says anything
+    if err:
+        print(f"press firmware: table image rejected, staying in INIT: {err}", file=sys.stderr)
     hooks = {}
     if plan is not None:
         bus = FaultyBus(bus, plan, plan.seed, db=db)

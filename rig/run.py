@@ -25,12 +25,21 @@ fault; ``faulted``: they ran, but it did, the faults are the reason;
 ``failed`` with the reason; ``interrupted``).  In real time the plant keeps
 publishing after its cycles (its epilogue, recorded nowhere) until the rig has
 stopped the controller, so the end of a run latches nothing.
+
+Before step 1, ``check_spec`` validates everything a user can get wrong --
+the profile, machine, controller and injection files, the mode, cycles,
+speed and seed ranges, the SCHED_FIFO priority, the run name and the bus
+(interface, SocketCAN, socketcand server; none given: the run's own
+press_ipc channel, or ``--hub``) -- and raises ConfigError (exit 2) before a
+directory or a process exists; a run refused later in steps 1-2 removes its
+directory.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import difflib
 import json
 import shutil
 import sys
@@ -46,7 +55,9 @@ from bus.inject import load_plan
 from bus.mirror import add_mirror_arguments, bus_args_from, open_mirror
 from bus.node_runner import atomic_write_json
 from bus.recorder import BusLog
-from core.config import DEFAULT_MACHINE, DEFAULT_PROFILE, REPO_ROOT, load_machine
+from bus.transport import interface_name
+from core.cliargs import existing_file, from_node, number
+from core.config import CRANK_SPEED_RPM, DEFAULT_MACHINE, DEFAULT_PROFILE, REPO_ROOT, load_machine, load_profile
 from core.schema import ConfigError
 from firmware.config import load_controller
 from planner.errors import RevisionError
@@ -54,8 +65,8 @@ from planner.errors import RevisionError
 from .analysis import analyse, print_table, write_plots
 from .procs import press_argv
 from .scenario import CONTROLLER_MODES
-from .session import (RunFailed, RunSession, boost_listener, ensure_image, realtime_args,  # noqa: F401 (re-exports)
-                      resolve_fifo, run_rpm)
+from .session import (RunFailed, RunSession, boost_listener, check_bus, check_run_name,  # noqa: F401 (re-exports)
+                      ensure_image, realtime_args, resolve_fifo, run_rpm)
 from .sweep.overrides import parse_sets, write_overridden
 
 DEFAULT_CONTROLLER = REPO_ROOT / "config" / "controller.yaml"
@@ -65,9 +76,61 @@ MODES = CONTROLLER_MODES
 MODE_ALIASES = {"open-loop": "open_loop"}
 
 
+#: --cycles: crank revolutions, more than 0 and at most this many
+MAX_CYCLES = 1000.0
+cycles_arg = number(0.0, MAX_CYCLES, "crank revolutions", lo_open=True)
+rpm_arg = from_node(CRANK_SPEED_RPM)
+seed_arg = number(0, (1 << 63) - 1, integer=True)
+
+
 def controller_mode(text: str) -> str:
     """argparse type of ``--controller``: the mode's one spelling, or an old alias of it."""
-    return MODE_ALIASES.get(text, text)
+    mode = MODE_ALIASES.get(text, text)
+    if mode not in MODES:
+        close = difflib.get_close_matches(text, [*MODES, *MODE_ALIASES], n=1, cutoff=0.6)
+        hint = f"did you mean {MODE_ALIASES.get(close[0], close[0])!r}? " if close else ""
+        raise argparse.ArgumentTypeError(f"{text!r} is not a controller mode ({hint}allowed: {', '.join(MODES)})")
+    return mode
+
+
+def _in(value, arg_type, option: str):
+    """A RunSpec field checked with its command-line type (RunSpec is also built in code)."""
+    try:
+        return arg_type(str(value))
+    except argparse.ArgumentTypeError as exc:
+        raise ConfigError(option, "", str(exc)) from None
+
+
+def check_spec(spec: "RunSpec") -> None:
+    """Every user mistake in ``spec``, as ConfigError, before anything is made or started."""
+    for option, path in (("--profile", spec.profile), ("--machine", spec.machine),
+                         ("--controller-config", spec.controller),
+                         ("--inject-firmware", spec.inject_firmware), ("--inject-plant", spec.inject_plant)):
+        if path is not None:
+            _in(path, existing_file, option)
+    load_machine(spec.machine)
+    load_profile(spec.profile)
+    load_controller(spec.controller)
+    for plan_path in (spec.inject_firmware, spec.inject_plant):
+        if plan_path is not None:
+            load_plan(plan_path)
+    if spec.mode not in ("lockstep", "realtime"):
+        raise ConfigError("--mode", "", f"{spec.mode!r} is not allowed (allowed: lockstep, realtime)")
+    if spec.controller_mode is not None and spec.controller_mode not in MODES:
+        raise ConfigError("--controller", "", f"{spec.controller_mode!r} is not allowed (allowed: {', '.join(MODES)})")
+    _in(spec.cycles, cycles_arg, "--cycles")
+    if spec.rpm is not None:
+        _in(spec.rpm, rpm_arg, "--rpm")
+    if spec.seed is not None:
+        _in(spec.seed, seed_arg, "--seed")
+    if spec.name is not None:
+        run_dir = Path(spec.runs_dir) / check_run_name(spec.name)
+        if run_dir.exists() and any(run_dir.iterdir()):
+            raise ConfigError("--name", "", f"run directory {run_dir} already exists and is not empty "
+                                            "(choose another --name or remove it)")
+    if spec.fifo is not None:
+        resolve_fifo(spec.fifo)
+    check_bus(spec.bus_args)
 
 
 @dataclass
@@ -103,6 +166,7 @@ class RunSpec:
     plant_args: list[str] = field(default_factory=list)
     hub_args: list[str] = field(default_factory=list)
     record: bool = True
+    relative_timestamps: bool = False     # bus.log timestamps from the first frame (default: Unix epoch)
     hub_client: str = "socketcand"        # python-can interface the nodes use on the hub (or press_socketcand)
     # fault injection (bus/inject.py): an injection plan per node process (its
     # bus is wrapped in a FaultyBus) and the injectors' seed (None: the plans')
@@ -141,9 +205,10 @@ class _Watcher:
     notes the first heartbeat of each node (and forwards every frame to a
     mirror bus, when given)."""
 
-    def __init__(self, bus, log_path: Path, sensor_id: int, heartbeat_ids: dict[str, int], mirror=None):
+    def __init__(self, bus, log_path: Path, sensor_id: int, heartbeat_ids: dict[str, int], mirror=None,
+                 relative: bool = False):
         self.bus = bus
-        self.log = BusLog(log_path)
+        self.log = BusLog(log_path, relative=relative)
         self.sensor_frames = 0
         self.heartbeat_first: dict[int, float] = {}     # frame id -> monotonic s of its first heartbeat
         self._sensor_id = sensor_id
@@ -171,20 +236,32 @@ class _Watcher:
 # -- the run -----------------------------------------------------------------------
 
 def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
-    """Run end to end; returns (run directory, summary).  Never leaves a node running."""
+    """Run end to end; returns (run directory, summary).  Never leaves a node running.
+    Bad input raises ConfigError before anything is made (``check_spec``); a run refused later in its
+    set-up removes its directory again."""
+    check_spec(spec)
     ses = None
-    if spec.overrides:
-        # the overridden files live in the run directory: it is made first
-        ses = RunSession.create(spec.runs_dir, _run_name(spec), log)
-        files = {"machine": spec.machine, "profile": spec.profile, "controller": spec.controller}
-        spec = dataclasses.replace(spec, **write_overridden(spec.overrides, files, ses.run_dir / "set"),
-                                   image_dir=ses.run_dir / "plan")
-    # 2 (first: a plan the machine cannot run stops here, before any node, and
-    # without overrides before any directory)
-    rpm = run_rpm(Path(spec.profile), spec.rpm)
-    image_src, the_plan = ensure_image(Path(spec.profile), Path(spec.machine), spec.image_dir, log, rpm=rpm)
-    if ses is None:
-        ses = RunSession.create(spec.runs_dir, _run_name(spec), log)
+    try:
+        if spec.overrides:
+            # the overridden files live in the run directory: it is made first
+            ses = RunSession.create(spec.runs_dir, _run_name(spec), log)
+            files = {"machine": spec.machine, "profile": spec.profile, "controller": spec.controller}
+            spec = dataclasses.replace(spec, **write_overridden(spec.overrides, files, ses.run_dir / "set"),
+                                       image_dir=ses.run_dir / "plan")
+        # 2 (first: a plan the machine cannot run stops here, before any node, and
+        # without overrides before any directory)
+        rpm = run_rpm(Path(spec.profile), spec.rpm)
+        image_src, the_plan = ensure_image(Path(spec.profile), Path(spec.machine), spec.image_dir, log, rpm=rpm)
+        if ses is None:
+            ses = RunSession.create(spec.runs_dir, _run_name(spec), log)
+        return _execute(spec, ses, log, rpm, image_src, the_plan)
+    except ConfigError:
+        if ses is not None:
+            ses.discard()       # refused at its configuration check: leave nothing behind
+        raise
+
+
+def _execute(spec: RunSpec, ses: RunSession, log, rpm: float, image_src: Path, the_plan) -> tuple[Path, dict]:
     run_dir = ses.run_dir
     t_start = time.time()
     status = {"status": "running", "reason": None}
@@ -207,6 +284,7 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
     # 2. image (planned above)
     image = ses.copy_image(image_src)
     machine = the_plan.machine
+    # from here on the run has started: a problem is a failed run (exit 1), recorded in summary.json
     start_pulse = int(machine.simulation.start_crank_pulse)
     start_slider = float(the_plan.s_pulse[start_pulse % len(the_plan.s_pulse)])
 
@@ -224,7 +302,8 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
                     f"plant {' '.join(rt['plant'])}")
             if spec.record:
                 watcher = _Watcher(ses.client(), run_dir / "bus.log", ses.wiring.frame_id("SensorFrame"),
-                                   ses.heartbeat_ids, mirror=open_mirror(spec.mirror))
+                                   ses.heartbeat_ids, mirror=open_mirror(spec.mirror),
+                                   relative=spec.relative_timestamps)
                 ses.listener = watcher
                 if rt["firmware"]:
                     boost_listener(watcher._notifier, fifo)   # real time: the recorder keeps reading
@@ -251,8 +330,12 @@ def execute(spec: RunSpec, log=print) -> tuple[Path, dict]:
             total = int(round(spec.cycles * machine.crank_encoder.pulses_per_rev))
             bar = None
             if spec.progress:
-                bar = tqdm(total=total, unit="pulse", desc="press run", file=sys.stderr, leave=False,
-                           mininterval=0.25, dynamic_ncols=True)
+                # counted in sensor frames, shown in cycles (crank revolutions)
+                ppr = machine.crank_encoder.pulses_per_rev
+                bar = tqdm(total=total, unit="cycle", unit_scale=1.0 / ppr, desc="press run", file=sys.stderr,
+                           leave=False, mininterval=0.25, dynamic_ncols=True,
+                           bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.2f}/{total:.2f} cycles "
+                                      "[{elapsed}<{remaining}]")
             shown = 0
             # The plant lingers after its last cycle: stop the controller first
             # (as an operator would), then the press.
@@ -354,30 +437,46 @@ def _inject_summary(run_dir: Path, spec: RunSpec) -> dict:
 # -- command line -------------------------------------------------------------------
 
 def add_run_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--profile", default=str(DEFAULT_PROFILE), help="motion profile (default: %(default)s)")
-    p.add_argument("--machine", default=str(DEFAULT_MACHINE), help="machine file (default: %(default)s)")
-    p.add_argument("--controller-config", default=str(DEFAULT_CONTROLLER),
+    p.add_argument("--profile", type=existing_file, default=str(DEFAULT_PROFILE),
+                   help="motion profile (default: %(default)s)")
+    p.add_argument("--machine", type=existing_file, default=str(DEFAULT_MACHINE),
+                   help="machine file (default: %(default)s)")
+    p.add_argument("--controller-config", type=existing_file, default=str(DEFAULT_CONTROLLER),
                    help="controller file (default: %(default)s)")
     p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
                    help="lockstep (deterministic) or realtime (paced by the wall clock); default %(default)s")
-    p.add_argument("--cycles", type=float, default=3.0, help="press cycles (crank revolutions, default 3)")
-    p.add_argument("--rpm", type=float, default=None, help="crank speed, r/min (default: the profile's crank_speed_rpm; another "
-                   "speed re-plans the profile, or fails with the planner's message)")
-    p.add_argument("--seed", type=int, default=None, help="plant noise seed (default: the machine file's)")
+    p.add_argument("--cycles", type=cycles_arg, default=3.0,
+                   help=f"press cycles (crank revolutions, more than 0, at most {MAX_CYCLES:g}; default 3)")
+    p.add_argument("--rpm", type=rpm_arg, default=None,
+                   help=f"crank speed, {CRANK_SPEED_RPM.allowed()} (default: the profile's crank_speed_rpm; another "
+                        "speed re-plans the profile, or fails with the planner's message)")
+    p.add_argument("--seed", type=seed_arg, default=None, help="plant noise seed (default: the machine file's)")
     p.add_argument("--runs-dir", default="runs", help="parent of the run directories (default: %(default)s)")
     p.add_argument("--impl", choices=("python", "c"), default="python",
                    help="firmware ISR implementation: python or its C port (default %(default)s)")
     p.add_argument("--name", default=None, help="run directory name (default: a timestamp)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("-i", "--interface", default=None,
-                   help="python-can interface for the nodes (default: a press_ipc channel of the run's own)")
-    p.add_argument("-c", "--channel", default=None, help="python-can channel")
-    p.add_argument("-b", "--bitrate", type=int, default=None, help="bit rate")
-    p.add_argument("--bus-kwargs", nargs="+", default=None, metavar="KEY=VALUE", help="extra bus arguments")
-    add_hub_argument(p)
+    p.add_argument("--relative-timestamps", action="store_true",
+                   help="bus.log timestamps in seconds from the first frame (default: Unix epoch)")
+    p.add_argument("--no-progress", action="store_true",
+                   help="no progress bar (shown in cycles only when stderr is a terminal)")
+    add_node_bus_arguments(p)
     add_fifo_argument(p)
     add_mirror_arguments(p)
+
+
+def add_node_bus_arguments(p: argparse.ArgumentParser) -> None:
+    """-i/-c/-b/--bus-kwargs of the rig's commands, passed on to the nodes as given."""
+    g = p.add_argument_group("bus (default: a press_ipc channel of the run's own; --hub: a loopback hub)")
+    g.add_argument("-i", "--interface", type=interface_name, default=None, metavar="INTERFACE",
+                   help="python-can interface for the nodes, any python-can knows (press_ipc, socketcand, "
+                        "virtual, socketcan, pcan ...); default: a press_ipc channel of the run's own")
+    g.add_argument("-c", "--channel", default=None, help="python-can channel (e.g. can0, vcan0)")
+    g.add_argument("-b", "--bitrate", type=number(1000, 1_000_000, "bit/s", integer=True), default=None,
+                   metavar="BIT/S", help="bit rate, bit/s")
+    g.add_argument("--bus-kwargs", nargs="+", default=None, metavar="KEY=VALUE",
+                   help="extra bus arguments, e.g. host=127.0.0.1 port=29536 for socketcand")
+    add_hub_argument(g)
 
 
 def add_override_arguments(p: argparse.ArgumentParser) -> None:
@@ -395,7 +494,7 @@ def add_override_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def add_fifo_argument(p) -> None:
-    p.add_argument("--fifo", type=int, default=None, metavar="PRIO",
+    p.add_argument("--fifo", type=number(0, 99, integer=True), default=None, metavar="PRIO",
                    help="real time: the nodes SCHED_FIFO at PRIO, 0: normal scheduling (default: 80 where "
                         "permitted, as root or with RLIMIT_RTPRIO)")
 
@@ -426,12 +525,6 @@ def node_bus_args(args) -> list[str]:
 
 def spec_from_args(args) -> RunSpec:
     bus_args = node_bus_args(args)
-    if args.fifo is not None:
-        resolve_fifo(args.fifo)            # validated before anything starts
-    if args.rpm is not None and not 1.0 <= args.rpm <= 120.0:
-        raise ConfigError("--rpm", "", f"{args.rpm:g} is out of range (allowed 1 .. 120 r/min)")
-    if not args.cycles > 0 or args.cycles > 1000:
-        raise ConfigError("--cycles", "", f"{args.cycles} is out of range (allowed 0 .. 1000)")
     overrides = []
     if getattr(args, "set", None):
         overrides = parse_sets(args.set, {"machine": Path(args.machine), "profile": Path(args.profile),
@@ -440,17 +533,19 @@ def spec_from_args(args) -> RunSpec:
     for node in ("firmware", "plant"):
         plan = getattr(args, f"inject_{node}", None)
         if plan is not None:
-            load_plan(plan)              # validate before anything starts
-            inject[f"inject_{node}"] = Path(plan)
-    return RunSpec(
+            inject[f"inject_{node}"] = Path(plan)      # validated by check_spec
+    spec = RunSpec(
         name=args.name, runs_dir=Path(args.runs_dir), profile=Path(args.profile), machine=Path(args.machine),
         controller=Path(args.controller_config), mode=args.mode,
         controller_mode=getattr(args, "controller", None), cycles=args.cycles, rpm=args.rpm, seed=args.seed,
         bus_args=bus_args, hub=args.hub, fifo=args.fifo, plots=not args.no_plots,
-        progress=not args.no_progress and sys.stderr.isatty(), mirror=bus_args_from(args),
-        impl=getattr(args, "impl", "python"), overrides=overrides, inject_seed=getattr(args, "inject_seed", None),
+        relative_timestamps=args.relative_timestamps, progress=not args.no_progress and sys.stderr.isatty(),
+        mirror=bus_args_from(args), impl=getattr(args, "impl", "python"), overrides=overrides,
+        inject_seed=getattr(args, "inject_seed", None),
         **inject,
     )
+    check_spec(spec)
+    return spec
 
 
 def cmd_run(args) -> int:

@@ -21,7 +21,8 @@ import yaml
 
 from bus.mirror import open_mirror
 from bus.node_runner import atomic_write_json
-from core.config import DEFAULT_MACHINE, DEFAULT_PROFILE, load_machine
+from core.config import DEFAULT_MACHINE, DEFAULT_PROFILE, load_machine, load_profile
+from core.schema import ConfigError
 from firmware.config import load_controller
 from firmware.table_image import TableImage
 
@@ -59,9 +60,21 @@ def prepare(sc: RehearsalScenario, opts: Options, log) -> Rehearsal:
     if opts.external and not opts.bus_args:
         log("note: no -i/-c given: the external side must join the bus started here (printed below)")
     name = opts.name or f"{slug(sc.name)}-{time.strftime('%Y%m%d-%H%M%S')}"
-    ses = RunSession.create(opts.runs_dir, name, log)
     profile = sc.profile or DEFAULT_PROFILE
     machine_path = sc.machine or DEFAULT_MACHINE
+    # every file checked before the run directory exists: a refused rehearsal leaves nothing behind
+    load_machine(machine_path)
+    load_profile(profile)
+    load_controller(sc.controller or DEFAULT_CONTROLLER)
+    ses = RunSession.create(opts.runs_dir, name, log)
+    try:
+        return _prepared(sc, opts, ses, profile, machine_path, log)
+    except ConfigError:
+        ses.discard()
+        raise
+
+
+def _prepared(sc: RehearsalScenario, opts: Options, ses: RunSession, profile, machine_path, log) -> Rehearsal:
     rh = Rehearsal(sc, opts, ses, log)
     rh.seed = sc.seed if sc.seed is not None else int(load_machine(machine_path).simulation.noise_seed)
     roles = "emulated firmware and plant" if not opts.external else f"external {opts.external}"
@@ -102,9 +115,9 @@ def drive(rh: Rehearsal, log) -> tuple[dict, dict, object, bool]:
     try:
         with ses.signals():
             try:
-                ses.open_bus(opts.bus_args, hub=opts.hub)
+                ses.open_bus(opts.bus_args, ["--port", str(opts.hub_port)] if opts.hub_port else (), hub=opts.hub)
                 if ses.hub_port is not None:
-                    who = f"the external {opts.external}" if opts.external else "a monitor (cantools monitor, can.viewer)"
+                    who = f"the external {opts.external}" if opts.external else "a monitor (press monitor, can.viewer)"
                     log(f"bus: loopback hub on 127.0.0.1:{ses.hub_port}; connect {who} with "
                         f"-i socketcand -c can0 --bus-kwargs host=127.0.0.1 port={ses.hub_port}")
                 elif not opts.bus_args:

@@ -71,7 +71,7 @@ def test_profile_point_cannot_take_velocity_and_acceleration():
 def test_yaml_errors_and_missing_file(tmp_path):
     bad = tmp_path / "bad.yaml"
     bad.write_text("servo: [1, 2\n")
-    with pytest.raises(ConfigError, match=r"bad\.yaml: not valid YAML: line"):
+    with pytest.raises(ConfigError, match=r"bad\.yaml:2: not valid YAML \(column 1\): expected ',' or ']'"):
         load_machine(bad)
     with pytest.raises(ConfigError, match="file not found"):
         load_machine(tmp_path / "none.yaml")
@@ -84,7 +84,7 @@ def test_a_file_that_is_not_utf8_or_holds_a_control_character_is_a_one_line_erro
         load_machine(bad)
     assert "\n" not in str(e.value)
     bad.write_bytes(b"servo:\n  gain: 1\x142\n")
-    with pytest.raises(ConfigError, match=r"bad\.yaml: not valid YAML: line 2, column 10: character #x0014") as e:
+    with pytest.raises(ConfigError, match=r"bad\.yaml:2: not valid YAML \(column 10\): character #x0014") as e:
         load_machine(bad)
     assert "\n" not in str(e.value)
 

@@ -73,10 +73,12 @@ def _first_frame(bus: can.BusABC, frame_id: int, what: str, timeout: float = 30.
 
 def test_press_firmware_process_writes_summary_on_sigterm(tmp_path):
     out = tmp_path / "fw"
+    bad = tmp_path / "corrupt.img"          # a missing file is refused (exit 2); a bad image keeps INIT
+    bad.write_bytes(b"not a table image\n" * 4)
     channel = f"sigterm-{uuid.uuid4().hex[:12]}"
     with can.Bus(interface="press_ipc", channel=channel) as watch:
         proc = subprocess.Popen(
-            [sys.executable, "-m", "rig.cli", "firmware", "--image", str(tmp_path / "missing.img"),
+            [sys.executable, "-m", "rig.cli", "firmware", "--image", str(bad),
              "--out", str(out), "-i", "press_ipc", "-c", channel],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         try:
