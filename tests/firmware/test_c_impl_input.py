@@ -24,10 +24,12 @@ def test_bad_impl_directory_refused_before_make(tmp_path, monkeypatch, what):
 def test_press_firmware_exits_2(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(c_isr, "IMPL", tmp_path / "nowhere")
     monkeypatch.setattr(c_isr, "_loaded", {})
+    image = tmp_path / "any.img"              # exists (a fresh clone has no planned image)
+    image.write_bytes(bytes(64))
     ap = argparse.ArgumentParser()
     cli.register(ap.add_subparsers())
     args = ap.parse_args(["firmware", "--impl", "c", "--lockstep", "-i", "virtual", "-c", "t",
-                          "--out", str(tmp_path / "fw")])
+                          "--image", str(image), "--out", str(tmp_path / "fw")])
     assert args.func(args) == 2
     last = capsys.readouterr().err.strip().splitlines()[-1]
     assert "--impl c: FW_C_IMPL=" in last and "allowed" in last
