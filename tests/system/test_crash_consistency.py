@@ -1,6 +1,7 @@
 """Crash consistency: `press run` with one node killed by SIGKILL at a random moment.
 
-Trial i (seed ``CRASH_SEED`` + i, printed): the victim is the firmware,
+Trial i (seed ``CRASH_SEED`` + i, printed; `press run --hub`, so the hub is a
+node too): the victim is the firmware,
 the plant or the hub in turn; it is killed ``uniform(0, 4) s`` after the
 plant's process appears (the run under way), or, one trial in four, after
 its own process appears (start-up), and the rig is left to notice.  Then:
@@ -82,7 +83,7 @@ def test_a_node_killed_at_a_random_moment_leaves_a_consistent_run(trial, tmp_pat
     print(f"crash trial {trial}: seed {seed}, kill -9 {victim} {delay:.2f} s after the {anchor} appears")
     name = f"crash-{trial}"
     run_dir = tmp_path / name
-    rig = subprocess.Popen(press_argv("run", "--cycles", "50", "--runs-dir", str(tmp_path), "--name", name,
+    rig = subprocess.Popen(press_argv("run", "--hub", "--cycles", "50", "--runs-dir", str(tmp_path), "--name", name,
                                       "--no-plots", "--no-progress"),
                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
     killed_at = None
