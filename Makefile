@@ -79,6 +79,9 @@ rt-packages:
 # a host that has vcan0.  Installs the Debian packages it needs when missing.
 VM        ?= 1
 VM_SMP    ?= 2
+# the guest is emulated (TCG): the suite takes ~8 min on a quiet host, more
+# when the host is busy; the guest is killed after VM_TIMEOUT seconds
+VM_TIMEOUT ?= 1800
 VM_PKGS   := qemu-system-x86 linux-image-amd64 busybox-static can-utils
 VCAN_TESTS := $(BIN)/python -m pytest -q --durations=5 tests/vcan
 VCAN_ENV  := VCAN_FIGURES=.cache/vcan-figures.json
@@ -90,7 +93,7 @@ ifeq ($(VM),0)
 	$(VCAN_ENV) $(VCAN_TESTS)
 else
 	@$(MAKE) --no-print-directory vm-packages
-	$(VCAN_ENV) $(BIN)/python vm/guest.py run --smp $(VM_SMP) -- $(VCAN_TESTS)
+	$(VCAN_ENV) $(BIN)/python vm/guest.py run --smp $(VM_SMP) --timeout $(VM_TIMEOUT) -- $(VCAN_TESTS)
 endif
 
 # Software in the loop: the C port of the ISR (firmware/c/, fw_isr.h is the
