@@ -344,7 +344,10 @@ class RunSession:
         deadline = time.monotonic() + timeout_s
         while not all(i in seen for i in ids):
             if node is not None and not node.alive():
-                raise RunFailed(f"{node.name} exited at start-up (status {node.returncode}):\n{node.tail()}")
+                # a node that cannot reach a dead hub exits too: name the hub, the cause
+                hub = next((n for n in self.nodes.dead() if n.name == "hub" and n is not node), None)
+                who = hub if hub is not None else node
+                raise RunFailed(f"{who.name} exited at start-up (status {who.returncode}):\n{who.tail()}")
             if time.monotonic() > deadline:
                 missing = ", ".join(f"{r} 0x{i:03X}" for i, r in ids.items() if i not in seen)
                 raise RunFailed(f"no heartbeat ({missing}) within {timeout_s:g} s of starting the "
