@@ -9,6 +9,8 @@ works against the emulated nodes and against real hardware:
   the DBC's E2EDataID, never faster than the message's GenMsgDelayTime;
 * watches ControllerStatus 0x181 (state, sticky faults, mode, deadline
   misses; E2E checked), ControllerParameterAck 0x041, ServoStatus 0x182,
+  ServoPosition 0x282 (counted: the controller arms only on a servo
+  position confirmed by the next one),
   the heartbeats 0x701-0x703 and every SensorFrame 0x010 (crank count,
   revolution counter): cycle boundaries are the index pulses the sensor
   reports (RevCounter steps);
@@ -62,6 +64,7 @@ class OperatorStation:
         self._param = w.packer("ControllerParameter")
         self._status = w.packer("ControllerStatus")
         self._servo = w.packer("ServoStatus")
+        self._servo_pos_id = w.frame_id("ServoPosition")
         self._sensor = w.packer("SensorFrame")
         self._ack = w.packer("ControllerParameterAck")
         self._op_prot = w.protector("OperatorCommand")
@@ -93,6 +96,7 @@ class OperatorStation:
         self.status_frames = 0
         self.status_e2e_errors = 0
         self.servo: dict | None = None
+        self.servo_positions = 0                     # ServoPosition frames seen (the controller arms on them)
         self.heartbeats: dict[int, int] = {}       # id -> last NMT state
         self.heartbeat_first: dict[int, float] = {}
         self.k: int | None = None
@@ -159,6 +163,9 @@ class OperatorStation:
         elif aid == servo_id and len(data) == 8:
             v = self._servo.unpack(data)
             self.servo = dict(zip(self._servo.signals, v))
+        elif aid == self._servo_pos_id:
+            self.servo_positions += 1
+            notify = self.servo_positions <= 2
         elif aid in self._hb_ids and len(data) >= 1:
             self.heartbeats[aid] = data[0] & 0x7F
             if aid not in self.heartbeat_first:

@@ -169,8 +169,10 @@ class Rehearsal:
             self._external_heartbeat(self._hb_names("amplifier", "plant"), "plant", bus_desc)
         if "firmware" not in self.emulates:
             self._external_heartbeat(self._hb_names("controller"), "firmware", bus_desc)
-        self._wait(lambda s: s.sensor_frames > 0 and s.status_frames > 0, o["timeout_s"],
-                   "the first SensorFrame and ControllerStatus")
+        # the controller arms only on a ServoPosition confirmed by the next one
+        # (docs/command-invariant.md): an Arm before the second is refused
+        self._wait(lambda s: s.sensor_frames > 0 and s.status_frames > 0 and s.servo_positions >= 2, o["timeout_s"],
+                   "the first SensorFrame and ControllerStatus and two ServoPositions")
         return (f"controller {self.station.state_name()}, crank count {self.station.k}; "
                 f"emulated: {', '.join(sorted(self.emulates)) or 'none'}")
 
