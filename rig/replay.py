@@ -209,8 +209,22 @@ def answered(frames: list[can.Message], sensor, command) -> list[tuple[int, int 
             last[v[ki]] = v[ri]
         elif m.arbitration_id == command.frame_id and len(m.data) == command.length:
             k = command.unpack(bytes(m.data))[ei]
-            out.append((i, k, last.get(k)))
+            rev = last.get(k)
+            if rev is None:               # a broker-free bus: the answer may be logged before its frame
+                rev = _next_revolution(frames, i + 1, k, sensor, ki, ri)
+            out.append((i, k, rev))
     return out
+
+
+def _next_revolution(frames, start: int, k: int, sensor, ki: int, ri: int, window: int = 64) -> int | None:
+    """RevCounter of the first SensorFrame with CrankCount k among the next ``window`` frames."""
+    for m in frames[start:start + window]:
+        if (m.arbitration_id == sensor.frame_id and len(m.data) == sensor.length
+                and not (m.is_error_frame or m.is_remote_frame)):
+            v = sensor.unpack(bytes(m.data))
+            if v[ki] == k:
+                return v[ri]
+    return None
 
 
 def replay(log: str | Path, *, config: str | Path | None = None, image: str | Path | None = None,
