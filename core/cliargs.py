@@ -78,4 +78,10 @@ def existing_file(text: str) -> str:
     return text
 
 
-__all__ = ["number", "from_node", "existing_file"]
+#: --deadline-ms (lockstep): how long the plant waits for a pulse's command before it
+#: counts a missed deadline.  An emulated guest under a frame flood needs minutes.
+MAX_DEADLINE_MS = 3_600_000.0
+deadline_ms_arg = number(0.0, MAX_DEADLINE_MS, "ms", lo_open=True)
+
+
+__all__ = ["number", "from_node", "existing_file", "deadline_ms_arg", "MAX_DEADLINE_MS"]

@@ -11,7 +11,7 @@ from bus.dbc import load_database
 from bus.inject import FaultyBus, add_inject_arguments, plan_from_args
 from bus.transport import add_bus_arguments, bus_from_args
 from core import rtsetup
-from core.cliargs import existing_file, from_node, number
+from core.cliargs import deadline_ms_arg, existing_file, from_node, number
 from core.config import CRANK_SPEED_RPM, DEFAULT_MACHINE, load_machine
 from core.schema import ConfigError
 
@@ -43,7 +43,7 @@ def register(sub) -> None:
                         "default: simulation.start_slider_mm)")
     p.add_argument("--start-pulse", type=int, default=None,
                    help="crank pulse after TDC at start (default: simulation.start_crank_pulse)")
-    p.add_argument("--deadline-ms", type=number(0, 60000, "ms", lo_open=True), default=200.0,
+    p.add_argument("--deadline-ms", type=deadline_ms_arg, default=200.0,
                    help="lockstep: wall time to wait for a pulse's command before counting a missed "
                         "deadline (default: %(default)s)")
     p.add_argument("--ideal", action="store_true",

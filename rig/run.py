@@ -56,7 +56,7 @@ from bus.mirror import add_mirror_arguments, bus_args_from, open_mirror
 from bus.node_runner import atomic_write_json
 from bus.recorder import BusLog
 from bus.transport import interface_name
-from core.cliargs import existing_file, from_node, number
+from core.cliargs import deadline_ms_arg, existing_file, from_node, number
 from core.config import CRANK_SPEED_RPM, DEFAULT_MACHINE, DEFAULT_PROFILE, REPO_ROOT, load_machine, load_profile
 from core.schema import ConfigError
 from firmware.config import load_controller
@@ -119,6 +119,7 @@ def check_spec(spec: "RunSpec") -> None:
     if spec.controller_mode is not None and spec.controller_mode not in MODES:
         raise ConfigError("--controller", "", f"{spec.controller_mode!r} is not allowed (allowed: {', '.join(MODES)})")
     _in(spec.cycles, cycles_arg, "--cycles")
+    _in(spec.deadline_ms, deadline_ms_arg, "--deadline-ms")
     if spec.rpm is not None:
         _in(spec.rpm, rpm_arg, "--rpm")
     if spec.seed is not None:
