@@ -47,6 +47,7 @@ proven equal to cantools bit for bit in tests/bus/test_bus_codec.py.
 
 from __future__ import annotations
 
+import hashlib
 import linecache
 import math
 import struct
@@ -288,9 +289,12 @@ class Codec:
             parts.append(src)
             plan.append((fn, msg, src))
         source = "\n".join(parts)
-        filename = f"<bus.codec generated {id(self):#x}>"
-        # Register the source so tracebacks through generated code show it.
-        linecache.cache[filename] = (len(source), None, source.splitlines(True), filename)
+        # Register the source so tracebacks through generated code show it.  Named by its
+        # content, not by the codec: one entry per distinct source however many codecs are
+        # built (a node restarted, a fault injector per episode); linecache never drops it.
+        filename = f"<bus.codec generated {hashlib.sha1(source.encode()).hexdigest()[:12]}>"
+        if filename not in linecache.cache:
+            linecache.cache[filename] = (len(source), None, source.splitlines(True), filename)
         ns: dict[str, Any] = {"_fb": int.from_bytes, "_bad_length": _bad_length, "_StructError": struct.error}
         for n, code in _STRUCT_CODES.items():
             ns[f"_pk_le{n}"] = struct.Struct("<" + code).pack

@@ -252,3 +252,27 @@ def test_unsupported_features_are_refused_at_start_up():
 def test_default_dbc_path_is_the_repository_file():
     assert DEFAULT_DBC.name == "press.dbc" and DEFAULT_DBC.parent.name == "config"
     assert DEFAULT_DBC.is_file()
+
+
+def test_codecs_of_one_database_share_one_registered_source():
+    """Every Codec registers its generated source with linecache (tracebacks
+    show it); linecache never drops an entry, so a process that builds codecs
+    again and again (a soak restarting its plant node, a fault injector per
+    episode) must not add one per codec."""
+    import linecache
+    import traceback
+
+    from bus.codec import Codec
+    from bus.dbc import load_database
+
+    db = load_database()
+    Codec(db)
+    before = {k for k in linecache.cache if k.startswith("<bus.codec generated")}
+    codecs = [Codec(db) for _ in range(5)]
+    after = {k for k in linecache.cache if k.startswith("<bus.codec generated")}
+    assert after == before and len(after) >= 1
+    # and a traceback through the generated code still shows its line
+    with pytest.raises(ValueError) as info:
+        codecs[-1].packer("SensorFrame").unpack(b"\x00")
+    text = "".join(traceback.format_exception(info.value))
+    assert "bus.codec generated" in text and "raise _bad_length(" in text
