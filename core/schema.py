@@ -21,6 +21,8 @@ are errors (a misspelt key would otherwise be ignored).
 
 from __future__ import annotations
 
+import contextlib
+import copy
 import difflib
 import math
 import re
@@ -263,9 +265,15 @@ def _marks(node: yaml.Node, path: str, out: dict[str, int]) -> None:
 
 def read_marked(file: str | Path) -> Marked:
     """Parse a YAML file keeping the line of every key; I/O and syntax problems are ConfigError
-    (``file:LINE: not valid YAML (column C): problem``)."""
+    (``file:LINE: not valid YAML (column C): problem``).  A text parsed before (the same
+    characters) is not parsed again: ``PARSED_KEEP`` parses are kept by text (LRU) and
+    handed out as deep copies (a caller may change what it gets)."""
     p = Path(file)
     text = read_text(p)
+    hit = _parsed.pop(text, None)
+    if hit is not None:
+        _parsed[text] = hit                     # the most recently used last
+        return Marked(copy.deepcopy(hit.data), hit.lines)
     loader = None
     try:
         loader = _Loader(text)                  # the reader checks every character here
@@ -282,7 +290,15 @@ def read_marked(file: str | Path) -> Marked:
     lines: dict[str, int] = {}
     if node is not None:
         _marks(node, "", lines)
+    if len(_parsed) >= PARSED_KEEP:
+        del _parsed[next(iter(_parsed))]        # the least recently used
+    _parsed[text] = Marked(copy.deepcopy(data), lines)
     return Marked(data, lines)
+
+
+#: parses kept by read_marked (text -> Marked), least recently used first
+PARSED_KEEP = 32
+_parsed: dict[str, Marked] = {}
 
 
 def read_yaml(file: str | Path) -> Any:
@@ -291,8 +307,12 @@ def read_yaml(file: str | Path) -> Any:
 
 
 def read_text(p: Path) -> str:
-    """The file's UTF-8 text; a missing, unreadable or non-UTF-8 file is a ConfigError."""
+    """The file's UTF-8 text; a missing, unreadable or non-UTF-8 file is a ConfigError.
+    A path given to ``overlay`` is served from memory (same decoding, same errors)."""
     try:
+        raw = _overlay.get(str(p))
+        if raw is not None:
+            return raw.decode("utf-8")
         return p.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise ConfigError(p, "", "file not found") from None
@@ -303,6 +323,22 @@ def read_text(p: Path) -> str:
     except UnicodeDecodeError as exc:
         raise ConfigError(p, "", f"not UTF-8 text: byte {exc.object[exc.start]:#04x} at offset {exc.start} "
                                  f"({exc.reason})") from None
+
+
+_overlay: dict[str, bytes] = {}
+
+
+@contextlib.contextmanager
+def overlay(path: str | Path, raw: bytes):
+    """Within the block, ``read_text(path)`` -- so every loader -- reads ``raw``
+    instead of the disk: a file's bytes go through the loaders' own decode,
+    parse and validate path without being written (the fuzzers)."""
+    key = str(path)
+    _overlay[key] = raw
+    try:
+        yield Path(path)
+    finally:
+        _overlay.pop(key, None)
 
 
 def yaml_problem(exc: yaml.YAMLError, text: str) -> tuple[int | None, tuple[str, int]]:

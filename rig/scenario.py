@@ -269,12 +269,17 @@ def load_scenario(path: str | Path) -> RehearsalScenario:
         text = read_text(p)
     except ConfigError as exc:
         raise ScenarioError(file, None, "", exc.detail) from None
+    loader = None
     try:
-        node = yaml.compose(text, Loader=_Loader)
-        data = yaml.load(text, Loader=_Loader)
+        loader = _Loader(text)          # one parse: the nodes (their lines) and the data built from them
+        node = loader.get_single_node()
+        data = loader.construct_document(node) if node is not None else None
     except yaml.YAMLError as exc:
         line, (problem, _col) = yaml_problem(exc, text)
         raise ScenarioError(file, line, "", f"not valid YAML: {problem}") from None
+    finally:
+        if loader is not None:
+            loader.dispose()
     lines = _Lines()
     if node is not None:
         lines.walk(node)
