@@ -253,8 +253,10 @@ def _fault_value(v: Any, file: str, where: str, sweep_dir: Path) -> tuple[str, d
     return "+".join(label), plans
 
 
-def load_sweep(path: str | Path, name: str | None = None) -> Sweep:
-    """Read, validate and expand a sweep file; every error is a ConfigError."""
+def load_sweep(path: str | Path, name: str | None = None, max_cases: int = MAX_CASES) -> Sweep:
+    """Read, validate and expand a sweep file; every error is a ConfigError.
+    ``max_cases``: the most cases a sweep may expand to (a smaller bound for
+    the fuzzer, which validates sweeps of a few cases)."""
     path = Path(path)
     raw = read_yaml(path)
     s = load(path, SWEEP_SCHEMA, data=raw)
@@ -292,8 +294,8 @@ def load_sweep(path: str | Path, name: str | None = None) -> Sweep:
     axes = [p for p in params if not p.random]
     n_combo = math.prod(len(p.axis) for p in axes)
     n = n_combo * s["samples"]
-    if n > MAX_CASES:
-        raise ConfigError(file, "parameters", f"expands to {n} cases (allowed 1 .. {MAX_CASES})")
+    if n > max_cases:
+        raise ConfigError(file, "parameters", f"expands to {n} cases (allowed 1 .. {max_cases})")
 
     sweep = Sweep(path=path, name=name or s["name"] or path.stem, seed=s["seed"], cycles=s["cycles"],
                   skip_cycles=s["skip_cycles"], samples=s["samples"], noise_seed=s["noise_seed"],
@@ -322,7 +324,7 @@ def _case(sw: Sweep, i: int, width: int, pick: dict[str, int], base: dict, file:
                 v = float(rng.uniform(p.spec["uniform"]["low"], p.spec["uniform"]["high"]))
             else:
                 nrm = p.spec["normal"]
-                v = float(rng.normal(nrm["mean"], nrm["sd"]))
+                v = float(rng.normal(nrm["mean"], abs(nrm["sd"])))     # sd -0.0 passes lo=0 but numpy refuses it
                 if nrm["clip"] is not None:
                     v = min(max(v, nrm["clip"][0]), nrm["clip"][1])
             v = int(round(v)) if p.integer else v

@@ -174,3 +174,23 @@ parameters:
     assert sens[0][0] == "machine.amplifier.position_gain_rad_s" and sens[0][2] < -0.9
     text = text_report(sw, rows, {})
     assert f"yield: {ok}/6" in text and "FAILED: RevisionError" in text and "press run --name r-c0005" in text
+
+
+def test_a_normal_draw_with_sd_minus_zero_is_a_fixed_value(tmp_path):
+    # -0.0 passes the schema's sd >= 0; numpy's normal() refuses a negative-signed scale
+    p = _write(tmp_path, """
+seed: 1
+cycles: 2
+samples: 2
+parameters:
+  machine.ballscrew.guide_friction_n: {normal: {mean: 200.0, sd: -0.0}}
+""")
+    sw = load_sweep(p)
+    assert [c["values"]["machine.ballscrew.guide_friction_n"] for c in sw.cases] == [200.0, 200.0]
+
+
+def test_max_cases_bounds_the_expansion(tmp_path):
+    p = _write(tmp_path, "seed: 1\ncycles: 2\nsamples: 5\nparameters:\n  rpm: {values: [18, 20]}\n")
+    assert len(load_sweep(p).cases) == 10
+    with pytest.raises(ConfigError, match=r"expands to 10 cases \(allowed 1 \.\. 8\)"):
+        load_sweep(p, max_cases=8)
