@@ -1,4 +1,5 @@
-"""`python -m fuzz`: list | run TARGET... | replay TARGET FILE... (see fuzz/engine.py)."""
+"""`python -m fuzz`: list | run TARGET... | replay TARGET FILE... | campaign | summary (fuzz/engine.py,
+fuzz/campaign.py)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,8 @@ import json
 import sys
 from pathlib import Path
 
-from .engine import REPO, replay, run, summary_line
+from .campaign import run_campaign
+from .engine import REPO, random_inputs, replay, run, summary_line
 from .names import TARGETS
 
 
@@ -31,9 +33,26 @@ def main(argv=None) -> int:
     r.add_argument("--rss-limit-mib", type=int, default=64, help="RSS growth that is a finding (default 64 MiB)")
     r.add_argument("--out", type=Path, default=REPO / "runs" / "fuzz")
     r.add_argument("--max-seconds", type=float, default=None, help="stop a target after this long (default: none)")
+    r.add_argument("--dir", type=Path, default=None,
+                   help="the target's directory (default <out>/<target>; one target only)")
+    r.add_argument("--corpus", type=Path, default=None, help="the coverage-guided corpus (default <dir>/corpus)")
     rp = sub.add_parser("replay", help="run files through a target; exit 1 on any failure")
     rp.add_argument("target", choices=list(TARGETS))
-    rp.add_argument("files", nargs="+", type=Path)
+    rp.add_argument("files", nargs="*", type=Path)
+    rp.add_argument("--random", type=_count, default=None, metavar="N",
+                    help="also the first N inputs of the random engine (with --seed)")
+    rp.add_argument("--seed", type=int, default=1)
+    c = sub.add_parser("campaign", help="every target (or those given) to --inputs each, in parallel niced "
+                                        "child processes, resumable; <out>/summary.json")
+    c.add_argument("targets", nargs="*", choices=list(TARGETS) + ["all"], default=[])
+    c.add_argument("--inputs", type=_count, default=1_000_000, help="inputs per target (default 1e6)")
+    c.add_argument("--jobs", type=_count, default=2, help="children at once (default 2)")
+    c.add_argument("--engine", choices=("atheris", "random"), default="atheris")
+    c.add_argument("--seed", type=int, default=1, help="segment k of a target runs seed*1000+k (default 1)")
+    c.add_argument("--segment", type=_count, default=100_000, help="inputs per child process (default 1e5)")
+    c.add_argument("--nice", type=int, default=19, help="the children's nice increment (default 19)")
+    c.add_argument("--max-len", type=int, default=1024, help="longest input, bytes (default 1024)")
+    c.add_argument("--out", type=Path, default=REPO / "runs" / "fuzz-campaign")
     s = sub.add_parser("summary", help="one line per target from <out>/<target>/stats.json")
     s.add_argument("--out", type=Path, default=REPO / "runs" / "fuzz")
     a = p.parse_args(argv)
@@ -48,17 +67,23 @@ def main(argv=None) -> int:
     if a.cmd == "replay":
         files = [f for d in a.files for f in (sorted(x for x in d.iterdir() if x.suffix != ".txt")
                                                if d.is_dir() else [d])]
-        bad = replay(a.target, files)
+        extra = list(random_inputs(a.target, a.seed, a.random)) if a.random else []
+        bad = replay(a.target, files, extra)
         for f, sig in bad:
             print(f"{f}: {sig}")
-        print(f"replay {a.target}: {len(files)} inputs, {len(bad)} failing")
+        print(f"replay {a.target}: {len(files) + len(extra)} inputs, {len(bad)} failing")
         return 1 if bad else 0
+    if a.cmd == "campaign":
+        return run_campaign(a.targets, a.inputs, a.jobs, a.engine, a.seed, a.segment, a.out, a.nice, a.max_len)
     names = list(TARGETS) if "all" in a.targets else a.targets
+    if (a.dir or a.corpus) and len(names) > 1:
+        p.error("--dir and --corpus take one target")
     if a.engine == "atheris" and len(names) > 1:
         p.error("atheris runs one target per process (libFuzzer ends it): give one target")
     rc = 0
     for name in names:
-        rc |= run(name, a.inputs, a.engine, a.seed, a.out, a.max_len, a.rss_limit_mib, a.max_seconds)
+        rc |= run(name, a.inputs, a.engine, a.seed, a.out, a.max_len, a.rss_limit_mib, a.max_seconds, a.dir,
+                  a.corpus)
     return rc
 
 

@@ -5,9 +5,10 @@
 1. builds the target (fuzz/targets.py) and, for a target with
    ``self_check``, runs that many seeded inputs twice each and compares
    what they did (``Target.digest``): the per-input reset must be exact;
-2. fuzzes ``inputs`` inputs: ``atheris`` instruments the project's modules
-   as they are imported (``atheris.instrument_imports``: the targets are
-   imported only then) and lets libFuzzer mutate towards new
+2. fuzzes ``inputs`` inputs: ``atheris`` instruments the packages of the
+   code under test (fuzz/names.py ``INSTRUMENT``) as they are imported
+   (``atheris.instrument_imports``: the targets are imported only then) and
+   lets libFuzzer mutate towards new
    coverage (``-runs``, ``-seed``, ``-max_len``; the inputs that added
    coverage are kept in ``<out>/<target>/corpus``); ``random`` draws
    lengths and bytes from ``random.Random(seed)`` (no extra dependency);
@@ -18,10 +19,12 @@
    Every ``RSS_EVERY`` inputs and every 10 s the process's RSS is sampled;
    growth past ``rss_limit_mib`` over the first sample after the warm-up
    (4096 inputs or 30 s) is a finding (``memory``);
-4. writes ``<out>/<target>/stats.json`` (inputs, seconds, inputs/s, load
-   average before and after, findings, RSS, the target's own counters) at
-   the end, every ``STATS_EVERY`` inputs and every 10 s (libFuzzer ends the
-   process itself after ``-runs`` or ``-max_total_time``: ``max_seconds``).
+4. writes ``<out>/<target>/stats.json`` (inputs, seconds, inputs/s, CPU
+   seconds and inputs per CPU second -- the rate that does not depend on
+   the machine's load --, load average before and after, findings, RSS,
+   the target's own counters) at the end, every ``STATS_EVERY`` inputs and
+   every 10 s (libFuzzer ends the process itself after ``-runs``; at
+   ``max_seconds`` the engine writes the stats and ends it).
 
 ``replay(target_name, paths)`` runs files (a regression corpus) through a
 target and returns the failures.
@@ -39,7 +42,7 @@ import time
 import traceback
 from pathlib import Path
 
-from .snapshot import PACKAGES
+from .names import INSTRUMENT
 
 RSS_EVERY = 4096
 STATS_EVERY = 1 << 15
@@ -64,11 +67,11 @@ def signature(exc: BaseException) -> str:
 
 class Campaign:
     def __init__(self, name: str, inputs: int, engine: str, seed: int, out: Path, max_len: int,
-                 rss_limit_mib: int) -> None:
+                 rss_limit_mib: int, target_dir: Path | None = None, corpus: Path | None = None) -> None:
         self.name, self.inputs, self.engine, self.seed = name, inputs, engine, seed
-        self.dir = out / name
+        self.dir = target_dir or out / name
         self.crashes = self.dir / "crashes"
-        self.corpus = self.dir / "corpus"
+        self.corpus = corpus or self.dir / "corpus"
         for d in (self.crashes, self.corpus):
             d.mkdir(parents=True, exist_ok=True)
         self.max_len = max_len
@@ -77,9 +80,10 @@ class Campaign:
             # the coverage-guided engine: only `make fuzz` needs it (pyproject extra "fuzz")
             import atheris
 
-            # instrument the project's modules only (imported here, first): libraries
-            # (numpy, yaml, cantools) would cost minutes to instrument and slow every input
-            with atheris.instrument_imports(include=list(PACKAGES) + ["core", "planner"]):
+            # instrument the code under test only (imported here, first): libraries (numpy,
+            # yaml, cantools) would cost minutes to instrument and slow every input, and
+            # the harness's own branches are no coverage of the target (fuzz/names.py)
+            with atheris.instrument_imports(include=list(INSTRUMENT[name])):
                 # heavy: the code under test, imported under the instrumentation
                 from .targets import make
         else:
@@ -94,6 +98,7 @@ class Campaign:
         self.memory_finding = False
         self.load0 = os.getloadavg()
         self.t0 = time.monotonic()
+        self.cpu0 = time.process_time()
         self.self_check: dict | None = None
         self._written = self.t0
         self.max_seconds: float | None = None
@@ -159,12 +164,14 @@ class Campaign:
 
     def write_stats(self) -> dict:
         dt = time.monotonic() - self.t0
+        cpu = time.process_time() - self.cpu0
         base = self.rss_base
         last = self.rss[-1][1] if self.rss else rss_kib()
         st = {
             "target": self.name, "engine": self.engine, "seed": self.seed, "inputs": self.done,
             "inputs_planned": self.inputs, "seconds": round(dt, 1),
             "inputs_per_s": round(self.done / dt, 1) if dt > 0 else None,
+            "cpu_s": round(cpu, 1), "inputs_per_cpu_s": round(self.done / cpu, 1) if cpu > 0 else None,
             "load_avg_start": list(self.load0), "load_avg_now": list(os.getloadavg()),
             "findings": dict(sorted(self.findings.items())), "finding_inputs": self.examples,
             "escaped": sum(v for k, v in self.findings.items() if not k.startswith("Finding") and k != "memory"),
@@ -183,10 +190,9 @@ class Campaign:
 
     # -- the engines -----------------------------------------------------------------------
     def run_random(self) -> dict:
-        rng = random.Random(f"fuzz:{self.name}:{self.seed}")
         end = None if self.max_seconds is None else self.t0 + self.max_seconds
-        for _ in range(self.inputs):
-            self.one(rng.randbytes(rng.randint(0, self.max_len)))
+        for data in random_inputs(self.name, self.seed, self.inputs, self.max_len):
+            self.one(data)
             if end is not None and self.done % 256 == 0 and time.monotonic() > end:
                 break
         st = self.write_stats()
@@ -202,24 +208,34 @@ class Campaign:
         args = [sys.argv[0], f"-runs={self.inputs}", f"-seed={self.seed or 1}", f"-max_len={self.max_len}",
                 "-rss_limit_mb=4096", "-print_final_stats=1", "-reload=0", "-len_control=0",
                 f"-artifact_prefix={self.crashes}/", str(self.corpus)]
-        if self.max_seconds is not None:
-            args.insert(1, f"-max_total_time={int(self.max_seconds)}")
         done = self.inputs
+        end = [float("inf")]
 
         def one(data: bytes) -> None:
             self.one(data)
             if self.done >= done:
                 self.write_stats()
+            elif self.done % 256 == 0 and time.monotonic() > end[0]:
+                # the time limit: the last stats first (libFuzzer's -max_total_time would exit without them);
+                # the corpus is on disk already (libFuzzer writes each new input as it finds it)
+                st = self.write_stats()
+                print(summary_line(st), flush=True)
+                sys.stderr.flush()
+                os._exit(0)
 
         atheris.Setup(args, one)
         self.t0 = self._written = time.monotonic()      # the rate counts fuzzing, not instrumenting
+        self.cpu0 = time.process_time()
+        if self.max_seconds is not None:
+            end[0] = self.t0 + self.max_seconds
         atheris.Fuzz()
 
 
 def run(name: str, inputs: int, engine: str = "atheris", seed: int = 1, out: Path | None = None,
-        max_len: int = 1024, rss_limit_mib: int = 64, max_seconds: float | None = None) -> int:
+        max_len: int = 1024, rss_limit_mib: int = 64, max_seconds: float | None = None,
+        target_dir: Path | None = None, corpus: Path | None = None) -> int:
     out = out or REPO / "runs" / "fuzz"
-    c = Campaign(name, inputs, engine, seed, out, max_len, rss_limit_mib)
+    c = Campaign(name, inputs, engine, seed, out, max_len, rss_limit_mib, target_dir, corpus)
     c.max_seconds = max_seconds
     print(f"fuzz {name}: {inputs} inputs, engine {engine}, seed {seed}, out {c.dir}", flush=True)
     if not c.check_reset():
@@ -240,18 +256,29 @@ def summary_line(st: dict) -> str:
             f"RSS growth {st['rss_kib']['growth']} KiB, findings {st['findings'] or 'none'}")
 
 
-def replay(name: str, paths) -> list[tuple[str, str]]:
-    """Run every file through target ``name``: [(file, signature)] of the failures."""
+def random_inputs(name: str, seed: int, n: int, max_len: int = 1024):
+    """The first ``n`` inputs the random engine draws for ``name`` and ``seed``."""
+    rng = random.Random(f"fuzz:{name}:{seed}")
+    for _ in range(n):
+        yield rng.randbytes(rng.randint(0, max_len))
+
+
+def replay(name: str, paths, extra=()) -> list[tuple[str, str]]:
+    """Run every file (then every byte string of ``extra``) through target ``name``:
+    [(file or "input N", signature)] of the failures."""
     # heavy: the code under test
     from .targets import make
 
     t = make(name)
     bad = []
-    for p in paths:
+    items = [(str(p), Path(p).read_bytes) for p in paths]
+    for i, data in enumerate(extra):
+        items.append((f"input {i}", lambda d=data: d))
+    for label, get in items:
         try:
-            t(Path(p).read_bytes())
+            t(get())
         except Exception as exc:   # noqa: BLE001 -- reported to the caller
-            bad.append((str(p), signature(exc)))
+            bad.append((label, signature(exc)))
     close = getattr(t, "close", None)
     if close:
         close()

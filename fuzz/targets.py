@@ -34,6 +34,7 @@ import copy
 import logging
 import dataclasses
 import math
+import re
 import shutil
 import struct
 import tempfile
@@ -51,7 +52,7 @@ from bus.ipc import PressIpcBus
 from bus.socketcand_protocol import parse_frame, split_messages
 from bus.wiring import Wiring
 from core.config import CONFIG_DIR, DEFAULT_MACHINE, DEFAULT_PROFILE, load_machine, load_profile
-from core.schema import ConfigError
+from core.schema import ConfigError, overlay
 from firmware import faults as F
 from firmware.config import DEFAULT_CONTROLLER, build_params, load_controller, load_params
 from firmware.isr import make_controller
@@ -355,10 +356,21 @@ class FirmwareTarget(Target):
             self.states_reached[STATE_NAMES[s1]] += 1
 
     def _handle(self, w: _FwWorld, msg: can.Message) -> None:
+        # _step twice, inline (the harness's cost on every frame)
         node = w.node
+        sup = node.sup
         self.frames += 1
-        self._step(w, lambda: node.handle(msg))
-        self._step(w, lambda: node.timers(node.now_us()))
+        s0 = sup.state
+        node.handle(msg)
+        s1 = sup.state
+        if s1 != s0:
+            w.inv.on_state(s0, s1, "frame")
+            self.states_reached[STATE_NAMES[s1]] += 1
+        node.timers(node.now_us())
+        s2 = sup.state
+        if s2 != s1:
+            w.inv.on_state(s1, s2, "frame")
+            self.states_reached[STATE_NAMES[s2]] += 1
 
     def _operator(self, w: _FwWorld, cmd: int) -> None:
         p = self.msgs.packer("OperatorCommand")
@@ -827,27 +839,56 @@ def _paths(obj, prefix=()):
             yield from _paths(v, prefix + (i,))
 
 
-def _mutate_tree(base, r: Reader):
-    """A deep copy of ``base`` with 1..6 drawn mutations at drawn key paths."""
-    data = copy.deepcopy(base)
+def _copy(v):
+    """A deep copy of parsed YAML (dicts, lists, scalars; anything else by ``copy.deepcopy``)."""
+    t = type(v)
+    if t is dict:
+        return {k: _copy(x) for k, x in v.items()}
+    if t is list:
+        return [_copy(x) for x in v]
+    if t in (str, int, float, bool) or v is None:
+        return v
+    return copy.deepcopy(v)
+
+
+def _box(v) -> bool:
+    """A value with key paths below it (a non-empty mapping or list)."""
+    return isinstance(v, (dict, list)) and bool(v)
+
+
+def _mutate_tree(base, r: Reader, base_paths: list | None = None, relist: bool = False):
+    """A deep copy of ``base`` with 1..6 drawn mutations at drawn key paths.
+
+    The key paths are listed again only after a mutation that changed the
+    tree's shape (``base_paths``: those of ``base``, listed once by the
+    caller); ``relist`` lists them before every mutation (the reference)."""
+    data = _copy(base)
+    paths = base_paths if base_paths is not None else list(_paths(data))
     for _ in range(r.int(1, 6)):
-        paths = list(_paths(data))
+        if paths is None or relist:
+            paths = list(_paths(data))
         path = r.pick(paths)
         op = r.int(0, 5)
         if not path:
             if op == 0:
-                data = copy.deepcopy(r.pick(_VALUES))
+                data = _copy(r.pick(_VALUES))
+                paths = None
             continue
         parent = data
         for p in path[:-1]:
             parent = parent[p]
         key = path[-1]
         if op <= 1:
-            parent[key] = copy.deepcopy(r.pick(_VALUES))
+            new = _copy(r.pick(_VALUES))
+            if _box(parent[key]) or _box(new):
+                paths = None
+            parent[key] = new
         elif op == 2:
             del parent[key]
+            paths = None
         elif op == 3 and isinstance(parent, dict):
-            parent[r.pick(("extra", "x_unknown", 1, None, True))] = copy.deepcopy(r.pick(_VALUES))
+            parent[r.pick(("extra", "x_unknown", 1, None, True))] = _copy(r.pick(_VALUES))
+            paths = None
         elif op == 4:
             v = parent[key]
             if isinstance(v, bool):
@@ -858,10 +899,12 @@ def _mutate_tree(base, r: Reader):
                 parent[key] = r.pick((v * 10, -v, v / 1e6, int(v) if math.isfinite(v) else v, str(v), v + 1e-9))
             elif isinstance(v, list):
                 parent[key] = v * r.int(0, 3) if r.bool() else v[:r.int(0, len(v))]
+                paths = None
             elif isinstance(v, str):
                 parent[key] = r.pick((v.upper(), v + "x", v[:1], " " + v, v * 3))
         elif op == 5 and isinstance(parent, list):
             parent.insert(key, copy.deepcopy(parent[key]))
+            paths = None
     return data
 
 
@@ -890,28 +933,32 @@ class YamlTarget(Target):
     tree (values replaced by every YAML type and boundary value, keys
     deleted, unknown keys added, lists cut and grown) given to the loader
     as ``data``; 1 of 4 as text (bytes deleted, inserted, YAML syntax
-    spliced in) written to a file and loaded from it.  The loader must
-    return or raise ``ConfigError`` whose message is one line that names
-    the file; anything else escaping is a finding."""
+    spliced in) loaded as a file.  The loader must return or raise
+    ``ConfigError`` whose message is one line that names the file; anything
+    else escaping is a finding.
+
+    A text input is not written to disk: ``core.schema.overlay`` serves its
+    bytes to the loader's own ``read_text`` under a file name beside the
+    shipped one (``fuzz-<name>``: relative paths resolve as they would), so
+    it goes through the same decoding, parsing and validation as a file."""
 
     def __init__(self, name: str, path: Path, load_data, load_file, text_only: bool = False) -> None:
         self.name = name
         self.path = Path(path)
         self.text = self.path.read_bytes()
         self.base = yaml.safe_load(self.text)
+        self.base_paths = list(_paths(self.base))
         self.load_data, self.load_file = load_data, load_file
         self.text_only = text_only
-        self.tmp = Path(tempfile.mkdtemp(prefix=f"fuzz-{name}-"))
-        self.file = self.tmp / self.path.name
+        self.file = self.path.with_name(f"fuzz-{name}{self.path.suffix}")
+        if self.file.exists():
+            raise RuntimeError(f"{self.file}: the fuzzer's file name is taken")
         self.inputs = self.accepted = self.rejected = 0
         self.by_mode = collections.Counter()
 
-    def close(self) -> None:
-        shutil.rmtree(self.tmp, ignore_errors=True)
-
-    def _text_file(self, text: bytes) -> Path:
-        self.file.write_bytes(text)
-        return self.file
+    def _dump(self, tree) -> bytes:
+        # the harness's own YAML writer: libyaml's (the loaders parse with PyYAML's pure-Python reader)
+        return yaml.dump(tree, Dumper=_Dumper, sort_keys=False, allow_unicode=True).encode()
 
     def __call__(self, data: bytes) -> None:
         r = Reader(data)
@@ -920,17 +967,18 @@ class YamlTarget(Target):
         try:
             if text_mode:
                 if self.text_only and r.bool():
-                    f = self._text_file(yaml.safe_dump(_mutate_tree(self.base, r), sort_keys=False).encode())
+                    raw = self._dump(_mutate_tree(self.base, r, self.base_paths))
                     mode = "tree-as-text"
                 else:
-                    f = self._text_file(_mutate_text(self.text, r))
+                    raw = _mutate_text(self.text, r)
                     mode = "text"
-                where = str(f)
-                self.load_file(f)
+                where = str(self.file)
+                with overlay(self.file, raw) as f:
+                    self.load_file(f)
             else:
                 mode = "tree"
                 where = str(self.path)
-                self.load_data(self.path, _mutate_tree(self.base, r))
+                self.load_data(self.path, _mutate_tree(self.base, r, self.base_paths))
             self.accepted += 1
         except ConfigError as exc:
             self.rejected += 1
@@ -943,6 +991,9 @@ class YamlTarget(Target):
 
     def stats(self) -> dict:
         return {"accepted": self.accepted, "rejected": self.rejected, "by_mode": dict(self.by_mode)}
+
+
+_Dumper = getattr(yaml, "CSafeDumper", yaml.SafeDumper)
 
 
 def _controller_data(path, data):
@@ -973,27 +1024,33 @@ def _DB():
 class FileTarget(YamlTarget):
     """A loader that reads its file itself (line numbers, relative paths):
     the shipped file mutated as a tree (dumped back to YAML) or as text,
-    written into a copy of config/ so its relative paths (profile, machine,
-    injection plans) resolve."""
+    served as ``config/<its folder>/fuzz-<name>.yaml`` so its relative paths
+    (profile, machine, injection plans) resolve."""
 
-    def __init__(self, name: str, src: Path, load_file) -> None:
+    def __init__(self, name: str, src: Path, load_file, text: bytes | None = None) -> None:
         super().__init__(name, src, None, load_file, text_only=True)
-        root = self.tmp / "config"
-        shutil.copytree(CONFIG_DIR, root)
-        self.file = root / src.parent.relative_to(CONFIG_DIR) / "fuzz.yaml"
+        if text is not None:            # a cheaper start than the shipped file (sweep: fewer cases)
+            self.text = text
+            self.base = yaml.safe_load(text)
+            self.base_paths = list(_paths(self.base))
 
 
-def yaml_targets() -> list[Target]:
-    plan = CONFIG_DIR / "scenarios" / "inject" / "spoofed_command.yaml"
-    return [
-        YamlTarget("machine", DEFAULT_MACHINE, lambda p, d: load_machine(p, data=d), load_machine),
-        YamlTarget("profile", DEFAULT_PROFILE, lambda p, d: load_profile(p, data=d), load_profile),
-        YamlTarget("controller", DEFAULT_CONTROLLER, _controller_data, _controller_file),
-        YamlTarget("inject_plan", plan, _plan_data, _plan_file),
-        FileTarget("scenario", CONFIG_DIR / "scenarios" / "sheet_forging_readiness.yaml", load_scenario),
-        FileTarget("sweep", CONFIG_DIR / "sweeps" / "tolerance.yaml", load_sweep),
-    ]
+#: the sweep target's start: config/sweeps/tolerance.yaml with 4 samples, not 500 (every case of a sweep goes
+#: through the same expansion and validation; 500 would make one input cost seconds), and load_sweep's bound
+#: on the cases lowered to match (a sweep mutated to more cases is rejected by the same check as 100,000 is)
+SWEEP_SAMPLES = 4
+SWEEP_MAX_CASES = 64
 
+
+def _sweep_start() -> bytes:
+    text = (CONFIG_DIR / "sweeps" / "tolerance.yaml").read_bytes()
+    out, n = re.subn(rb"(?m)^samples: \d+$", b"samples: %d" % SWEEP_SAMPLES, text)
+    if n != 1:
+        raise RuntimeError("config/sweeps/tolerance.yaml: no 'samples: N' line for the fuzzer's start")
+    return out
+
+
+_PLAN = CONFIG_DIR / "scenarios" / "inject" / "spoofed_command.yaml"
 
 #: name -> factory; `python -m fuzz list`
 TARGETS = {
@@ -1002,8 +1059,14 @@ TARGETS = {
     "hub": HubTarget,
     "ipc": IpcTarget,
     "image": ImageTarget,
-    **{t: (lambda t=t: next(x for x in yaml_targets() if x.name == t))
-       for t in ("machine", "profile", "controller", "inject_plan", "scenario", "sweep")},
+    "machine": lambda: YamlTarget("machine", DEFAULT_MACHINE, lambda p, d: load_machine(p, data=d), load_machine),
+    "profile": lambda: YamlTarget("profile", DEFAULT_PROFILE, lambda p, d: load_profile(p, data=d), load_profile),
+    "controller": lambda: YamlTarget("controller", DEFAULT_CONTROLLER, _controller_data, _controller_file),
+    "inject_plan": lambda: YamlTarget("inject_plan", _PLAN, _plan_data, _plan_file),
+    "scenario": lambda: FileTarget("scenario", CONFIG_DIR / "scenarios" / "sheet_forging_readiness.yaml",
+                                   load_scenario),
+    "sweep": lambda: FileTarget("sweep", CONFIG_DIR / "sweeps" / "tolerance.yaml",
+                                lambda f: load_sweep(f, max_cases=SWEEP_MAX_CASES), text=_sweep_start()),
 }
 
 

@@ -80,3 +80,30 @@ def test_the_firmware_target_reaches_every_supervisor_state():
             pass
     reached = {k for k in t.stats()["states_reached"] if not k.startswith("any:")}
     assert reached == {"ARMED", "RUNNING", "FAULT", "INIT"}
+
+
+@pytest.mark.parametrize("name", ["machine", "controller", "inject_plan", "scenario"])
+def test_tree_mutation_lists_key_paths_again_whenever_the_shape_changed(name):
+    """The tree mutator re-lists the key paths only after a change of shape;
+    it must draw exactly what listing them before every mutation draws."""
+    from fuzz.targets import Reader, _mutate_tree
+
+    t = target(name)
+    rng = random.Random(f"paths:{name}")
+    for _ in range(300):
+        data = rng.randbytes(rng.randint(0, 200))
+        ra, rb = Reader(data), Reader(data)
+        fast = _mutate_tree(t.base, ra, t.base_paths)
+        ref = _mutate_tree(t.base, rb, relist=True)
+        assert repr(fast) == repr(ref) and ra.i == rb.i
+
+
+def test_a_text_input_is_served_from_memory_and_named_in_the_error():
+    t = target("machine")
+    before = set(t.file.parent.iterdir())
+    rng = random.Random("text-mode")
+    rejected = t.rejected
+    for _ in range(40):
+        t(b"\x00" + rng.randbytes(rng.randint(1, 200)))     # first draw 0: text mode
+    assert t.by_mode["text"] >= 40 and t.rejected > rejected
+    assert set(t.file.parent.iterdir()) == before and not t.file.exists()

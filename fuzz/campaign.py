@@ -1,0 +1,231 @@
+"""`python -m fuzz campaign`: every target to N inputs, in parallel child processes at low priority, resumable.
+
+Each target runs as a sequence of *segments*: one ``python -m fuzz run``
+child of at most ``segment`` inputs, started with ``nice`` (``--nice``), its
+own seed (``seed * 1000 + segment index``, recorded) and directory
+``<out>/<target>/seg-NNNN/`` (stats.json, crashes/, log.txt); the
+coverage-guided engine's corpus is shared by the segments of a target
+(``<out>/<target>/corpus``), so each starts where the last left off.  At
+most ``jobs`` children run at once, never two of one target.
+
+Resuming: a campaign started again on the same ``--out`` counts the inputs
+every segment's stats.json holds (a child writes it every 10 s and at its
+end, so a killed one loses at most 10 s of counting) and goes on with new
+segments until each target has ``inputs``.
+
+``<out>/summary.json`` (written at every segment's end and every 30 s):
+per target the inputs, violations (failed checks), escaped exceptions,
+findings by signature with an input that shows each, wall and CPU seconds,
+inputs/s and inputs per CPU second, the largest RSS growth of a segment,
+the coverage (libFuzzer's ``cov``/``ft`` counters of the target's
+instrumented packages, read from the children's logs) and an estimated
+finish time at the current rate.  Exit 0 when every target reached its
+inputs with no finding.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+import sys
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+
+from .engine import REPO
+from .names import INSTRUMENT, TARGETS
+
+COV = re.compile(rb"cov: (\d+) ft: (\d+)")
+
+
+def _now() -> str:
+    return datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
+
+
+class TargetState:
+    """What the segments of one target did so far (read back from their stats.json)."""
+
+    def __init__(self, name: str, root: Path, planned: int) -> None:
+        self.name, self.root, self.planned = name, root / name, planned
+        self.root.mkdir(parents=True, exist_ok=True)
+
+    def segments(self) -> list[Path]:
+        return sorted(self.root.glob("seg-*"))
+
+    def read(self) -> dict:
+        inputs = violations = escaped = 0
+        wall = cpu = 0.0
+        findings: dict[str, int] = {}
+        examples: dict[str, str] = {}
+        rss_growth = None
+        cov = None
+        segs = []
+        for seg in self.segments():
+            st_path = seg / "stats.json"
+            try:
+                st = json.loads(st_path.read_text())
+            except (OSError, ValueError):
+                st = None
+            if st is not None:
+                inputs += st["inputs"]
+                violations += st["violations"]
+                escaped += st["escaped"]
+                wall += st["seconds"]
+                cpu += st.get("cpu_s") or 0.0
+                for k, v in st["findings"].items():
+                    findings[k] = findings.get(k, 0) + v
+                for k, h in st.get("finding_inputs", {}).items():
+                    examples.setdefault(k, str(seg / "crashes" / h))
+                g = st["rss_kib"]["growth"]
+                if g is not None:
+                    rss_growth = g if rss_growth is None else max(rss_growth, g)
+                segs.append({"dir": seg.name, "seed": st["seed"], "inputs": st["inputs"],
+                             "inputs_per_s": st["inputs_per_s"], "load_avg_start": st["load_avg_start"]})
+            c = _last_cov(seg / "log.txt")
+            if c is not None:
+                cov = c if cov is None or c[1] >= cov[1] else cov
+        return {"inputs": inputs, "inputs_planned": self.planned, "done": inputs >= self.planned,
+                "violations": violations, "escaped": escaped,
+                "memory_findings": findings.get("memory", 0),
+                "findings": dict(sorted(findings.items())), "finding_inputs": examples,
+                "seconds": round(wall, 1), "cpu_s": round(cpu, 1),
+                "inputs_per_s": round(inputs / wall, 1) if wall > 0 else None,
+                "inputs_per_cpu_s": round(inputs / cpu, 1) if cpu > 0 else None,
+                "rss_growth_kib_max": rss_growth,
+                "coverage": {"instrumented": list(INSTRUMENT[self.name]),
+                             "libfuzzer_cov": cov[0] if cov else None, "libfuzzer_ft": cov[1] if cov else None},
+                "segments": segs}
+
+
+def _last_cov(log: Path) -> tuple[int, int] | None:
+    """The last ``cov: N ft: M`` libFuzzer printed in a child's log (its tail is enough)."""
+    try:
+        with open(log, "rb") as f:
+            f.seek(0, 2)
+            size = f.tell()
+            f.seek(max(0, size - 65536))
+            tail = f.read()
+    except OSError:
+        return None
+    found = COV.findall(tail)
+    return (int(found[-1][0]), int(found[-1][1])) if found else None
+
+
+class Runner:
+    def __init__(self, targets: list[str], inputs: int, jobs: int, engine: str, seed: int, segment: int,
+                 out: Path, nice: int, max_len: int, log=print) -> None:
+        self.targets, self.inputs, self.jobs, self.engine = targets, inputs, jobs, engine
+        self.seed, self.segment, self.out, self.nice, self.max_len = seed, segment, out, nice, max_len
+        self.log = log
+        self.states = {t: TargetState(t, out, inputs) for t in targets}
+        self.running: dict[str, tuple[subprocess.Popen, Path, float]] = {}
+        self.failed: dict[str, list[str]] = {}      # segments that counted nothing (exit code, log tail)
+        self.started = _now()
+        self.t0 = time.monotonic()
+        self.summary_path = out / "summary.json"
+        prev = self._previous()
+        self.first_started = prev.get("first_started", self.started) if prev else self.started
+
+    def _previous(self) -> dict | None:
+        try:
+            return json.loads(self.summary_path.read_text())
+        except (OSError, ValueError):
+            return None
+
+    def _start(self, name: str, done: int) -> None:
+        st = self.states[name]
+        idx = len(st.segments())
+        seg = st.root / f"seg-{idx:04d}"
+        seg.mkdir()
+        n = min(self.segment, self.inputs - done)
+        seed = self.seed * 1000 + idx
+        cmd = [sys.executable, "-m", "fuzz", "run", name, "--inputs", str(n), "--engine", self.engine,
+               "--seed", str(seed), "--max-len", str(self.max_len), "--dir", str(seg),
+               "--corpus", str(st.root / "corpus")]
+        logf = open(seg / "log.txt", "wb")
+        nice = self.nice
+        p = subprocess.Popen(cmd, cwd=REPO, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                             preexec_fn=(lambda: os.nice(nice)) if nice else None)
+        logf.close()
+        self.running[name] = (p, seg, time.monotonic())
+        self.log(f"fuzz campaign: {name} segment {idx} ({n} inputs, seed {seed}) pid {p.pid}, {done} done before")
+
+    def summary(self) -> dict:
+        per = {t: s.read() for t, s in self.states.items()}
+        for t, r in per.items():
+            left = r["inputs_planned"] - r["inputs"]
+            rate = r["inputs_per_s"]
+            r["running_pid"] = self.running[t][0].pid if t in self.running else None
+            r["failed_segments"] = self.failed.get(t, [])
+            r["eta_s"] = 0 if left <= 0 else (round(left / rate) if rate else None)
+        out = {"command": "python -m fuzz campaign", "engine": self.engine, "seed": self.seed,
+               "inputs_per_target": self.inputs, "jobs": self.jobs, "nice": self.nice, "segment": self.segment,
+               "first_started": self.first_started, "started": self.started, "updated": _now(),
+               "campaign_pid": os.getpid(), "load_avg": list(os.getloadavg()),
+               "all_done": all(r["done"] for r in per.values()),
+               "violations": sum(r["violations"] for r in per.values()),
+               "escaped": sum(r["escaped"] for r in per.values()),
+               "memory_findings": sum(r["memory_findings"] for r in per.values()),
+               "targets": per}
+        tmp = self.summary_path.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(out, indent=1) + "\n")
+        tmp.replace(self.summary_path)
+        return out
+
+    def run(self) -> int:
+        self.out.mkdir(parents=True, exist_ok=True)
+        last_summary = 0.0
+        try:
+            while True:
+                for name, (p, seg, _t) in list(self.running.items()):
+                    if p.poll() is not None:
+                        del self.running[name]
+                        self.log(f"fuzz campaign: {name} {seg.name} ended, exit {p.returncode}")
+                        if not (seg / "stats.json").exists():
+                            tail = (seg / "log.txt").read_bytes()[-400:].decode(errors="replace")
+                            self.failed.setdefault(name, []).append(f"{seg.name}: exit {p.returncode}: {tail}")
+                            self.log(f"fuzz campaign: {name} {seg.name} counted nothing: {tail.strip()}")
+                        self.summary()
+                done = {t: self.states[t].read()["inputs"] for t in self.targets
+                        if t not in self.running} if len(self.running) < self.jobs else {}
+                waiting = [t for t in self.targets if t in done and done[t] < self.inputs
+                           and len(self.failed.get(t, ())) < 3]
+                # the least advanced first (a fraction of the plan), in the order given on a tie
+                waiting.sort(key=lambda t: done[t])
+                for t in waiting[:self.jobs - len(self.running)]:
+                    self._start(t, done[t])
+                if not self.running:
+                    break
+                if time.monotonic() - last_summary > 30.0:
+                    self.summary()
+                    last_summary = time.monotonic()
+                time.sleep(1.0)
+        except KeyboardInterrupt:
+            for p, _seg, _t in self.running.values():
+                p.terminate()
+            for p, _seg, _t in self.running.values():
+                p.wait()
+            self.running.clear()
+            self.summary()
+            self.log("fuzz campaign: interrupted; start it again with the same --out to resume")
+            return 130
+        s = self.summary()
+        for t, r in s["targets"].items():
+            self.log(f"fuzz campaign {t}: {r['inputs']} inputs, {r['violations']} violations, {r['escaped']} escaped "
+                     f"exceptions, {r['memory_findings']} memory findings, {r['inputs_per_s']} inputs/s, "
+                     f"cov {r['coverage']['libfuzzer_cov']}")
+        self.log(f"fuzz campaign: {self.summary_path}")
+        bad = s["violations"] or s["escaped"] or s["memory_findings"] or not s["all_done"]
+        return 1 if bad else 0
+
+
+def run_campaign(targets, inputs: int, jobs: int, engine: str, seed: int, segment: int, out: Path, nice: int,
+                 max_len: int) -> int:
+    names = list(TARGETS) if not targets or "all" in targets else list(targets)
+    r = Runner(names, inputs, jobs, engine, seed, segment, out, nice, max_len,
+               log=lambda s: print(s, flush=True))
+    print(f"fuzz campaign: {len(names)} targets x {inputs} inputs, engine {engine}, seed {seed}, {jobs} jobs, "
+          f"nice {nice}, out {out} (pid {os.getpid()})", flush=True)
+    return r.run()
