@@ -6,7 +6,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: run test test-all bench timing setup clean test-vcan vm-packages rt-packages sil pil fuzz fuzz-coverage soak
+.PHONY: run test test-all bench timing setup clean test-vcan vm-packages rt-packages sil pil fuzz fuzz-campaign fuzz-coverage soak
 
 setup: $(STAMP)
 
@@ -46,6 +46,13 @@ fuzz: $(FUZZ_STAMP)
 	  nice -n 10 $(BIN)/python -m fuzz run $$t --inputs $(FUZZ_INPUTS) --engine $(FUZZ_ENGINE) || exit 1; \
 	done
 	$(BIN)/python -m fuzz summary
+
+# every target to FUZZ_INPUTS inputs in FUZZ_JOBS niced child processes at once,
+# resumable (run it again to go on); runs/fuzz-campaign/summary.json
+FUZZ_JOBS    ?= 2
+fuzz-campaign: $(FUZZ_STAMP)
+	$(BIN)/python -m fuzz campaign $(FUZZ_TARGETS) --inputs $(FUZZ_INPUTS) --engine $(FUZZ_ENGINE) \
+	  --jobs $(FUZZ_JOBS) --nice 19
 
 # coverage of the firmware node and the parsers over the fuzzers' corpora
 fuzz-coverage: $(FUZZ_STAMP)

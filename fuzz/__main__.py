@@ -8,7 +8,7 @@ import json
 import sys
 from pathlib import Path
 
-from .campaign import run_campaign
+from .campaign import measure_coverage, run_campaign
 from .engine import REPO, random_inputs, replay, run, summary_line
 from .names import TARGETS
 
@@ -53,6 +53,12 @@ def main(argv=None) -> int:
     c.add_argument("--nice", type=int, default=19, help="the children's nice increment (default 19)")
     c.add_argument("--max-len", type=int, default=1024, help="longest input, bytes (default 1024)")
     c.add_argument("--out", type=Path, default=REPO / "runs" / "fuzz-campaign")
+    cv = sub.add_parser("coverage", help="line coverage of each target of a campaign over its corpus and findings "
+                                         "plus N random-engine inputs, into <out>/summary.json")
+    cv.add_argument("targets", nargs="*", choices=list(TARGETS) + ["all"], default=[])
+    cv.add_argument("--out", type=Path, default=REPO / "runs" / "fuzz-campaign")
+    cv.add_argument("--random", type=_count, default=2000, help="random-engine inputs replayed too (default 2000)")
+    cv.add_argument("--seed", type=int, default=1)
     s = sub.add_parser("summary", help="one line per target from <out>/<target>/stats.json")
     s.add_argument("--out", type=Path, default=REPO / "runs" / "fuzz")
     a = p.parse_args(argv)
@@ -73,6 +79,8 @@ def main(argv=None) -> int:
             print(f"{f}: {sig}")
         print(f"replay {a.target}: {len(files) + len(extra)} inputs, {len(bad)} failing")
         return 1 if bad else 0
+    if a.cmd == "coverage":
+        return measure_coverage(a.out, a.targets, a.random, a.seed)
     if a.cmd == "campaign":
         return run_campaign(a.targets, a.inputs, a.jobs, a.engine, a.seed, a.segment, a.out, a.nice, a.max_len)
     names = list(TARGETS) if "all" in a.targets else a.targets

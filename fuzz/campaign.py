@@ -229,3 +229,44 @@ def run_campaign(targets, inputs: int, jobs: int, engine: str, seed: int, segmen
     print(f"fuzz campaign: {len(names)} targets x {inputs} inputs, engine {engine}, seed {seed}, {jobs} jobs, "
           f"nice {nice}, out {out} (pid {os.getpid()})", flush=True)
     return r.run()
+
+
+def measure_coverage(out: Path, targets, sample: int, seed: int, log=print) -> int:
+    """Line coverage (coverage.py) of each target's instrumented packages over what the
+    campaign kept -- the coverage-guided corpus, the findings -- plus ``sample`` inputs
+    of the random engine; written into ``<out>/summary.json`` (``coverage.lines_percent``,
+    ``coverage.files``) and ``<out>/<target>/coverage.json``."""
+    summary_path = out / "summary.json"
+    s = json.loads(summary_path.read_text())
+    names = list(s["targets"]) if not targets or "all" in targets else list(targets)
+    for name in names:
+        root = out / name
+        files = [str(d) for d in [root / "corpus"] if d.is_dir() and any(d.iterdir())]
+        files += [str(c) for c in sorted(root.glob("seg-*/crashes")) if any(c.iterdir())]
+        data = root / ".coverage"
+        data.unlink(missing_ok=True)
+        src = ",".join(p.replace(".", "/") if "." in p else p for p in INSTRUMENT[name])
+        t0 = time.monotonic()
+        subprocess.run([sys.executable, "-m", "coverage", "run", f"--data-file={data}", f"--source={src}", "-m",
+                        "fuzz", "replay", name, *files, "--random", str(sample), "--seed", str(seed)],
+                       cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=False)
+        rep = root / "coverage.json"
+        subprocess.run([sys.executable, "-m", "coverage", "json", f"--data-file={data}", "-o", str(rep), "-q"],
+                       cwd=REPO, check=False, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        try:
+            cj = json.loads(rep.read_text())
+        except (OSError, ValueError):
+            log(f"fuzz coverage {name}: no coverage data")
+            continue
+        per_file = {f: round(v["summary"]["percent_covered"], 1) for f, v in sorted(cj["files"].items())}
+        cov = s["targets"][name]["coverage"]
+        cov.update({"lines_percent": round(cj["totals"]["percent_covered"], 1),
+                    "lines": [cj["totals"]["covered_lines"], cj["totals"]["num_statements"]],
+                    "replayed": {"kept_files_from": files, "random_inputs": sample, "seed": seed},
+                    "files": per_file})
+        log(f"fuzz coverage {name}: {cov['lines_percent']} % of {cj['totals']['num_statements']} lines "
+            f"({', '.join(INSTRUMENT[name])}) in {time.monotonic() - t0:.0f} s")
+    tmp = summary_path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(s, indent=1) + "\n")
+    tmp.replace(summary_path)
+    return 0
