@@ -20,6 +20,14 @@ def _count(text: str) -> int:
     return v
 
 
+def _engine_of(text: str) -> tuple[str, str]:
+    name, _, engine = text.partition("=")
+    if name not in TARGETS or engine not in ("atheris", "random"):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected TARGET=ENGINE (targets: {', '.join(TARGETS)}; "
+                                         "engines: atheris, random)")
+    return name, engine
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m fuzz", description=__doc__)
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -48,6 +56,8 @@ def main(argv=None) -> int:
     c.add_argument("--inputs", type=_count, default=1_000_000, help="inputs per target (default 1e6)")
     c.add_argument("--jobs", type=_count, default=2, help="children at once (default 2)")
     c.add_argument("--engine", choices=("atheris", "random"), default="atheris")
+    c.add_argument("--engine-of", action="append", default=[], type=_engine_of, metavar="TARGET=ENGINE",
+                   help="another engine for one target (repeatable), e.g. firmware=random")
     c.add_argument("--seed", type=int, default=1, help="segment k of a target runs seed*1000+k (default 1)")
     c.add_argument("--segment", type=_count, default=100_000, help="inputs per child process (default 1e5)")
     c.add_argument("--nice", type=int, default=19, help="the children's nice increment (default 19)")
@@ -82,7 +92,8 @@ def main(argv=None) -> int:
     if a.cmd == "coverage":
         return measure_coverage(a.out, a.targets, a.random, a.seed)
     if a.cmd == "campaign":
-        return run_campaign(a.targets, a.inputs, a.jobs, a.engine, a.seed, a.segment, a.out, a.nice, a.max_len)
+        return run_campaign(a.targets, a.inputs, a.jobs, a.engine, a.seed, a.segment, a.out, a.nice, a.max_len,
+                            dict(a.engine_of))
     names = list(TARGETS) if "all" in a.targets else a.targets
     if (a.dir or a.corpus) and len(names) > 1:
         p.error("--dir and --corpus take one target")

@@ -1,7 +1,8 @@
 """`python -m fuzz campaign`: every target to N inputs, in parallel child processes at low priority, resumable.
 
 Each target runs as a sequence of *segments*: one ``python -m fuzz run``
-child of at most ``segment`` inputs, started with ``nice`` (``--nice``), its
+child of at most ``segment`` inputs (the engine given, or ``--engine-of
+TARGET=ENGINE``), started with ``nice`` (``--nice``), its
 own seed (``seed * 1000 + segment index``, recorded) and directory
 ``<out>/<target>/seg-NNNN/`` (stats.json, crashes/, log.txt); the
 coverage-guided engine's corpus is shared by the segments of a target
@@ -115,8 +116,9 @@ def _last_cov(log: Path) -> tuple[int, int] | None:
 
 class Runner:
     def __init__(self, targets: list[str], inputs: int, jobs: int, engine: str, seed: int, segment: int,
-                 out: Path, nice: int, max_len: int, log=print) -> None:
+                 out: Path, nice: int, max_len: int, log=print, engine_of: dict[str, str] | None = None) -> None:
         self.targets, self.inputs, self.jobs, self.engine = targets, inputs, jobs, engine
+        self.engine_of = {t: (engine_of or {}).get(t, engine) for t in targets}
         self.seed, self.segment, self.out, self.nice, self.max_len = seed, segment, out, nice, max_len
         self.log = log
         self.states = {t: TargetState(t, out, inputs) for t in targets}
@@ -141,7 +143,7 @@ class Runner:
         seg.mkdir()
         n = min(self.segment, self.inputs - done)
         seed = self.seed * 1000 + idx
-        cmd = [sys.executable, "-m", "fuzz", "run", name, "--inputs", str(n), "--engine", self.engine,
+        cmd = [sys.executable, "-m", "fuzz", "run", name, "--inputs", str(n), "--engine", self.engine_of[name],
                "--seed", str(seed), "--max-len", str(self.max_len), "--dir", str(seg),
                "--corpus", str(st.root / "corpus")]
         logf = open(seg / "log.txt", "wb")
@@ -150,13 +152,15 @@ class Runner:
                              preexec_fn=(lambda: os.nice(nice)) if nice else None)
         logf.close()
         self.running[name] = (p, seg, time.monotonic())
-        self.log(f"fuzz campaign: {name} segment {idx} ({n} inputs, seed {seed}) pid {p.pid}, {done} done before")
+        self.log(f"fuzz campaign: {name} segment {idx} ({n} inputs, {self.engine_of[name]}, seed {seed}) pid {p.pid}, "
+                 f"{done} done before")
 
     def summary(self) -> dict:
         per = {t: s.read() for t, s in self.states.items()}
         for t, r in per.items():
             left = r["inputs_planned"] - r["inputs"]
             rate = r["inputs_per_s"]
+            r["engine"] = self.engine_of[t]
             r["running_pid"] = self.running[t][0].pid if t in self.running else None
             r["failed_segments"] = self.failed.get(t, [])
             r["eta_s"] = 0 if left <= 0 else (round(left / rate) if rate else None)
@@ -222,11 +226,12 @@ class Runner:
 
 
 def run_campaign(targets, inputs: int, jobs: int, engine: str, seed: int, segment: int, out: Path, nice: int,
-                 max_len: int) -> int:
+                 max_len: int, engine_of: dict[str, str] | None = None) -> int:
     names = list(TARGETS) if not targets or "all" in targets else list(targets)
     r = Runner(names, inputs, jobs, engine, seed, segment, out, nice, max_len,
-               log=lambda s: print(s, flush=True))
-    print(f"fuzz campaign: {len(names)} targets x {inputs} inputs, engine {engine}, seed {seed}, {jobs} jobs, "
+               log=lambda s: print(s, flush=True), engine_of=engine_of)
+    print(f"fuzz campaign: {len(names)} targets x {inputs} inputs, engine {engine} "
+          f"({', '.join(f'{t} {e}' for t, e in r.engine_of.items() if e != engine) or 'every target'}), seed {seed}, {jobs} jobs, "
           f"nice {nice}, out {out} (pid {os.getpid()})", flush=True)
     return r.run()
 
