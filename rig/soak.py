@@ -26,7 +26,13 @@ Every cycle (every frame the firmware handles and every timer call):
 limits or in INIT, no state change off the supervisor's diagram -- and no
 exception escaping a node; every plant pulse: the true slider inside its
 soft limits.  Every ``rss_every_s`` of wall time the process's RSS is
-sampled; growth is the last sample minus the first after ``warmup_s``.
+sampled; growth is the last sample minus the first after ``warmup_s``,
+split by quarter of the run, and the *steady* growth is the second half's
+projected over the run (the allocator's warm-up -- a pymalloc arena
+touched during the first fault episodes -- is over by then;
+docs/fuzzing.md); at the base and the end the interpreter's live blocks,
+glibc's heap and the live objects by type are recorded too.  The exit
+status judges the steady growth.
 
 Reports (``soak.json`` in the run directory, a table on stdout): cycles
 (lockstep pulses), strokes, episodes by kind, faults detected (entries into
@@ -40,8 +46,12 @@ on the wall clock, so it only bounds the length).
 from __future__ import annotations
 
 import argparse
+import collections
+import ctypes
 import dataclasses
+import gc
 import json
+import linecache
 import os
 import random
 import resource
@@ -82,6 +92,41 @@ DEADLINE_S = 0.05
 def _rss_kib() -> int:
     with open("/proc/self/statm") as f:
         return int(f.read().split()[1]) * (os.sysconf("SC_PAGE_SIZE") // 1024)
+
+
+class _MallInfo2(ctypes.Structure):
+    _fields_ = [(n, ctypes.c_size_t) for n in ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks",
+                                                 "fsmblks", "uordblks", "fordblks", "keepcost")]
+
+
+def _mallinfo():
+    """glibc's ``mallinfo2`` as a function, or None (another C library, or glibc < 2.33)."""
+    try:
+        fn = ctypes.CDLL(None).mallinfo2
+    except (OSError, AttributeError):
+        return None
+    fn.restype = _MallInfo2
+    return fn
+
+
+_MALLINFO = _mallinfo()
+
+
+def memory_sample() -> dict:
+    """Where the process's memory is: RSS, the interpreter's live blocks (pymalloc and
+    larger), glibc's heap (obtained from the OS: sbrk arena + mmapped blocks; in use),
+    KiB except the block count."""
+    m = {"rss_kib": _rss_kib(), "py_blocks": sys.getallocatedblocks()}
+    if _MALLINFO is not None:
+        mi = _MALLINFO()
+        m["heap_kib"] = (mi.arena + mi.hblkhd) // 1024
+        m["heap_in_use_kib"] = (mi.uordblks + mi.hblkhd) // 1024
+    return m
+
+
+def _census() -> collections.Counter:
+    """Live gc-tracked objects by type name (containers, functions, instances)."""
+    return collections.Counter(type(o).__name__ for o in gc.get_objects())
 
 
 @dataclasses.dataclass
@@ -140,6 +185,8 @@ class Soak:
         self.slider_worst: tuple[float, float] | None = None
         self.exceptions: list[str] = []
         self.rss: list[tuple[float, int]] = []
+        self.mem: list[tuple[float, dict]] = []          # memory_sample() at the base and the end
+        self._census0: collections.Counter | None = None
         self._trace_i = 0
         self._fault_since: int | None = None
         self._episode: dict | None = None
@@ -337,6 +384,8 @@ class Soak:
                     self.rss.append((round(now - t0, 1), _rss_kib()))
                     if rss_base is None and now - t0 >= min(spec.warmup_s, spec.duration_s / 10):
                         rss_base = len(self.rss) - 1
+                        self._census0 = _census()
+                        self.mem.append((round(now - t0, 1), {**memory_sample(), "linecache": len(linecache.cache)}))
                     next_rss = now + spec.rss_every_s
                     if now >= end:
                         break
@@ -367,7 +416,37 @@ class Soak:
             self.exceptions.append(traceback.format_exc())
         wall = time.monotonic() - t0
         self.rss.append((round(wall, 1), _rss_kib()))
+        self.mem.append((round(wall, 1), {**memory_sample(), "linecache": len(linecache.cache)}))
         return self.report(wall, rss_base if rss_base is not None else 0)
+
+    def memory_report(self, rss_base: int) -> dict:
+        """The growth split in time (each quarter of the run after the base, the second half)
+        and by where it is (interpreter blocks, C heap, live objects by type)."""
+        after = self.rss[rss_base:]
+        t_a, t_b = after[0][0], after[-1][0]
+
+        def at(t: float) -> int:        # the first sample at or after t
+            return next(v for ts, v in after if ts >= t)
+
+        q = [t_a + (t_b - t_a) * i / 4 for i in range(5)]
+        quarters = [at(q[i + 1]) - at(q[i]) for i in range(4)]
+        half_t = next(ts for ts, _v in after if ts >= q[2])
+        second = after[-1][1] - at(q[2])
+        # the steady growth: the second half's, projected over the whole run after the base
+        # (warm-up -- the allocator reaching its high-water mark -- is over by then)
+        span = t_b - half_t
+        projected = round(second * (t_b - t_a) / span) if span > 0 else second
+        out = {"quarters_kib": quarters, "second_half_kib": second, "second_half_from_s": half_t,
+               "steady_projected_kib": max(0, projected)}
+        if len(self.mem) >= 2:
+            (_, m0), (_, m1) = self.mem[0], self.mem[-1]
+            out["at_base"], out["at_end"] = m0, m1
+            out["memory_growth"] = {k: m1[k] - m0[k] for k in m0 if k in m1}
+        if self._census0 is not None:
+            d = _census()
+            d.subtract(self._census0)
+            out["objects_growth_top"] = dict((k, v) for k, v in d.most_common(8) if v > 0)
+        return out
 
     def report(self, wall: float, rss_base: int) -> dict:
         inv = self.inv.summary()
@@ -404,7 +483,7 @@ class Soak:
             "rss_kib": {"process": os.getpid(), "base": base, "base_at_s": self.rss[rss_base][0],
                         "last": after[-1], "max": max(after), "growth": after[-1] - base,
                         "max_growth": max(after) - base, "maxrss": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
-                        "samples": self.rss},
+                        "samples": self.rss, **self.memory_report(rss_base)},
             "firmware": {k: fs[k] for k in ("state", "ticks", "rx", "tx", "ignored", "rejected_dlc",
                                             "sensor_e2e_counts", "operator_e2e_rejected",
                                             "servo_status_e2e_rejected", "operator_commands_rejected",
@@ -437,6 +516,10 @@ def format_report(r: dict) -> str:
         f"{inv['transitions']} state changes " + str(inv["edges_seen"]),
         f"  RSS (pid {rss['process']})  base {rss['base']} KiB at {rss['base_at_s']} s, last {rss['last']} KiB, "
         f"growth {rss['growth']} KiB (max {rss['max_growth']} KiB), {len(rss['samples'])} samples",
+        f"  RSS by quarter {' '.join(f'{g:+d}' for g in rss['quarters_kib'])} KiB; second half (from "
+        f"{rss['second_half_from_s']:.0f} s) {rss['second_half_kib']:+d} KiB, steady growth over the run "
+        f"{rss['steady_projected_kib']} KiB"
+        + ("; " + ", ".join(f"{k} {v:+d}" for k, v in rss["memory_growth"].items()) if "memory_growth" in rss else ""),
     ]
     for v in inv["first"][:3]:
         lines.append(f"  first violation: {v['kind']}: {v['detail']} ({v['where']})")
@@ -462,7 +545,8 @@ def cmd_soak(args) -> int:
     atomic_write_json(out / "soak.json", rep)
     print(format_report(rep))
     print(f"press soak: {out / 'soak.json'}")
-    ok = rep["violations"] == 0 and rep["rss_kib"]["growth"] <= args.max_rss_growth_kib
+    # memory: the steady growth (the second half's, projected over the run), not the warm-up
+    ok = rep["violations"] == 0 and rep["rss_kib"]["steady_projected_kib"] <= args.max_rss_growth_kib
     return 0 if ok else 1
 
 
@@ -491,5 +575,6 @@ def register(sub) -> None:
     p.add_argument("--rss-every", type=_positive, default=5.0, help="RSS sample period, s (default 5)")
     p.add_argument("--progress-every", type=_positive, default=60.0, help="progress line period, s (default 60)")
     p.add_argument("--max-rss-growth-kib", type=int, default=1024,
-                   help="exit 1 when RSS grew more than this (default 1024 KiB)")
+                   help="exit 1 when the steady RSS growth (the second half's, projected over the run) is more "
+                        "than this (default 1024 KiB)")
     p.set_defaults(func=cmd_soak)

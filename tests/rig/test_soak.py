@@ -31,3 +31,16 @@ def test_a_soak_is_reproducible_from_its_seed_and_reports_its_figures():
     assert len(a["rss_kib"]["samples"]) >= 2
     text = format_report(a)
     assert "seed 5" in text and "violations" in text
+
+
+def test_memory_is_split_into_warm_up_and_steady_growth():
+    s = Soak(SoakSpec(seed=1, duration_s=1e9, pulses=10))
+    try:
+        # a step early (warm-up), then 8 KiB over the second half (0.5 of the run after the base)
+        s.rss = [(0.0, 1000), (10.0, 1000), (20.0, 3000), (30.0, 3000), (40.0, 3000), (50.0, 3004), (60.0, 3008)]
+        m = s.memory_report(1)
+    finally:
+        s.close()
+    assert m["quarters_kib"] == [2000, 0, 4, 4]
+    assert m["second_half_kib"] == 8 and m["second_half_from_s"] == 40.0
+    assert m["steady_projected_kib"] == 20          # 8 KiB in the last 20 s, over the 50 s after the base
