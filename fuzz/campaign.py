@@ -7,7 +7,9 @@ own seed (``seed * 1000 + segment index``, recorded) and directory
 ``<out>/<target>/seg-NNNN/`` (stats.json, crashes/, log.txt); the
 coverage-guided engine's corpus is shared by the segments of a target
 (``<out>/<target>/corpus``), so each starts where the last left off.  At
-most ``jobs`` children run at once, never two of one target.
+most ``jobs`` children run at once, never two of one target; the next
+segment goes to the target nearest to its end at the rate it had so far
+(one not run yet first), so as many targets as can finish early do.
 
 Resuming: a campaign started again on the same ``--out`` counts the inputs
 every segment's stats.json holds (a child writes it every 10 s and at its
@@ -192,12 +194,15 @@ class Runner:
                             self.failed.setdefault(name, []).append(f"{seg.name}: exit {p.returncode}: {tail}")
                             self.log(f"fuzz campaign: {name} {seg.name} counted nothing: {tail.strip()}")
                         self.summary()
-                done = {t: self.states[t].read()["inputs"] for t in self.targets
+                read = {t: self.states[t].read() for t in self.targets
                         if t not in self.running} if len(self.running) < self.jobs else {}
+                done = {t: r["inputs"] for t, r in read.items()}
                 waiting = [t for t in self.targets if t in done and done[t] < self.inputs
                            and len(self.failed.get(t, ())) < 3]
-                # the least advanced first (a fraction of the plan), in the order given on a tie
-                waiting.sort(key=lambda t: done[t])
+                # the nearest to its end first (what is left at the rate measured so far; a target not
+                # run yet first of all), in the order given on a tie: as many targets done as early as can be
+                waiting.sort(key=lambda t: (self.inputs - done[t]) / read[t]["inputs_per_s"]
+                             if read[t]["inputs_per_s"] else 0.0)
                 for t in waiting[:self.jobs - len(self.running)]:
                     self._start(t, done[t])
                 if not self.running:
