@@ -20,6 +20,13 @@ def _count(text: str) -> int:
     return v
 
 
+def _target(text: str) -> str:
+    # (argparse's choices refuse an empty list for nargs="*")
+    if text not in TARGETS and text != "all":
+        raise argparse.ArgumentTypeError(f"{text!r}: no such target (allowed: {', '.join(TARGETS)}, all)")
+    return text
+
+
 def _engine_of(text: str) -> tuple[str, str]:
     name, _, engine = text.partition("=")
     if name not in TARGETS or engine not in ("atheris", "random"):
@@ -52,7 +59,7 @@ def main(argv=None) -> int:
     rp.add_argument("--seed", type=int, default=1)
     c = sub.add_parser("campaign", help="every target (or those given) to --inputs each, in parallel niced "
                                         "child processes, resumable; <out>/summary.json")
-    c.add_argument("targets", nargs="*", choices=list(TARGETS) + ["all"], default=[])
+    c.add_argument("targets", nargs="*", type=_target, default=[], help="targets (default: all)")
     c.add_argument("--inputs", type=_count, default=1_000_000, help="inputs per target (default 1e6)")
     c.add_argument("--jobs", type=_count, default=2, help="children at once (default 2)")
     c.add_argument("--engine", choices=("atheris", "random"), default="atheris")
@@ -65,7 +72,7 @@ def main(argv=None) -> int:
     c.add_argument("--out", type=Path, default=REPO / "runs" / "fuzz-campaign")
     cv = sub.add_parser("coverage", help="line coverage of each target of a campaign over its corpus and findings "
                                          "plus N random-engine inputs, into <out>/summary.json")
-    cv.add_argument("targets", nargs="*", choices=list(TARGETS) + ["all"], default=[])
+    cv.add_argument("targets", nargs="*", type=_target, default=[], help="targets (default: all)")
     cv.add_argument("--out", type=Path, default=REPO / "runs" / "fuzz-campaign")
     cv.add_argument("--random", type=_count, default=2000, help="random-engine inputs replayed too (default 2000)")
     cv.add_argument("--seed", type=int, default=1)
