@@ -276,6 +276,41 @@ class _SignalCheck:
         return raw
 
 
+#: generated sources compiled so far (sha1 -> namespace), least recently used first
+_COMPILED: dict[str, dict[str, Any]] = {}
+COMPILED_KEEP = 8
+
+
+def _compiled(source: str) -> dict[str, Any]:
+    """The namespace of ``source`` executed, compiled once per distinct source.
+
+    The generated functions are pure (no state), so every codec of one
+    database shares them: a process that builds codecs again and again (a
+    node restarted, a fault injector per episode) neither compiles again --
+    compiling is the bulk of building one, and its churn fragments the
+    allocator's arenas -- nor registers the source again (linecache never
+    drops an entry).  The source is registered under its hash so that
+    tracebacks through generated code show it."""
+    key = hashlib.sha1(source.encode()).hexdigest()
+    ns = _COMPILED.pop(key, None)
+    if ns is None:
+        filename = f"<bus.codec generated {key[:12]}>"
+        linecache.cache[filename] = (len(source), None, source.splitlines(True), filename)
+        ns = {"_fb": int.from_bytes, "_bad_length": _bad_length, "_StructError": struct.error}
+        for n, code in _STRUCT_CODES.items():
+            ns[f"_pk_le{n}"] = struct.Struct("<" + code).pack
+            ns[f"_pk_be{n}"] = struct.Struct(">" + code).pack
+            ns[f"_up_le{n}"] = struct.Struct("<" + code).unpack
+            ns[f"_up_be{n}"] = struct.Struct(">" + code).unpack
+        exec(compile(source, filename, "exec"), ns)
+        if len(_COMPILED) >= COMPILED_KEEP:
+            old = next(iter(_COMPILED))
+            del _COMPILED[old]
+            linecache.cache.pop(f"<bus.codec generated {old[:12]}>", None)
+    _COMPILED[key] = ns
+    return ns
+
+
 class Codec:
     """All messages of a database, packed and unpacked by generated code."""
 
@@ -289,19 +324,7 @@ class Codec:
             parts.append(src)
             plan.append((fn, msg, src))
         source = "\n".join(parts)
-        # Register the source so tracebacks through generated code show it.  Named by its
-        # content, not by the codec: one entry per distinct source however many codecs are
-        # built (a node restarted, a fault injector per episode); linecache never drops it.
-        filename = f"<bus.codec generated {hashlib.sha1(source.encode()).hexdigest()[:12]}>"
-        if filename not in linecache.cache:
-            linecache.cache[filename] = (len(source), None, source.splitlines(True), filename)
-        ns: dict[str, Any] = {"_fb": int.from_bytes, "_bad_length": _bad_length, "_StructError": struct.error}
-        for n, code in _STRUCT_CODES.items():
-            ns[f"_pk_le{n}"] = struct.Struct("<" + code).pack
-            ns[f"_pk_be{n}"] = struct.Struct(">" + code).pack
-            ns[f"_up_le{n}"] = struct.Struct("<" + code).unpack
-            ns[f"_up_be{n}"] = struct.Struct(">" + code).unpack
-        exec(compile(source, filename, "exec"), ns)
+        ns = _compiled(source)
         self.source = source
         self._by_name: dict[str, Packer] = {}
         self._by_id: dict[tuple[int, bool], Packer] = {}

@@ -271,6 +271,8 @@ def test_codecs_of_one_database_share_one_registered_source():
     codecs = [Codec(db) for _ in range(5)]
     after = {k for k in linecache.cache if k.startswith("<bus.codec generated")}
     assert after == before and len(after) >= 1
+    # nor compile it again: the generated functions are pure and shared
+    assert codecs[0].packer("SensorFrame").pack is codecs[-1].packer("SensorFrame").pack
     # and a traceback through the generated code still shows its line
     with pytest.raises(ValueError) as info:
         codecs[-1].packer("SensorFrame").unpack(b"\x00")
