@@ -28,9 +28,11 @@ inputs with no finding.
 
 from __future__ import annotations
 
+import ctypes
 import json
 import os
 import re
+import signal
 import subprocess
 import sys
 import time
@@ -150,8 +152,14 @@ class Runner:
                "--corpus", str(st.root / "corpus")]
         logf = open(seg / "log.txt", "wb")
         nice = self.nice
+
+        def child_setup() -> None:
+            if nice:
+                os.nice(nice)
+            _die_with_parent()
+
         p = subprocess.Popen(cmd, cwd=REPO, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                             preexec_fn=(lambda: os.nice(nice)) if nice else None)
+                             preexec_fn=child_setup)
         logf.close()
         self.running[name] = (p, seg, time.monotonic())
         self.log(f"fuzz campaign: {name} segment {idx} ({n} inputs, {self.engine_of[name]}, seed {seed}) pid {p.pid}, "
@@ -182,6 +190,10 @@ class Runner:
 
     def run(self) -> int:
         self.out.mkdir(parents=True, exist_ok=True)
+        # SIGTERM (and SIGINT, ignored in a job started in the background) stop the campaign the same
+        # way: the children stopped, the summary written; started again, it resumes
+        signal.signal(signal.SIGTERM, _interrupt)
+        signal.signal(signal.SIGINT, _interrupt)
         last_summary = 0.0
         try:
             while True:
@@ -228,6 +240,18 @@ class Runner:
         self.log(f"fuzz campaign: {self.summary_path}")
         bad = s["violations"] or s["escaped"] or s["memory_findings"] or not s["all_done"]
         return 1 if bad else 0
+
+
+def _die_with_parent() -> None:
+    """In a child (Linux): SIGTERM when the campaign dies, even by SIGKILL (no segment left running)."""
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)      # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
 
 
 def run_campaign(targets, inputs: int, jobs: int, engine: str, seed: int, segment: int, out: Path, nice: int,
