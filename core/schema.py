@@ -266,10 +266,11 @@ def _marks(node: yaml.Node, path: str, out: dict[str, int]) -> None:
 def read_marked(file: str | Path) -> Marked:
     """Parse a YAML file keeping the line of every key; I/O and syntax problems are ConfigError
     (``file:LINE: not valid YAML (column C): problem``).  A text parsed before (the same
-    characters) is not parsed again: ``PARSED_KEEP`` parses are kept by text (LRU) and
-    handed out as deep copies (a caller may change what it gets)."""
+    characters) is not parsed a third time: a text parsed twice is kept (``PARSED_KEEP``
+    texts, LRU) and handed out as deep copies (a caller may change what it gets)."""
     p = Path(file)
     text = read_text(p)
+    seen = text in _parsed
     hit = _parsed.pop(text, None)
     if hit is not None:
         _parsed[text] = hit                     # the most recently used last
@@ -292,11 +293,12 @@ def read_marked(file: str | Path) -> Marked:
         _marks(node, "", lines)
     if len(_parsed) >= PARSED_KEEP:
         del _parsed[next(iter(_parsed))]        # the least recently used
-    _parsed[text] = Marked(copy.deepcopy(data), lines)
+    # kept from the second time a text is parsed: a text read once (a fuzzer's input) costs no copy
+    _parsed[text] = Marked(copy.deepcopy(data), lines) if seen else None
     return Marked(data, lines)
 
 
-#: parses kept by read_marked (text -> Marked), least recently used first
+#: parses kept by read_marked (text -> Marked, or None: parsed once), least recently used first
 PARSED_KEEP = 32
 _parsed: dict[str, Marked] = {}
 
