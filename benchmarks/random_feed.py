@@ -44,6 +44,7 @@ import can
 from bus import e2e
 from bus.codec import Codec
 from bus.dbc import e2e_data_id, load_database
+from bus.inproc import CaptureBus
 from firmware.config import load_params
 from firmware.node import FirmwareNode
 from firmware.supervisor import STATE_NAMES
@@ -59,17 +60,6 @@ OPERATOR_CHOICES = (3, 3, 5, 5, 5, 1, 1, 2)
 UNKNOWN_IDS = (0x000, 0x283, 0x7FF)
 
 
-class _Recorder:
-    """The node's bus: records what it sends, never delivers anything."""
-
-    def __init__(self) -> None:
-        self.sent: list[tuple[int, bytes]] = []
-
-    def send(self, msg, timeout=None) -> None:  # noqa: ARG002
-        self.sent.append((msg.arbitration_id, bytes(msg.data)))
-
-    def recv(self, timeout=None):  # noqa: ARG002
-        return None
 
 
 def feed(seed: int, frames: int, position_every: int = POSITION_EVERY) -> dict:
@@ -89,7 +79,7 @@ def feed(seed: int, frames: int, position_every: int = POSITION_EVERY) -> dict:
     prot = {m.frame_id: e2e.protector_for(db, m.name) for m in db.messages if e2e_data_id(m) is not None}
     pos_prot = prot.get(position.frame_id)
     clock = [0]
-    bus = _Recorder()
+    bus = CaptureBus()
     node = FirmwareNode(bus, image, load_params(), db, lockstep=False, measure=False, clock_us=lambda: clock[0])
     counts = {"frames": 0, "sensor": 0, "random": 0, "resealed": 0, "commands": 0, "enabled": 0,
               "enabled_outside": 0, "enabled_outside_no_quickstop": 0, "target_min": None, "target_max": None,

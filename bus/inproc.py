@@ -18,6 +18,10 @@ Semantics as python-can's virtual bus: no echo of one's own frames unless
 ``receive_own_messages``; frames sent before a member joined are not
 delivered to it; ``timestamp`` is the send time (``time.time()``) unless
 ``preserve_timestamps``.
+
+``CaptureBus`` stands in for a node's bus where one node is fed frame by
+frame (replay, random feeds, tests): it keeps ``(identifier, payload)`` of
+what the node sends and never delivers anything.
 """
 
 from __future__ import annotations
@@ -29,7 +33,7 @@ from typing import Any
 
 import can
 
-__all__ = ["InProcBus"]
+__all__ = ["InProcBus", "CaptureBus"]
 
 _channels: dict[Any, list["InProcBus"]] = {}
 _lock = threading.Lock()
@@ -116,3 +120,19 @@ class InProcBus(can.BusABC):
         with self._cond:
             self._cond.notify_all()
         super().shutdown()
+
+
+class CaptureBus:
+    """A node's bus that keeps what the node sends and delivers nothing (module docstring)."""
+
+    def __init__(self) -> None:
+        self.sent: list[tuple[int, bytes]] = []
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:  # noqa: ARG002
+        self.sent.append((msg.arbitration_id, bytes(msg.data)))
+
+    def recv(self, timeout: float | None = None) -> None:  # noqa: ARG002
+        return None
+
+    def shutdown(self) -> None:
+        pass

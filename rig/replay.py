@@ -60,23 +60,8 @@ from firmware.cli import DEFAULT_IMAGE, load_image
 from core.config import REPO_ROOT
 from bus.codec import Codec
 from bus.dbc import load_database
+from bus.inproc import CaptureBus
 from firmware.node import FirmwareNode
-
-
-class _CaptureBus:
-    """Stands in for the firmware's bus: keeps what it sends."""
-
-    def __init__(self) -> None:
-        self.sent: list[tuple[int, bytes]] = []
-
-    def send(self, msg: can.Message, timeout=None) -> None:
-        self.sent.append((msg.arbitration_id, bytes(msg.data)))
-
-    def recv(self, timeout=None):
-        return None
-
-    def shutdown(self) -> None:
-        pass
 
 
 @dataclass
@@ -244,7 +229,7 @@ def replay(log: str | Path, *, config: str | Path | None = None, image: str | Pa
     cmd = codec.packer("ServoCommand")
     status = codec.packer("ControllerStatus")
     sensor = codec.packer("SensorFrame")
-    cap = _CaptureBus()
+    cap = CaptureBus()
     node = FirmwareNode(cap, img, params, db, lockstep=True, out_dir=None, impl=impl)
     node.timers(node.now_us())
     res = ReplayResult(log=str(log), config=str(cfg_path), image=str(img_path))

@@ -21,6 +21,7 @@ import pytest
 from bus import e2e
 from bus.codec import Codec
 from bus.dbc import e2e_data_id, load_database
+from bus.inproc import CaptureBus
 from firmware import c_isr
 from firmware.config import load_params
 from firmware.node import FirmwareNode
@@ -32,15 +33,6 @@ SEED = 7
 FRAMES = 30_000
 
 
-class _Recorder:
-    def __init__(self) -> None:
-        self.sent: list[tuple[int, bytes]] = []
-
-    def send(self, msg, timeout=None) -> None:  # noqa: ARG002
-        self.sent.append((msg.arbitration_id, bytes(msg.data)))
-
-    def recv(self, timeout=None):  # noqa: ARG002
-        return None
 
 
 def test_random_feed_same_frames_from_both_nodes():
@@ -56,7 +48,7 @@ def test_random_feed_same_frames_from_both_nodes():
     length = {m.frame_id: m.length for m in db.messages}
     prot = {m.frame_id: e2e.protector_for(db, m.name) for m in db.messages if e2e_data_id(m) is not None}
     clock = [0]
-    nodes = {impl: FirmwareNode(_Recorder(), image, load_params(), db, lockstep=False, measure=False,
+    nodes = {impl: FirmwareNode(CaptureBus(), image, load_params(), db, lockstep=False, measure=False,
                                 clock_us=lambda: clock[0], impl=impl) for impl in ("python", "c")}
     py, cc = nodes["python"], nodes["c"]
     assert isinstance(cc.isr, c_isr.CIsr) and not isinstance(py.isr, c_isr.CIsr)

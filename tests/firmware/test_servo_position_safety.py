@@ -33,6 +33,7 @@ from hypothesis import strategies as st
 from bus import e2e
 from bus.codec import Codec
 from bus.dbc import e2e_data_id, load_database
+from bus.inproc import CaptureBus
 from firmware import faults as F
 from firmware.config import load_params
 from firmware.node import FirmwareNode
@@ -57,17 +58,8 @@ PERIOD_US = 300
 K0 = 2000
 
 
-class RecordingBus:
-    """The node's bus: keeps what it sends, never delivers anything."""
-
-    def __init__(self) -> None:
-        self.sent: list[tuple[int, bytes]] = []
-
-    def send(self, msg, timeout=None) -> None:  # noqa: ARG002
-        self.sent.append((msg.arbitration_id, bytes(msg.data)))
-
-    def recv(self, timeout=None):  # noqa: ARG002
-        return None
+class RecordingBus(CaptureBus):
+    """The node's bus, with the ServoCommands it sent unpacked."""
 
     def commands(self) -> list[tuple]:
         return [COMMAND.unpack(d) for fid, d in self.sent if fid == COMMAND.frame_id and len(d) == 8]
