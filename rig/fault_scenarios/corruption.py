@@ -11,7 +11,6 @@ from ..bench import BenchSpec, run_bench
 from .common import DWELL_END, Result, START_K, _applied, _dwell_text, _result, _used, _window_anchor
 
 
-
 def flip_patterns(nbits: int = 64) -> list[tuple[int, ...]]:
     """Every 1-bit and 2-bit error pattern of an nbits frame (64 + 2016)."""
     return [(i,) for i in range(nbits)] + list(itertools.combinations(range(nbits), 2))
@@ -27,17 +26,23 @@ NO_CRANK_STOP = {"amplifier_alarm_stops_crank": False, "controller": {"crank_sto
 EXHAUSTIVE_NOTE = "crank stop channels off here, so that every pattern is applied"
 
 
-def flips_sensor(seed: int) -> Result:
+def _exhaustive_flips(name: str, node: str, message: str, seed: int):
+    """Every pattern of flip_patterns() once, one per ``message`` frame that
+    ``node`` receives, from pulse 200 on; returns the bench outcome, the
+    patterns and how many the injector applied."""
     pats = flip_patterns()
     start = 200
-    o = run_bench(BenchSpec(name="flips-sensor", start_k=START_K, pulses=start + len(pats) + 300, seed=seed,
+    rules = [Rule.make("corrupt", ids=[message], start=start, count=len(pats), patterns=pats)]
+    o = run_bench(BenchSpec(name=name, start_k=START_K, pulses=start + len(pats) + 300, seed=seed,
                             settle_pulses=None, **NO_CRANK_STOP,   # see EXHAUSTIVE_NOTE
-                            firmware_rules=[Rule.make("corrupt", ids=["SensorFrame"], start=start, count=len(pats),
-                                                      patterns=pats)]))
-    rec = o.telemetry
-    crc = rec["e2e"] == int(CRC_ERROR)
+                            **{f"{node}_rules": rules}))
+    return o, pats, _applied(o, node)
+
+
+def flips_sensor(seed: int) -> Result:
+    o, pats, n = _exhaustive_flips("flips-sensor", "firmware", "SensorFrame", seed)
+    crc = o.telemetry["e2e"] == int(CRC_ERROR)
     used = _used(o)
-    n = _applied(o, "firmware")
     checks = {"all_patterns_applied": n == len(pats),
               "every_flip_detected": int(crc.sum()) == n == o.firmware.sensor_e2e_counts.get("CRC_ERROR"),
               "no_flipped_frame_used": not bool((crc & used).any()),
@@ -50,13 +55,7 @@ def flips_sensor(seed: int) -> Result:
 
 
 def flips_command(seed: int) -> Result:
-    pats = flip_patterns()
-    start = 200
-    o = run_bench(BenchSpec(name="flips-command", start_k=START_K, pulses=start + len(pats) + 300, seed=seed,
-                            settle_pulses=None, **NO_CRANK_STOP,   # see EXHAUSTIVE_NOTE
-                            plant_rules=[Rule.make("corrupt", ids=["ServoCommand"], start=start, count=len(pats),
-                                                   patterns=pats)]))
-    n = _applied(o, "plant")
+    o, pats, n = _exhaustive_flips("flips-command", "plant", "ServoCommand", seed)
     rej = o.plant.commands.rejected_e2e
     checks = {"all_patterns_applied": n == len(pats), "every_flip_detected": rej.get("CRC_ERROR") == n,
               "amplifier_quick_stop": o.quick_stop_at is not None and o.plant.amplifier.fault_code == 1,
