@@ -548,7 +548,10 @@ class FirmwareNode(NodeBase):
             msg = self.bus.recv(timeout=wait)
             if msg is not None:
                 self.handle(msg)
-                while True:
+                # A stop request ends the drain at once: a controller being
+                # shut down handles no more frames, and its timers do not
+                # latch the silence that follows (the rig stops it first).
+                while not self.stop_requested:
                     if lockstep:
                         # Timers after every frame, so what a frame sees
                         # never depends on how the transport batched the
@@ -558,6 +561,8 @@ class FirmwareNode(NodeBase):
                     if msg is None:
                         break
                     self.handle(msg)
+            if self.stop_requested:
+                break
             self.timers(self.now_us())
             if end is not None and perf_ns() >= end:
                 self.meta.setdefault("stopped_by", "duration")
@@ -618,11 +623,13 @@ class FirmwareNode(NodeBase):
                 msg = recv(timeout=0.001)
             if msg is not None:
                 handle(msg)
-                while True:
+                while not self.stop_requested:     # as in _loop: a stop ends the drain
                     msg = recv(0)
                     if msg is None:
                         break
                     handle(msg)
+            if self.stop_requested:
+                break
             self.timers(self.now_us())
             now = perf_ns()
             if end_ns is not None and now >= end_ns:
