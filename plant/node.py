@@ -54,7 +54,10 @@ process can drive this node and the firmware node on a python-can
 SIGINT/SIGTERM, SIGUSR1 to finish, extra hooks such as SIGUSR2 for an
 injector's trigger) and always ends in ``close()``: NMT Stopped heartbeats of
 both nodes, then ``trace.npz`` (plant/trace.py) and ``summary.json``
-(``PlantSummary``, plant/summary.py; atomically) in ``out_dir``.  ``close``
+(``PlantSummary``, plant/summary.py; atomically) in ``out_dir``.  With
+``linger``, the end of the cycles is marked by an empty file
+``CYCLES_DONE`` in ``out_dir`` (the rig waits for it, then stops the
+controller first).  ``close``
 also runs from ``__exit__`` and is idempotent, so every exit path leaves the
 trace behind.
 """
@@ -85,6 +88,9 @@ from .press import PressPlant
 from .summary import AmplifierState, CommandCounts, CrankStats, PlantSummary, ServoPeaks
 from .trace import CMD_LATE, CMD_NONE, CMD_TAKEN, TruthTrace
 
+#: the empty file in ``out_dir`` that marks the end of the cycles of a lingering real-time run
+CYCLES_DONE = "cycles_done"
+
 NMT_BOOTUP, NMT_STOPPED, NMT_OPERATIONAL = 0, 4, 5
 STATUS_PERIOD_S = 0.010         # ServoStatus / ServoPosition (GenMsgCycleTime 10 ms)
 HEARTBEAT_PERIOD_S = 0.100      # AmplifierHeartbeat / PlantHeartbeat (100 ms)
@@ -114,6 +120,8 @@ class PlantNode(NodeBase):
         self.deadline_s = deadline_s
         self.max_pulses = None if cycles is None else int(round(cycles * plant.N))
         self.out_dir = Path(out_dir) if out_dir else None
+        if self.out_dir is not None:
+            (self.out_dir / CYCLES_DONE).unlink(missing_ok=True)     # a restarted press: not done yet
         self.clock = clock
         w = self.wiring = Wiring(db)
         self.codec = w.codec
@@ -620,7 +628,7 @@ class PlantNode(NodeBase):
                 # no longer appended to, and are written at close (nothing
                 # slow here: the next frame is due within a period)
                 self._final = PlantSummary.from_json(self.summary(realtime=False).to_json())
-                print("press plant: cycles done", file=sys.stderr, flush=True)
+                self._mark_cycles_done()
                 self.epilogue = True
                 continue
             if p.crank_stopped:
@@ -655,8 +663,9 @@ class PlantNode(NodeBase):
         configured cycles; always closes.  Returns 0, or 1 when the amplifier
         ended in a fault.
 
-        ``linger``: after the last cycle, write the trace and summary, print
-        ``press plant: cycles done`` and stay on the bus, silent, until
+        ``linger``: after the last cycle, write the trace and summary, mark
+        the end (``CYCLES_DONE`` in ``out_dir``, and ``press plant: cycles
+        done`` on stderr) and stay on the bus, silent, until
         SIGINT/SIGTERM; only then announce NMT Stopped.  The rig uses it to
         stop the controller before the press, as an operator would, so the
         controller does not see its amplifier stop under it.
@@ -698,9 +707,16 @@ class PlantNode(NodeBase):
             self.meta.setdefault("stopped_by", "cycles")
             if linger:
                 self._write_outputs(self.summary())
-                print("press plant: cycles done", file=sys.stderr, flush=True)
+                self._mark_cycles_done()
                 while not self.stop_requested:
                     self.bus.recv(timeout=0.05)  # drain; the press is stopped
+
+    def _mark_cycles_done(self) -> None:
+        """The lingering node's end of the cycles: the ``CYCLES_DONE`` file, and a line for a person."""
+        if self.out_dir is not None:
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+            (self.out_dir / CYCLES_DONE).touch()
+        print("press plant: cycles done", file=sys.stderr, flush=True)
 
     # -- the end ----------------------------------------------------------------
     def summary(self, realtime: bool = True) -> PlantSummary:

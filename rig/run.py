@@ -60,6 +60,7 @@ from core.cliargs import deadline_ms_arg, existing_file, from_node, number
 from core.config import CRANK_SPEED_RPM, DEFAULT_MACHINE, DEFAULT_PROFILE, REPO_ROOT, load_machine, load_profile
 from core.schema import ConfigError
 from firmware.config import load_controller
+from plant.node import CYCLES_DONE
 from planner.errors import RevisionError
 
 from .analysis import analyse, print_table, write_plots
@@ -340,7 +341,8 @@ def _execute(spec: RunSpec, ses: RunSession, log, rpm: float, image_src: Path, t
             shown = 0
             # The plant lingers after its last cycle: stop the controller first
             # (as an operator would), then the press.
-            while "cycles done" not in plant.tail(3):
+            cycles_done = run_dir / "plant" / CYCLES_DONE
+            while not cycles_done.exists():
                 dead = ses.nodes.dead()
                 if dead:
                     n = dead[0]

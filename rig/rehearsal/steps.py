@@ -30,6 +30,7 @@ from core.config import DEFAULT_MACHINE, REPO_ROOT
 from firmware import param_store as PR
 from firmware.config import to_q
 from firmware.faults import decode
+from plant.node import CYCLES_DONE
 
 from .. import junit
 from ..operator import OperatorStation
@@ -403,6 +404,7 @@ class Rehearsal:
             except ProcessLookupError:
                 pass
             end = time.monotonic() + FINISH_WAIT_S
-            while time.monotonic() < end and plant.alive() and "cycles done" not in plant.tail(3):
+            done = self.run_dir / "plant" / CYCLES_DONE
+            while time.monotonic() < end and plant.alive() and not done.exists():
                 time.sleep(0.02)
         return self.ses.stop(("firmware", "plant"), STOP_GRACE_S)
