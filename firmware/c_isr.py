@@ -221,7 +221,8 @@ ISR_BOOLS = ("image_ok", "have_prev", "up_valid", "loop_was_on", "ferr_on", "ser
 ISR_INTS = ("n", "smin", "smax", "rate", "shift", "jump", "ferr_limit", "ferr_time_us", "e2e_max", "armed_hold",
             "quick_stop", "retract", "retract_cu", "mode", "seq", "k_prev", "y_prev", "ky_prev", "up_prev",
             "ext_sat", "ferr_t0", "servo_actual", "last_e", "last_arrival", "cmd_enabled", "pos_window", "pos_still",
-            "pos_candidate", "bleed", "filt", "off", "param_swaps")
+            "pos_candidate", "bleed", "filt", "off", "param_swaps", "resync_k", "resync_y", "resync_n",
+            "crank_resyncs")
 ISR_INT64S = ("cf1", "cf2")
 ISR_UINTS = ("e2e_mask", "e2e_hist")
 

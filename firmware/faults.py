@@ -80,7 +80,9 @@ FAULTS: tuple[FaultInfo, ...] = (
               "-"),
     FaultInfo(SENSOR_PLAUSIBILITY, "sensor_plausibility", "FaultSensorPlausibility",
               "the sensor node flags EncoderFault, or CrankCount is outside 0..n-1, or it does "
-              "not advance by the number of frames the alive counter says were lost",
+              "not advance by the number of frames the alive counter says were lost (the frame "
+              "is not used; the crank is followed past it and 8 agreeing frames re-reference "
+              "the count: isr.py crank_resync)",
               "-"),
     FaultInfo(OPERATOR_STOP, "operator_stop", "FaultOperatorStop",
               "Stop from the operator while ARMED: the press is to stop moving the slider, so the "

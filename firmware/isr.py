@@ -12,6 +12,12 @@ returns the ServoCommand payload that answers it.  Steps, in code order:
    since the last reading used (a jump: the frame is not used and is not the
    reference for the next; the crank count is followed on).  After a frame the sensor node flags (EncoderFault) or
    whose count is out of range, the next valid frame is the new reference.
+   A crank count that fails the check (SensorPlausibility, not used) is
+   never a reference, but the crank is followed past it (``crank_resync``):
+   an in-sequence frame advances the reference count by one pulse, so after
+   a one-frame glitch the next frame passes; RESYNC_FRAMES consecutive
+   failing frames that agree with each other (in sequence, count +1, y
+   within the jump bound) re-reference it.  FaultReset does not re-seed.
 2. Table look-up (firmware/table_image.py, loaded and CRC-verified once;
    BadImage keeps the controller in INIT): r(k), u_c(k), g(k).
 3. e(k) = r(k) − y(k) (saturating).  The PID (pid.py, eq. 14 with
@@ -108,6 +114,10 @@ F_USED, F_LOOP, F_SLIDER_RATE = T.F_USED, T.F_LOOP, T.F_SLIDER_RATE
 F_SOFT_MAX, F_SOFT_MIN, F_ENABLE, F_QUICKSTOP = T.F_SOFT_MAX, T.F_SOFT_MIN, T.F_ENABLE, T.F_QUICKSTOP
 F_E2E, F_PLAUS, F_JUMP, F_FERR, F_SOFT = F.E2E, F.SENSOR_PLAUSIBILITY, F.ENCODER_JUMP, F.FOLLOWING_ERROR, F.SOFT_LIMIT
 
+#: consecutive, mutually consistent frames that fail the crank-count check and
+#: re-reference it (Isr.crank_resync)
+RESYNC_FRAMES = 8
+
 #: on_servo_position results: confirmed and used, outside the soft limits, away from the
 #: commanded target, not confirmed (disabled: moved from the previous one; not used)
 POS_OK, POS_RANGE, POS_DISAGREE, POS_UNCONFIRMED = 0, 1, 2, 3
@@ -189,6 +199,8 @@ class Isr:
         "ext_sat", "e2e_hist", "ferr_on", "ferr_t0", "servo_actual", "servo_actual_valid",
         "last_e", "last_arrival", "image_ok", "cmd_enabled", "pos_window", "pos_still",
         "pos_candidate", "pos_candidate_valid",
+        # crank-count resynchronisation (crank_resync): candidate chain, resyncs done
+        "resync_k", "resync_y", "resync_n", "crank_resyncs",
         # smoothing (step 3): offset bleed, correction filter
         "bleed", "filt", "off", "cf1", "cf2",
         # parameter changes (firmware/param_store.py): staged shadow, swaps done
@@ -247,6 +259,10 @@ class Isr:
         self.ky_prev = 0          # crank count of y_prev (the last reading used)
         self.y_prev = 0
         self.have_prev = False
+        self.resync_k = 0         # the last frame that failed the crank-count check ...
+        self.resync_y = 0
+        self.resync_n = 0         # ... and how many consecutive ones agree with each other
+        self.crank_resyncs = 0
         self.up_prev = 0
         self.up_valid = False
         self.loop_was_on = False
@@ -315,6 +331,46 @@ class Isr:
         target = self.retract_step(up, steps) if self.retract else up
         self.command(1, self.quick_stop, self.k_prev, target, now_us)
         return self.tx
+
+    def crank_resync(self, k: int, y: int, in_sequence: bool, now_us: int) -> None:
+        """Follow the crank past a frame that failed the crank-count check
+        (not used; SensorPlausibility latched by the caller), so one glitch
+        cannot leave the reference stale and every later frame failing.
+
+        * In sequence (E2E OK: exactly one frame since the last), the crank
+          moved one pulse whatever count the frame carried: the reference
+          count advances by one (``k_prev``, ``last_arrival``), the y
+          reference stays.  After a one-frame glitch the next frame passes.
+        * A count that has really moved (the sensor re-referenced): the
+          failing frames form a chain -- each in sequence, its count one
+          after the one before and its y within ``jump`` of the one before.
+          The RESYNC_FRAMES-th frame of a chain becomes the reference (k, y;
+          not used itself), the next frame is checked against it.  A frame
+          that passes the check ends a chain.  No jump is ever used as
+          motion: a glitch is never the reference of a frame that is used."""
+        n = self.n
+        if in_sequence:
+            kk = self.k_prev + 1
+            self.k_prev = 0 if kk >= n else kk
+            self.last_arrival = now_us
+        kc = self.resync_k + 1
+        if kc >= n:
+            kc = 0
+        dy = y - self.resync_y
+        if self.resync_n and in_sequence and k == kc and -self.jump <= dy <= self.jump:
+            self.resync_n += 1
+        else:
+            self.resync_n = 1
+        self.resync_k = k
+        self.resync_y = y
+        if self.resync_n >= RESYNC_FRAMES:
+            self.k_prev = k
+            self.ky_prev = k
+            self.y_prev = y
+            self.last_arrival = now_us
+            self.resync_n = 0
+            if self.crank_resyncs < INT32_MAX:
+                self.crank_resyncs += 1
 
     def command(self, enable: int, qs: int, k: int, target: int, now_us: int) -> int:
         """Build the ServoCommand in the mailbox ``tx`` -- the one place a
@@ -414,7 +470,9 @@ class Isr:
                 if dk != 1 and (status == self.ok or dk < 1 or dk > 15):
                     sup.latch(F_PLAUS, k, now_us)
                     used = False
+                    self.crank_resync(k, y, status == self.ok, now_us)
                 else:
+                    self.resync_n = 0
                     # the punch moves at most `jump` counts per crank pulse since
                     # the last reading used (dky pulses ago)
                     dky = k - self.ky_prev

@@ -193,7 +193,7 @@ def golden_events():
 ACTIONS = ("good", "good", "good", "good", "good", "good", "lost", "repeat", "bad_crc", "counter15", "wrong_seq",
            "wrong_len", "enc_fault", "k_jump", "y_jump", "y_extreme", "k_range", "time_jump", "heartbeat",
            "operator", "poll", "servo_position", "servo_status", "safe_command", "stage", "set_mode", "missed",
-           "offset")
+           "offset", "k_glitch")
 
 
 class SensorNode:
@@ -269,6 +269,11 @@ def events_for(actions, image, params, k0, t0, db=None):
         elif act == "k_jump":
             s.k = (s.k + 2 + v % 40) % (image.n if image is not None else 10000)
             evs.append(("sensor", s.frame(), t))
+            s.advance()
+        elif act == "k_glitch":
+            # one in-sequence frame (valid CRC and counter) whose crank count jumps; the crank goes on
+            n = image.n if image is not None else 10000
+            evs.append(("sensor", s.frame(k=(s.k + 1 + v % (n - 1)) % n), t))
             s.advance()
         elif act == "y_jump":
             evs.append(("sensor", s.frame(y=(image.ref[s.k] if image else 0) + 25 + v % 200), t))

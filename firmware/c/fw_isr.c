@@ -346,6 +346,40 @@ int32_t fw_on_servo_position(struct fw_isr *isr, int32_t actual_cu, int32_t now_
     return FW_POS_OK;
 }
 
+/* Isr.crank_resync: follow the crank past a frame that failed the
+ * crank-count check (not used).  In sequence, the reference count advances
+ * one pulse; FW_RESYNC_FRAMES consecutive failing frames that agree with
+ * each other (in sequence, count + 1, y within jump) re-reference it. */
+static void crank_resync(struct fw_isr *isr, int32_t k, int32_t y, int32_t in_sequence, int32_t now_us)
+{
+    int32_t kc;
+    int64_t dy;
+    if (in_sequence) {
+        int32_t kk = isr->k_prev + 1;
+        isr->k_prev = kk >= isr->n ? 0 : kk;
+        isr->last_arrival = now_us;
+    }
+    kc = isr->resync_k + 1;
+    if (kc >= isr->n)
+        kc = 0;
+    dy = (int64_t)y - isr->resync_y;
+    if (isr->resync_n && in_sequence && k == kc && -(int64_t)isr->jump <= dy && dy <= isr->jump)
+        isr->resync_n += 1;
+    else
+        isr->resync_n = 1;
+    isr->resync_k = k;
+    isr->resync_y = y;
+    if (isr->resync_n >= FW_RESYNC_FRAMES) {
+        isr->k_prev = k;
+        isr->ky_prev = k;
+        isr->y_prev = y;
+        isr->last_arrival = now_us;
+        isr->resync_n = 0;
+        if (isr->crank_resyncs < INT32_MAX)
+            isr->crank_resyncs += 1;
+    }
+}
+
 const uint8_t *fw_on_sensor_frame(struct fw_isr *isr, const uint8_t *data, int32_t len, int32_t now_us)
 {
     struct fw_sup *sup = &isr->sup;
@@ -384,7 +418,9 @@ const uint8_t *fw_on_sensor_frame(struct fw_isr *isr, const uint8_t *data, int32
             if (dk != 1 && (status == FW_E2E_OK || dk < 1 || dk > 15)) {
                 fw_sup_latch(isr, FW_F_SENSOR_PLAUSIBILITY, k, now_us);
                 used = 0;
+                crank_resync(isr, k, y, status == FW_E2E_OK, now_us);
             } else {
+                isr->resync_n = 0;
                 int32_t dky = k - isr->ky_prev;
                 int64_t dy, bound;
                 if (dky <= 0)

@@ -33,6 +33,7 @@
 #define FW_N_E2E 6              /* bus.e2e statuses */
 #define FW_RECORD_FIELDS 20     /* firmware/telemetry.py FIELDS */
 #define FW_N_ARM_BLOCKERS 5     /* supervisor.py ARM_BLOCKERS */
+#define FW_RESYNC_FRAMES 8      /* isr.py RESYNC_FRAMES: failing frames that re-reference the crank count */
 
 /* states, modes, commands, E2E statuses, fault bits (the Python values) */
 enum { FW_INIT = 0, FW_ARMED = 1, FW_RUNNING = 2, FW_FAULT = 3 };
@@ -136,6 +137,7 @@ struct fw_bank {
     X(int32_t, servo_actual, ) X(int32_t, servo_actual_valid, ) X(int32_t, last_e, ) \
     X(int32_t, last_arrival, ) X(int32_t, cmd_enabled, ) X(int32_t, pos_window, ) \
     X(int32_t, pos_still, ) X(int32_t, pos_candidate, ) X(int32_t, pos_candidate_valid, ) \
+    X(int32_t, resync_k, ) X(int32_t, resync_y, ) X(int32_t, resync_n, ) X(int32_t, crank_resyncs, ) \
     X(int32_t, bleed, ) X(int32_t, filt, ) X(int32_t, ff_lead, ) X(int32_t, off, ) X(int64_t, cf1, ) X(int64_t, cf2, ) X(int32_t, param_swaps, ) X(int32_t, shadow_pending, ) X(int32_t, bank, ) \
     X(struct fw_sup, sup, ) X(struct fw_faults, faults, ) X(struct fw_pid, pid, ) \
     X(struct fw_e2e_rx, rx, ) X(struct fw_e2e_tx, txp, ) X(uint8_t, tx, [8])

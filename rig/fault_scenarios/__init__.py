@@ -20,7 +20,7 @@ from .loss import burst, drops
 from ..bench import REALTIME
 from .position import before_arming, while_running
 from .processes import process_drops, process_spoof
-from .sensors import encoder_loss, linear_jump
+from .sensors import crank_glitch, encoder_loss, linear_jump
 from .sequence import duplicates, reorder
 from .servo import heartbeat_loss, safe_state_design, servo_fault, spoof
 
@@ -47,6 +47,7 @@ SCENARIOS: tuple[FaultScenario, ...] = (
     FaultScenario("flood", flood, "foreign"),
     FaultScenario("encoder-loss", encoder_loss, "sensors"),
     *(FaultScenario(f"jump{c:+d}", linear_jump(c), "sensors") for c in (1, 10, 25, 100, 1000, -1000)),
+    FaultScenario("crank-glitch-reset", crank_glitch, "sensors"),
     FaultScenario("spoof-outside", spoof("outside"), "spoof"),
     FaultScenario("spoof-inside-early", spoof("inside", start_k=2000, at=1000), "spoof"),
     FaultScenario("spoof-inside-dwell", spoof("inside"), "spoof"),

@@ -231,6 +231,29 @@ def test_sequences_reach_every_status_and_state(clib):
     assert refused >= {S.ARM_FAULTS, S.ARM_SERVO_POSITION}    # arming refused, by reason
 
 
+def test_crank_count_glitch_and_resync_at_the_wrap_bit_exact(clib):
+    """The crank-count tracker (Isr.crank_resync) in both: one glitch whose
+    expected count is 0 (the reference wraps from n-1), a real count shift
+    whose chain of agreeing frames crosses the wrap, a chain broken by a
+    glitch -- each frame after a glitch used, the shift taken once."""
+    n = IMAGE.n
+    params = sil.sequence_params(GOLDEN_PARAMS)
+    acts = ([("good", 1)] * 3 + [("k_glitch", 500)] + [("good", 1)] * 20           # glitch where 0 is due
+            + [("good", 1)] * (n - 34) + [("k_jump", 0)] + [("good", 1)] * 6 + [("k_glitch", 77)]
+            + [("good", 1)] * 30)                                                     # shift by 2 near n-1, broken
+    events = events_for(acts, IMAGE, params, n - 3, 0)
+    assert sil.lockstep(pyisr.make_controller, c_isr.make_controller, IMAGE, params, events) is None
+    isr = pyisr.make_controller(IMAGE, params, sil.ports(DB, params), ring_records=8)
+    used = []
+    for ev in events:
+        out = sil.apply(isr, ev)
+        if ev[0] == "sensor":
+            used.append((out[2][2], bool(out[2][13] & (1 << 9))))
+    assert used[:5] == [(n - 3, True), (n - 2, True), (n - 1, True), (501, False), (1, True)]
+    assert isr.crank_resyncs == 1 and isr.resync_n == 0
+    assert all(u for _, u in used[-20:])
+
+
 # -- bad input ----------------------------------------------------------------------------
 
 def test_wrong_length_frame_raises_in_both(clib):
