@@ -5,6 +5,7 @@ PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
+FUZZ_STAMP := $(VENV)/.fuzz-installed
 
 .PHONY: run test test-all bench timing setup clean test-vcan vm-packages rt-packages sil pil fuzz fuzz-campaign fuzz-coverage soak
 
@@ -24,8 +25,9 @@ test: $(STAMP)
 	$(BIN)/python -m pytest -q -m "not slow"
 
 # both tiers: the fast one and tests/system/ (multi-process runs); every
-# property test with its full example count (hypothesis profile ci)
-test-all: $(STAMP)
+# property test with its full example count (hypothesis profile ci); the
+# fuzz extra too, for the campaign test's coverage-guided engine
+test-all: $(STAMP) $(FUZZ_STAMP)
 	$(BIN)/python -m pytest -q --hypothesis-profile=ci
 
 # fuzzing (not part of `make test`): every target of fuzz/targets.py, one
@@ -35,7 +37,6 @@ test-all: $(STAMP)
 FUZZ_INPUTS  ?= 1000000
 FUZZ_ENGINE  ?= atheris
 FUZZ_TARGETS ?= $(shell $(BIN)/python -m fuzz list 2>/dev/null)
-FUZZ_STAMP   := $(VENV)/.fuzz-installed
 
 $(FUZZ_STAMP): pyproject.toml $(STAMP)
 	$(BIN)/python -m pip install --quiet -e '.[dev,fuzz]'
