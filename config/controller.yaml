@@ -63,9 +63,27 @@ pid:
     amplifier_lag_ms: 7.14
 
 slider:
-  # |u_p(k) - u_p(k-1)| bound per crank pulse: 1600 cu/tick is 2440 r/min of
-  # the servo at 20 r/min of the crank (servo max 2500 r/min).
-  rate_limit_cu_per_tick: 1600
+  # |u_p(k) - u_p(k-1)| bound per crank pulse: 1100 cu/tick is 1680 r/min of
+  # the servo at 20 r/min of the crank (servo max 2500 r/min, rated 2000).
+  # The transfer moves (FAULT retract, ARMED catching up with the plan) run at
+  # it; the servo needs speed in hand over its target to make up the lag of
+  # such a move's start: at 1600 cu/tick (2440 r/min, 98 % of max) it ran
+  # saturated 13 mm behind and overshot by 9 mm where the target stopped
+  # (press soak: the true slider at 64.2 mm against 62).  The plan itself
+  # needs at most 481 cu/tick at 20 r/min.  docs/command-invariant.md.
+  rate_limit_cu_per_tick: 1100
+  # Approach to the soft limits (firmware/isr.py Isr.approach): a step towards
+  # a limit is at most one from which the servo, stopping at
+  # stop_decel_cu_per_s2, still stops stop_margin_cu inside the limit.  The
+  # weakest stop the amplifier makes is its quick stop (config/press.yaml:
+  # rated speed in quick_stop_ms = 2094 rad/s^2 = 4.37e7 cu/s^2); 4.0e7 is
+  # 92 % of it.  At full rate the slider moves 407 mm/s and a quick stop takes
+  # 25 mm -- more than the 7 mm between the plan's top and the upper limit.
+  # The margin covers where the slider trails its target: the servo's droop
+  # (1 - FF) v / Kp, 26,200 cu at 1100 cu/tick; 38,100 cu (2.9 mm) is the droop
+  # at the former 1600 cu/tick.  docs/command-invariant.md.
+  stop_decel_cu_per_s2: 40000000.0
+  stop_margin_cu: 38100
 
 supervisor:
   sensor_timeout: {pulses: 30, max_ms: 50}

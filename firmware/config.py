@@ -94,6 +94,13 @@ CONTROLLER_SCHEMA = Map(fields={
     }), rule=_pid_rule),
     "slider": Map(fields={
         "rate_limit_cu_per_tick": Int(lo=1, hi=1 << 24, unit="cu/tick"),
+        # Approach to the soft limits (isr.py Isr.approach): every step
+        # towards a limit can still be braked at this deceleration (the
+        # amplifier's quick stop) to stop_margin_cu inside it.  Absent: off.
+        "stop_decel_cu_per_s2": Num(lo=0.0, hi=1e12, unit="cu/s^2", optional=True, default=0.0,
+                                    doc="the servo's guaranteed stopping deceleration (its quick stop)"),
+        "stop_margin_cu": Int(lo=0, hi=1 << 24, unit="cu", optional=True, default=0,
+                              doc="kept between where the servo stops and the soft limit"),
     }),
     "supervisor": Map(fields={
         "sensor_timeout": Map(fields={
@@ -201,7 +208,18 @@ def build_params(cfg: Section, *, source: str | None = None, rpm: float | None =
         if sm.correction_filter_ms > 0:
             filt = max(1, to_q(1.0 - math.exp(-t_s / (sm.correction_filter_ms * 1e-3)), Q16, file=file,
                                key="pid.smoothing.correction_filter_ms", lo=0))
+    stop_decel = 0
+    decel = cfg.slider.stop_decel_cu_per_s2
+    if decel:
+        if not run_rpm:
+            raise ConfigError(file, "slider.stop_decel_cu_per_s2",
+                              "needs pid.schedule.reference_rpm (the deceleration is per second squared)")
+        # per tick^2 at this speed, Q16; at least 1 (a zero would switch the limit off)
+        stop_decel = max(1, to_q(decel * t_s * t_s, Q16, file=file, key="slider.stop_decel_cu_per_s2", lo=0))
+    margin = cfg.slider.stop_margin_cu
     return ControllerParams(
+        stop_decel=stop_decel,
+        stop_margin_cu=int(margin),
         engage_bleed=bleed,
         fade_limit=fade,
         corr_filter=filt,

@@ -179,6 +179,23 @@ def mul_wrap(a: int, b: int) -> int:
     return wrap32(a * b)
 
 
+def isqrt64(x: int) -> int:
+    """floor(sqrt(x)) for 0 <= x < 2**64, exact, bit by bit (no division:
+    the C port's loop, fw_isqrt64).  Q: Q2n -> Qn."""
+    r = 0
+    bit = 1 << 62
+    while bit > x:
+        bit >>= 2
+    while bit:
+        if x >= r + bit:
+            x -= r + bit
+            r = (r >> 1) + bit
+        else:
+            r >>= 1
+        bit >>= 2
+    return r
+
+
 def popcount32(x: int) -> int:
     """Number of set bits of a uint32 bit field (C: __builtin_popcount)."""
     return (x & UINT32_MASK).bit_count()

@@ -49,8 +49,12 @@ returns the ServoCommand payload that answers it.  Steps, in code order:
      loop then sits on the plan and the PID engages on a small offset.
 4. u_p(k) = u_c(k) + corr (ARMED feed-forward, RUNNING) or the held target
    (ARMED hold, FAULT safe state), limited to the slider rate (per crank
-   pulse elapsed) and clamped to the image's soft limits (a clamp latches
-   SoftLimit).  The clamp direction is fed back to the PID's anti-windup.
+   pulse elapsed), then, towards a soft limit, to a step the servo can
+   still stop inside it from (``approach``: s^2 <= 2 b (d - s), d the
+   distance left to the limit minus a margin, b the amplifier's quick-stop
+   deceleration per tick^2; docs/command-invariant.md), and clamped to the
+   image's soft limits (a clamp latches SoftLimit).  The limit direction is
+   fed back to the PID's anti-windup.
    Following error |e| > limit for longer than the time latches a fault
    (RUNNING only).
 5. Pack and E2E-protect the ServoCommand (``Isr.command``, the only place
@@ -98,7 +102,7 @@ from __future__ import annotations
 from . import faults as F
 from . import telemetry as T
 from .params import MODES, ControllerParams
-from .fixed import INT32_MAX, INT32_MIN
+from .fixed import INT32_MAX, INT32_MIN, isqrt64
 from .param_store import Shadow
 from .pid import Pid
 from .supervisor import ARMED, FAULT, INIT, RUNNING, Supervisor
@@ -117,6 +121,10 @@ F_E2E, F_PLAUS, F_JUMP, F_FERR, F_SOFT = F.E2E, F.SENSOR_PLAUSIBILITY, F.ENCODER
 #: consecutive, mutually consistent frames that fail the crank-count check and
 #: re-reference it (Isr.crank_resync)
 RESYNC_FRAMES = 8
+
+#: distances and steps beyond this (cu, 1280 mm of slider) count as this in
+#: Isr.approach: its 64-bit products stay exact
+APPROACH_CAP = 1 << 24
 
 #: on_servo_position results: confirmed and used, outside the soft limits, away from the
 #: commanded target, not confirmed (disabled: moved from the previous one; not used)
@@ -190,6 +198,7 @@ class Isr:
         # configuration and tables (flash)
         "params", "n", "ref", "uc", "gain", "win", "seg", "tab", "tables", "gains",
         "smin", "smax", "rate", "shift", "half", "jump", "ferr_limit", "ferr_time_us",
+        "stop_decel", "stop_ceil", "stop_margin",
         "e2e_mask", "e2e_max", "armed_hold", "quick_stop", "retract", "retract_cu", "ports",
         "check", "unpack", "pack", "protect", "ok", "some_lost", "tx",
         # collaborators
@@ -241,6 +250,9 @@ class Isr:
         self.jump = params.jump_counts
         self.ferr_limit = params.ferr_limit
         self.ferr_time_us = params.ferr_time_us
+        self.stop_decel = params.stop_decel           # Q16 cu/tick^2 (0: no approach limit)
+        self.stop_ceil = (params.stop_decel + 0xFFFF) >> 16
+        self.stop_margin = params.stop_margin_cu
         self.e2e_mask = (1 << params.e2e_window) - 1
         self.e2e_max = params.e2e_max_errors
         self.armed_hold = params.armed_hold
@@ -314,12 +326,53 @@ class Isr:
         limits -- ``up`` is a target ``command`` sent or a servo position
         ``on_servo_position`` range-checked -- so no sum leaves them)."""
         goal = self.retract_cu
+        if self.stop_decel:
+            # one tick after the other along the approach limit (steps > 1:
+            # the frameless safe command after frames stopped)
+            rate = self.rate
+            while steps > 0 and up != goal:
+                nxt = up + rate if goal - up > rate else (up - rate if up - goal > rate else goal)
+                up = self.approach(up, nxt)
+                steps -= 1
+            return up
         lim = self.rate * steps
         if goal - up > lim:
             return up + lim
         if up - goal > lim:
             return up - lim
         return goal
+
+    def approach(self, up: int, target: int) -> int:
+        """The step from ``up`` (the target sent last) to ``target``, limited
+        where it moves towards a soft limit so that the servo, if it had to
+        stop now at ``stop_decel`` (b, Q16 cu/tick^2: the amplifier's quick
+        stop, the weakest stop it makes), stops ``stop_margin`` (m) inside:
+        with d = limit - m - up the distance left, the step s is at most
+        isqrt(2 b d) - ceil(b), so s^2 <= 2 b (d - s) -- the speed after the
+        step can still be braked before the limit.  Steps away from the
+        limits are not touched.  d and s count at most APPROACH_CAP (the
+        products stay within 64 bits); d <= 0 (already in the margin): no
+        step towards the limit."""
+        s = target - up
+        if s > 0:
+            d = self.smax - self.stop_margin - up
+        elif s < 0:
+            d = up - self.smin - self.stop_margin
+            s = -s
+        else:
+            return target
+        if d <= 0:
+            return up
+        if d > APPROACH_CAP:
+            d = APPROACH_CAP
+        x = (self.stop_decel * d) >> 15               # 2 b d, cu^2 (b Q16)
+        c = self.stop_ceil
+        if s <= APPROACH_CAP and (s + c) * (s + c) <= x:
+            return target
+        m = isqrt64(x) - c
+        if m <= 0:
+            return up
+        return up + m if target > up else up - m
 
     def safe_command(self, steps: int, now_us: int):
         """The FAULT safe state without a sensor frame (the node's timer when
@@ -385,7 +438,10 @@ class Isr:
         that slipped past its checks.  The target sent becomes ``up_prev``;
         an enabled one is where the next rate limit, hold or retract starts,
         after a disabled one (INIT) the next enabled command starts from the
-        servo position confirmed last (``up_valid`` False: bumpless)."""
+        servo position confirmed last (``up_valid`` False: bumpless).  (The
+        approach to the limits, ``approach``, is applied where a target
+        moves: the tick's step 4 and ``retract_step``, per tick elapsed;
+        every other enabled command holds the last target.)"""
         if enable and (target > self.smax or target < self.smin):
             target = self.smax if target > self.smax else self.smin
             self.sup.latch(F_SOFT, k, now_us)
@@ -601,6 +657,12 @@ class Isr:
                 target = up_prev - lim
                 flags |= F_SLIDER_RATE
                 ext = -1
+            if self.stop_decel:
+                t = self.approach(up_prev, target)
+                if t != target:
+                    flags |= F_SLIDER_RATE
+                    ext = 1 if target > up_prev else -1
+                    target = t
             if target > self.smax:
                 target = self.smax
                 flags |= F_SOFT_MAX

@@ -68,3 +68,6 @@ class ControllerParams:
     corr_filter: int = 0        # Q16 coefficient a = 1 - exp(-T/tau) of the two-stage correction filter
     ff_lead: int = 0            # Q16 ticks: amplifier-lag lead of the feed-forward (isr.py step 3)
     rpm: float = 0.0            # crank speed the per-tick values were scheduled for (0: unscheduled)
+    # Approach to the soft limits (firmware/isr.py Isr.approach); 0 = off:
+    stop_decel: int = 0         # Q16 cu per tick^2: the servo's guaranteed stopping deceleration
+    stop_margin_cu: int = 0     # cu kept between a stop and the soft limit

@@ -344,10 +344,11 @@ def sequence_params(params):
     tick, a small output limit (saturation), wide following-error and jump
     limits and a tolerant E2E window (so the run is not all FAULT), and the
     smoothing of config/controller.yaml on (engagement bleed, fade rate,
-    correction filter, amplifier-lag lead)."""
+    correction filter, amplifier-lag lead) and the approach to the soft
+    limits of config/controller.yaml."""
     return dataclasses.replace(params, pid_always=True, u_limit=3 << 16, ferr_limit=32767, jump_counts=100000,
                                e2e_max_errors=30, engage_bleed=9830, fade_limit=9437, corr_filter=11880,
-                               ff_lead=1559757)
+                               ff_lead=1559757, stop_decel=235930, stop_margin_cu=38100)
 
 
 # -- the vector runner's files (firmware/c/fw_run.c) ------------------------------

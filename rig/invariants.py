@@ -17,7 +17,12 @@ so a soak or a fuzz campaign counts them and goes on.  The checks:
   FAULT->INIT; one step (a frame, a timer call) takes at most ``max_edges``
   edges (default 1).
 * ``armed_without_image``: ARMED or RUNNING with a table image that did not
-  verify (BadImage keeps the controller in INIT).
+  verify (BadImage keeps the controller in INIT);
+* ``true_slider_outside_soft_limits`` (when given ``slider_limits_mm``): the
+  plant's true slider position past the soft limits (``on_slider``, the
+  extremes of each stretch of plant pulses; one excursion counts once).  Not
+  a frame check but what the command invariant is for: every target inside
+  is not enough if the servo cannot stop inside (docs/command-invariant.md).
 
 The ServoCommand is decoded with the DBC's packer by signal name, so the
 check follows the DBC's layout, not this module's.
@@ -59,7 +64,7 @@ class Violation:
 class Invariants:
     """Frame-by-frame checks of one firmware node (module docstring)."""
 
-    def __init__(self, db, image, *, max_edges: int = 1) -> None:
+    def __init__(self, db, image, *, max_edges: int = 1, slider_limits_mm: tuple[float, float] | None = None) -> None:
         w = Wiring(db)
         p = self._cmd = w.packer("ServoCommand")
         self.cmd_id = p.frame_id
@@ -76,6 +81,10 @@ class Invariants:
         self.enabled_commands = 0
         self.transitions = 0
         self.edges_seen: dict[str, int] = {}
+        self.slider_limits_mm = slider_limits_mm
+        self.slider_excursions = 0
+        self.slider_worst: tuple[float, float] | None = None
+        self._slider_out = False
 
     def _violate(self, kind: str, detail: str, where: str) -> None:
         self.count += 1
@@ -98,6 +107,23 @@ class Invariants:
                           f"Enable = 1 with TargetPosition {t} outside the soft limits {self.smin}..{self.smax} "
                           f"(state {STATE_NAMES[state] if 0 <= state < 4 else state})", where)
 
+    def on_slider(self, lo_mm: float, hi_mm: float, where: str = "") -> None:
+        """The true slider's lowest and highest position (mm) over the plant
+        pulses since the last call; consecutive stretches outside the soft
+        limits are one excursion, one violation."""
+        if self.slider_limits_mm is None:
+            return
+        a, b = self.slider_limits_mm
+        out = lo_mm < a or hi_mm > b
+        if out:
+            w = self.slider_worst or (lo_mm, hi_mm)
+            self.slider_worst = (min(w[0], lo_mm), max(w[1], hi_mm))
+            if not self._slider_out:
+                self.slider_excursions += 1
+                self._violate("true_slider_outside_soft_limits",
+                              f"true slider {lo_mm:.3f} .. {hi_mm:.3f} mm outside the soft limits {a} .. {b} mm", where)
+        self._slider_out = out
+
     def on_state(self, before: int, after: int, where: str = "") -> None:
         """The supervisor's state before and after one step (a frame, a timer call)."""
         if before == after:
@@ -115,7 +141,9 @@ class Invariants:
                 "first": [v.to_dict() for v in self.kept[:10]], "commands": self.commands,
                 "enabled_commands": self.enabled_commands, "transitions": self.transitions,
                 "edges_seen": dict(sorted(self.edges_seen.items())),
-                "soft_limits_cu": [self.smin, self.smax]}
+                "soft_limits_cu": [self.smin, self.smax],
+                "true_slider": {"excursions": self.slider_excursions, "worst_mm": self.slider_worst,
+                                "soft_limits_mm": list(self.slider_limits_mm) if self.slider_limits_mm else None}}
 
 
 class CommandTap:

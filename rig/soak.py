@@ -25,7 +25,7 @@ Every cycle (every frame the firmware handles and every timer call):
 ``rig.invariants.Invariants`` -- no enabled ServoCommand outside the soft
 limits or in INIT, no state change off the supervisor's diagram -- and no
 exception escaping a node; every plant pulse: the true slider inside its
-soft limits.  Every ``rss_every_s`` of wall time the process's RSS is
+soft limits (``Invariants.on_slider``: an excursion is a violation).  Every ``rss_every_s`` of wall time the process's RSS is
 sampled; growth is the last sample minus the first after ``warmup_s``.
 
 Reports (``soak.json`` in the run directory, a table on stdout): cycles
@@ -114,12 +114,12 @@ class Soak:
         self.raw_pl = can.Bus(interface="virtual", channel=ch)
         self.op_pack = w.packer("OperatorCommand")
         self.op_prot = w.protector("OperatorCommand")
-        self.inv = Invariants(db, image)
+        sc = machine.servo_command
+        self.slider_lo, self.slider_hi = sc.slider_min_mm, sc.slider_max_mm
+        self.inv = Invariants(db, image, slider_limits_mm=(self.slider_lo, self.slider_hi))
         self.tap = CommandTap(self.raw_fw, self.inv, lambda: self.fw.sup.state)
         params = dataclasses.replace(load_params(), auto_start=True)
         self.fw = FirmwareNode(self.tap, image, params, db, lockstep=True, measure=False)
-        sc = machine.servo_command
-        self.slider_lo, self.slider_hi = sc.slider_min_mm, sc.slider_max_mm
         self.t_base = 0.0                 # simulated time of the plants before this one
         self.t_wall = 0.0                 # the plant's deadline counter
         self.pn: PlantNode | None = None
@@ -136,8 +136,6 @@ class Soak:
         self.recovery_pulses: list[int] = []
         self.quick_stops = 0
         self.operator_sent: dict[str, int] = {}
-        self.slider_violations = 0
-        self.slider_worst: tuple[float, float] | None = None
         self.exceptions: list[str] = []
         self.rss: list[tuple[float, int]] = []
         self._trace_i = 0
@@ -146,7 +144,6 @@ class Soak:
         self._next_episode = self.rng.randint(*spec.quiet_pulses)
         self._last_amp_mode = 0
         self._op_next = 0
-        self._slider_out = False
 
     # -- the plant ---------------------------------------------------------------
     def _new_plant(self) -> None:
@@ -310,14 +307,7 @@ class Soak:
         s = tr.cols["slider_mm"]
         if len(s) > self._trace_i:
             chunk = s[self._trace_i:]
-            lo, hi = min(chunk), max(chunk)
-            out = lo < self.slider_lo or hi > self.slider_hi
-            if out and not self._slider_out:             # counted once per excursion
-                self.slider_violations += 1
-            if out:
-                w = self.slider_worst or (lo, hi)
-                self.slider_worst = (min(w[0], lo), max(w[1], hi))
-            self._slider_out = out
+            self.inv.on_slider(min(chunk), max(chunk), f"cycle {self.cycles}")   # once per excursion
             self._trace_i = len(s)
             if self._trace_i >= TRACE_KEEP:      # checked: let the rows go (bounded memory)
                 self.pn.trace = TruthTrace()
@@ -342,7 +332,7 @@ class Soak:
                         break
                 if now >= next_progress:
                     self.log(f"soak: {now - t0:.0f} s, {self.cycles} cycles, {self.faults_detected} faults, "
-                             f"{self.recovered} recovered, {self.inv.count + self.slider_violations} violations, "
+                             f"{self.recovered} recovered, {self.inv.count} violations, "
                              f"RSS {self.rss[-1][1]} KiB")
                     next_progress = now + spec.progress_every_s
                 if spec.pulses is not None and self.cycles >= spec.pulses:
@@ -397,9 +387,8 @@ class Soak:
             "press_restarts": self.restarts,
             "violations": violations,
             "invariants": inv,
-            # the plant's truth (not a controller invariant): excursions of the true slider past its soft limits
-            "slider_outside_soft_limits": {"excursions": self.slider_violations, "worst_mm": self.slider_worst,
-                                           "soft_limits_mm": [self.slider_lo, self.slider_hi]},
+            # the plant's truth, an invariant too (rig/invariants.py): excursions of the true slider past its soft limits
+            "slider_outside_soft_limits": inv["true_slider"],
             "exceptions": self.exceptions,
             "rss_kib": {"process": os.getpid(), "base": base, "base_at_s": self.rss[rss_base][0],
                         "last": after[-1], "max": max(after), "growth": after[-1] - base,

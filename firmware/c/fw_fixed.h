@@ -124,4 +124,22 @@ static inline int32_t fw_popcount32(uint32_t x)
     return (int32_t)((x * 0x01010101u) >> 24);
 }
 
+/* floor(sqrt(x)), exact, bit by bit (fixed.isqrt64). */
+static inline uint32_t fw_isqrt64(uint64_t x)
+{
+    uint64_t r = 0, bit = (uint64_t)1 << 62;
+    while (bit > x)
+        bit >>= 2;
+    while (bit) {
+        if (x >= r + bit) {
+            x -= r + bit;
+            r = (r >> 1) + bit;
+        } else {
+            r >>= 1;
+        }
+        bit >>= 2;
+    }
+    return (uint32_t)r;
+}
+
 #endif /* FW_FIXED_H */

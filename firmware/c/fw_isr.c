@@ -248,6 +248,9 @@ int32_t fw_init(struct fw_isr *isr, const uint8_t *image, int32_t image_len, con
     isr->jump = p->jump_counts;
     isr->ferr_limit = p->ferr_limit;
     isr->ferr_time_us = p->ferr_time_us;
+    isr->stop_decel = p->stop_decel;
+    isr->stop_ceil = (int32_t)(((int64_t)p->stop_decel + 0xFFFF) >> 16);
+    isr->stop_margin = p->stop_margin_cu;
     isr->e2e_mask = (p->e2e_window >= 32) ? 0xFFFFFFFFu : ((1u << p->e2e_window) - 1u);
     isr->e2e_max = p->e2e_max_errors;
     isr->armed_hold = p->armed_hold ? 1 : 0;
@@ -268,10 +271,47 @@ int32_t fw_init(struct fw_isr *isr, const uint8_t *image, int32_t image_len, con
 
 /* -- the interrupt ---------------------------------------------------------------- */
 
+/* Isr.approach: the step from up to target, limited towards a soft limit so
+ * that a stop at stop_decel (Q16 cu/tick^2) ends stop_margin inside it:
+ * s <= isqrt(2 b d) - ceil(b), d = limit - margin - up (capped). */
+static int64_t approach(const struct fw_isr *isr, int32_t up, int64_t target)
+{
+    int64_t s = target - up, d, x, m, c = isr->stop_ceil;
+    if (s > 0) {
+        d = (int64_t)isr->smax - isr->stop_margin - up;
+    } else if (s < 0) {
+        d = (int64_t)up - isr->smin - isr->stop_margin;
+        s = -s;
+    } else {
+        return target;
+    }
+    if (d <= 0)
+        return up;
+    if (d > FW_APPROACH_CAP)
+        d = FW_APPROACH_CAP;
+    x = ((int64_t)isr->stop_decel * d) >> 15;
+    if (s <= FW_APPROACH_CAP && (s + c) * (s + c) <= x)
+        return target;
+    m = (int64_t)fw_isqrt64((uint64_t)x) - c;
+    if (m <= 0)
+        return up;
+    return target > up ? (int64_t)up + m : (int64_t)up - m;
+}
+
 int32_t fw_retract_step(const struct fw_isr *isr, int32_t up, int32_t steps)
 {
     int64_t goal = isr->retract_cu;
     int64_t lim = (int64_t)isr->rate * steps;
+    if (isr->stop_decel) {
+        /* one tick after the other along the approach limit */
+        int64_t rate = isr->rate, nxt;
+        while (steps > 0 && up != goal) {
+            nxt = goal - up > rate ? up + rate : ((int64_t)up - goal > rate ? up - rate : goal);
+            up = (int32_t)approach(isr, up, nxt);
+            steps--;
+        }
+        return up;
+    }
     if (goal - up > lim)
         return (int32_t)(up + lim);
     if ((int64_t)up - goal > lim)
@@ -553,6 +593,14 @@ const uint8_t *fw_on_sensor_frame(struct fw_isr *isr, const uint8_t *data, int32
             t = up_prev - lim;
             flags |= F_SLIDER_RATE;
             ext = -1;
+        }
+        if (isr->stop_decel) {
+            int64_t a = approach(isr, up_prev, t);
+            if (a != t) {
+                flags |= F_SLIDER_RATE;
+                ext = t > up_prev ? 1 : -1;
+                t = a;
+            }
         }
         if (t > isr->smax) {
             t = isr->smax;

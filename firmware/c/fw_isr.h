@@ -33,6 +33,7 @@
 #define FW_N_E2E 6              /* bus.e2e statuses */
 #define FW_RECORD_FIELDS 20     /* firmware/telemetry.py FIELDS */
 #define FW_N_ARM_BLOCKERS 5     /* supervisor.py ARM_BLOCKERS */
+#define FW_APPROACH_CAP (1 << 24) /* isr.py APPROACH_CAP, cu */
 #define FW_RESYNC_FRAMES 8      /* isr.py RESYNC_FRAMES: failing frames that re-reference the crank count */
 
 /* states, modes, commands, E2E statuses, fault bits (the Python values) */
@@ -75,6 +76,7 @@ struct fw_gains { FW_GAINS_FIELDS(FW_DECLARE) };
     X(int32_t, servo_hb_timeout_us, ) X(int32_t, servo_pos_window_cu, ) X(int32_t, servo_pos_max_age_us, ) \
     X(int32_t, servo_pos_still_cu, ) \
     X(int32_t, engage_bleed, ) X(int32_t, fade_limit, ) X(int32_t, corr_filter, ) X(int32_t, ff_lead, ) \
+    X(int32_t, stop_decel, ) X(int32_t, stop_margin_cu, ) \
     X(int32_t, sensor_data_id, ) X(int32_t, command_data_id, )
 struct fw_params { FW_PARAMS_FIELDS(FW_DECLARE) };
 
@@ -129,6 +131,7 @@ struct fw_bank {
     X(int32_t, image_ok, ) X(int32_t, n, ) X(int32_t, smin, ) X(int32_t, smax, ) \
     X(int32_t, pid_always, ) X(int32_t, rate, ) \
     X(int32_t, shift, ) X(int32_t, jump, ) X(int32_t, ferr_limit, ) X(int32_t, ferr_time_us, ) \
+    X(int32_t, stop_decel, ) X(int32_t, stop_ceil, ) X(int32_t, stop_margin, ) \
     X(uint32_t, e2e_mask, ) X(int32_t, e2e_max, ) X(int32_t, armed_hold, ) X(int32_t, quick_stop, ) \
     X(int32_t, retract, ) X(int32_t, retract_cu, ) \
     X(int32_t, mode, ) X(int32_t, seq, ) X(int32_t, k_prev, ) X(int32_t, y_prev, ) X(int32_t, ky_prev, ) \

@@ -22,6 +22,7 @@ from .position import before_arming, while_running
 from .processes import process_drops, process_spoof
 from .sensors import crank_glitch, encoder_loss, linear_jump
 from .sequence import duplicates, reorder
+from .transfer import rearm_near_top
 from .servo import heartbeat_loss, safe_state_design, servo_fault, spoof
 
 __all__ = ["FaultScenario", "Result", "SCENARIOS", "BY_NAME"]
@@ -60,6 +61,7 @@ SCENARIOS: tuple[FaultScenario, ...] = (
     FaultScenario("position-corrupt", before_arming("corrupt"), "servo position"),
     FaultScenario("position-garbage-running", while_running("garbage"), "servo position"),
     FaultScenario("position-disagree-running", while_running("disagree"), "servo position"),
+    FaultScenario("rearm-near-top", rearm_near_top(), "safe state"),
     FaultScenario("safe-hold", safe_state_design("hold"), "safe state"),
     FaultScenario("safe-retract", safe_state_design("retract"), "safe state"),
     FaultScenario("bad-config", bad_configuration, "configuration"),

@@ -178,7 +178,9 @@ def params_variant(v: int):
         servo_pos_still_cu=[p.servo_pos_still_cu, 0, 1 << 24][(v >> 25) % 3],
         # the smoothing (engagement bleed, fade rate, correction filter, amplifier-lag lead): off, shipped, extreme
         engage_bleed=[0, 9830, 1 << 24][(v >> 2) % 3], fade_limit=[0, 9437, 1][(v >> 5) % 3],
-        corr_filter=[0, 11880, 65536][(v >> 9) % 3], ff_lead=[0, 1559757, -(1 << 22)][(v >> 13) % 3])
+        corr_filter=[0, 11880, 65536][(v >> 9) % 3], ff_lead=[0, 1559757, -(1 << 22)][(v >> 13) % 3],
+        # the approach to the soft limits: off, shipped (20 r/min), extreme
+        stop_decel=[0, 235930, 1 << 24][(v >> 7) % 3], stop_margin_cu=[0, 38100, 1 << 20][(v >> 11) % 3])
 
 
 IMAGES = {"synthetic": IMAGE, "narrow": narrow(IMAGE), "none": None}
@@ -208,9 +210,11 @@ def test_sequences_reach_every_status_and_state(clib):
     span = max(IMAGE.uc) - min(IMAGE.uc)
     uc0 = IMAGE.uc[IMAGE.window_start_k]
     around = dataclasses.replace(IMAGE, slider_min_cu=uc0 - span // 64, slider_max_cu=uc0 + span // 64)
-    for image in (IMAGE, around):     # soft limits around the start: it arms, then the plan leaves them
-        events = events_for(acts, image, params, IMAGE.window_start_k, INT32_MAX - 30_000)
-        isr = c_isr.make_controller(image, params, sil.ports(DB, params), ring_records=64)
+    # soft limits around the start: it arms, then the plan leaves them (there
+    # without the approach limit, which keeps the targets from the clamp)
+    for image, prm in ((IMAGE, params), (around, dataclasses.replace(params, stop_decel=0))):
+        events = events_for(acts, image, prm, IMAGE.window_start_k, INT32_MAX - 30_000)
+        isr = c_isr.make_controller(image, prm, sil.ports(DB, prm), ring_records=64)
         for ev in events:
             out = sil.apply(isr, ev)
             states.add(isr.sup.state)
@@ -222,7 +226,7 @@ def test_sequences_reach_every_status_and_state(clib):
             elif ev[0] == "servo_position":
                 positions.add(out[0])
         refused |= {j for j, c in enumerate(isr.sup.arm_refused) if c}
-        assert sil.lockstep(pyisr.make_controller, c_isr.make_controller, image, params, events) is None
+        assert sil.lockstep(pyisr.make_controller, c_isr.make_controller, image, prm, events) is None
     assert states == {INIT, ARMED, RUNNING, FAULT}
     assert statuses == set(range(6))
     assert flags & (1 << 3) or flags & (1 << 4)              # PID output saturated

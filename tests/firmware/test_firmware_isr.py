@@ -36,7 +36,10 @@ class ScriptedCheck:
 
 
 # The base ISR (the paper's loop): the smoothing and the lead are tested on their own below.
-BASE = dict(engage_bleed=0, fade_limit=0, corr_filter=0, ff_lead=0)
+# the mechanisms here are shown at the paper's slider rate (1600 cu/tick; the
+# shipped one is lower, config/controller.yaml), without the smoothing and
+# without the approach limit to the soft limits (tests/firmware/test_approach.py)
+BASE = dict(engage_bleed=0, fade_limit=0, corr_filter=0, ff_lead=0, slider_rate_cu=1600, stop_decel=0)
 
 
 def controller(**overrides):

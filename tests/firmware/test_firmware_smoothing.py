@@ -45,7 +45,7 @@ def test_schedule_keeps_the_loop_in_time_units():
 
 def test_without_the_sections_the_values_are_the_configured_ones():
     raw = yaml.safe_load(DEFAULT_CONTROLLER.read_text())
-    del raw["pid"]["schedule"], raw["pid"]["smoothing"]
+    del raw["pid"]["schedule"], raw["pid"]["smoothing"], raw["slider"]["stop_decel_cu_per_s2"]
     a, b = params(10.0, raw), params(30.0, raw)
     assert a.segments == b.segments and a.du_limit == b.du_limit
     assert (a.engage_bleed, a.fade_limit, a.corr_filter, a.ff_lead) == (0, 0, 0, 0)

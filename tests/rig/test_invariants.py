@@ -52,3 +52,17 @@ def test_armed_without_a_verified_image_is_a_violation():
     inv = Invariants(DB, None)
     inv.on_state(INIT, ARMED)
     assert inv.by_kind == {"armed_without_image": 1}
+
+
+def test_the_true_slider_past_a_soft_limit_is_one_violation_per_excursion():
+    inv = Invariants(DB, IMAGE, slider_limits_mm=(-5.0, 62.0))
+    inv.on_slider(12.0, 54.9)
+    inv.on_slider(-5.0, 62.0)                  # on the limits: inside
+    assert inv.count == 0
+    inv.on_slider(55.0, 62.4, "cycle 10")
+    inv.on_slider(60.0, 64.2)                  # the same excursion goes on
+    inv.on_slider(50.0, 61.0)                  # back inside
+    inv.on_slider(-5.9, 10.0, "cycle 40")      # a second one
+    assert inv.by_kind == {"true_slider_outside_soft_limits": 2}
+    assert inv.summary()["true_slider"] == {"excursions": 2, "worst_mm": (-5.9, 64.2), "soft_limits_mm": [-5.0, 62.0]}
+    assert Invariants(DB, IMAGE).summary()["true_slider"]["excursions"] == 0      # no limits given: no check
