@@ -11,7 +11,11 @@ Steps, in the order ``run_timing`` runs them:
    is ``60 / (rpm * 10,000)`` s, 300 µs at 20 r/min): one ``press run
    --mode realtime`` of ``--cycles`` revolutions, the firmware and the plant
    as separate processes (rig/run.py), without the rig's own bus recorder
-   unless ``--record`` (it would be one more receiver of every frame).
+   unless ``--record`` (it would be one more receiver of every frame).  The
+   motion is ``--profile``, by default config/profiles/timing.yaml, which
+   the planner accepts at every speed of the default sweep (sheet_forging's
+   BDC dwell is refused above 30-35 r/min): a speed measures whether the
+   loop keeps up, not whether that one motion can be planned there.
 3. Per tick, from the nodes' ``timing.npz`` and telemetry:
    * firmware latency: the sensor frame's receive stamp (the transport's:
      the hub's, or the end of the frame on the emulated wire) to the
@@ -41,10 +45,16 @@ Steps, in the order ``run_timing`` runs them:
 5. Beside the measured response times: ``press busload``'s analysis
    (bus/busload.py) at the same speed and bit rate, with the measured worst
    ISR time as the loop chain's ISR time.
-6. Write ``runs/<name>/timing.json`` (everything, for tooling),
+6. Two verdicts per speed (``verdicts``), reported apart: *timing* (no
+   unattributed miss: every missed pulse of the plant inside a host stall,
+   and the plant ran at least ``FULL_RUN_SHARE`` of its pulses) and
+   *control* (the run completed with no fault, every cycle's dwell within
+   ``DWELL_HELD_COUNTS``); the highest speed of each per bus, beside the
+   older "zero misses at all" one.
+7. Write ``runs/<name>/timing.json`` (everything, for tooling),
    ``timing.txt`` (a table per speed: median, p99, p99.9, max; misses as a
-   count and a rate; the response-time comparison; the highest speed with
-   zero misses) and histograms ``hist_*.png``.
+   count and a rate; the response-time comparison; the verdicts and the
+   highest speeds) and histograms ``hist_*.png``.
 
 No timed assertion anywhere: this is a measurement, and the report says
 under which load it was taken.
@@ -66,8 +76,8 @@ import numpy as np
 from bus.busload import BusloadError, analyse_database, frame_bits
 from bus.dbc import load_database
 from bus.transport import interface_name
-from core.cliargs import number
-from core.config import DEFAULT_MACHINE, DEFAULT_PROFILE, load_machine
+from core.cliargs import existing_file, number
+from core.config import CONFIG_DIR, DEFAULT_MACHINE, load_machine
 from core.schema import ConfigError
 from firmware import pil
 from firmware.summary import FirmwareSummary
@@ -80,6 +90,9 @@ from .run import DEFAULT_CONTROLLER, RunSpec, check_bus, cycles_arg, execute, se
 from .session import affinity_plan, resolve_fifo
 
 DEFAULT_RPMS = (10.0, 20.0, 30.0, 40.0, 60.0)
+TIMING_PROFILE = CONFIG_DIR / "profiles" / "timing.yaml"   # plans at 10-60 r/min
+DWELL_HELD_COUNTS = 1           # control verdict: every cycle's dwell within +-1 count
+FULL_RUN_SHARE = 0.99           # timing verdict: the plant ran at least this share of its pulses
 FIGURES = (
     ("latency", "firmware latency, sensor rx -> command sent", "us"),
     ("isr", "firmware ISR execution time", "us"),
@@ -109,7 +122,7 @@ class TimingSpec:
     record: bool = False
     client: str = "socketcand"            # the nodes' python-can interface on the hub (or press_socketcand)
     plots: bool = True
-    profile: Path = DEFAULT_PROFILE
+    profile: Path = TIMING_PROFILE
     machine: Path = DEFAULT_MACHINE
     controller: Path = DEFAULT_CONTROLLER
     seed: int | None = None
@@ -307,7 +320,7 @@ def run_timing(spec: TimingSpec, log=print) -> tuple[Path, dict]:
     label = ", ".join(f"hub (clients: {spec.client})" if a is None else n for n, a in buses) + (
         f", wire emulation {spec.wire_bitrate:,} bit/s" if spec.wire_bitrate else "")
     probe_cpus = sorted({int(c) for v in plan.values() for c in v.split(",")}) or sorted(os.sched_getaffinity(0))
-    settings = {"bus": label, "buses": [n for n, _ in buses], "cycles": spec.cycles, "rpms": list(spec.rpms),
+    settings = {"profile": str(spec.profile), "bus": label, "buses": [n for n, _ in buses], "cycles": spec.cycles, "rpms": list(spec.rpms),
                 "gc": spec.gc, "timer_slack_ns": spec.timer_slack_ns, "affinity": spec.affinity,
                 "affinity_plan": plan, "fifo": spec.fifo, "recorder": spec.record,
                 "analysis_bitrate": spec.analysis_bitrate, "firmware_spin": spec.fw_spin, "impl": spec.impl,
@@ -317,7 +330,8 @@ def run_timing(spec: TimingSpec, log=print) -> tuple[Path, dict]:
                 "logging": "no per-frame logging in the nodes; python-can's socketcand logger at ERROR"}
     doc = {"settings": settings, "conditions_start": conditions(), "speeds": [],
            "target_budget": target_budget(spec.rpms, ppr) if spec.target else {"skipped": "--no-target"}}
-    log(f"press timing: {root} ({label}; {spec.cycles:g} cycles per speed; gc {spec.gc}, timer slack "
+    log(f"press timing: {root} ({label}; profile {Path(spec.profile).name}; {spec.cycles:g} cycles per speed; "
+        f"gc {spec.gc}, timer slack "
         f"{spec.timer_slack_ns} ns, affinity {plan or 'none'}, load {doc['conditions_start']['loadavg']})")
     for line in format_budget(doc["target_budget"], spec.rpms):
         log(line)
@@ -357,16 +371,10 @@ def run_timing(spec: TimingSpec, log=print) -> tuple[Path, dict]:
             entry["attribution"], entry["host_stalls"] = _attribution(run_dir, tl, spec, period_us, probe)
             entry["clean_attributed"] = (entry["status"] == "completed" and entry["pulses"] > 0
                                          and entry["attribution"]["ours"] == 0)
+            entry.update(verdicts(entry, spec.cycles * ppr))
             doc["speeds"].append(entry)
             log(format_speed(entry))
-    doc["highest_clean_rpm"] = {}
-    doc["highest_clean_rpm_attributed"] = {}
-    for bus_name, _ in buses:
-        es = [e for e in doc["speeds"] if e["bus"] == bus_name]
-        clean = [e["rpm"] for e in es if e["clean"]]
-        attr = [e["rpm"] for e in es if e["clean_attributed"]]
-        doc["highest_clean_rpm"][bus_name] = max(clean) if clean else None
-        doc["highest_clean_rpm_attributed"][bus_name] = max(attr) if attr else None
+    doc.update(highest_speeds(doc["speeds"], [n for n, _ in buses]))
     doc["conditions_end"] = conditions()
     (root / "timing.json").write_text(json.dumps(doc, indent=2, default=_jd) + "\n")
     text = format_report(doc)
@@ -380,6 +388,56 @@ def run_timing(spec: TimingSpec, log=print) -> tuple[Path, dict]:
     log("")
     log(format_summary(doc))
     return root, doc
+
+
+def verdicts(entry: dict, expected_pulses: float) -> dict:
+    """The two verdicts of one speed (module step 6), each with its reason.
+
+    ``timing_ok``: the plant ran (at least ``FULL_RUN_SHARE`` of
+    ``expected_pulses``; a run the clutch-brake stopped early did not) and
+    no missed pulse of it falls outside a host stall (``attribution.ours``
+    0; without the probe every miss counts as ours).  ``control_ok``: the
+    run completed with no fault and every cycle's dwell error is at most
+    ``DWELL_HELD_COUNTS``.  A control fault does not hide the timing verdict
+    and a host stall does not excuse a control fault."""
+    pulses = entry.get("pulses") or 0
+    at = entry.get("attribution") or {}
+    missed = (entry.get("misses") or {}).get("plant_missed")
+    ours = at.get("ours") if at.get("ours") is not None else missed
+    if pulses < FULL_RUN_SHARE * expected_pulses:
+        t_ok, t_why = False, f"ran {pulses} of {expected_pulses:.0f} pulses"
+    elif ours is None:
+        t_ok, t_why = False, "no miss count"
+    elif ours:
+        t_ok, t_why = False, f"{ours} missed pulses not in a host stall"
+    else:
+        t_ok, t_why = True, f"{missed or 0} missed pulses, all in host stalls" if missed else "no miss"
+    dwell = entry.get("dwell_max_abs_error_counts") or []
+    if entry.get("status") != "completed":
+        c_ok, c_why = False, f"{entry.get('status')}: {entry.get('reason') or entry.get('faults') or ''}".rstrip(": ")
+    elif not dwell:
+        c_ok, c_why = False, "no complete dwell"
+    elif max(dwell) > DWELL_HELD_COUNTS:
+        c_ok, c_why = False, f"dwell {max(dwell)} counts (allowed {DWELL_HELD_COUNTS})"
+    else:
+        c_ok, c_why = True, f"dwell max {max(dwell)} count{'s' if max(dwell) != 1 else ''}, no fault"
+    return {"timing_ok": t_ok, "timing_reason": t_why, "control_ok": c_ok, "control_reason": c_why}
+
+
+def highest_speeds(speeds: list[dict], buses: list[str]) -> dict:
+    """Per bus: the highest speed with zero misses at all (``clean``), with
+    no miss outside a host stall and a completed run (``clean_attributed``),
+    with the timing verdict, and with the control verdict (``verdicts``)."""
+    out: dict[str, dict] = {"highest_clean_rpm": {}, "highest_clean_rpm_attributed": {}, "highest_timing_rpm": {},
+                            "highest_control_rpm": {}}
+    keys = (("highest_clean_rpm", "clean"), ("highest_clean_rpm_attributed", "clean_attributed"),
+            ("highest_timing_rpm", "timing_ok"), ("highest_control_rpm", "control_ok"))
+    for b in buses:
+        es = [e for e in speeds if e.get("bus") == b]
+        for doc_key, key in keys:
+            ok = [e["rpm"] for e in es if e.get(key)]
+            out[doc_key][b] = max(ok) if ok else None
+    return out
 
 
 def miss_windows(run_dir: Path, period_us: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -485,6 +543,10 @@ def _f(x, nd=1) -> str:
     return f"{x:,.{nd}f}"
 
 
+def _yn(v) -> str:
+    return "-" if v is None else ("yes" if v else "no")
+
+
 def _rate(r) -> str:
     return "-" if r is None else f"{100 * r:.3f} %"
 
@@ -576,7 +638,8 @@ def format_summary(doc: dict) -> str:
             f"load average at start {doc['conditions_start']['loadavg']}, at end {doc['conditions_end']['loadavg']} "
             f"({doc['conditions_start']['cpus']} CPUs)",
             f"{'bus':<10} {'r/min':>6} {'period us':>9} {'plant missed':>12} {'rate':>9} {'host':>6} {'ours':>6} "
-            f"{'fw late':>7} {'lat med':>8} {'lat p99':>8} {'pub p99':>8} {'dwell':>5}  status"]
+            f"{'fw late':>7} {'lat med':>8} {'lat p99':>8} {'pub p99':>8} {'dwell':>5} {'timing':>6} {'control':>7}"
+            f"  status"]
     for e in doc["speeds"]:
         m = e["misses"]
         lat = e["figures"].get("latency") or {}
@@ -587,17 +650,26 @@ def format_summary(doc: dict) -> str:
         rows.append(f"{e.get('bus', '-'):<10.10} {e['rpm']:>6g} {e['period_us']:>9.1f} {_f(m['plant_missed'], 0):>12} "
                     f"{_rate(m['plant_missed_rate']):>9} {'-' if host is None else host:>6} {at.get('ours', '-'):>6} "
                     f"{_f(m['firmware_late'], 0):>7} {_f(lat.get('median')):>8} {_f(lat.get('p99')):>8} "
-                    f"{_f(pub.get('p99')):>8} {max(d) if d else '-':>5}  {e['status']}"
+                    f"{_f(pub.get('p99')):>8} {max(d) if d else '-':>5} {_yn(e.get('timing_ok')):>6} "
+                    f"{_yn(e.get('control_ok')):>7}  {e['status']}"
                     f"{' clean' if e['clean'] else (' clean (misses all host stalls)' if e.get('clean_attributed') else '')}")
     hc, ha = doc.get("highest_clean_rpm") or {}, doc.get("highest_clean_rpm_attributed") or {}
+    ht, hk = doc.get("highest_timing_rpm") or {}, doc.get("highest_control_rpm") or {}
     if not isinstance(hc, dict):
         hc, ha = {"-": hc}, {}
+    rpm = (lambda x: f"{x:g} r/min" if x is not None else "none")  # noqa: E731
     for b in hc:
-        z, a = hc.get(b), ha.get(b)
-        rows.append(f"{b}: highest speed with zero misses {f'{z:g} r/min' if z is not None else 'none'}; with no "
-                    f"miss not attributed to a host stall {f'{a:g} r/min' if a is not None else 'none'}")
+        rows.append(f"{b}: highest speed with no unattributed miss (timing) {rpm(ht.get(b))}; with the control "
+                    f"held (dwell +-{DWELL_HELD_COUNTS}, no fault) {rpm(hk.get(b))}; with zero misses and no fault "
+                    f"{rpm(hc.get(b))}; completed with no unattributed miss {rpm(ha.get(b))}")
+    for e in doc["speeds"]:
+        if not (e.get("timing_ok") and e.get("control_ok")) and "timing_reason" in e:
+            rows.append(f"  {e.get('bus', '-')} {e['rpm']:g} r/min: timing {_yn(e['timing_ok'])} "
+                        f"({e['timing_reason']}); control {_yn(e['control_ok'])} ({e['control_reason']})")
     rows.append("(host/ours: the plant's missed pulses overlapping a cyclictest stall window, rig/hostlat.py, or not; "
-                "lat: firmware latency, us; pub: plant pulse due -> SensorFrame sent, us)")
+                "lat: firmware latency, us; pub: plant pulse due -> SensorFrame sent, us; timing: no miss outside "
+                "a host stall over the whole run; control: completed, no fault, every dwell within "
+                f"+-{DWELL_HELD_COUNTS} count; profile {Path(s.get('profile', '-')).name})")
     if doc.get("target_budget") is not None:
         rows += format_budget(doc["target_budget"], s["rpms"])
     return "\n".join(rows)
@@ -694,6 +766,9 @@ def register(sub) -> None:
     p.add_argument("--name", default=None, help="directory under --runs-dir (default: timing-<timestamp>)")
     p.add_argument("--runs-dir", default="runs", help="parent of the timing directory (default: %(default)s)")
     p.add_argument("--seed", type=seed_arg, default=None, help="plant noise seed (default: the machine file's)")
+    p.add_argument("--profile", type=existing_file, default=str(TIMING_PROFILE),
+                   help="motion profile planned at each speed (default: %(default)s, which plans at 10-60 r/min; "
+                        "a speed the profile cannot be planned at is reported as not plannable)")
     p.add_argument("--no-plots", action="store_true", help="skip the histograms (PNG)")
     p.add_argument("--buses", default=None,
                    help="without -i/-c: the buses each speed runs on, of press_ipc and hub (default: "
@@ -748,7 +823,7 @@ def cmd_timing(args) -> int:
                       record=args.record, plots=not args.no_plots, seed=args.seed, client=args.client,
                       buses=buses, hostlat=not args.no_hostlat, stall_us=args.stall_us,
                       hostlat_interval_us=args.hostlat_interval_us, fw_spin=not args.no_fw_spin,
-                      impl=args.impl, target=not args.no_target)
+                      impl=args.impl, target=not args.no_target, profile=Path(args.profile))
     affinity_plan(spec.affinity, 2)   # validate early
     root, doc = run_timing(spec, log=lambda s: print(s, file=sys.stderr, flush=True))
     print(f"press timing: wrote {root / 'timing.txt'}, {root / 'timing.json'}", file=sys.stderr)
