@@ -8,8 +8,8 @@ python-can's ``BusABC`` interface (``send``, ``recv``, filters, ``shutdown``)
 and delivers each frame to every other member of its channel as a new
 ``can.Message`` (``is_rx`` set, the channel, a receive timestamp) that
 shares nothing mutable with the sender's: the payload is copied (one
-``bytearray`` of at most 64 bytes), the object is built by ``Message``'s own
-constructor, and it goes into a ``collections.deque`` (append/popleft are
+``bytearray`` of at most 64 bytes), the object's slots are set as
+``Message``'s own constructor sets them (``_copy``), and it goes into a ``collections.deque`` (append/popleft are
 atomic in CPython).  ``recv(timeout)`` waits on a condition variable when
 the deque is empty, so several threads may share a channel; the lockstep
 benchmark drives both nodes from one thread with ``recv(0)``.
@@ -33,6 +33,30 @@ __all__ = ["InProcBus"]
 
 _channels: dict[Any, list["InProcBus"]] = {}
 _lock = threading.Lock()
+_time = time.time
+_new = can.Message.__new__
+
+
+def _copy(msg: can.Message, ts: float, channel: Any, is_rx: bool) -> can.Message:
+    """The received copy of ``msg``: what ``can.Message(timestamp=ts, ...,
+    data=bytearray(msg.data), channel=channel, is_rx=is_rx)`` makes (python-can's
+    constructor with ``check=False`` only assigns its slots; the keyword call
+    costs ~1.8 µs of the ~2.6 µs per frame), slot for slot."""
+    c = _new(can.Message)
+    c.timestamp = ts
+    c.arbitration_id = msg.arbitration_id
+    c.is_extended_id = msg.is_extended_id
+    c.is_remote_frame = msg.is_remote_frame
+    c.is_error_frame = msg.is_error_frame
+    c.channel = channel
+    c.dlc = msg.dlc
+    data = msg.data
+    c.data = bytearray() if data is None or msg.is_remote_frame else bytearray(data)
+    c.is_fd = msg.is_fd
+    c.is_rx = is_rx
+    c.bitrate_switch = msg.bitrate_switch
+    c.error_state_indicator = msg.error_state_indicator
+    return c
 
 
 class InProcBus(can.BusABC):
@@ -55,17 +79,11 @@ class InProcBus(can.BusABC):
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         if not self._open:
             raise can.CanOperationError("the bus is shut down")
-        ts = msg.timestamp if self.preserve_timestamps else time.time()
-        data = msg.data
+        ts = msg.timestamp if self.preserve_timestamps else _time()
         for peer in self._peers:
             if peer is self and not self.receive_own_messages:
                 continue
-            copy = can.Message(timestamp=ts, arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
-                               is_remote_frame=msg.is_remote_frame, is_error_frame=msg.is_error_frame,
-                               channel=self.channel_id, dlc=msg.dlc, data=bytearray(data), is_fd=msg.is_fd,
-                               is_rx=peer is not self, bitrate_switch=msg.bitrate_switch,
-                               error_state_indicator=msg.error_state_indicator)
-            peer._rx.append(copy)
+            peer._rx.append(_copy(msg, ts, self.channel_id, peer is not self))
             if peer._waiting:
                 with peer._cond:
                     peer._cond.notify()

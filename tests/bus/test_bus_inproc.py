@@ -7,7 +7,7 @@ import uuid
 
 import can
 
-from bus.inproc import InProcBus
+from bus.inproc import InProcBus, _copy
 
 
 def _pair(**kw):
@@ -58,3 +58,20 @@ def test_blocking_recv_wakes_on_a_frame_from_another_thread():
     finally:
         a.shutdown()
         b.shutdown()
+
+
+def test_the_received_copy_is_what_the_message_constructor_makes():
+    slots = [s for s in can.Message.__slots__ if s != "__weakref__"]
+    for kw in ({"arbitration_id": 0x10, "is_extended_id": False, "data": bytes(range(8))},
+               {"arbitration_id": 0x1ABCDE, "is_extended_id": True, "data": b"\x01", "is_fd": True,
+                "bitrate_switch": True, "error_state_indicator": True},
+               {"arbitration_id": 0x20, "is_remote_frame": True, "dlc": 4},
+               {"arbitration_id": 0x7FF, "is_error_frame": True}):
+        m = can.Message(timestamp=5.0, channel="a", is_rx=False, **kw)
+        got = _copy(m, 12.5, "chan", True)
+        want = can.Message(timestamp=12.5, arbitration_id=m.arbitration_id, is_extended_id=m.is_extended_id,
+                           is_remote_frame=m.is_remote_frame, is_error_frame=m.is_error_frame, channel="chan",
+                           dlc=m.dlc, data=bytearray(m.data), is_fd=m.is_fd, is_rx=True,
+                           bitrate_switch=m.bitrate_switch, error_state_indicator=m.error_state_indicator)
+        assert [getattr(got, s) for s in slots] == [getattr(want, s) for s in slots]
+        assert type(got.data) is bytearray and got.data is not m.data
