@@ -215,6 +215,7 @@ class FirmwareNode(NodeBase):
         self.stamp_fallbacks = 0    # ticks whose latency was measured from the pick-up (no usable stamp)
         # per tick: receive stamp, pick-up and send (wall s), ISR time (ns)
         self.timing = TimingLog(TIMING_LIMIT, rx_s="d", pick_s="d", tx_s="d", isr_ns="q") if self.measure else None
+        self._timed = self.measure or self.spin     # the tick reads the clock (measurement, the spin's pick-up)
         self._last_pick_ns = 0
         self._flags_seen = 0
         self.fault_ticks: dict[str, int] = {}   # fault -> SensorFrames handled when it was first seen latched
@@ -267,28 +268,38 @@ class FirmwareNode(NodeBase):
 
     def _on_sensor(self, msg: can.Message, now_us: int | None) -> None:
         # the critical path: receive -> ISR -> send, one copy of the payload
-        # (handle() checked the length; the counts are the tick counter)
-        perf_ns = self._perf_ns
-        t_arr = perf_ns()
+        # (handle() checked the length; the counts are the tick counter);
+        # the clock is read only when something uses it (measure, spin)
+        timed = self._timed
+        if timed:
+            perf_ns = self._perf_ns
+            t_arr = perf_ns()
         self._ticks += 1
         if now_us is None:
-            now_us = self.now_us()
+            now_us = wrap32(self._ticks * self.period_us) if self.lockstep else self.clock_us()
         isr = self.isr
-        t0 = perf_ns()
-        out = isr.on_sensor_frame(msg.data, now_us)
-        t1 = perf_ns()
+        if timed:
+            t0 = perf_ns()
+            out = isr.on_sensor_frame(msg.data, now_us)
+            t1 = perf_ns()
+        else:
+            out = isr.on_sensor_frame(msg.data, now_us)
         m = self._cmd_msg
         m.data = last = bytes(out)
         self.bus.send(m)
-        t2 = perf_ns()
+        if timed:
+            t2 = perf_ns()
+            self._last_pick_ns = t_arr
         # off the critical path: bookkeeping and measurement
         self._last_cmd = last
         self._last_cmd_us = now_us
-        self._last_pick_ns = t_arr
         up = isr.up_prev
-        if self.target_min_cu is None or up < self.target_min_cu:
+        lo = self.target_min_cu
+        if lo is None or up < lo:
             self.target_min_cu = up
-        if self.target_max_cu is None or up > self.target_max_cu:
+            if lo is None:
+                self.target_max_cu = up
+        elif up > self.target_max_cu:
             self.target_max_cu = up
         if isr.faults.flags != self._flags_seen:
             self._note_faults()
@@ -406,10 +417,6 @@ class FirmwareNode(NodeBase):
         self.sup.latch(F.COMMAND_SPOOF, self.sup.last_k, now_us)
 
     # -- timers -----------------------------------------------------------------
-    @staticmethod
-    def _due(now: int, at: int) -> bool:
-        return wrap32(now - at) >= 0
-
     def _note_target(self, t: int) -> None:
         if self.target_min_cu is None or t < self.target_min_cu:
             self.target_min_cu = t
@@ -448,25 +455,29 @@ class FirmwareNode(NodeBase):
 
     def timers(self, now_us: int) -> None:
         """Supervisor timeouts and the cyclic frames due at now_us."""
-        self.sup.poll(now_us)
-        if self.isr.faults.flags != self._flags_seen:
+        sup, isr = self.sup, self.isr
+        sup.poll(now_us)
+        if isr.faults.flags != self._flags_seen:
             self._note_faults()
-        self._safe_command(now_us)
-        if self.isr.param_swaps != self._swaps_seen:
+        fault = sup.state == FAULT
+        if fault:
+            self._safe_command(now_us)
+        if isr.param_swaps != self._swaps_seen:
             self._sync_parameters()
         p = self.params
-        stop = self.crank_stop_request
+        stop = 1 if fault and isr.faults.flags & p.crank_stop_mask else 0     # crank_stop_request
         if stop and not self._stop_sent:
             # the request goes out at once, not at the next status period
             self._next_status = now_us
         self._stop_sent = stop
-        if self._due(now_us, self._next_status):
+        # due: wrap32(now_us - at) >= 0, inline (every tick in lockstep)
+        if (now_us - self._next_status) & 0xFFFFFFFF <= 0x7FFFFFFF:
             self._send_status()
             self._next_status = self._advance(self._next_status, p.status_period_us, now_us)
-        if self._due(now_us, self._next_timing):
+        if (now_us - self._next_timing) & 0xFFFFFFFF <= 0x7FFFFFFF:
             self._send_timing()
             self._next_timing = self._advance(self._next_timing, p.timing_period_us, now_us)
-        if self._due(now_us, self._next_hb):
+        if (now_us - self._next_hb) & 0xFFFFFFFF <= 0x7FFFFFFF:
             self._send_heartbeat()
             self._next_hb = self._advance(self._next_hb, p.heartbeat_period_us, now_us)
 
