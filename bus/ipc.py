@@ -111,6 +111,7 @@ _FD_LEN = tuple(next(v for v in (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 
                 for n in range(65))
 _SEND_FLAGS = socket.MSG_DONTWAIT | socket.MSG_NOSIGNAL
 _DONTWAIT = socket.MSG_DONTWAIT
+_EMPTY, _CLOSED = object(), object()    # _read: nothing to read; the peer closed (dropped)
 _DEAD = frozenset({errno.EPIPE, errno.ECONNRESET, errno.ECONNREFUSED, errno.ENOTCONN, errno.ENOENT})
 _CHANNEL = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9_.-]{0,63}")
 _GEN_FILE = ".gen"
@@ -485,21 +486,30 @@ class PressIpcBus(can.BusABC):
             return self._recv_internal(timeout)[0]
         return super().recv(timeout)
 
+    def _read(self, p: "_Peer", flags: int = 0):
+        """One datagram from ``p``: its frame (a ``can.Message``), ``None``
+        (a HELLO or an invalid datagram, counted), ``_EMPTY`` (nothing there:
+        it would block, or the receive timeout passed) or ``_CLOSED`` (end of
+        stream: the peer closed or died; dropped)."""
+        try:
+            d = p.sock.recv(128, flags)
+        except (BlockingIOError, InterruptedError):
+            return _EMPTY
+        except OSError:
+            d = b""
+        if d:
+            return self._take(p, d)
+        self._drop(p)
+        return _CLOSED
+
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         if timeout == 0 and len(self._by_fd) == 1 and self._gen_view[0] == self._gen:
             p = next(iter(self._by_fd.values()))      # one connection, a look without waiting: one recv
-            try:
-                d = p.sock.recv(128, _DONTWAIT)
-            except (BlockingIOError, InterruptedError):
+            msg = self._read(p, _DONTWAIT)
+            if msg is _EMPTY:
                 return None, False
-            except OSError:
-                d = b""
-            if d:
-                msg = self._take(p, d)
-                if msg is not None:
-                    return msg, False
-            else:
-                self._drop(p)
+            if msg is not None and msg is not _CLOSED:
+                return msg, False
         end = None if timeout is None else time.monotonic() + timeout
         if (timeout is None or timeout >= _SLICE_S) and len(self._by_fd) == 1:
             # One connection and nothing else to watch: a blocking recv bounded by SO_RCVTIMEO
@@ -509,19 +519,11 @@ class PressIpcBus(can.BusABC):
                 p.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, _SLICE_TIMEVAL)
                 p.timed = True
             while self._gen_view[0] == self._gen and self._by_fd.get(p.fd) is p:
-                try:
-                    d = p.sock.recv(128)
-                except (BlockingIOError, InterruptedError):
-                    d = None                        # a slice passed
-                except OSError:
-                    d = b""
-                if d:
-                    msg = self._take(p, d)
-                    if msg is not None:
-                        return msg, False
-                elif d is not None:
-                    self._drop(p)                   # end of stream: the peer closed or died
+                msg = self._read(p)                 # _EMPTY: a slice passed
+                if msg is _CLOSED:
                     break
+                if msg is not None and msg is not _EMPTY:
+                    return msg, False
                 if end is not None and end - time.monotonic() < _SLICE_S:
                     break
         poll = self._ep.poll
@@ -533,18 +535,9 @@ class PressIpcBus(can.BusABC):
                 if p is None:
                     self._accept_pending()
                 else:
-                    try:
-                        d = p.sock.recv(128, _DONTWAIT)
-                    except (BlockingIOError, InterruptedError):
-                        d = None
-                    except OSError:
-                        d = b""
-                    if d:
-                        msg = self._take(p, d)
-                        if msg is not None:
-                            return msg, False
-                    elif d is not None:
-                        self._drop(p)               # end of stream: the peer closed or died
+                    msg = self._read(p, _DONTWAIT)
+                    if msg is not None and msg is not _EMPTY and msg is not _CLOSED:
+                        return msg, False
             if end is None:
                 continue
             left = end - time.monotonic()

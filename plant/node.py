@@ -219,7 +219,8 @@ class PlantNode(NodeBase):
         elif not self.lockstep:
             self.timing.append(k, self._t0_wall + self.plant.t, self._wait_since, math.nan, math.nan,
                                self._ready_at if data is not None else self._wait_since)
-        self._count(self.tx, "SensorFrame")
+        tx = self.tx                    # NodeBase._count, inline: every pulse
+        tx["SensorFrame"] = tx.get("SensorFrame", 0) + 1
 
     def _send_status(self) -> None:
         p, a = self.plant, self.plant.amp
@@ -280,12 +281,9 @@ class PlantNode(NodeBase):
             if not self.lockstep and self.clock() - self._wait_since < 0.5 * p.dtheta / p.crank.omega:
                 self.missed_catch_up += 1
 
-    def _after_advance(self) -> None:
-        p = self.plant
-        last = self.max_pulses is not None and p.pulses_stepped >= self.max_pulses
-        early = not (self.lockstep or last)
-        if early:       # real time: the pulse's frame first, statistics and status frames after it
-            self._publish()
+    def _pulse_stats(self, p: PressPlant) -> None:
+        """The flywheel's, the servo's and the forming force's extremes at the
+        pulse just computed (lockstep and real time alike)."""
         rpm = p.crank.omega * _RPM
         if not p.clutch.coupled:
             pass                    # the flywheel runs on uncoupled: not its speed
@@ -296,12 +294,18 @@ class PlantNode(NodeBase):
         self._servo_peaks(p)
         if p.forming_force_n > self.peak_force:
             self.peak_force = p.forming_force_n
-        if last:
+
+    def _after_advance(self) -> None:
+        """Lockstep, after a step: statistics, then the timers' frames and the
+        next SensorFrame (none after the last pulse).  Real time publishes on
+        its own clock (``_rt_prepare`` / ``_rt_send``)."""
+        p = self.plant
+        self._pulse_stats(p)
+        if self.max_pulses is not None and p.pulses_stepped >= self.max_pulses:
             self.done = True
             return
         self._timers()
-        if not early:
-            self._publish()
+        self._publish()
 
     def _lockstep_step(self, target: int | None, enable, quick_stop) -> None:
         self._finish_pulse()
@@ -384,7 +388,8 @@ class PlantNode(NodeBase):
             p.clutch.request(p.t, p.pulse, p.crank_speed_rpm, "controller CrankStopRequest")
 
     def _on_command(self, msg: can.Message, now: float | None) -> None:
-        self._count(self.rx, "ServoCommand")
+        rx = self.rx                    # NodeBase._count, inline: every pulse
+        rx["ServoCommand"] = rx.get("ServoCommand", 0) + 1
         data = msg.data
         chk = self._cmd_check
         last, no_new = chk.last, chk.no_new
@@ -406,7 +411,7 @@ class PlantNode(NodeBase):
             chk.last, chk.no_new = last, no_new     # refused: the sequence stays where it was
             return
         self._last_taken = bytes(data)
-        if self.done or not self.started:
+        if not self.started or (self.done and not self.epilogue):
             return
         k = self._published_k
         if self.lockstep:
@@ -423,6 +428,11 @@ class PlantNode(NodeBase):
         # from its time on)
         now = self.clock() if now is None else now
         self.plant.command(target, enable, quick_stop, arrival_s=now - self._t0_wall)
+        if self.epilogue:
+            # after the cycles the press runs on, taken commands and all (its
+            # amplifier's command watchdog must not trip while the rig stops
+            # the controller), recorded nowhere
+            return
         tk, tc = self._tm_k, self._tm_cmd
         for i in range(len(tk) - 1, max(len(tk) - 16, 0) - 1, -1):   # the pulse it answers (newest first)
             if tk[i] == echo:
@@ -511,16 +521,7 @@ class PlantNode(NodeBase):
             self.done = True            # its frame is still made ready: the epilogue's first
         self._ready_data = self._frame()
         self._ready = True
-        rpm = p.crank.omega * _RPM
-        if not p.clutch.coupled:
-            pass
-        elif rpm < self.min_crank_rpm:
-            self.min_crank_rpm = rpm
-        elif rpm > self.max_crank_rpm:
-            self.max_crank_rpm = rpm
-        self._servo_peaks(p)
-        if p.forming_force_n > self.peak_force:
-            self.peak_force = p.forming_force_n
+        self._pulse_stats(p)
         self._ready_at = c1 = self.clock()
         w = self._prep_s
         if len(w) < BUDGET_WINDOW:

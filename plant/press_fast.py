@@ -151,10 +151,10 @@ def samples_fast(self, t1: float, t0: float, y0: float, s0: float, jt_w: float, 
                 deadline = amp.deadline
                 q, yld = wk.plastic_mm, wk.yield_n
                 fast = amp.mode == ENABLED and side != 0
-        if (n + 1) * h > t1:
-            break
-        if side and not brake:
-            # ScrewSlider.step, contact
+        # the screw's load in contact (ScrewSlider.step/peek): this state's,
+        # for the next step or, at the pulse, the partial step after the loop
+        contact = side and not brake
+        if contact:
             fr = fs * r_m
             sat = w  # / W_EPS = 1 rad/s
             if sat > 1.0:
@@ -162,6 +162,10 @@ def samples_fast(self, t1: float, t0: float, y0: float, s0: float, jt_w: float, 
             elif sat < -1.0:
                 sat = -1.0
             load = -fr + (eta1 * abs(fr) + fgr) * sat
+        if (n + 1) * h > t1:
+            break
+        if contact:
+            # ScrewSlider.step, contact
             d = T - u
             w1 = w + (u * h + d * b1 - load * h) / J
             x = x + w * h + (u * hdt2 + d * b2 - load * hdt2) / J
@@ -187,17 +191,10 @@ def samples_fast(self, t1: float, t0: float, y0: float, s0: float, jt_w: float, 
     self.n, self._u, self._fs, self._brake = n, u, fs, brake
     # ScrewSlider.peek, contact
     dt = t1 - tn
-    if side and not brake and dt > 0.0:
+    if contact and dt > 0.0:
         e = math.exp(-dt / tau)
         b1p = tau * (1.0 - e)
         hd2 = 0.5 * dt * dt
-        fr = fs * r_m
-        sat = w
-        if sat > 1.0:
-            sat = 1.0
-        elif sat < -1.0:
-            sat = -1.0
-        load = -fr + (eta1 * abs(fr) + fgr) * sat
         d = T - u
         w1 = w + (u * dt + d * b1p - load * dt) / J
         x1 = x + w * dt + (u * hd2 + d * (tau * (dt - b1p)) - load * hd2) / J

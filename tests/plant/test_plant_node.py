@@ -174,3 +174,32 @@ def test_realtime_mode_takes_commands_as_they_come(machine, db):
     assert 130 <= s.pulses <= 135                # 40 ms at 300 us per pulse
     assert s.commands.taken > 100
     assert s.commands.late > 0 and s.missed_deadlines >= 10
+
+
+def test_realtime_epilogue_hands_commands_to_the_amplifier(machine, db):
+    # after the cycles (linger) the press publishes on until the rig has
+    # stopped the controller: the commands it gets meanwhile reach the
+    # amplifier, whose command watchdog (20 ms) must not trip in that time;
+    # nothing of it is recorded
+    pb, cb = _buses(2)
+    plant = PressPlant.from_machine(machine, slider_mm=400000 * 10 / 131072)
+    clock = Clock()
+    node = PlantNode(pb, plant, db, mode="realtime", clock=clock, cycles=0.003)
+    ctl = Controller(cb, db)
+    try:
+        node.start()
+        for _ in range(200):              # 10 ms: the 30 pulses of the cycles
+            clock.t += 5e-5
+            node.poll()
+            ctl.poll()
+        assert node.done
+        node.epilogue = True              # what the lingering loop sets once the cycles are done
+        rows, taken = len(node.timing), node.taken
+        data = ctl.prot.seal(ctl.cmd.pack(0, 0, 1, 0, node._published_k, 401234))
+        node.handle(can.Message(arbitration_id=ctl.cmd.frame_id, is_extended_id=False, data=data), clock.t)
+        node.close()
+    finally:
+        pb.shutdown()
+        cb.shutdown()
+    assert plant.last_target_cu == 401234 and plant.amp.pending[-1][1] == 401234
+    assert len(node.timing) == rows and node.taken == taken
