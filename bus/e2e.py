@@ -381,6 +381,14 @@ class LeanChecker:
         self.counts[status] += 1
         return status
 
+    def restore(self, last: int | None, no_new: int) -> None:
+        """Put the sequence back to ``last``/``no_new`` (taken before a
+        ``check``): a consumer that refuses a frame after checking it (the
+        plant: a target outside the stroke) so that the sender's next frame
+        is still in order."""
+        self.last, self.no_new = last, no_new
+        self._expect = -1 if last is None else _NEXT[last]
+
     def _sequence(self, rx: int) -> int:
         """Steps 3-5 for a valid frame whose counter is not the expected one."""
         last = self.last

@@ -108,26 +108,41 @@ class Pacer:
                 return clock() - t
             rem = t - clock()
         if rem > 0:
-            c0, w0 = self.cpu_clock(), clock()
-            busy = self.busy_s
-            y = self.yield_ if spin is None else spin
-            now = w0
-            while True:
-                now = clock()
-                rem = t - now
-                if rem <= 0:
-                    break
-                if rem > busy:
-                    st.yields += 1
-                    if y():
-                        break
-            st.spin_s += now - w0
-            st.spin_cpu_s += self.cpu_clock() - c0
+            rem = self._fine(t, self.yield_ if spin is None else spin)
             if rem > 0:
-                return now - t
+                return -rem
         late = clock() - t
         if late > self.busy_s:
             st.late += 1
         if late > st.lateness_max_s:
             st.lateness_max_s = late
         return late
+
+    def spin_until(self, t: float, spin) -> bool:
+        """The fine phase alone, from now to ``t`` however far off: ``spin()``
+        every round (yielding while more than ``busy_s`` remains) until it
+        returns True (then True) or ``t`` passes (False).  For a frame that is
+        expected within microseconds: polling for it instead of sleeping means
+        its sender's send wakes no one (a wake-up costs the sender ~10 µs per
+        frame on this host)."""
+        return self.clock() < t and self._fine(t, spin) > 0
+
+    def _fine(self, t: float, y) -> float:
+        """Spin until ``t`` or ``y()`` returns True; the time left (> 0: ended by ``y``)."""
+        clock = self.clock
+        st = self.stats
+        c0 = self.cpu_clock()
+        now = w0 = clock()
+        busy = self.busy_s
+        while True:
+            now = clock()
+            rem = t - now
+            if rem <= 0:
+                break
+            if rem > busy:
+                st.yields += 1
+                if y():
+                    break
+        st.spin_s += now - w0
+        st.spin_cpu_s += self.cpu_clock() - c0
+        return rem

@@ -594,59 +594,70 @@ class FirmwareNode(NodeBase):
         yield_ = os.sched_yield
         st = {"calibration": cal, "polls": 0, "spin_wins": 0, "spin_misses": 0, "spin_s": 0.0}
         self.meta["spin"] = st
+        polls = wins = misses = 0
+        spin_ns = 0
         cpu0 = time.thread_time()
         w0 = perf_ns()
-        while not self.stop_requested:
-            now = perf_ns()
-            msg = None
-            if self._last_pick_ns:
-                period = (self.sup.period_us or self.period_us) * 1000
-                expect = self._last_pick_ns + period
-                if expect - margin <= now < expect + period // 2:
-                    s0 = now
-                    while True:
-                        msg = recv(0)
-                        st["polls"] += 1
+        try:
+            while not self.stop_requested:
+                now = perf_ns()
+                msg = None
+                if self._last_pick_ns:
+                    period = (self.sup.period_us or self.period_us) * 1000
+                    expect = self._last_pick_ns + period
+                    if expect - margin <= now < expect + period // 2:
+                        s0 = now
+                        while True:
+                            msg = recv(0)
+                            polls += 1
+                            if msg is not None:
+                                # the frame first, the spin's bookkeeping after it
+                                handle(msg)
+                                wins += 1
+                                now = perf_ns()
+                                break
+                            now = perf_ns()
+                            if now >= expect + period // 2:
+                                misses += 1
+                                break
+                            if expect - now > 20_000:
+                                yield_()
+                        spin_ns += now - s0
+                    elif now < expect - margin:
+                        dt = min(expect - margin - now, 1_000_000) * 1e-9
+                        if readable is None:
+                            msg = recv(timeout=dt)
+                        elif readable(dt):
+                            msg = recv(0)
                         if msg is not None:
-                            st["spin_wins"] += 1
-                            break
-                        now = perf_ns()
-                        if now >= expect + period // 2:
-                            st["spin_misses"] += 1
-                            break
-                        if expect - now > 20_000:
-                            yield_()
-                    st["spin_s"] += (now - s0) * 1e-9
-                elif now < expect - margin:
-                    dt = min(expect - margin - now, 1_000_000) * 1e-9
-                    if readable is None:
-                        msg = recv(timeout=dt)
-                    elif readable(dt):
-                        msg = recv(0)
+                            handle(msg)
+                    else:
+                        msg = recv(timeout=0.001)
+                        if msg is not None:
+                            handle(msg)
                 else:
                     msg = recv(timeout=0.001)
-            else:
-                msg = recv(timeout=0.001)
-            if msg is not None:
-                handle(msg)
-                while True:
-                    msg = recv(0)
-                    if msg is None:
-                        break
-                    handle(msg)
-            self.timers(self.now_us())
-            now = perf_ns()
-            if end_ns is not None and now >= end_ns:
-                self.meta.setdefault("stopped_by", "duration")
-                break
-            if max_ticks is not None and self._ticks >= max_ticks:
-                self.meta.setdefault("stopped_by", "max_ticks")
-                break
-        wall = (perf_ns() - w0) * 1e-9
-        st["cpu_s"] = round(time.thread_time() - cpu0, 4)
-        st["wall_s"] = round(wall, 4)
-        st["spin_s"] = round(st["spin_s"], 4)
-        st["cpu_share"] = round(st["cpu_s"] / wall, 4) if wall > 0 else None
+                    if msg is not None:
+                        handle(msg)
+                if msg is not None:
+                    while True:
+                        msg = recv(0)
+                        if msg is None:
+                            break
+                        handle(msg)
+                self.timers(self.now_us())
+                now = perf_ns()
+                if end_ns is not None and now >= end_ns:
+                    self.meta.setdefault("stopped_by", "duration")
+                    break
+                if max_ticks is not None and self._ticks >= max_ticks:
+                    self.meta.setdefault("stopped_by", "max_ticks")
+                    break
+        finally:
+            wall = (perf_ns() - w0) * 1e-9
+            st.update(polls=polls, spin_wins=wins, spin_misses=misses, spin_s=round(spin_ns * 1e-9, 4),
+                      cpu_s=round(time.thread_time() - cpu0, 4), wall_s=round(wall, 4))
+            st["cpu_share"] = round(st["cpu_s"] / wall, 4) if wall > 0 else None
 
     # -- the end ----------------------------------------------------------------
     def summary(self) -> FirmwareSummary:

@@ -94,7 +94,9 @@ TIMING_LIMIT = 4_000_000        # pulses kept in timing.npz (40 bytes each)
 START_WAIT_S = 2.0              # real time: wait this long at most for a first frame before pulse 0
 MIN_BUDGET_S = 20e-6            # real time: the least time kept before a due time to compute the pulse
 BUDGET_WINDOW = 128             # real time: compute times the cut-off is taken from
+ANSWER_SPIN_MAX_S = 300e-6      # real time: poll for the answer at most this long after publishing
 _RPM = 60.0 / (2.0 * math.pi)
+_WRONG_SEQUENCE, _REPEATED = int(e2e.WRONG_SEQUENCE), int(e2e.REPEATED)
 
 
 class PlantNode(NodeBase):
@@ -126,7 +128,8 @@ class PlantNode(NodeBase):
         self._sensor_prot = w.protector("SensorFrame")
         self._status_prot = w.protector("ServoStatus")
         self._pos_prot = w.protector("ServoPosition")
-        self._cmd_check = w.checker("ServoCommand")
+        # no state machine: the node keeps its own conflict window (command_conflict_*)
+        self._cmd_check = e2e.lean_checker_for(db, "ServoCommand")
         self._ctl_status = w.packer("ControllerStatus")
         self._ctl_check = w.checker("ControllerStatus")
         self._ctl_stop = self._ctl_status.index["CrankStopRequest"]
@@ -159,6 +162,7 @@ class PlantNode(NodeBase):
         self._prep_i = 0
         self._send_s = 10e-6            # moving average of a SensorFrame's send call
         self._send_lead_s = 0.0         # the send starts this much before the due time
+        self._answer_s = 50e-6          # moving average: publish -> its answer handled
         self.after_cutoff = 0           # commands for a pulse that came after its physics was computed
         self.epilogue = False           # real time, linger: publishing on after the cycles, nothing recorded
         self.epilogue_pulses = 0
@@ -394,7 +398,7 @@ class PlantNode(NodeBase):
         chk = self._cmd_check
         last, no_new = chk.last, chk.no_new
         status = chk.check(data)
-        conflict = status == e2e.WRONG_SEQUENCE or (status == e2e.REPEATED and bytes(data) != self._last_taken)
+        conflict = status == _WRONG_SEQUENCE or (status == _REPEATED and bytes(data) != self._last_taken)
         h = ((self._conflict_hist << 1) | conflict) & self._conflict_mask
         self._conflict_hist = h
         if conflict:
@@ -408,7 +412,7 @@ class PlantNode(NodeBase):
         _, _, enable, quick_stop, echo, target = self._cmd.unpack(data)
         if not self.plant.amp.accepts(target):
             self.rejected_range += 1
-            chk.last, chk.no_new = last, no_new     # refused: the sequence stays where it was
+            chk.restore(last, no_new)               # refused: the sequence stays where it was
             return
         self._last_taken = bytes(data)
         if not self.started or (self.done and not self.epilogue):
@@ -450,6 +454,8 @@ class PlantNode(NodeBase):
                 self.after_cutoff += 1
             if self._row_cmd == CMD_NONE:
                 self._row_cmd = CMD_TAKEN
+            if not self._answered:
+                self._answer_s += 0.05 * (min(now - self._wait_since, 1e-3) - self._answer_s)
             self._answered = True
 
     # -- driving ------------------------------------------------------------------
@@ -595,8 +601,10 @@ class PlantNode(NodeBase):
 
     def _run_realtime(self, end: float | None, linger: bool) -> None:
         """The real-time loop (see ``run``): wait for the answer to the
-        published pulse until its cut-off (polling the bus in the last
-        stretch), compute the next pulse, wait precisely for its due time,
+        published pulse until its cut-off (polling the bus while the answer
+        is expected, twice its moving average plus 20 µs, at most
+        ``ANSWER_SPIN_MAX_S``, so that the controller's send wakes no one; then
+        sleeping in the bus, polling again in the last stretch), compute the next pulse, wait precisely for its due time,
         send it.  After the cycles, with ``linger``, the summary and trace are
         written (``cycles done``) and the press runs on, publishing, taking
         commands, recording nothing (``epilogue``), until SIGINT/SIGTERM: the
@@ -632,8 +640,12 @@ class PlantNode(NodeBase):
                 self._stand_step()
             elif not self._ready:
                 if not self._answered:
-                    pacer.wait_until(self._next_pulse_due() - self._budget_s, coarse=self._rx_wait,
-                                     spin=self._rx_poll)
+                    # poll while the answer is expected (its send then wakes no
+                    # one: ~10 us less controller latency), then wait for it
+                    cutoff = self._next_pulse_due() - self._budget_s
+                    spin_end = self._wait_since + min(2.0 * self._answer_s + 20e-6, ANSWER_SPIN_MAX_S)
+                    if not pacer.spin_until(min(spin_end, cutoff), self._rx_poll):
+                        pacer.wait_until(cutoff, coarse=self._rx_wait, spin=self._rx_poll)
                 self._drain()
                 self._rt_prepare()
             else:
@@ -759,6 +771,7 @@ class PlantNode(NodeBase):
                 "published_late_half_period": int((late > 0.5 * period_us).sum()),
                 "commands_after_cutoff": self.after_cutoff, "budget_us": round(self._budget_s * 1e6, 1),
                 "send_call_us": round(self._send_s * 1e6, 1), "send_lead_us": round(self._send_lead_s * 1e6, 1),
+                "answer_us": round(self._answer_s * 1e6, 1),
                 "pacer": self.pacer.stats.as_dict(wall) if self.pacer else None}
 
     def close(self) -> PlantSummary | None:

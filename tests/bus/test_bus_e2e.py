@@ -297,3 +297,23 @@ def test_lean_checker_gives_the_checkers_statuses(ops, run, max_delta):
         assert (lean.last, lean.no_new, lean.lost) == (full.last, full.no_new, full.lost)
     assert lean.counts == full.counts
     assert not hasattr(lean, "state")
+
+
+@settings(max_examples=examples(200), deadline=None)
+@given(ops=st.lists(st.tuples(st.sampled_from(["good", "good", "good", "crc", "none"]), st.integers(0, 15)),
+                    max_size=60),
+       refuse=st.lists(st.booleans(), min_size=60, max_size=60))
+def test_lean_checker_restore_is_the_checkers_rollback(ops, refuse):
+    # a consumer that refuses a checked frame puts the sequence back (the
+    # plant: a target outside the stroke); the full checker by its attributes
+    frames = _frame_stream(ops)
+    full = checker_for(DB, "SensorFrame")
+    lean = e2e.lean_checker_for(DB, "SensorFrame")
+    for f, no in zip(frames, refuse):
+        state = (full.last, full.no_new)
+        assert (lean.last, lean.no_new) == state
+        want, got = full.check(f), lean.check(f)
+        assert got == int(want)
+        if no and got <= e2e.OK_SOME_LOST:
+            full.last, full.no_new = state
+            lean.restore(*state)

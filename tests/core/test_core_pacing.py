@@ -111,3 +111,25 @@ def test_coarse_or_spin_returning_true_ends_the_wait_early():
 
     late = p2.wait_until(1e-3, spin=spin)
     assert len(n) == 5 and late < -50e-6 and h2.yields == 0
+
+
+def test_spin_until_polls_without_sleeping_however_far_off():
+    h = FakeHost(yield_s=1e-6)
+    p = _pacer(h, 20e-6)
+    polls = []
+
+    def poll():
+        polls.append(h.t)
+        h.t += 1e-6
+        return len(polls) == 50          # the frame is there at the 50th poll
+    assert p.spin_until(1e-3, poll) is True
+    assert not h.sleeps and len(polls) == 50 and h.t < 100e-6
+    assert p.stats.spin_s > 45e-6 and p.stats.waits == 0
+
+
+def test_spin_until_gives_up_at_its_time_and_not_before():
+    h = FakeHost()
+    p = _pacer(h, 20e-6)
+    assert p.spin_until(300e-6, lambda: (setattr(h, "t", h.t + 1e-6), False)[1]) is False
+    assert 300e-6 <= h.t < 310e-6 and not h.sleeps
+    assert p.spin_until(h.t - 1e-6, lambda: True) is False      # already past: no poll at all
