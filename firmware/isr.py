@@ -12,6 +12,12 @@ returns the ServoCommand payload that answers it.  Steps, in code order:
    since the last reading used (a jump: the frame is not used and is not the
    reference for the next; the crank count is followed on).  After a frame the sensor node flags (EncoderFault) or
    whose count is out of range, the next valid frame is the new reference.
+   A crank count that fails the check (SensorPlausibility, not used) is
+   never a reference, but the crank is followed past it (``crank_resync``):
+   an in-sequence frame advances the reference count by one pulse, so after
+   a one-frame glitch the next frame passes; RESYNC_FRAMES consecutive
+   failing frames that agree with each other (in sequence, count +1, y
+   within the jump bound) re-reference it.  FaultReset does not re-seed.
 2. Table look-up (firmware/table_image.py, loaded and CRC-verified once;
    BadImage keeps the controller in INIT): r(k), u_c(k), g(k).
 3. e(k) = r(k) − y(k) (saturating).  The PID (pid.py, eq. 14 with
@@ -43,8 +49,12 @@ returns the ServoCommand payload that answers it.  Steps, in code order:
      loop then sits on the plan and the PID engages on a small offset.
 4. u_p(k) = u_c(k) + corr (ARMED feed-forward, RUNNING) or the held target
    (ARMED hold, FAULT safe state), limited to the slider rate (per crank
-   pulse elapsed) and clamped to the image's soft limits (a clamp latches
-   SoftLimit).  The clamp direction is fed back to the PID's anti-windup.
+   pulse elapsed), then, towards a soft limit, to a step the servo can
+   still stop inside it from (``approach``: s^2 <= 2 b (d - s), d the
+   distance left to the limit minus a margin, b the amplifier's quick-stop
+   deceleration per tick^2; docs/command-invariant.md), and clamped to the
+   image's soft limits (a clamp latches SoftLimit).  The limit direction is
+   fed back to the PID's anti-windup.
    Following error |e| > limit for longer than the time latches a fault
    (RUNNING only).
 5. Pack and E2E-protect the ServoCommand (``Isr.command``, the only place
@@ -92,7 +102,7 @@ from __future__ import annotations
 from . import faults as F
 from . import telemetry as T
 from .params import MODES, ControllerParams
-from .fixed import INT32_MAX, INT32_MIN
+from .fixed import INT32_MAX, INT32_MIN, isqrt64
 from .param_store import Shadow
 from .pid import Pid
 from .supervisor import ARMED, FAULT, INIT, RUNNING, Supervisor
@@ -107,6 +117,14 @@ RECORD_SIZE = T.SIZE
 F_USED, F_LOOP, F_SLIDER_RATE = T.F_USED, T.F_LOOP, T.F_SLIDER_RATE
 F_SOFT_MAX, F_SOFT_MIN, F_ENABLE, F_QUICKSTOP = T.F_SOFT_MAX, T.F_SOFT_MIN, T.F_ENABLE, T.F_QUICKSTOP
 F_E2E, F_PLAUS, F_JUMP, F_FERR, F_SOFT = F.E2E, F.SENSOR_PLAUSIBILITY, F.ENCODER_JUMP, F.FOLLOWING_ERROR, F.SOFT_LIMIT
+
+#: consecutive, mutually consistent frames that fail the crank-count check and
+#: re-reference it (Isr.crank_resync)
+RESYNC_FRAMES = 8
+
+#: distances and steps beyond this (cu, 1280 mm of slider) count as this in
+#: Isr.approach: its 64-bit products stay exact
+APPROACH_CAP = 1 << 24
 
 #: on_servo_position results: confirmed and used, outside the soft limits, away from the
 #: commanded target, not confirmed (disabled: moved from the previous one; not used)
@@ -180,6 +198,7 @@ class Isr:
         # configuration and tables (flash)
         "params", "n", "ref", "uc", "gain", "win", "seg", "tab", "tables", "gains",
         "smin", "smax", "rate", "shift", "half", "jump", "ferr_limit", "ferr_time_us",
+        "stop_decel", "stop_ceil", "stop_margin",
         "e2e_mask", "e2e_max", "armed_hold", "quick_stop", "retract", "retract_cu", "ports",
         "check", "unpack", "pack", "protect", "ok", "some_lost", "tx",
         # collaborators
@@ -189,6 +208,8 @@ class Isr:
         "ext_sat", "e2e_hist", "ferr_on", "ferr_t0", "servo_actual", "servo_actual_valid",
         "last_e", "last_arrival", "image_ok", "cmd_enabled", "pos_window", "pos_still",
         "pos_candidate", "pos_candidate_valid",
+        # crank-count resynchronisation (crank_resync): candidate chain, resyncs done
+        "resync_k", "resync_y", "resync_n", "crank_resyncs",
         # smoothing (step 3): offset bleed, correction filter
         "bleed", "filt", "off", "cf1", "cf2",
         # parameter changes (firmware/param_store.py): staged shadow, swaps done
@@ -229,6 +250,9 @@ class Isr:
         self.jump = params.jump_counts
         self.ferr_limit = params.ferr_limit
         self.ferr_time_us = params.ferr_time_us
+        self.stop_decel = params.stop_decel           # Q16 cu/tick^2 (0: no approach limit)
+        self.stop_ceil = (params.stop_decel + 0xFFFF) >> 16
+        self.stop_margin = params.stop_margin_cu
         self.e2e_mask = (1 << params.e2e_window) - 1
         self.e2e_max = params.e2e_max_errors
         self.armed_hold = params.armed_hold
@@ -247,6 +271,10 @@ class Isr:
         self.ky_prev = 0          # crank count of y_prev (the last reading used)
         self.y_prev = 0
         self.have_prev = False
+        self.resync_k = 0         # the last frame that failed the crank-count check ...
+        self.resync_y = 0
+        self.resync_n = 0         # ... and how many consecutive ones agree with each other
+        self.crank_resyncs = 0
         self.up_prev = 0
         self.up_valid = False
         self.loop_was_on = False
@@ -298,12 +326,53 @@ class Isr:
         limits -- ``up`` is a target ``command`` sent or a servo position
         ``on_servo_position`` range-checked -- so no sum leaves them)."""
         goal = self.retract_cu
+        if self.stop_decel:
+            # one tick after the other along the approach limit (steps > 1:
+            # the frameless safe command after frames stopped)
+            rate = self.rate
+            while steps > 0 and up != goal:
+                nxt = up + rate if goal - up > rate else (up - rate if up - goal > rate else goal)
+                up = self.approach(up, nxt)
+                steps -= 1
+            return up
         lim = self.rate * steps
         if goal - up > lim:
             return up + lim
         if up - goal > lim:
             return up - lim
         return goal
+
+    def approach(self, up: int, target: int) -> int:
+        """The step from ``up`` (the target sent last) to ``target``, limited
+        where it moves towards a soft limit so that the servo, if it had to
+        stop now at ``stop_decel`` (b, Q16 cu/tick^2: the amplifier's quick
+        stop, the weakest stop it makes), stops ``stop_margin`` (m) inside:
+        with d = limit - m - up the distance left, the step s is at most
+        isqrt(2 b d) - ceil(b), so s^2 <= 2 b (d - s) -- the speed after the
+        step can still be braked before the limit.  Steps away from the
+        limits are not touched.  d and s count at most APPROACH_CAP (the
+        products stay within 64 bits); d <= 0 (already in the margin): no
+        step towards the limit."""
+        s = target - up
+        if s > 0:
+            d = self.smax - self.stop_margin - up
+        elif s < 0:
+            d = up - self.smin - self.stop_margin
+            s = -s
+        else:
+            return target
+        if d <= 0:
+            return up
+        if d > APPROACH_CAP:
+            d = APPROACH_CAP
+        x = (self.stop_decel * d) >> 15               # 2 b d, cu^2 (b Q16)
+        c = self.stop_ceil
+        if s <= APPROACH_CAP and (s + c) * (s + c) <= x:
+            return target
+        m = isqrt64(x) - c
+        if m <= 0:
+            return up
+        return up + m if target > up else up - m
 
     def safe_command(self, steps: int, now_us: int):
         """The FAULT safe state without a sensor frame (the node's timer when
@@ -315,6 +384,46 @@ class Isr:
         target = self.retract_step(up, steps) if self.retract else up
         self.command(1, self.quick_stop, self.k_prev, target, now_us)
         return self.tx
+
+    def crank_resync(self, k: int, y: int, in_sequence: bool, now_us: int) -> None:
+        """Follow the crank past a frame that failed the crank-count check
+        (not used; SensorPlausibility latched by the caller), so one glitch
+        cannot leave the reference stale and every later frame failing.
+
+        * In sequence (E2E OK: exactly one frame since the last), the crank
+          moved one pulse whatever count the frame carried: the reference
+          count advances by one (``k_prev``, ``last_arrival``), the y
+          reference stays.  After a one-frame glitch the next frame passes.
+        * A count that has really moved (the sensor re-referenced): the
+          failing frames form a chain -- each in sequence, its count one
+          after the one before and its y within ``jump`` of the one before.
+          The RESYNC_FRAMES-th frame of a chain becomes the reference (k, y;
+          not used itself), the next frame is checked against it.  A frame
+          that passes the check ends a chain.  No jump is ever used as
+          motion: a glitch is never the reference of a frame that is used."""
+        n = self.n
+        if in_sequence:
+            kk = self.k_prev + 1
+            self.k_prev = 0 if kk >= n else kk
+            self.last_arrival = now_us
+        kc = self.resync_k + 1
+        if kc >= n:
+            kc = 0
+        dy = y - self.resync_y
+        if self.resync_n and in_sequence and k == kc and -self.jump <= dy <= self.jump:
+            self.resync_n += 1
+        else:
+            self.resync_n = 1
+        self.resync_k = k
+        self.resync_y = y
+        if self.resync_n >= RESYNC_FRAMES:
+            self.k_prev = k
+            self.ky_prev = k
+            self.y_prev = y
+            self.last_arrival = now_us
+            self.resync_n = 0
+            if self.crank_resyncs < INT32_MAX:
+                self.crank_resyncs += 1
 
     def command(self, enable: int, qs: int, k: int, target: int, now_us: int) -> int:
         """Build the ServoCommand in the mailbox ``tx`` -- the one place a
@@ -329,7 +438,10 @@ class Isr:
         that slipped past its checks.  The target sent becomes ``up_prev``;
         an enabled one is where the next rate limit, hold or retract starts,
         after a disabled one (INIT) the next enabled command starts from the
-        servo position confirmed last (``up_valid`` False: bumpless)."""
+        servo position confirmed last (``up_valid`` False: bumpless).  (The
+        approach to the limits, ``approach``, is applied where a target
+        moves: the tick's step 4 and ``retract_step``, per tick elapsed;
+        every other enabled command holds the last target.)"""
         if enable and (target > self.smax or target < self.smin):
             target = self.smax if target > self.smax else self.smin
             self.sup.latch(F_SOFT, k, now_us)
@@ -414,7 +526,9 @@ class Isr:
                 if dk != 1 and (status == self.ok or dk < 1 or dk > 15):
                     sup.latch(F_PLAUS, k, now_us)
                     used = False
+                    self.crank_resync(k, y, status == self.ok, now_us)
                 else:
+                    self.resync_n = 0
                     # the punch moves at most `jump` counts per crank pulse since
                     # the last reading used (dky pulses ago)
                     dky = k - self.ky_prev
@@ -543,6 +657,12 @@ class Isr:
                 target = up_prev - lim
                 flags |= F_SLIDER_RATE
                 ext = -1
+            if self.stop_decel:
+                t = self.approach(up_prev, target)
+                if t != target:
+                    flags |= F_SLIDER_RATE
+                    ext = 1 if target > up_prev else -1
+                    target = t
             if target > self.smax:
                 target = self.smax
                 flags |= F_SOFT_MAX

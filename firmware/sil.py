@@ -193,7 +193,7 @@ def golden_events():
 ACTIONS = ("good", "good", "good", "good", "good", "good", "lost", "repeat", "bad_crc", "counter15", "wrong_seq",
            "wrong_len", "enc_fault", "k_jump", "y_jump", "y_extreme", "k_range", "time_jump", "heartbeat",
            "operator", "poll", "servo_position", "servo_status", "safe_command", "stage", "set_mode", "missed",
-           "offset")
+           "offset", "k_glitch")
 
 
 class SensorNode:
@@ -270,6 +270,11 @@ def events_for(actions, image, params, k0, t0, db=None):
             s.k = (s.k + 2 + v % 40) % (image.n if image is not None else 10000)
             evs.append(("sensor", s.frame(), t))
             s.advance()
+        elif act == "k_glitch":
+            # one in-sequence frame (valid CRC and counter) whose crank count jumps; the crank goes on
+            n = image.n if image is not None else 10000
+            evs.append(("sensor", s.frame(k=(s.k + 1 + v % (n - 1)) % n), t))
+            s.advance()
         elif act == "y_jump":
             evs.append(("sensor", s.frame(y=(image.ref[s.k] if image else 0) + 25 + v % 200), t))
             s.advance()
@@ -339,10 +344,11 @@ def sequence_params(params):
     tick, a small output limit (saturation), wide following-error and jump
     limits and a tolerant E2E window (so the run is not all FAULT), and the
     smoothing of config/controller.yaml on (engagement bleed, fade rate,
-    correction filter, amplifier-lag lead)."""
+    correction filter, amplifier-lag lead) and the approach to the soft
+    limits of config/controller.yaml."""
     return dataclasses.replace(params, pid_always=True, u_limit=3 << 16, ferr_limit=32767, jump_counts=100000,
                                e2e_max_errors=30, engage_bleed=9830, fade_limit=9437, corr_filter=11880,
-                               ff_lead=1559757)
+                               ff_lead=1559757, stop_decel=235930, stop_margin_cu=38100)
 
 
 # -- the vector runner's files (firmware/c/fw_run.c) ------------------------------

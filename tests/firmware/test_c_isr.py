@@ -178,7 +178,9 @@ def params_variant(v: int):
         servo_pos_still_cu=[p.servo_pos_still_cu, 0, 1 << 24][(v >> 25) % 3],
         # the smoothing (engagement bleed, fade rate, correction filter, amplifier-lag lead): off, shipped, extreme
         engage_bleed=[0, 9830, 1 << 24][(v >> 2) % 3], fade_limit=[0, 9437, 1][(v >> 5) % 3],
-        corr_filter=[0, 11880, 65536][(v >> 9) % 3], ff_lead=[0, 1559757, -(1 << 22)][(v >> 13) % 3])
+        corr_filter=[0, 11880, 65536][(v >> 9) % 3], ff_lead=[0, 1559757, -(1 << 22)][(v >> 13) % 3],
+        # the approach to the soft limits: off, shipped (20 r/min), extreme
+        stop_decel=[0, 235930, 1 << 24][(v >> 7) % 3], stop_margin_cu=[0, 38100, 1 << 20][(v >> 11) % 3])
 
 
 IMAGES = {"synthetic": IMAGE, "narrow": narrow(IMAGE), "none": None}
@@ -208,9 +210,11 @@ def test_sequences_reach_every_status_and_state(clib):
     span = max(IMAGE.uc) - min(IMAGE.uc)
     uc0 = IMAGE.uc[IMAGE.window_start_k]
     around = dataclasses.replace(IMAGE, slider_min_cu=uc0 - span // 64, slider_max_cu=uc0 + span // 64)
-    for image in (IMAGE, around):     # soft limits around the start: it arms, then the plan leaves them
-        events = events_for(acts, image, params, IMAGE.window_start_k, INT32_MAX - 30_000)
-        isr = c_isr.make_controller(image, params, sil.ports(DB, params), ring_records=64)
+    # soft limits around the start: it arms, then the plan leaves them (there
+    # without the approach limit, which keeps the targets from the clamp)
+    for image, prm in ((IMAGE, params), (around, dataclasses.replace(params, stop_decel=0))):
+        events = events_for(acts, image, prm, IMAGE.window_start_k, INT32_MAX - 30_000)
+        isr = c_isr.make_controller(image, prm, sil.ports(DB, prm), ring_records=64)
         for ev in events:
             out = sil.apply(isr, ev)
             states.add(isr.sup.state)
@@ -222,13 +226,36 @@ def test_sequences_reach_every_status_and_state(clib):
             elif ev[0] == "servo_position":
                 positions.add(out[0])
         refused |= {j for j, c in enumerate(isr.sup.arm_refused) if c}
-        assert sil.lockstep(pyisr.make_controller, c_isr.make_controller, image, params, events) is None
+        assert sil.lockstep(pyisr.make_controller, c_isr.make_controller, image, prm, events) is None
     assert states == {INIT, ARMED, RUNNING, FAULT}
     assert statuses == set(range(6))
     assert flags & (1 << 3) or flags & (1 << 4)              # PID output saturated
     assert flags & (1 << 7) or flags & (1 << 8)              # soft limit clamp
     assert positions == {pyisr.POS_OK, pyisr.POS_RANGE, pyisr.POS_DISAGREE, pyisr.POS_UNCONFIRMED}
     assert refused >= {S.ARM_FAULTS, S.ARM_SERVO_POSITION}    # arming refused, by reason
+
+
+def test_crank_count_glitch_and_resync_at_the_wrap_bit_exact(clib):
+    """The crank-count tracker (Isr.crank_resync) in both: one glitch whose
+    expected count is 0 (the reference wraps from n-1), a real count shift
+    whose chain of agreeing frames crosses the wrap, a chain broken by a
+    glitch -- each frame after a glitch used, the shift taken once."""
+    n = IMAGE.n
+    params = sil.sequence_params(GOLDEN_PARAMS)
+    acts = ([("good", 1)] * 3 + [("k_glitch", 500)] + [("good", 1)] * 20           # glitch where 0 is due
+            + [("good", 1)] * (n - 34) + [("k_jump", 0)] + [("good", 1)] * 6 + [("k_glitch", 77)]
+            + [("good", 1)] * 30)                                                     # shift by 2 near n-1, broken
+    events = events_for(acts, IMAGE, params, n - 3, 0)
+    assert sil.lockstep(pyisr.make_controller, c_isr.make_controller, IMAGE, params, events) is None
+    isr = pyisr.make_controller(IMAGE, params, sil.ports(DB, params), ring_records=8)
+    used = []
+    for ev in events:
+        out = sil.apply(isr, ev)
+        if ev[0] == "sensor":
+            used.append((out[2][2], bool(out[2][13] & (1 << 9))))
+    assert used[:5] == [(n - 3, True), (n - 2, True), (n - 1, True), (501, False), (1, True)]
+    assert isr.crank_resyncs == 1 and isr.resync_n == 0
+    assert all(u for _, u in used[-20:])
 
 
 # -- bad input ----------------------------------------------------------------------------
