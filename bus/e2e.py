@@ -122,8 +122,32 @@ CRC8_H2F = Crc8(0x2F, 0xFF, 0xFF, "CRC8H2F")
 CRC8_P01 = Crc8(0x1D, 0x00, 0x00, "CRC8 0x1D/0x00 (E2E P01)")
 
 
+#: generated CRC functions by (data id, length, polynomial, init, xorout): pure, so shared
+_CRC_FUNCTIONS: dict[tuple[int, int, int, int, int], Callable[[bytes], int]] = {}
+CRC_FUNCTIONS_KEEP = 1024
+
+
 def frame_crc_function(data_id: int, length: int, crc: Crc8 = CRC8_SAE_J1850) -> Callable[[bytes], int]:
     """``f(frame) -> CRC`` over ``data_id`` (2 bytes LE) + ``frame[1:length]``.
+
+    Generated once per process for each data id, length and CRC (the
+    function is pure): a process that builds protectors and checkers again
+    and again (a node restarted, a fault injector per episode) does not
+    compile again -- compiling is the bulk of building one, and its churn
+    fragments the allocator's arenas.
+    """
+    key = (data_id, length, crc.poly, crc.init, crc.xorout)
+    fn = _CRC_FUNCTIONS.get(key)
+    if fn is None:
+        fn = _make_frame_crc_function(data_id, length, crc)
+        if len(_CRC_FUNCTIONS) >= CRC_FUNCTIONS_KEEP:
+            _CRC_FUNCTIONS.clear()
+        _CRC_FUNCTIONS[key] = fn
+    return fn
+
+
+def _make_frame_crc_function(data_id: int, length: int, crc: Crc8) -> Callable[[bytes], int]:
+    """``frame_crc_function`` built: ``f(frame) -> CRC`` over ``data_id`` (2 bytes LE) + ``frame[1:length]``.
 
     Generated straight-line code (see the module docstring); ``frame`` must
     have at least ``length`` bytes (extra bytes are ignored: the callers

@@ -317,3 +317,18 @@ def test_lean_checker_restore_is_the_checkers_rollback(ops, refuse):
         if no and got <= e2e.OK_SOME_LOST:
             full.last, full.no_new = state
             lean.restore(*state)
+
+
+def test_frame_crc_functions_are_generated_once_per_id_length_and_crc():
+    """Built again for every protector and checker, they were compiled again each time: a soak that
+    restarts its nodes churned (and fragmented) the allocator with it."""
+    from bus.e2e import CRC8_H2F, CRC8_SAE_J1850, frame_crc_function
+
+    f = frame_crc_function(0x123, 8)
+    assert frame_crc_function(0x123, 8, CRC8_SAE_J1850) is f
+    others = {frame_crc_function(0x124, 8), frame_crc_function(0x123, 7), frame_crc_function(0x123, 8, CRC8_H2F)}
+    assert f not in others and len(others) == 3
+    frame = bytes(range(8))
+    data = bytes([0x23, 0x01]) + frame[1:8]
+    assert f(frame) == CRC8_SAE_J1850(data)
+    assert frame_crc_function(0x123, 8, CRC8_H2F)(frame) == CRC8_H2F(data)
