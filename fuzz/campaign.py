@@ -100,8 +100,17 @@ class TargetState:
                 "inputs_per_cpu_s": round(inputs / cpu, 1) if cpu > 0 else None,
                 "rss_growth_kib_max": rss_growth,
                 "coverage": {"instrumented": list(INSTRUMENT[self.name]),
-                             "libfuzzer_cov": cov[0] if cov else None, "libfuzzer_ft": cov[1] if cov else None},
+                             "libfuzzer_cov": cov[0] if cov else None, "libfuzzer_ft": cov[1] if cov else None,
+                             **self._lines()},
                 "segments": segs}
+
+
+    def _lines(self) -> dict:
+        """The last line coverage ``python -m fuzz coverage`` measured (``<target>/line-coverage.json``)."""
+        try:
+            return json.loads((self.root / "line-coverage.json").read_text())
+        except (OSError, ValueError):
+            return {}
 
 
 def _last_cov(log: Path) -> tuple[int, int] | None:
@@ -269,7 +278,8 @@ def measure_coverage(out: Path, targets, sample: int, seed: int, log=print) -> i
     """Line coverage (coverage.py) of each target's instrumented packages over what the
     campaign kept -- the coverage-guided corpus, the findings -- plus ``sample`` inputs
     of the random engine; written into ``<out>/summary.json`` (``coverage.lines_percent``,
-    ``coverage.files``) and ``<out>/<target>/coverage.json``."""
+    ``coverage.files``), ``<out>/<target>/line-coverage.json`` (which a running campaign's
+    summary carries on) and coverage.py's own ``<out>/<target>/coverage.json``."""
     summary_path = out / "summary.json"
     s = json.loads(summary_path.read_text())
     names = list(s["targets"]) if not targets or "all" in targets else list(targets)
@@ -294,10 +304,14 @@ def measure_coverage(out: Path, targets, sample: int, seed: int, log=print) -> i
             continue
         per_file = {f: round(v["summary"]["percent_covered"], 1) for f, v in sorted(cj["files"].items())}
         cov = s["targets"][name]["coverage"]
-        cov.update({"lines_percent": round(cj["totals"]["percent_covered"], 1),
-                    "lines": [cj["totals"]["covered_lines"], cj["totals"]["num_statements"]],
-                    "replayed": {"kept_files_from": files, "random_inputs": sample, "seed": seed},
-                    "files": per_file})
+        lines = {"lines_percent": round(cj["totals"]["percent_covered"], 1),
+                 "lines": [cj["totals"]["covered_lines"], cj["totals"]["num_statements"]],
+                 "lines_measured": _now(),
+                 "replayed": {"kept_files_from": files, "random_inputs": sample, "seed": seed},
+                 "files": per_file}
+        cov.update(lines)
+        # kept beside the segments: a running campaign's next summary carries it too
+        (root / "line-coverage.json").write_text(json.dumps(lines, indent=1) + "\n")
         log(f"fuzz coverage {name}: {cov['lines_percent']} % of {cj['totals']['num_statements']} lines "
             f"({', '.join(INSTRUMENT[name])}) in {time.monotonic() - t0:.0f} s")
     tmp = summary_path.with_suffix(".json.tmp")
