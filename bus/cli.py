@@ -38,7 +38,7 @@ from .transport import DEFAULT_SOCKETCAND_CHANNEL, add_bus_arguments, bus_from_a
 from .hub import Hub
 from .busload import BusloadError, check_loop_deadlines, divider_table, format_analysis, format_divider_table
 from .dbc import load_database
-from .recorder import default_log_path, record, stop_signals, decode_log
+from .recorder import StopRequest, default_log_path, record, stop_signals, decode_log
 from .monitor import Monitor, run_curses, run_plain
 
 
@@ -199,12 +199,14 @@ def _cmd_record(args: argparse.Namespace) -> int:
     cfg = _cfg(args)
     path = Path(args.output) if args.output else default_log_path()
     flush = _pick(args.flush_interval, cfg.record.flush_interval_s)
-    with stop_signals():
+    stop = StopRequest()        # a signal ends the loop at its next turn (flush_interval at most)
+    with stop_signals(stop):
         bus = bus_from_args(args, probe=True)
         try:
             print(f"press record: recording {bus.channel_info} into {path}", file=sys.stderr, flush=True)
             s = record(bus, path, duration=args.duration, max_frames=args.max_frames,
-                       idle_timeout=args.idle_timeout, flush_interval=flush, relative=args.relative_timestamps)
+                       idle_timeout=args.idle_timeout, flush_interval=flush, relative=args.relative_timestamps,
+                       stop=stop)
         finally:
             bus.shutdown()
     print(f"press record: {s.frames} frames in {s.seconds:.1f} s -> {s.path} ({s.reason})", file=sys.stderr)

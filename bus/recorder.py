@@ -13,8 +13,9 @@ Recording (``BusLog``, ``record``):
   ``file.flush()``, BLF by writing its pending container (python-can's
   ``BLFWriter._flush``: BLF buffers 128 KiB objects otherwise);
 * it is closed exactly once: on normal exit, on Ctrl-C (``KeyboardInterrupt``),
-  on SIGTERM/SIGHUP (turned into ``KeyboardInterrupt`` by
-  ``stop_signals()``), and at interpreter exit (``atexit``);
+  on SIGTERM/SIGHUP (turned into ``KeyboardInterrupt`` by ``stop_signals()``,
+  or into a ``StopRequest`` that ``record`` polls: ``press record``), and at
+  interpreter exit (``atexit``);
 * ``record`` also stops when the bus connection is closed by the other side
   (a socketcand hub that died), instead of spinning on an empty socket;
 * ``relative=True`` writes timestamps relative to the first frame (seconds
@@ -52,7 +53,7 @@ from .transport import peer_closed
 from .dbc import e2e_data_id
 from .e2e import checker_for
 
-__all__ = ["BusLog", "RecordSummary", "record", "stop_signals", "decode_log", "DecodeSummary", "default_log_path"]
+__all__ = ["BusLog", "RecordSummary", "record", "stop_signals", "StopRequest", "decode_log", "DecodeSummary", "default_log_path"]
 
 
 def default_log_path(directory: str | Path = "runs") -> Path:
@@ -147,18 +148,33 @@ class BusLog(can.Listener):
         self.close()
 
 
+class StopRequest(threading.Event):
+    """A stop asked for by a signal: set, with the reason (``interrupted (SIGTERM)``)."""
+
+    reason: str | None = None
+
+
 @contextlib.contextmanager
-def stop_signals() -> Iterator[None]:
-    """Within the block, SIGTERM and SIGHUP raise KeyboardInterrupt like Ctrl-C."""
+def stop_signals(request: StopRequest | None = None) -> Iterator[None]:
+    """Within the block, SIGTERM and SIGHUP raise KeyboardInterrupt like
+    Ctrl-C; with ``request``, these and Ctrl-C set it instead, and the loop
+    that polls it (``record``) ends at its next turn: no exception is raised
+    into whatever the main thread is doing (a writer holding its lock, a
+    half-sent frame)."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
 
     def handler(signum: int, frame: Any) -> None:
-        raise KeyboardInterrupt(signal.Signals(signum).name)
+        name = signal.Signals(signum).name
+        if request is None:
+            raise KeyboardInterrupt(name)
+        request.reason = f"interrupted ({name})"
+        request.set()
 
     old = {}
-    for sig in (signal.SIGTERM, getattr(signal, "SIGHUP", None)):
+    sigs = (signal.SIGTERM, getattr(signal, "SIGHUP", None)) + ((signal.SIGINT,) if request is not None else ())
+    for sig in sigs:
         if sig is not None:
             old[sig] = signal.signal(sig, handler)
     try:
@@ -200,7 +216,7 @@ def record(bus: can.BusABC, path: str | Path, *, duration: float | None = None, 
                 reason = f"no frame for {idle_timeout:g} s"
                 break
             if stop is not None and stop.is_set():
-                reason = "stop requested"
+                reason = getattr(stop, "reason", None) or "stop requested"
                 break
             wait = flush_interval
             if duration is not None:
