@@ -12,6 +12,10 @@ Rows:
   * the same node code on ``bus.inproc.InProcBus`` (no deep copy, no queue
     locks): what the nodes themselves cost per pulse, i.e. what bounds the
     virtual-bus figure beyond python-can's transport.
+
+The lockstep rows are the best of ``LOCKSTEP_REPEATS`` runs (as the
+step_pulse row is the best of three): on a shared host a single run
+measures the CPU share the other jobs leave as much as the code.
 """
 
 from __future__ import annotations
@@ -32,6 +36,7 @@ from plant.node import PlantNode
 from bus.inproc import InProcBus
 
 REAL_TIME_PULSES_S = 10000 * 20.0 / 60.0
+LOCKSTEP_REPEATS = 3
 
 
 def _tables():
@@ -97,8 +102,10 @@ def run(quick: bool = False) -> list[dict]:
          "baseline": "components' reference methods", "baseline_value": slow, "ratio": fast / slow,
          "note": "same results bit for bit (tests/plant/test_plant_press.py)"},
     ]
+    reps = 1 if quick else LOCKSTEP_REPEATS
     try:
-        rate, s = _lockstep_rate(machine, plan_, 3000 if quick else 20000)
+        rate, s = max((_lockstep_rate(machine, plan_, 3000 if quick else 20000) for _ in range(reps)),
+                      key=lambda r: r[0])
     except ModuleNotFoundError as exc:        # firmware node not there
         rows.append({"benchmark": "plant + firmware lockstep", "figure": "skipped", "value": None, "unit": "",
                      "baseline": "", "baseline_value": None, "ratio": None, "note": str(exc)})
@@ -106,14 +113,17 @@ def run(quick: bool = False) -> list[dict]:
         rows.append({"benchmark": "plant + firmware lockstep", "figure": "crank pulses/s, one process, virtual bus",
                      "value": rate, "unit": "pulses/s", "baseline": "real time at 20 r/min",
                      "baseline_value": REAL_TIME_PULSES_S, "ratio": rate / REAL_TIME_PULSES_S,
-                     "note": f"missed deadlines {s.missed_deadlines}, rejected {s.commands.rejected_total}; "
+                     "note": f"best of {reps}; missed deadlines {s.missed_deadlines}, rejected "
+                             f"{s.commands.rejected_total}; "
                              "includes codec, E2E and python-can's virtual bus (a deepcopy per frame)"})
-        rate2, s2 = _lockstep_rate(machine, plan_, 3000 if quick else 20000, transport="inproc")
+        rate2, s2 = max((_lockstep_rate(machine, plan_, 3000 if quick else 20000, transport="inproc")
+                         for _ in range(reps)), key=lambda r: r[0])
         per_pulse = 1e6 / rate2
         rows.append({"benchmark": "plant + firmware lockstep", "figure": "crank pulses/s, one process, bus.inproc",
                      "value": rate2, "unit": "pulses/s", "baseline": "real time at 20 r/min",
                      "baseline_value": REAL_TIME_PULSES_S, "ratio": rate2 / REAL_TIME_PULSES_S,
-                     "note": f"the same node code without python-can's deepcopy/queue: {per_pulse:.0f} us per pulse, "
+                     "note": f"best of {reps}; the same node code without python-can's deepcopy/queue: "
+                             f"{per_pulse:.0f} us per pulse, "
                              f"of which the plant's physics is {1e6 / fast:.0f} us (step_pulse row); virtual bus "
                              f"costs {1e6 / rate - per_pulse:.0f} us per pulse more; missed {s2.missed_deadlines}"})
     return rows
