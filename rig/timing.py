@@ -77,7 +77,7 @@ from bus.busload import BusloadError, analyse_database, frame_bits
 from bus.dbc import load_database
 from bus.transport import interface_name
 from core.cliargs import existing_file, number
-from core.config import CONFIG_DIR, DEFAULT_MACHINE, load_machine
+from core.config import CONFIG_DIR, DEFAULT_MACHINE, load_machine, load_profile
 from core.schema import ConfigError
 from firmware import pil
 from firmware.summary import FirmwareSummary
@@ -825,6 +825,7 @@ def cmd_timing(args) -> int:
                       hostlat_interval_us=args.hostlat_interval_us, fw_spin=not args.no_fw_spin,
                       impl=args.impl, target=not args.no_target, profile=Path(args.profile))
     affinity_plan(spec.affinity, 2)   # validate early
+    load_profile(spec.profile)        # a bad profile: exit 2 before anything starts (ConfigError)
     root, doc = run_timing(spec, log=lambda s: print(s, file=sys.stderr, flush=True))
     print(f"press timing: wrote {root / 'timing.txt'}, {root / 'timing.json'}", file=sys.stderr)
     return 0 if all(e["status"] == "completed" for e in doc["speeds"]) else 1
