@@ -159,6 +159,13 @@ def test_timing_takes_the_nodes_rt_options(tmp_path):
     refused(tmp_path, "timing", "--rt-fifo", "100", want=["argument --rt-fifo", "100 is out of range", "0 .. 99"])
 
 
+def test_timing_profile_is_checked_before_anything_starts(tmp_path):
+    refused(tmp_path, "timing", "--profile", "nope.yaml", want=["argument --profile: nope.yaml: file not found"])
+    (tmp_path / "bad.yaml").write_text("name: x\n")
+    refused(tmp_path, "timing", "--profile", "bad.yaml", "--no-target",
+            want=["bad.yaml", "crank_speed_rpm: missing required key"])
+
+
 def test_version(tmp_path):
     rc, out, err, _ = press(tmp_path, "--version")
     assert rc == 0 and re.fullmatch(r"press \d+\.\d+\.\d+\S*\n", out), (out, err)
