@@ -15,7 +15,7 @@ from core.cliargs import deadline_ms_arg, existing_file, from_node, number
 from core.config import CRANK_SPEED_RPM, DEFAULT_MACHINE, load_machine
 from core.schema import ConfigError
 
-from .node import PlantNode
+from .node import ANSWER_SPIN_MAX_S, PlantNode
 from .press import PressPlant
 
 DEFAULT_OUT = "runs/plant"
@@ -51,6 +51,11 @@ def register(sub) -> None:
     p.add_argument("--linger", action="store_true",
                    help="after the last cycle write the trace, print 'cycles done' and stay on the bus until "
                         "SIGINT/SIGTERM before announcing NMT Stopped (the rig stops the controller first)")
+    p.add_argument("--answer-poll-max-us", type=number(0, 10_000, "us"), default=ANSWER_SPIN_MAX_S * 1e6,
+                   metavar="US",
+                   help="real time: poll the bus for the answer to a published pulse (twice the average answer "
+                        "time + 20 us, at most this long; the controller's send then wakes no one) before "
+                        "sleeping for it; 0: sleep at once (default: %(default)g)")
     p.add_argument("--out", default=DEFAULT_OUT, help="trace.npz and summary.json directory (default: %(default)s)")
     add_bus_arguments(p)
     add_inject_arguments(p)
@@ -93,7 +98,7 @@ def cmd_plant(args: argparse.Namespace) -> int:
         print(f"press plant: injecting faults ({plan.describe()}), seed {bus.seed}", file=sys.stderr, flush=True)
     try:
         node = PlantNode(bus, plant, db, mode=args.mode, cycles=args.cycles, deadline_s=args.deadline_ms / 1e3,
-                         out_dir=args.out, meta=meta)
+                         out_dir=args.out, meta=meta, answer_poll_max_s=args.answer_poll_max_us * 1e-6)
         node.meta["timing_setup"] = rtsetup.apply_from_args(args)
         rc = node.run(duration_s=args.duration, linger=args.linger, hooks=hooks)
     finally:

@@ -112,7 +112,7 @@ class PlantNode(NodeBase):
                  cycles: float | None = None, deadline_s: float = DEFAULT_DEADLINE_S,
                  out_dir: str | Path | None = None, meta: dict | None = None,
                  clock: Callable[[], float] = time.monotonic, wall_s: Callable[[], float] = time.time,
-                 pacer: Pacer | None = None) -> None:
+                 pacer: Pacer | None = None, answer_poll_max_s: float = ANSWER_SPIN_MAX_S) -> None:
         if mode not in (LOCKSTEP, REALTIME):
             raise ValueError(f"mode {mode!r} (allowed: {LOCKSTEP}, {REALTIME})")
         super().__init__(bus, meta)
@@ -171,6 +171,7 @@ class PlantNode(NodeBase):
         self._send_s = 10e-6            # moving average of a SensorFrame's send call
         self._send_lead_s = 0.0         # the send starts this much before the due time
         self._answer_s = 50e-6          # moving average: publish -> its answer handled
+        self.answer_poll_max_s = answer_poll_max_s   # poll for the answer at most this long (0: sleep)
         self.after_cutoff = 0           # commands for a pulse that came after its physics was computed
         self.epilogue = False           # real time, linger: publishing on after the cycles, nothing recorded
         self.epilogue_pulses = 0
@@ -611,7 +612,7 @@ class PlantNode(NodeBase):
         """The real-time loop (see ``run``): wait for the answer to the
         published pulse until its cut-off (polling the bus while the answer
         is expected, twice its moving average plus 20 µs, at most
-        ``ANSWER_SPIN_MAX_S``, so that the controller's send wakes no one; then
+        ``answer_poll_max_s``, default ``ANSWER_SPIN_MAX_S``, so that the controller's send wakes no one; then
         sleeping in the bus, polling again in the last stretch), compute the next pulse, wait precisely for its due time,
         send it.  After the cycles, with ``linger``, the summary and trace are
         written (``cycles done``) and the press runs on, publishing, taking
@@ -651,8 +652,8 @@ class PlantNode(NodeBase):
                     # poll while the answer is expected (its send then wakes no
                     # one: ~10 us less controller latency), then wait for it
                     cutoff = self._next_pulse_due() - self._budget_s
-                    spin_end = self._wait_since + min(2.0 * self._answer_s + 20e-6, ANSWER_SPIN_MAX_S)
-                    if not pacer.spin_until(min(spin_end, cutoff), self._rx_poll):
+                    spin_end = self._wait_since + min(2.0 * self._answer_s + 20e-6, self.answer_poll_max_s)
+                    if not (self.answer_poll_max_s and pacer.spin_until(min(spin_end, cutoff), self._rx_poll)):
                         pacer.wait_until(cutoff, coarse=self._rx_wait, spin=self._rx_poll)
                 self._drain()
                 self._rt_prepare()
