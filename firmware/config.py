@@ -97,7 +97,9 @@ CONTROLLER_SCHEMA = Map(fields={
         # Approach to the soft limits (isr.py Isr.approach): every step
         # towards a limit can still be braked at this deceleration (the
         # amplifier's quick stop) to stop_margin_cu inside it.  Absent: off.
-        "stop_decel_cu_per_s2": Num(lo=0.0, hi=1e12, unit="cu/s^2", optional=True, default=0.0,
+        # hi: per tick^2 in Q16 int32 (< 32768 cu/tick^2) at the slowest crank
+        # speed (1 r/min, a 6 ms tick); 22x the shipped amplifier's 4e7
+        "stop_decel_cu_per_s2": Num(lo=0.0, hi=9e8, unit="cu/s^2", optional=True, default=0.0,
                                     doc="the servo's guaranteed stopping deceleration (its quick stop)"),
         "stop_margin_cu": Int(lo=0, hi=1 << 24, unit="cu", optional=True, default=0,
                               doc="kept between where the servo stops and the soft limit"),

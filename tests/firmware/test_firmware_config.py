@@ -6,7 +6,8 @@ import copy
 import pytest
 import yaml
 
-from firmware.config import DEFAULT_CONTROLLER, MODES, build_params, check_against_image, load_controller, to_q
+from firmware.config import (CONTROLLER_SCHEMA, DEFAULT_CONTROLLER, MODES, build_params, check_against_image,
+                             load_controller, to_q)
 from core.schema import ConfigError
 
 RAW = yaml.safe_load(DEFAULT_CONTROLLER.read_text())
@@ -58,3 +59,14 @@ def test_to_q_rounds_half_away_and_refuses_overflow():
     assert to_q(1 / 3, 16) == 21845
     with pytest.raises(ConfigError, match="does not fit Q16"):
         to_q(40000.0, 16, file="f.yaml", key="pid.fixed.kp")
+
+
+@pytest.mark.parametrize("rpm", [1.0, 20.0, 120.0])
+def test_the_largest_stop_deceleration_the_schema_takes_fits_at_every_speed(rpm):
+    """slider.stop_decel_cu_per_s2 becomes Q16 cu per tick^2 at the run's speed:
+    whatever the schema accepts must fit int32, at the slowest tick too."""
+    data = yaml.safe_load(DEFAULT_CONTROLLER.read_text())
+    hi = CONTROLLER_SCHEMA.fields["slider"].fields["stop_decel_cu_per_s2"].hi
+    data["slider"]["stop_decel_cu_per_s2"] = hi
+    p = build_params(load_controller(DEFAULT_CONTROLLER, data=data), rpm=rpm)
+    assert 0 < p.stop_decel <= 2**31 - 1
