@@ -66,6 +66,18 @@ slider:
   # |u_p(k) - u_p(k-1)| bound per crank pulse: 1600 cu/tick is 2440 r/min of
   # the servo at 20 r/min of the crank (servo max 2500 r/min).
   rate_limit_cu_per_tick: 1600
+  # Catch-up: where the enabled output starts away from the plan (an Arm
+  # after the crank turned with the servo on its brake, the re-arm after a
+  # FaultReset from the retract position, a press restarted where it stood)
+  # the slider reaches the plan at this acceleration and speed relative to
+  # it (26 cu/ms^2 ~ 2 m/s^2 of slider, the servo's rated torque on the
+  # machine's inertia; 2000 cu/ms ~ 150 mm/s), starting from the speed the
+  # slider has (at rest, or retracting), and the start interlock waits for
+  # it.  Without it the slider rate limit alone steps the slider's speed to
+  # ~400 mm/s: the servo rides its torque clamp, overshoots the plan by
+  # millimetres and the loop closed on the way through latches
+  # following_error (docs/control.md, "Arming anywhere").
+  catch_up: {accel_cu_per_ms2: 26.0, speed_cu_per_ms: 2000.0}
 
 supervisor:
   sensor_timeout: {pulses: 30, max_ms: 50}

@@ -217,11 +217,12 @@ SUP_INTS = ("state", "mode_request", "hb_last_us", "hb_nmt", "hb_timeout_us", "p
             "timeout_pulses", "timeout_max_us", "sensor_last_us", "period_us", "last_k", "rejected", "transitions")
 PID_INTS = ("u_limit", "du_limit", "fade_limit", "e1", "de1", "u", "p", "i", "d", "du", "flags")
 ISR_BOOLS = ("image_ok", "have_prev", "up_valid", "loop_was_on", "ferr_on", "servo_actual_valid",
-             "pos_candidate_valid")
+             "pos_candidate_valid", "follow")
 ISR_INTS = ("n", "smin", "smax", "rate", "shift", "jump", "ferr_limit", "ferr_time_us", "e2e_max", "armed_hold",
             "quick_stop", "retract", "retract_cu", "mode", "seq", "k_prev", "y_prev", "ky_prev", "up_prev",
             "ext_sat", "ferr_t0", "servo_actual", "last_e", "last_arrival", "cmd_enabled", "pos_window", "pos_still",
-            "pos_candidate", "bleed", "filt", "off", "param_swaps")
+            "pos_candidate", "bleed", "filt", "off", "param_swaps", "catch_accel", "catch_speed", "catch_off",
+            "catch_v")
 ISR_INT64S = ("cf1", "cf2")
 ISR_UINTS = ("e2e_mask", "e2e_hist")
 
@@ -388,7 +389,7 @@ def params_struct(L: Lib, params: ControllerParams, sensor_id: int, command_id: 
         "servo_pos_window_cu": params.servo_pos_window_cu, "servo_pos_max_age_us": params.servo_pos_max_age_us,
         "servo_pos_still_cu": params.servo_pos_still_cu,
         "engage_bleed": params.engage_bleed, "fade_limit": params.fade_limit, "corr_filter": params.corr_filter,
-        "ff_lead": params.ff_lead,
+        "ff_lead": params.ff_lead, "catch_accel": params.catch_accel, "catch_speed": params.catch_speed,
         "sensor_data_id": sensor_id, "command_data_id": command_id,
     }
     missing = set(lay) - set(vals) - {"fixed", "segments"}

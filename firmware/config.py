@@ -94,6 +94,15 @@ CONTROLLER_SCHEMA = Map(fields={
     }), rule=_pid_rule),
     "slider": Map(fields={
         "rate_limit_cu_per_tick": Int(lo=1, hi=1 << 24, unit="cu/tick"),
+        # Catch-up (firmware/isr.py step 4) in time units: where the enabled
+        # output starts away from the plan (arming, the re-arm after a
+        # FaultReset from the retract position) the slider reaches the plan
+        # at this acceleration and speed relative to it
+        "catch_up": Map(optional=True, fields={
+            "accel_cu_per_ms2": Num(lo=0.0, hi=400.0, unit="cu/ms^2",
+                                    doc="acceleration of the slider relative to the plan while it catches up"),
+            "speed_cu_per_ms": Num(lo=0.0, hi=1e4, unit="cu/ms", doc="its speed bound"),
+        }),
     }),
     "supervisor": Map(fields={
         "sensor_timeout": Map(fields={
@@ -177,8 +186,9 @@ def build_params(cfg: Section, *, source: str | None = None, rpm: float | None =
     limit of the output scales with T too.  Smoothing (``pid.smoothing``):
     rates in counts/s become Q16 counts (or PID units) per tick at this
     speed; the filter's time constant becomes a = 1 - exp(-T / tau), Q16.
-    Without the two sections the values are exactly the configured per-tick
-    ones (the golden trace's controller)."""
+    Catch-up (``slider.catch_up``): cu/ms^2 and cu/ms become Q8 cu per
+    tick^2 and per tick.  Without the three sections the values are exactly
+    the configured per-tick ones (the golden trace's controller)."""
     file = source or str(DEFAULT_CONTROLLER)
     pid, sup, node = cfg.pid, cfg.supervisor, cfg.node
     shift = pid.output_shift
@@ -201,7 +211,21 @@ def build_params(cfg: Section, *, source: str | None = None, rpm: float | None =
         if sm.correction_filter_ms > 0:
             filt = max(1, to_q(1.0 - math.exp(-t_s / (sm.correction_filter_ms * 1e-3)), Q16, file=file,
                                key="pid.smoothing.correction_filter_ms", lo=0))
+    catch_accel = catch_speed = 0
+    cu = cfg.slider.get("catch_up") if hasattr(cfg.slider, "get") else getattr(cfg.slider, "catch_up", None)
+    if cu and cu.accel_cu_per_ms2 > 0:
+        if not run_rpm:
+            raise ConfigError(file, "slider.catch_up", "needs pid.schedule.reference_rpm (the rates are per ms)")
+        t_ms = t_s * 1e3
+        # Q8 per tick; the ISR's products stay in int64 for accel < 2**22, speed < 2**30 (Q8): at
+        # 1 r/min (6 ms per tick) the schema's bounds give 3.7e6 and 1.5e7
+        catch_accel = max(1, to_q(cu.accel_cu_per_ms2 * t_ms * t_ms, 8, file=file,
+                                  key="slider.catch_up.accel_cu_per_ms2", lo=0, hi=(1 << 22) - 1))
+        catch_speed = max(1, to_q(cu.speed_cu_per_ms * t_ms, 8, file=file, key="slider.catch_up.speed_cu_per_ms",
+                                  lo=0, hi=(1 << 30) - 1))
     return ControllerParams(
+        catch_accel=catch_accel,
+        catch_speed=catch_speed,
         engage_bleed=bleed,
         fade_limit=fade,
         corr_filter=filt,

@@ -45,6 +45,22 @@ returns the ServoCommand payload that answers it.  Steps, in code order:
    (ARMED hold, FAULT safe state), limited to the slider rate (per crank
    pulse elapsed) and clamped to the image's soft limits (a clamp latches
    SoftLimit).  The clamp direction is fed back to the PID's anti-windup.
+   Catch-up (``catch_accel``, Q8 cu/tick^2, and ``catch_speed``, Q8 cu/tick;
+   off when 0): where the output starts following the plan from a held
+   target (INIT, ARMED hold, FAULT: an Arm with the slider elsewhere, the
+   re-arm after a FaultReset from the retract position), the target is
+   u_c + corr + d.  The offset d starts at the held target's distance from
+   the plan, with the slider standing (its speed relative to the plan:
+   minus the plan's); then per tick its speed towards 0, v (Q8), grows by
+   ``catch_accel`` while the offset can still stop in time (from v, stepping
+   v/256 and braking by a per tick, it travels v (v + a) / 2a / 256 cu),
+   holds, or brakes by it, at most ``catch_speed``; d steps by round(v/256)
+   (at least 1 cu while approaching), and arrives (d = 0) when the step
+   reaches it at <= 2a + 2 cu/tick, else goes through and turns back.  The
+   rate limit above still bounds the target; d is what it leaves.  Without
+   it the rate limit alone moved the slider to the plan at ~400 mm/s: the
+   servo rode its torque clamp, overshot the plan by millimetres and the
+   start interlock closed the loop on the way through (following_error).
    Following error |e| > limit for longer than the time latches a fault
    (RUNNING only).
 5. Pack and E2E-protect the ServoCommand (``Isr.command``, the only place
@@ -77,8 +93,9 @@ side that raises the punch (min u_c where g = ds/dy < 0), a slider position
 the plan visits, from which the punch's stroke clears the die whatever the
 crank does.  ``safe_command`` is the same step without a sensor frame (the
 node calls it when frames stop in FAULT).  A pending Start becomes RUNNING at the end of the first ARMED
-tick whose target is the unclamped feed-forward and whose |e| is within the
-following-error limit (supervisor.py, start interlock).
+tick whose target is the unclamped feed-forward (no rate clamp, the catch-up
+done) and whose |e| is within the following-error limit (supervisor.py,
+start interlock).
 
 Integer arithmetic only, and no object is created in this path beyond
 Python's own ints and the returned payload (the codec's and the E2E
@@ -191,6 +208,8 @@ class Isr:
         "pos_candidate", "pos_candidate_valid",
         # smoothing (step 3): offset bleed, correction filter
         "bleed", "filt", "off", "cf1", "cf2",
+        # catch-up (step 4): acceleration, speed; the output follows the plan, offset, speed
+        "catch_accel", "catch_speed", "follow", "catch_off", "catch_v",
         # parameter changes (firmware/param_store.py): staged shadow, swaps done
         "shadow", "param_swaps",
     )
@@ -241,6 +260,11 @@ class Isr:
         self.off = 0            # Q16 counts: the engagement offset still to remove
         self.cf1 = 0            # Q8 cu: correction filter stages
         self.cf2 = 0
+        self.catch_accel = params.catch_accel
+        self.catch_speed = params.catch_speed
+        self.follow = False     # the last target sent followed the plan (ARMED feed-forward, RUNNING)
+        self.catch_off = 0      # cu: the catch-up offset of that target from the plan
+        self.catch_v = 0        # Q8 cu per tick: its speed towards 0 (< 0: away)
         self.set_mode(params.mode)
         self.seq = 0
         self.k_prev = 0
@@ -529,9 +553,60 @@ class Isr:
         ext = 0
         if state == RUNNING or (state == ARMED and (not self.armed_hold or sup.start_pending)):
             if used:
-                target = uc + corr
-                if not INT32_MIN <= target <= INT32_MAX:
-                    target = INT32_MAX if target > 0 else INT32_MIN
+                want = uc + corr
+                if not INT32_MIN <= want <= INT32_MAX:
+                    want = INT32_MAX if want > 0 else INT32_MIN
+                target = want
+                ca = self.catch_accel
+                if ca:
+                    # catch-up: the plan plus an offset d that goes to 0 at bounded
+                    # acceleration and speed relative to the plan
+                    if not self.follow:
+                        # the output starts following here, from a held target: the
+                        # slider stands, so the offset starts at minus the plan's
+                        # speed (v: its speed towards d = 0, Q8)
+                        d = up_prev - want
+                        d = d if INT32_MIN <= d <= INT32_MAX else (INT32_MAX if d > 0 else INT32_MIN)
+                        rel = self.tab[k - 1][1] - uc
+                        v = -rel if d > 0 else rel
+                        v = (v if -(1 << 22) <= v <= 1 << 22 else (1 << 22 if v > 0 else -(1 << 22))) << 8
+                        self.catch_off = d
+                        self.catch_v = v if d else 0
+                        self.follow = True
+                        target = up_prev if d else want     # this tick the slider stands
+                    elif self.catch_off:
+                        d = self.catch_off
+                        m = d if d > 0 else -d
+                        v = self.catch_v
+                        # the fastest speed from which the offset still stops in time: from
+                        # v, stepping v/256 and braking by a per tick it travels
+                        # v (v + a) / 2a / 256 cu (Q16 compare with 2 a m)
+                        reach = ca * m << 9
+                        if v < 0:                   # moving away: turn
+                            v += ca
+                        elif (v + ca) * (v + ca + ca) <= reach:
+                            v += ca
+                        elif v * (v + ca) > reach:  # brake (creep on at a, so it ends)
+                            v = v - ca if v > ca + ca else ca
+                        vs = self.catch_speed
+                        if v > vs:
+                            v = v - ca if v - ca > vs else vs
+                        step = (v + 0x80) >> 8
+                        if step == 0 and v > 0:     # at least 1 cu while approaching: it ends
+                            step = 1
+                        if step < m:
+                            d = d - step if d > 0 else d + step
+                        elif v <= ca + ca + 512:    # arrived: within 2 a + 2 cu/tick of the plan's speed
+                            d = 0
+                            v = 0
+                        else:                       # too fast to stop: through the plan, turn back
+                            m = step - m if step > m else 1
+                            d = -m if d > 0 else m
+                            v = -v
+                        self.catch_v = v
+                        target = want + d
+                        if not INT32_MIN <= target <= INT32_MAX:
+                            target = INT32_MAX if target > 0 else INT32_MIN
             else:
                 target = up_prev
             lim = self.rate * dk
@@ -543,6 +618,9 @@ class Isr:
                 target = up_prev - lim
                 flags |= F_SLIDER_RATE
                 ext = -1
+            if used and self.catch_accel:
+                d = target - want                   # what the rate limit left of the catch-up
+                self.catch_off = d if INT32_MIN <= d <= INT32_MAX else (INT32_MAX if d > 0 else INT32_MIN)
             if target > self.smax:
                 target = self.smax
                 flags |= F_SOFT_MAX
@@ -562,12 +640,14 @@ class Isr:
             # ARMED hold, or the FAULT safe state: the last target sent, inside
             # the soft limits (an enabled one by Isr.command, the INIT one a
             # range-checked servo position)
+            self.follow = False
             target = up_prev
             if state == FAULT:
                 qs = self.quick_stop
                 if self.retract:                # towards retract_cu, inside the soft limits
                     target = self.retract_step(up_prev, 1)
         else:                                   # INIT: disabled, target where the servo is
+            self.follow = False
             enable = 0
             if self.servo_actual_valid:
                 target = self.servo_actual
@@ -577,7 +657,7 @@ class Isr:
                 target = up_prev
         # start interlock: the slider command is on the plan and |e| in limit
         if (state == ARMED and sup.start_pending and used and self.image_ok and not flags & F_SLIDER_RATE
-                and -self.ferr_limit <= e <= self.ferr_limit):
+                and not self.catch_off and -self.ferr_limit <= e <= self.ferr_limit):
             sup.go_running()
         # anti-windup feedback in PID direction: g < 0 flips it
         self.ext_sat = -ext if g < 0 else ext

@@ -67,4 +67,7 @@ class ControllerParams:
     fade_limit: int = 0         # Q16 PID units per tick: |u| fades at this rate outside the loop (0: du_limit)
     corr_filter: int = 0        # Q16 coefficient a = 1 - exp(-T/tau) of the two-stage correction filter
     ff_lead: int = 0            # Q16 ticks: amplifier-lag lead of the feed-forward (isr.py step 3)
+    # Catch-up (firmware/isr.py step 4); 0 = off (the slider rate limit alone):
+    catch_accel: int = 0        # Q8 cu per tick^2: acceleration of the catch-up offset
+    catch_speed: int = 0        # Q8 cu per tick: its speed bound
     rpm: float = 0.0            # crank speed the per-tick values were scheduled for (0: unscheduled)

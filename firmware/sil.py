@@ -339,10 +339,11 @@ def sequence_params(params):
     tick, a small output limit (saturation), wide following-error and jump
     limits and a tolerant E2E window (so the run is not all FAULT), and the
     smoothing of config/controller.yaml on (engagement bleed, fade rate,
-    correction filter, amplifier-lag lead)."""
+    correction filter, amplifier-lag lead) and a catch-up fast enough (256 cu
+    per tick^2) to end between the sequence's faults."""
     return dataclasses.replace(params, pid_always=True, u_limit=3 << 16, ferr_limit=32767, jump_counts=100000,
                                e2e_max_errors=30, engage_bleed=9830, fade_limit=9437, corr_filter=11880,
-                               ff_lead=1559757)
+                               ff_lead=1559757, catch_accel=1 << 16, catch_speed=99840)
 
 
 # -- the vector runner's files (firmware/c/fw_run.c) ------------------------------

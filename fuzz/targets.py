@@ -263,7 +263,8 @@ class FirmwareTarget(Target):
         _plan, image, machine, _mech = setup()
         db = load_database()
         self.image = image
-        params = dataclasses.replace(load_params(), auto_start=False)
+        # a catch-up fast enough (256 cu/tick^2) to end within the macros' runs of ticks on the plan
+        params = dataclasses.replace(load_params(), auto_start=False, catch_accel=1 << 16)
         self.worlds = [_FwWorld(image, params, db, realtime=False), _FwWorld(image, params, db, realtime=True)]
         self.snaps = [Snapshot(w) for w in self.worlds]
         m = self.worlds[0].msgs

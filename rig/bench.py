@@ -25,7 +25,8 @@ and rules give the same run, bit for bit.
 
 Steps of ``run_bench``, in order:
   1. The plan and image of the profile (cached), the plant started on crank
-     count ``start_k`` with the slider where the feed-forward has it, the
+     count ``start_k`` with the slider where the feed-forward has it (or at
+     ``slider_mm``), the
      firmware with ``auto_start`` (arms on the amplifier's heartbeat and
      closes the loop through its start interlock).
   2. Passes until ``pulses`` pulses are done, or ``settle_pulses`` after the
@@ -112,6 +113,9 @@ class BenchSpec:
     profile_path: str | None = None
     controller_path: str | None = None
     rpm: float | None = None
+    # where the slider stands at the start, mm (None: where the feed-forward has
+    # it on crank count start_k, as `press run` starts the plant)
+    slider_mm: float | None = None
 
 
 @dataclass
@@ -183,7 +187,8 @@ class Bench:
         start_pulse = (spec.start_k + machine.crank_encoder.index_offset_pulses) % n
         self.plant = PressPlant.from_machine(machine, start_pulse=start_pulse, seed=spec.noise_seed, rpm=plan.rpm,
                                              # as `press run` passes it (--slider-mm, 6 decimals)
-                                             slider_mm=float(f"{float(plan.s_pulse[start_pulse]):.6f}"))
+                                             slider_mm=float(f"{float(plan.s_pulse[start_pulse]):.6f}")
+                                             if spec.slider_mm is None else float(spec.slider_mm))
         if not spec.amplifier_alarm_stops_crank:
             self.plant.clutch.p = dataclasses.replace(self.plant.clutch.p, stop_on_amplifier_alarm=False)
         self.t_wall = 0.0                     # the plant node's clock (deadline counter / simulated time)

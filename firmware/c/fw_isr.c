@@ -12,8 +12,9 @@
  * 3. e(k) = r - y (SATURATE); PID (fw_pid.c) when RUNNING in a closed mode
  *    inside the window, else fade; shadow swap and mode change at an open
  *    tick; corr = u*g / 2**(32+S), RHAZ, SATURATE; following error.
- * 4. Slider target per state: rate limit (per crank pulse elapsed), soft
- *    limits (latch SoftLimit), safe state, retract; the start interlock;
+ * 4. Slider target per state: catch-up, rate limit (per crank pulse
+ *    elapsed), soft limits (latch SoftLimit), safe state, retract; the start
+ *    interlock;
  *    anti-windup feedback.
  * 5. ServoCommand: pack (generated code), E2E protect.
  * 6. One telemetry record of 20 int32 into the ring.
@@ -260,6 +261,8 @@ int32_t fw_init(struct fw_isr *isr, const uint8_t *image, int32_t image_len, con
     isr->bleed = p->engage_bleed;
     isr->filt = p->corr_filter;
     isr->ff_lead = isr->image_ok ? p->ff_lead : 0;
+    isr->catch_accel = p->catch_accel;
+    isr->catch_speed = p->catch_speed;
     fw_set_mode(isr, p->mode);
     fw_e2e_rx_init(&isr->rx, p->sensor_data_id, PRESS_SENSOR_FRAME_LENGTH, p->e2e_max_delta);
     fw_e2e_tx_init(&isr->txp, p->command_data_id, PRESS_SERVO_COMMAND_LENGTH);
@@ -502,11 +505,65 @@ const uint8_t *fw_on_sensor_frame(struct fw_isr *isr, const uint8_t *data, int32
     qs = 0;
     ext = 0;
     if (state == FW_RUNNING || (state == FW_ARMED && (!isr->armed_hold || sup->start_pending))) {
-        int64_t t, lim;
-        if (used)
-            t = (int64_t)uc + corr;
-        else
+        int64_t t, lim, want = 0;
+        if (used) {
+            want = fw_sat32((int64_t)uc + corr);
+            t = want;
+            if (isr->catch_accel) {
+                /* catch-up: the plan plus an offset d that goes to 0 at bounded
+                 * acceleration and speed relative to the plan (isr.py step 4) */
+                int64_t d, v, m, reach, step, ca = isr->catch_accel;
+                if (!isr->follow) {
+                    /* the output starts following from a held target: the slider
+                     * stands, the offset starts at minus the plan's speed (v: its
+                     * speed towards d = 0, Q8) */
+                    int64_t rel = (int64_t)uc_at(isr, k == 0 ? isr->n - 1 : k - 1) - uc;
+                    d = fw_sat32((int64_t)up_prev - want);
+                    v = d > 0 ? -rel : rel;
+                    if (v > ((int64_t)1 << 22))
+                        v = (int64_t)1 << 22;
+                    else if (v < -((int64_t)1 << 22))
+                        v = -((int64_t)1 << 22);
+                    v *= 256;
+                    isr->catch_off = (int32_t)d;
+                    isr->catch_v = d ? (int32_t)v : 0;
+                    isr->follow = 1;
+                    t = d ? up_prev : want;             /* this tick the slider stands */
+                } else if (isr->catch_off) {
+                    d = isr->catch_off;
+                    m = d > 0 ? d : -d;
+                    v = isr->catch_v;
+                    /* from v, stepping v/256 and braking by a per tick, the offset
+                     * travels v (v + a) / 2a / 256 cu: Q16 compare with 2 a m (< 2**62) */
+                    reach = ca * m * 512;
+                    if (v < 0)
+                        v += ca;
+                    else if ((v + ca) * (v + ca + ca) <= reach)
+                        v += ca;
+                    else if (v * (v + ca) > reach)
+                        v = v > ca + ca ? v - ca : ca;
+                    if (v > isr->catch_speed)
+                        v = v - ca > isr->catch_speed ? v - ca : isr->catch_speed;
+                    step = fw_asr64(v + 0x80, 8);
+                    if (step == 0 && v > 0)
+                        step = 1;
+                    if (step < m) {
+                        d = d > 0 ? d - step : d + step;
+                    } else if (v <= ca + ca + 512) {    /* arrived: within 2 a + 2 cu/tick of the plan's speed */
+                        d = 0;
+                        v = 0;
+                    } else {                            /* too fast to stop: through the plan, turn back */
+                        m = step > m ? step - m : 1;
+                        d = d > 0 ? -m : m;
+                        v = -v;
+                    }
+                    isr->catch_v = (int32_t)v;
+                    t = fw_sat32(want + d);
+                }
+            }
+        } else {
             t = up_prev;
+        }
         t = fw_sat32(t);
         lim = (int64_t)isr->rate * dk;
         if (t - up_prev > lim) {
@@ -518,6 +575,8 @@ const uint8_t *fw_on_sensor_frame(struct fw_isr *isr, const uint8_t *data, int32
             flags |= F_SLIDER_RATE;
             ext = -1;
         }
+        if (used && isr->catch_accel)
+            isr->catch_off = fw_sat32(t - want);        /* what the rate limit left of the catch-up */
         if (t > isr->smax) {
             t = isr->smax;
             flags |= F_SOFT_MAX;
@@ -537,6 +596,7 @@ const uint8_t *fw_on_sensor_frame(struct fw_isr *isr, const uint8_t *data, int32
             ext = 0;
         }
     } else if (state == FW_ARMED || state == FW_FAULT) {
+        isr->follow = 0;
         target = up_prev;
         if (state == FW_FAULT) {
             qs = isr->quick_stop;
@@ -544,6 +604,7 @@ const uint8_t *fw_on_sensor_frame(struct fw_isr *isr, const uint8_t *data, int32
                 target = fw_retract_step(isr, up_prev, 1);
         }
     } else {
+        isr->follow = 0;
         enable = 0;
         if (isr->servo_actual_valid)
             target = isr->servo_actual;
@@ -554,7 +615,7 @@ const uint8_t *fw_on_sensor_frame(struct fw_isr *isr, const uint8_t *data, int32
     }
     /* start interlock */
     if (state == FW_ARMED && sup->start_pending && used && isr->image_ok && !(flags & F_SLIDER_RATE)
-        && (int64_t)-isr->ferr_limit <= e && e <= isr->ferr_limit)
+        && !isr->catch_off && (int64_t)-isr->ferr_limit <= e && e <= isr->ferr_limit)
         fw_sup_go_running(isr);
     isr->ext_sat = g < 0 ? -ext : ext;
     if (enable)

@@ -74,6 +74,7 @@ struct fw_gains { FW_GAINS_FIELDS(FW_DECLARE) };
     X(int32_t, servo_hb_timeout_us, ) X(int32_t, servo_pos_window_cu, ) X(int32_t, servo_pos_max_age_us, ) \
     X(int32_t, servo_pos_still_cu, ) \
     X(int32_t, engage_bleed, ) X(int32_t, fade_limit, ) X(int32_t, corr_filter, ) X(int32_t, ff_lead, ) \
+    X(int32_t, catch_accel, ) X(int32_t, catch_speed, ) \
     X(int32_t, sensor_data_id, ) X(int32_t, command_data_id, )
 struct fw_params { FW_PARAMS_FIELDS(FW_DECLARE) };
 
@@ -136,7 +137,9 @@ struct fw_bank {
     X(int32_t, servo_actual, ) X(int32_t, servo_actual_valid, ) X(int32_t, last_e, ) \
     X(int32_t, last_arrival, ) X(int32_t, cmd_enabled, ) X(int32_t, pos_window, ) \
     X(int32_t, pos_still, ) X(int32_t, pos_candidate, ) X(int32_t, pos_candidate_valid, ) \
-    X(int32_t, bleed, ) X(int32_t, filt, ) X(int32_t, ff_lead, ) X(int32_t, off, ) X(int64_t, cf1, ) X(int64_t, cf2, ) X(int32_t, param_swaps, ) X(int32_t, shadow_pending, ) X(int32_t, bank, ) \
+    X(int32_t, bleed, ) X(int32_t, filt, ) X(int32_t, ff_lead, ) X(int32_t, off, ) X(int64_t, cf1, ) X(int64_t, cf2, ) \
+    X(int32_t, catch_accel, ) X(int32_t, catch_speed, ) X(int32_t, follow, ) X(int32_t, catch_off, ) \
+    X(int32_t, catch_v, ) X(int32_t, param_swaps, ) X(int32_t, shadow_pending, ) X(int32_t, bank, ) \
     X(struct fw_sup, sup, ) X(struct fw_faults, faults, ) X(struct fw_pid, pid, ) \
     X(struct fw_e2e_rx, rx, ) X(struct fw_e2e_tx, txp, ) X(uint8_t, tx, [8])
 struct fw_isr {

@@ -178,7 +178,9 @@ def params_variant(v: int):
         servo_pos_still_cu=[p.servo_pos_still_cu, 0, 1 << 24][(v >> 25) % 3],
         # the smoothing (engagement bleed, fade rate, correction filter, amplifier-lag lead): off, shipped, extreme
         engage_bleed=[0, 9830, 1 << 24][(v >> 2) % 3], fade_limit=[0, 9437, 1][(v >> 5) % 3],
-        corr_filter=[0, 11880, 65536][(v >> 9) % 3], ff_lead=[0, 1559757, -(1 << 22)][(v >> 13) % 3])
+        corr_filter=[0, 11880, 65536][(v >> 9) % 3], ff_lead=[0, 1559757, -(1 << 22)][(v >> 13) % 3],
+        # the catch-up (acceleration, speed, Q8 per tick): off, shipped at 20 r/min, extreme
+        catch_accel=[0, 300, (1 << 22) - 1, 1][(v >> 24) % 4], catch_speed=[99840, 1, (1 << 30) - 1][(v >> 26) % 3])
 
 
 IMAGES = {"synthetic": IMAGE, "narrow": narrow(IMAGE), "none": None}

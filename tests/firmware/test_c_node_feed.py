@@ -13,6 +13,7 @@ and their summaries agree.  Marked slow: the C library is built by make.
 
 from __future__ import annotations
 
+import dataclasses
 import random
 
 import can
@@ -56,7 +57,9 @@ def test_random_feed_same_frames_from_both_nodes():
     length = {m.frame_id: m.length for m in db.messages}
     prot = {m.frame_id: e2e.protector_for(db, m.name) for m in db.messages if e2e_data_id(m) is not None}
     clock = [0]
-    nodes = {impl: FirmwareNode(_Recorder(), image, load_params(), db, lockstep=False, measure=False,
+    # a catch-up fast enough (256 cu/tick^2) to end between the feed's disruptions
+    params = dataclasses.replace(load_params(), catch_accel=1 << 16)
+    nodes = {impl: FirmwareNode(_Recorder(), image, params, db, lockstep=False, measure=False,
                                 clock_us=lambda: clock[0], impl=impl) for impl in ("python", "c")}
     py, cc = nodes["python"], nodes["c"]
     assert isinstance(cc.isr, c_isr.CIsr) and not isinstance(py.isr, c_isr.CIsr)

@@ -50,7 +50,8 @@ def _running(k0=1000, ticks=20):
     sup = isr.sup
     sup.on_servo_heartbeat(5, 0)
     for _ in range(2):      # twice: a disabled servo's position is confirmed by the next
-        isr.on_servo_position(IMAGE.uc[k0], 0)
+        # where the feed-forward's first target is (no catch-up: the loop starts at once)
+        isr.on_servo_position(isr.tab[k0][1], 0)
     assert sup.on_operator(CMD_ARM, 0, 0) and sup.on_operator(CMD_START, 0, 0)
     t, k = 0, k0
     for _ in range(ticks):

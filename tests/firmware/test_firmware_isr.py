@@ -35,8 +35,9 @@ class ScriptedCheck:
         return s
 
 
-# The base ISR (the paper's loop): the smoothing and the lead are tested on their own below.
-BASE = dict(engage_bleed=0, fade_limit=0, corr_filter=0, ff_lead=0)
+# The base ISR (the paper's loop): the smoothing, the lead and the catch-up are tested
+# on their own (test_firmware_smoothing.py, test_firmware_catch_up.py).
+BASE = dict(engage_bleed=0, fade_limit=0, corr_filter=0, ff_lead=0, catch_accel=0)
 
 
 def controller(**overrides):

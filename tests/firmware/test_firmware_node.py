@@ -125,8 +125,11 @@ def test_operator_commands_and_spoof_over_the_bus(tmp_path):
     node.poll()
     assert node.sup.state == ARMED
     plant.operator(CMD_START)
-    plant.send_sensor()
-    node.poll()
+    for _ in range(300):                # the start interlock: the slider catches up with the plan first
+        plant.send_sensor()
+        node.poll()
+        if node.sup.state == RUNNING:
+            break
     assert node.sup.state == RUNNING
     plant.operator(CMD_STOP)
     node.poll()

@@ -45,16 +45,19 @@ def test_schedule_keeps_the_loop_in_time_units():
 
 def test_without_the_sections_the_values_are_the_configured_ones():
     raw = yaml.safe_load(DEFAULT_CONTROLLER.read_text())
-    del raw["pid"]["schedule"], raw["pid"]["smoothing"]
+    del raw["pid"]["schedule"], raw["pid"]["smoothing"], raw["slider"]["catch_up"]
     a, b = params(10.0, raw), params(30.0, raw)
     assert a.segments == b.segments and a.du_limit == b.du_limit
-    assert (a.engage_bleed, a.fade_limit, a.corr_filter, a.ff_lead) == (0, 0, 0, 0)
+    assert (a.engage_bleed, a.fade_limit, a.corr_filter, a.ff_lead, a.catch_accel, a.catch_speed) == (0,) * 6
 
 
 def test_smoothing_needs_the_schedule():
     raw = yaml.safe_load(DEFAULT_CONTROLLER.read_text())
     del raw["pid"]["schedule"]
     with pytest.raises(ConfigError, match="pid.smoothing"):
+        params(20.0, raw)
+    del raw["pid"]["smoothing"]
+    with pytest.raises(ConfigError, match="slider.catch_up"):
         params(20.0, raw)
 
 

@@ -342,7 +342,7 @@ _heartbeat = st.tuples(st.just("hb"), st.sampled_from([5] * 6 + [0, 4, 127]))
 _wait = st.tuples(st.just("wait"), st.integers(0, 60_000))
 EVENT = st.one_of(_sensor, _sensor, _sensor, _sensor, _raw, _raw, _operator, _position, _heartbeat, _wait)
 BRING_UP = [("hb", 5), ("pos", "plan", 0), ("pos", "plan", 0), ("sensor", 1, 0, 0), ("op", CMD_ARM, 0), ("sensor", 1, 0, 0),
-            ("op", CMD_START, 0), ("sensor", 1, 0, 0), ("sensor", 1, 0, 0)]     # ends RUNNING
+            ("op", CMD_START, 0)] + [("sensor", 1, 0, 0)] * 200     # ends RUNNING (after the catch-up)
 #: BRING_UP with its servo position and sensor frames drawn: mostly RUNNING
 #: at the end, sometimes armed on a bad position or faulted right after Arm
 #: (the defect's own sequence)

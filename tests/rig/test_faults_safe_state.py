@@ -43,7 +43,8 @@ def _run_to_fault(isr, k0=2000, ticks=30):
     sup = isr.sup
     t = 0
     for _ in range(2):      # twice: a disabled servo's position is confirmed by the next
-        isr.on_servo_position(IMAGE.uc[k0], t)
+        # where the feed-forward's first target is (no catch-up: the loop starts at once)
+        isr.on_servo_position(isr.tab[k0][1], t)
     sup.on_servo_heartbeat(5, t)
     assert sup.on_operator(CMD_ARM, 0, t) and sup.on_operator(CMD_START, 0, t)
     k = k0
