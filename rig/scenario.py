@@ -134,6 +134,13 @@ EXPECTATIONS: dict[str, Map] = {
     "servo_peak_torque": Map(fields={
         "max_percent_rated": Num(lo=0.0, hi=10000.0, unit="% of rated"),
     }, doc="peak servo torque of the rehearsal below the bound"),
+    "servo_torque": Map(fields={
+        "over_plan_percent_rated": Num(lo=0.0, hi=1000.0, unit="% of rated", optional=True, default=50.0,
+                                       doc="peak above the plan's per-pulse prediction allowed"),
+        "clamp_pulses_max": Int(lo=0, hi=1 << 31, unit="pulses", optional=True, default=0,
+                                doc="pulses with the torque on the servo's clamp allowed"),
+    }, doc="the servo's torque over the whole rehearsal: peak <= the plan's prediction + the margin, and "
+           "(at most clamp_pulses_max) no pulse on the torque clamp (|T| >= 98 % of the maximum)"),
     "deadline_misses": Map(fields={"max": Int(lo=0, hi=1 << 31, optional=True, default=0)},
                            doc="controller late ticks (DeadlineMisses) + plant missed pulses"),
 }

@@ -3,7 +3,9 @@
 # production cycles with the paper's piecewise PID, stop it as an operator
 # would.  Pass: the punch holds BDC within +-1 linear-encoder count (0.02 mm)
 # through every dwell after the first cycle (paper section 4.4, Fig. 19), no
-# fault, the servo within its 300 % peak rating, no late tick.
+# fault, the servo's torque never on its clamp and its peak at most 50 % of
+# rated above the plan's prediction (over the whole rehearsal, the Arm's
+# catch-up included), no late tick.
 name: sheet forging production readiness
 description: operator bring-up, three production cycles, operator stop
 profile: ../profiles/sheet_forging.yaml
@@ -17,5 +19,5 @@ steps:
 expect:
   - dwell_accuracy: {max_counts: 1, skip_cycles: 1, step: production}
   - no_fault
-  - servo_peak_torque: {max_percent_rated: 300.5}
+  - servo_torque: {over_plan_percent_rated: 50}
   - deadline_misses: {max: 0}

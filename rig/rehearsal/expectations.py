@@ -8,7 +8,9 @@ amplifier fault in any ServoStatus), ``fault`` (the named fault reported
 after a step, within ``within_ms``: crank pulses times the nominal period in
 lockstep, receive stamps in real time), ``crank_stop`` (the SensorFrames end
 within ``within_deg`` of crank angle after a step), ``servo_peak_torque``
-(the plant's truth trace when the plant is emulated, else ServoStatus) and
+(the plant's truth trace when the plant is emulated, else ServoStatus),
+``servo_torque`` (the same sources against the plan: peak <= its per-pulse
+prediction + a margin in % of rated, no pulse on the torque clamp) and
 ``deadline_misses`` (in real time with cyclictest beside the run: the
 misses not inside a host stall; those inside one are reported).  An evaluation that raises is a failed expectation
 with the exception as its message, never a crash of the rehearsal.
@@ -24,6 +26,7 @@ from core.units import crank_angle_deg
 from firmware.faults import NAMES, decode
 
 from .. import junit
+from ..control_figures import CLAMP_FRACTION
 from ..hostlat import attribution
 from ..scenario import Expectation, RehearsalScenario
 from ..timing import miss_windows
@@ -154,6 +157,31 @@ def _x_torque(e, o, rh, ev, analysis, cycles, by_name, period_s):
     return ok, f"servo peak torque {peak:.1f} % of rated {'<=' if ok else '>'} {bound:g} % ({src})"
 
 
+def _x_servo_torque(e, o, rh, ev, analysis, cycles, by_name, period_s):
+    """The whole rehearsal's servo torque against the plan: peak <= the
+    plan's per-pulse kineto-static prediction + over_plan_percent_rated, and
+    at most clamp_pulses_max pulses on the clamp (|T| >= 98 % of the
+    maximum).  The plant's truth trace (every pulse) when the plant is
+    emulated, else ServoStatus.Torque (every 10 ms: a coarser look)."""
+    sv = rh.plan.machine.servo
+    rated, clamp = sv.rated_torque_nm, CLAMP_FRACTION * sv.max_torque_nm / sv.rated_torque_nm * 100
+    plan_pct = float(np.abs(rh.plan.torque_pulse_nm).max()) / rated * 100
+    if "plant" in rh.emulates and analysis.get("rehearsal_servo_peak_torque_pct") is not None:
+        peak, on_clamp = analysis["rehearsal_servo_peak_torque_pct"], analysis["rehearsal_servo_clamp_pulses"]
+        src, unit = "plant truth trace, every crank pulse", "pulses"
+    elif len(ev.servo_torque_pct):
+        a = np.abs(ev.servo_torque_pct)
+        peak, on_clamp = float(a.max()), int((a >= clamp).sum())
+        src, unit = f"ServoStatus.Torque, {len(a)} frames", "frames"
+    else:
+        return False, "no servo torque seen (no ServoStatus frame, no plant trace)"
+    bound = plan_pct + o["over_plan_percent_rated"]
+    ok = peak <= bound and on_clamp <= o["clamp_pulses_max"]
+    return ok, (f"servo peak torque {peak:.1f} % of rated {'<=' if peak <= bound else '>'} the plan's "
+                f"{plan_pct:.1f} % + {o['over_plan_percent_rated']:g} %; {on_clamp} {unit} on the clamp (>= "
+                f"{clamp:.0f} %) {'<=' if on_clamp <= o['clamp_pulses_max'] else '>'} {o['clamp_pulses_max']} ({src})")
+
+
 def _x_misses(e, o, rh, ev, analysis, cycles, by_name, period_s):
     """Real time with the host probe (rig/hostlat.py cyclictest beside the
     rehearsal): a miss inside a host stall is reported, not counted; the
@@ -204,4 +232,5 @@ def _host_split(rh, period_s, fw: int, plant: int | None) -> tuple[int, int] | N
 
 
 _EXPECT = {"dwell_accuracy": _x_dwell, "no_fault": _x_no_fault, "fault": _x_fault,
-           "servo_peak_torque": _x_torque, "deadline_misses": _x_misses, "crank_stop": _x_crank_stop}
+           "servo_peak_torque": _x_torque, "servo_torque": _x_servo_torque, "deadline_misses": _x_misses,
+           "crank_stop": _x_crank_stop}

@@ -28,6 +28,7 @@ from firmware.table_image import TableImage
 
 from .. import junit
 from ..analysis import analyse, load_trace, write_plots
+from ..control_figures import CLAMP_FRACTION
 from ..operator import OperatorStation
 from ..run import DEFAULT_CONTROLLER
 from ..scenario import RehearsalScenario, ScenarioError, load_scenario
@@ -173,8 +174,10 @@ def report(rh: Rehearsal, status: dict, exit_codes: dict, mirror, interrupted: b
         summary["analysis_error"] = f"{type(exc).__name__}: {exc}"
     trace = load_trace(run_dir / "plant")
     if trace is not None and len(trace.get("pulse", [])):
-        rated = rh.plan.machine.servo.rated_torque_nm
-        summary["rehearsal_servo_peak_torque_pct"] = float(np.abs(trace["servo_torque_nm"]).max()) / rated * 100
+        sv = rh.plan.machine.servo
+        tq = np.abs(trace["servo_torque_nm"])
+        summary["rehearsal_servo_peak_torque_pct"] = float(tq.max()) / sv.rated_torque_nm * 100
+        summary["rehearsal_servo_clamp_pulses"] = int((tq >= CLAMP_FRACTION * sv.max_torque_nm).sum())
     step_cases = [junit.Case(classname=f"rehearse.{slug(sc.name)}.steps", name=f"{r.step.index} {r.step.kind}"
                              + (f" ({r.step.options['name']})" if r.step.options.get("name") else ""),
                              status=r.status, message=r.message, detail=r.message, time_s=r.wall_s)

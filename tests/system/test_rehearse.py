@@ -181,6 +181,34 @@ def test_rehearsal_log_replays_bit_for_bit(shipped):
     assert res.commands_logged > 29_000 and res.status_differing == 0
 
 
+@pytest.mark.parametrize("shipped", ["sheet_forging_readiness"], indirect=True)
+def test_readiness_torque_check_passes_on_the_project_loop(shipped):
+    _, _, s, lines = shipped
+    msg = next(x for x in lines if "expect 3 servo_torque" in x)
+    assert msg.lstrip().startswith("PASSED") and "0 pulses on the clamp" in msg, msg
+    assert s["rehearsal_servo_clamp_pulses"] == 0
+
+
+def test_readiness_torque_check_fails_on_the_paper_loop(tmp_path):
+    """The readiness scenario with the paper's controller (config/controller_paper.yaml):
+    it holds the dwell but rides the servo's torque clamp, so the torque
+    check (peak <= the plan + 50 % of rated, no pulse on the clamp) fails."""
+    text = (REPO_ROOT / "config" / "scenarios" / "sheet_forging_readiness.yaml").read_text()
+    text = text.replace("profile: ../profiles/sheet_forging.yaml",
+                        f"profile: {REPO_ROOT / 'config' / 'profiles' / 'sheet_forging.yaml'}\n"
+                        f"controller: {REPO_ROOT / 'config' / 'controller_paper.yaml'}")
+    f = tmp_path / "readiness_paper.yaml"
+    f.write_text(text)
+    lines = []
+    _, s = rehearse(f, Options(runs_dir=tmp_path, name="paper", plots=False), log=lines.append)
+    assert not s["rehearsal"]["passed"]
+    by = {x["name"].split()[1]: x for x in s["rehearsal"]["expectations"]}
+    assert by["dwell_accuracy"]["status"] == "passed" and by["no_fault"]["status"] == "passed"
+    t = by["servo_torque"]
+    assert t["status"] == "failed" and "% of rated > the plan's" in t["message"], t
+    assert s["rehearsal_servo_clamp_pulses"] > 100
+
+
 # -- one role external, and a deliberately failing expectation ----------------------------
 
 EXTERNAL = f"""\
