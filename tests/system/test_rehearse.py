@@ -253,7 +253,8 @@ def test_external_firmware_and_a_failing_expectation(tmp_path):
     assert "external firmware" in out and "emulated: plant" in out
     assert sum(1 for x in out.splitlines() if x.lstrip().startswith("PASSED  step")) == 5
     assert "PASSED  expect 1 dwell_accuracy" in out and "PASSED  expect 2 no_fault" in out
-    assert "FAILED  expect 3 dwell_accuracy" in out and "counts > 0 over 1 cycle(s) in step 'one'" in out
+    # the run step sees one or two dwells: the one before the index it aligns to too, when RUNNING through it
+    assert "FAILED  expect 3 dwell_accuracy" in out and re.search(r"counts > 0 over [12] cycle\(s\) in step 'one'", out)
     assert "FAILED  expect 4 servo_peak_torque" in out and "% of rated > 50 %" in out
     assert "rehearsal FAILED: external firmware" in out and "2 failed" in out
     suite = ET.parse(tmp_path / "junit.xml").getroot().find("testsuite")
