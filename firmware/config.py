@@ -103,6 +103,14 @@ CONTROLLER_SCHEMA = Map(fields={
                                     doc="acceleration of the slider relative to the plan while it catches up"),
             "speed_cu_per_ms": Num(lo=0.0, hi=1e4, unit="cu/ms", doc="its speed bound"),
         }),
+        # Approach to the soft limits (isr.py Isr.approach): every step
+        # towards a limit can still be braked at this deceleration (the
+        # amplifier's quick stop) to stop_margin_cu inside it.  Absent: off.
+        # hi: Q16 per tick^2 must fit int32 at the slowest schedule (1 r/min, 6 ms per tick): < 9.1e8
+        "stop_decel_cu_per_s2": Num(lo=0.0, hi=5e8, unit="cu/s^2", optional=True, default=0.0,
+                                    doc="the servo's guaranteed stopping deceleration (its quick stop)"),
+        "stop_margin_cu": Int(lo=0, hi=1 << 24, unit="cu", optional=True, default=0,
+                              doc="kept between where the servo stops and the soft limit"),
     }),
     "supervisor": Map(fields={
         "sensor_timeout": Map(fields={
@@ -223,9 +231,20 @@ def build_params(cfg: Section, *, source: str | None = None, rpm: float | None =
                                   key="slider.catch_up.accel_cu_per_ms2", lo=0, hi=(1 << 22) - 1))
         catch_speed = max(1, to_q(cu.speed_cu_per_ms * t_ms, 8, file=file, key="slider.catch_up.speed_cu_per_ms",
                                   lo=0, hi=(1 << 30) - 1))
+    stop_decel = 0
+    decel = cfg.slider.stop_decel_cu_per_s2
+    if decel:
+        if not run_rpm:
+            raise ConfigError(file, "slider.stop_decel_cu_per_s2",
+                              "needs pid.schedule.reference_rpm (the deceleration is per second squared)")
+        # per tick^2 at this speed, Q16; at least 1 (a zero would switch the limit off)
+        stop_decel = max(1, to_q(decel * t_s * t_s, Q16, file=file, key="slider.stop_decel_cu_per_s2", lo=0))
+    margin = cfg.slider.stop_margin_cu
     return ControllerParams(
         catch_accel=catch_accel,
         catch_speed=catch_speed,
+        stop_decel=stop_decel,
+        stop_margin_cu=int(margin),
         engage_bleed=bleed,
         fade_limit=fade,
         corr_filter=filt,

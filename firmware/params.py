@@ -71,3 +71,6 @@ class ControllerParams:
     catch_accel: int = 0        # Q8 cu per tick^2: acceleration of the catch-up offset
     catch_speed: int = 0        # Q8 cu per tick: its speed bound
     rpm: float = 0.0            # crank speed the per-tick values were scheduled for (0: unscheduled)
+    # Approach to the soft limits (firmware/isr.py Isr.approach); 0 = off:
+    stop_decel: int = 0         # Q16 cu per tick^2: the servo's guaranteed stopping deceleration
+    stop_margin_cu: int = 0     # cu kept between a stop and the soft limit

@@ -100,7 +100,9 @@ TIMING_LIMIT = 4_000_000        # pulses kept in timing.npz (40 bytes each)
 START_WAIT_S = 2.0              # real time: wait this long at most for a first frame before pulse 0
 MIN_BUDGET_S = 20e-6            # real time: the least time kept before a due time to compute the pulse
 BUDGET_WINDOW = 128             # real time: compute times the cut-off is taken from
+ANSWER_SPIN_MAX_S = 300e-6      # real time: poll for the answer at most this long after publishing
 _RPM = 60.0 / (2.0 * math.pi)
+_WRONG_SEQUENCE, _REPEATED = int(e2e.WRONG_SEQUENCE), int(e2e.REPEATED)
 
 
 class PlantNode(NodeBase):
@@ -134,7 +136,8 @@ class PlantNode(NodeBase):
         self._sensor_prot = w.protector("SensorFrame")
         self._status_prot = w.protector("ServoStatus")
         self._pos_prot = w.protector("ServoPosition")
-        self._cmd_check = w.checker("ServoCommand")
+        # no state machine: the node keeps its own conflict window (command_conflict_*)
+        self._cmd_check = e2e.lean_checker_for(db, "ServoCommand")
         self._ctl_status = w.packer("ControllerStatus")
         self._ctl_check = w.checker("ControllerStatus")
         self._ctl_stop = self._ctl_status.index["CrankStopRequest"]
@@ -167,6 +170,7 @@ class PlantNode(NodeBase):
         self._prep_i = 0
         self._send_s = 10e-6            # moving average of a SensorFrame's send call
         self._send_lead_s = 0.0         # the send starts this much before the due time
+        self._answer_s = 50e-6          # moving average: publish -> its answer handled
         self.after_cutoff = 0           # commands for a pulse that came after its physics was computed
         self.epilogue = False           # real time, linger: publishing on after the cycles, nothing recorded
         self.epilogue_pulses = 0
@@ -227,7 +231,8 @@ class PlantNode(NodeBase):
         elif not self.lockstep:
             self.timing.append(k, self._t0_wall + self.plant.t, self._wait_since, math.nan, math.nan,
                                self._ready_at if data is not None else self._wait_since)
-        self._count(self.tx, "SensorFrame")
+        tx = self.tx                    # NodeBase._count, inline: every pulse
+        tx["SensorFrame"] = tx.get("SensorFrame", 0) + 1
 
     def _send_status(self) -> None:
         p, a = self.plant, self.plant.amp
@@ -288,12 +293,9 @@ class PlantNode(NodeBase):
             if not self.lockstep and self.clock() - self._wait_since < 0.5 * p.dtheta / p.crank.omega:
                 self.missed_catch_up += 1
 
-    def _after_advance(self) -> None:
-        p = self.plant
-        last = self.max_pulses is not None and p.pulses_stepped >= self.max_pulses
-        early = not (self.lockstep or last)
-        if early:       # real time: the pulse's frame first, statistics and status frames after it
-            self._publish()
+    def _pulse_stats(self, p: PressPlant) -> None:
+        """The flywheel's, the servo's and the forming force's extremes at the
+        pulse just computed (lockstep and real time alike)."""
         rpm = p.crank.omega * _RPM
         if not p.clutch.coupled:
             pass                    # the flywheel runs on uncoupled: not its speed
@@ -304,12 +306,18 @@ class PlantNode(NodeBase):
         self._servo_peaks(p)
         if p.forming_force_n > self.peak_force:
             self.peak_force = p.forming_force_n
-        if last:
+
+    def _after_advance(self) -> None:
+        """Lockstep, after a step: statistics, then the timers' frames and the
+        next SensorFrame (none after the last pulse).  Real time publishes on
+        its own clock (``_rt_prepare`` / ``_rt_send``)."""
+        p = self.plant
+        self._pulse_stats(p)
+        if self.max_pulses is not None and p.pulses_stepped >= self.max_pulses:
             self.done = True
             return
         self._timers()
-        if not early:
-            self._publish()
+        self._publish()
 
     def _lockstep_step(self, target: int | None, enable, quick_stop) -> None:
         self._finish_pulse()
@@ -392,12 +400,13 @@ class PlantNode(NodeBase):
             p.clutch.request(p.t, p.pulse, p.crank_speed_rpm, "controller CrankStopRequest")
 
     def _on_command(self, msg: can.Message, now: float | None) -> None:
-        self._count(self.rx, "ServoCommand")
+        rx = self.rx                    # NodeBase._count, inline: every pulse
+        rx["ServoCommand"] = rx.get("ServoCommand", 0) + 1
         data = msg.data
         chk = self._cmd_check
         last, no_new = chk.last, chk.no_new
         status = chk.check(data)
-        conflict = status == e2e.WRONG_SEQUENCE or (status == e2e.REPEATED and bytes(data) != self._last_taken)
+        conflict = status == _WRONG_SEQUENCE or (status == _REPEATED and bytes(data) != self._last_taken)
         h = ((self._conflict_hist << 1) | conflict) & self._conflict_mask
         self._conflict_hist = h
         if conflict:
@@ -411,10 +420,10 @@ class PlantNode(NodeBase):
         _, _, enable, quick_stop, echo, target = self._cmd.unpack(data)
         if not self.plant.amp.accepts(target):
             self.rejected_range += 1
-            chk.last, chk.no_new = last, no_new     # refused: the sequence stays where it was
+            chk.restore(last, no_new)               # refused: the sequence stays where it was
             return
         self._last_taken = bytes(data)
-        if self.done or not self.started:
+        if not self.started or (self.done and not self.epilogue):
             return
         k = self._published_k
         if self.lockstep:
@@ -431,6 +440,11 @@ class PlantNode(NodeBase):
         # from its time on)
         now = self.clock() if now is None else now
         self.plant.command(target, enable, quick_stop, arrival_s=now - self._t0_wall)
+        if self.epilogue:
+            # after the cycles the press runs on, taken commands and all (its
+            # amplifier's command watchdog must not trip while the rig stops
+            # the controller), recorded nowhere
+            return
         tk, tc = self._tm_k, self._tm_cmd
         for i in range(len(tk) - 1, max(len(tk) - 16, 0) - 1, -1):   # the pulse it answers (newest first)
             if tk[i] == echo:
@@ -448,6 +462,8 @@ class PlantNode(NodeBase):
                 self.after_cutoff += 1
             if self._row_cmd == CMD_NONE:
                 self._row_cmd = CMD_TAKEN
+            if not self._answered:
+                self._answer_s += 0.05 * (min(now - self._wait_since, 1e-3) - self._answer_s)
             self._answered = True
 
     # -- driving ------------------------------------------------------------------
@@ -519,16 +535,7 @@ class PlantNode(NodeBase):
             self.done = True            # its frame is still made ready: the epilogue's first
         self._ready_data = self._frame()
         self._ready = True
-        rpm = p.crank.omega * _RPM
-        if not p.clutch.coupled:
-            pass
-        elif rpm < self.min_crank_rpm:
-            self.min_crank_rpm = rpm
-        elif rpm > self.max_crank_rpm:
-            self.max_crank_rpm = rpm
-        self._servo_peaks(p)
-        if p.forming_force_n > self.peak_force:
-            self.peak_force = p.forming_force_n
+        self._pulse_stats(p)
         self._ready_at = c1 = self.clock()
         w = self._prep_s
         if len(w) < BUDGET_WINDOW:
@@ -602,8 +609,10 @@ class PlantNode(NodeBase):
 
     def _run_realtime(self, end: float | None, linger: bool) -> None:
         """The real-time loop (see ``run``): wait for the answer to the
-        published pulse until its cut-off (polling the bus in the last
-        stretch), compute the next pulse, wait precisely for its due time,
+        published pulse until its cut-off (polling the bus while the answer
+        is expected, twice its moving average plus 20 µs, at most
+        ``ANSWER_SPIN_MAX_S``, so that the controller's send wakes no one; then
+        sleeping in the bus, polling again in the last stretch), compute the next pulse, wait precisely for its due time,
         send it.  After the cycles, with ``linger``, the summary and trace are
         written (``cycles done``) and the press runs on, publishing, taking
         commands, recording nothing (``epilogue``), until SIGINT/SIGTERM: the
@@ -639,8 +648,12 @@ class PlantNode(NodeBase):
                 self._stand_step()
             elif not self._ready:
                 if not self._answered:
-                    pacer.wait_until(self._next_pulse_due() - self._budget_s, coarse=self._rx_wait,
-                                     spin=self._rx_poll)
+                    # poll while the answer is expected (its send then wakes no
+                    # one: ~10 us less controller latency), then wait for it
+                    cutoff = self._next_pulse_due() - self._budget_s
+                    spin_end = self._wait_since + min(2.0 * self._answer_s + 20e-6, ANSWER_SPIN_MAX_S)
+                    if not pacer.spin_until(min(spin_end, cutoff), self._rx_poll):
+                        pacer.wait_until(cutoff, coarse=self._rx_wait, spin=self._rx_poll)
                 self._drain()
                 self._rt_prepare()
             else:
@@ -774,6 +787,7 @@ class PlantNode(NodeBase):
                 "published_late_half_period": int((late > 0.5 * period_us).sum()),
                 "commands_after_cutoff": self.after_cutoff, "budget_us": round(self._budget_s * 1e6, 1),
                 "send_call_us": round(self._send_s * 1e6, 1), "send_lead_us": round(self._send_lead_s * 1e6, 1),
+                "answer_us": round(self._answer_s * 1e6, 1),
                 "pacer": self.pacer.stats.as_dict(wall) if self.pacer else None}
 
     def close(self) -> PlantSummary | None:

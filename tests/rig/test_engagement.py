@@ -70,10 +70,10 @@ def test_a_late_arm_engages_at_any_angle(k_arm):
 
 
 def test_without_the_catch_up_the_same_arm_latches_following_error():
-    """The defect: the slider rate limit alone steps the slider to ~400 mm/s,
-    the servo saturates and overshoots, and the start interlock closes the
-    loop while the slider flies through the plan."""
-    o = arm_at(7000, RETRACT_MM, catch_accel=0)
+    """The defect: the slider rate limit alone steps the slider to its full
+    speed from rest, the servo saturates and overshoots, and the start
+    interlock closes the loop while the slider flies through the plan."""
+    o = arm_at(7500, RETRACT_MM, catch_accel=0)
     assert o.state == "FAULT" and "following_error" in o.faults
 
 
