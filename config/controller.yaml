@@ -84,6 +84,18 @@ slider:
   # at the former 1600 cu/tick.  docs/command-invariant.md.
   stop_decel_cu_per_s2: 40000000.0
   stop_margin_cu: 38100
+  # Catch-up: where the enabled output starts away from the plan (an Arm
+  # after the crank turned with the servo on its brake, the re-arm after a
+  # FaultReset from the retract position, a press restarted where it stood)
+  # the slider reaches the plan at this acceleration and speed relative to
+  # it (26 cu/ms^2 ~ 2 m/s^2 of slider, the servo's rated torque on the
+  # machine's inertia; 2000 cu/ms ~ 150 mm/s), starting from rest, and the
+  # start interlock waits for it.  Without it the slider rate limit alone
+  # steps the slider's speed to ~280 mm/s (~400 mm/s at the former 1600
+  # cu/tick): the servo rides its torque clamp, overshoots the plan by
+  # millimetres and the loop closed on the way through latches
+  # following_error (docs/control.md, "Arming anywhere").
+  catch_up: {accel_cu_per_ms2: 26.0, speed_cu_per_ms: 2000.0}
 
 supervisor:
   sensor_timeout: {pulses: 30, max_ms: 50}

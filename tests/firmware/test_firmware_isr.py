@@ -35,11 +35,12 @@ class ScriptedCheck:
         return s
 
 
-# The base ISR (the paper's loop): the smoothing and the lead are tested on their own below.
-# the mechanisms here are shown at the paper's slider rate (1600 cu/tick; the
+# The base ISR (the paper's loop): the smoothing, the lead and the catch-up are tested
+# on their own (test_firmware_smoothing.py, test_firmware_catch_up.py); the
+# mechanisms here are shown at the paper's slider rate (1600 cu/tick; the
 # shipped one is lower, config/controller.yaml), without the smoothing and
 # without the approach limit to the soft limits (tests/firmware/test_approach.py)
-BASE = dict(engage_bleed=0, fade_limit=0, corr_filter=0, ff_lead=0, slider_rate_cu=1600, stop_decel=0)
+BASE = dict(engage_bleed=0, fade_limit=0, corr_filter=0, ff_lead=0, slider_rate_cu=1600, stop_decel=0, catch_accel=0)
 
 
 def controller(**overrides):

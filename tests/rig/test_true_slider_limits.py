@@ -20,7 +20,10 @@ from core.config import load_machine
 from firmware.config import load_params
 from rig.fault_scenarios.transfer import rearm_near_top
 
-FORMER = {"slider_rate_cu": 1600, "stop_decel": 0}
+# the former settings: the full slider rate, no approach, and no catch-up (the
+# ARMED move to the plan at the rate limit from rest; slider.catch_up alone
+# also keeps this one inside)
+FORMER = {"slider_rate_cu": 1600, "stop_decel": 0, "catch_accel": 0}
 
 
 def test_rearm_catch_up_overshoots_the_upper_limit_with_the_former_settings():
