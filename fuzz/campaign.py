@@ -7,7 +7,9 @@ own seed (``seed * 1000 + segment index``, recorded) and directory
 ``<out>/<target>/seg-NNNN/`` (stats.json, crashes/, log.txt); the
 coverage-guided engine's corpus is shared by the segments of a target
 (``<out>/<target>/corpus``), so each starts where the last left off.  At
-most ``jobs`` children run at once, never two of one target.
+most ``jobs`` children run at once, never two of one target; the next
+segment goes to the target nearest to its end at the rate it had so far
+(one not run yet first), so as many targets as can finish early do.
 
 Resuming: a campaign started again on the same ``--out`` counts the inputs
 every segment's stats.json holds (a child writes it every 10 s and at its
@@ -26,9 +28,11 @@ inputs with no finding.
 
 from __future__ import annotations
 
+import ctypes
 import json
 import os
 import re
+import signal
 import subprocess
 import sys
 import time
@@ -148,8 +152,14 @@ class Runner:
                "--corpus", str(st.root / "corpus")]
         logf = open(seg / "log.txt", "wb")
         nice = self.nice
+
+        def child_setup() -> None:
+            if nice:
+                os.nice(nice)
+            _die_with_parent()
+
         p = subprocess.Popen(cmd, cwd=REPO, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                             preexec_fn=(lambda: os.nice(nice)) if nice else None)
+                             preexec_fn=child_setup)
         logf.close()
         self.running[name] = (p, seg, time.monotonic())
         self.log(f"fuzz campaign: {name} segment {idx} ({n} inputs, {self.engine_of[name]}, seed {seed}) pid {p.pid}, "
@@ -180,6 +190,10 @@ class Runner:
 
     def run(self) -> int:
         self.out.mkdir(parents=True, exist_ok=True)
+        # SIGTERM (and SIGINT, ignored in a job started in the background) stop the campaign the same
+        # way: the children stopped, the summary written; started again, it resumes
+        signal.signal(signal.SIGTERM, _interrupt)
+        signal.signal(signal.SIGINT, _interrupt)
         last_summary = 0.0
         try:
             while True:
@@ -192,12 +206,15 @@ class Runner:
                             self.failed.setdefault(name, []).append(f"{seg.name}: exit {p.returncode}: {tail}")
                             self.log(f"fuzz campaign: {name} {seg.name} counted nothing: {tail.strip()}")
                         self.summary()
-                done = {t: self.states[t].read()["inputs"] for t in self.targets
+                read = {t: self.states[t].read() for t in self.targets
                         if t not in self.running} if len(self.running) < self.jobs else {}
+                done = {t: r["inputs"] for t, r in read.items()}
                 waiting = [t for t in self.targets if t in done and done[t] < self.inputs
                            and len(self.failed.get(t, ())) < 3]
-                # the least advanced first (a fraction of the plan), in the order given on a tie
-                waiting.sort(key=lambda t: done[t])
+                # the nearest to its end first (what is left at the rate measured so far; a target not
+                # run yet first of all), in the order given on a tie: as many targets done as early as can be
+                waiting.sort(key=lambda t: (self.inputs - done[t]) / read[t]["inputs_per_s"]
+                             if read[t]["inputs_per_s"] else 0.0)
                 for t in waiting[:self.jobs - len(self.running)]:
                     self._start(t, done[t])
                 if not self.running:
@@ -223,6 +240,18 @@ class Runner:
         self.log(f"fuzz campaign: {self.summary_path}")
         bad = s["violations"] or s["escaped"] or s["memory_findings"] or not s["all_done"]
         return 1 if bad else 0
+
+
+def _die_with_parent() -> None:
+    """In a child (Linux): SIGTERM when the campaign dies, even by SIGKILL (no segment left running)."""
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)      # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
 
 
 def run_campaign(targets, inputs: int, jobs: int, engine: str, seed: int, segment: int, out: Path, nice: int,
