@@ -50,3 +50,15 @@ def test_the_controllers_stop_and_speed_fit_the_machines_servo():
     assert p.slider_rate_cu <= 0.75 * top                                     # speed in hand to catch up
     droop = (1 - m.amplifier.feed_forward_gain) * p.slider_rate_cu / t / m.amplifier.position_gain_rad_s / cu_per_rad
     assert p.stop_margin_cu >= droop * cu_per_rad                             # the margin covers the droop
+
+
+def test_a_fault_reset_during_the_retract_stays_inside_with_the_catch_up():
+    """The reversal at full speed (FaultReset at pulse 2100, the retract still
+    running): the ARMED move to the plan at the rate limit overshoots the
+    upper limit; the slider's catch-up (bounded acceleration from rest,
+    slider.catch_up) keeps the true slider inside."""
+    r = rearm_near_top(reset_at=2100)(1)
+    assert r.passed, (r.checks, r.notes)
+    assert r.details["invariant"]["slider_mm"][1] < 60.0            # 44.7 mm
+    r0 = rearm_near_top({"catch_accel": 0}, reset_at=2100)(1)
+    assert not r0.checks["true_slider_inside"], r0.notes             # 63.2 mm against 62
