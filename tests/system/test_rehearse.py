@@ -171,11 +171,17 @@ def test_spoof_drill_stops_the_crank(shipped):
     assert fw["state"] == "FAULT" and "command_spoof" in fw["faults"]["active"]
 
 
-@pytest.mark.parametrize("shipped", ["gain_change"], indirect=True)
-def test_rehearsal_log_replays_bit_for_bit(shipped):
+def test_rehearsal_log_replays_bit_for_bit(tmp_path):
     """Operator commands and parameter changes are inputs too: the replay
-    of the gain-change rehearsal gives the same commands, frame by frame."""
-    _, run_dir, _, _ = shipped
+    of the gain-change rehearsal gives the same commands, frame by frame.
+    On the hub: it serialises every sender's frames into one order that all
+    receivers share, as a CAN bus does.  press_ipc keeps each sender's
+    frames in order but not the order between senders, so the logger may
+    hold an Arm and a ServoPosition the other way round from the firmware
+    (docs/ipc.md)."""
+    run_dir, _ = rehearse(REPO_ROOT / "config" / "scenarios" / "gain_change.yaml",
+                          Options(runs_dir=tmp_path, name="gain_change_hub", plots=False, hub=True),
+                          log=lambda m: None)
     res = replay(run_dir / "bus.log")
     assert res.identical, res.report()
     assert res.commands_logged > 29_000 and res.status_differing == 0
