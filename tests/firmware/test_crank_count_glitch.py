@@ -148,7 +148,7 @@ def test_fault_reset_after_a_glitch_rearms_and_start_closes_the_loop():
     r.run(60)
     assert r.sup.state == ARMED and r.isr.faults.flags == 0    # no sensor timeout, no plausibility fault
     r.operator(CMD_START)
-    r.run(200)
+    r.run(1500)             # the slider's catch-up from the retract position, then the start interlock
     assert r.sup.state == RUNNING and r.isr.faults.flags == 0
 
 

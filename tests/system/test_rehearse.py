@@ -171,14 +171,48 @@ def test_spoof_drill_stops_the_crank(shipped):
     assert fw["state"] == "FAULT" and "command_spoof" in fw["faults"]["active"]
 
 
-@pytest.mark.parametrize("shipped", ["gain_change"], indirect=True)
-def test_rehearsal_log_replays_bit_for_bit(shipped):
+def test_rehearsal_log_replays_bit_for_bit(tmp_path):
     """Operator commands and parameter changes are inputs too: the replay
-    of the gain-change rehearsal gives the same commands, frame by frame."""
-    _, run_dir, _, _ = shipped
+    of the gain-change rehearsal gives the same commands, frame by frame.
+    On the hub: it serialises every sender's frames into one order that all
+    receivers share, as a CAN bus does.  press_ipc keeps each sender's
+    frames in order but not the order between senders, so the logger may
+    hold an Arm and a ServoPosition the other way round from the firmware
+    (docs/ipc.md)."""
+    run_dir, _ = rehearse(REPO_ROOT / "config" / "scenarios" / "gain_change.yaml",
+                          Options(runs_dir=tmp_path, name="gain_change_hub", plots=False, hub=True),
+                          log=lambda m: None)
     res = replay(run_dir / "bus.log")
     assert res.identical, res.report()
     assert res.commands_logged > 29_000 and res.status_differing == 0
+
+
+@pytest.mark.parametrize("shipped", ["sheet_forging_readiness"], indirect=True)
+def test_readiness_torque_check_passes_on_the_project_loop(shipped):
+    _, _, s, lines = shipped
+    msg = next(x for x in lines if "expect 3 servo_torque" in x)
+    assert msg.lstrip().startswith("PASSED") and "0 pulses on the clamp" in msg, msg
+    assert s["rehearsal_servo_clamp_pulses"] == 0
+
+
+def test_readiness_torque_check_fails_on_the_paper_loop(tmp_path):
+    """The readiness scenario with the paper's controller (config/controller_paper.yaml):
+    it holds the dwell but rides the servo's torque clamp, so the torque
+    check (peak <= the plan + 50 % of rated, no pulse on the clamp) fails."""
+    text = (REPO_ROOT / "config" / "scenarios" / "sheet_forging_readiness.yaml").read_text()
+    text = text.replace("profile: ../profiles/sheet_forging.yaml",
+                        f"profile: {REPO_ROOT / 'config' / 'profiles' / 'sheet_forging.yaml'}\n"
+                        f"controller: {REPO_ROOT / 'config' / 'controller_paper.yaml'}")
+    f = tmp_path / "readiness_paper.yaml"
+    f.write_text(text)
+    lines = []
+    _, s = rehearse(f, Options(runs_dir=tmp_path, name="paper", plots=False), log=lines.append)
+    assert not s["rehearsal"]["passed"]
+    by = {x["name"].split()[1]: x for x in s["rehearsal"]["expectations"]}
+    assert by["dwell_accuracy"]["status"] == "passed" and by["no_fault"]["status"] == "passed"
+    t = by["servo_torque"]
+    assert t["status"] == "failed" and "% of rated > the plan's" in t["message"], t
+    assert s["rehearsal_servo_clamp_pulses"] > 100
 
 
 # -- one role external, and a deliberately failing expectation ----------------------------
@@ -225,7 +259,8 @@ def test_external_firmware_and_a_failing_expectation(tmp_path):
     assert "external firmware" in out and "emulated: plant" in out
     assert sum(1 for x in out.splitlines() if x.lstrip().startswith("PASSED  step")) == 5
     assert "PASSED  expect 1 dwell_accuracy" in out and "PASSED  expect 2 no_fault" in out
-    assert "FAILED  expect 3 dwell_accuracy" in out and "counts > 0 over 1 cycle(s) in step 'one'" in out
+    # the run step sees one or two dwells: the one before the index it aligns to too, when RUNNING through it
+    assert "FAILED  expect 3 dwell_accuracy" in out and re.search(r"counts > 0 over [12] cycle\(s\) in step 'one'", out)
     assert "FAILED  expect 4 servo_peak_torque" in out and "% of rated > 50 %" in out
     assert "rehearsal FAILED: external firmware" in out and "2 failed" in out
     suite = ET.parse(tmp_path / "junit.xml").getroot().find("testsuite")
