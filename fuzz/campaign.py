@@ -289,11 +289,12 @@ def measure_coverage(out: Path, targets, sample: int, seed: int, log=print) -> i
         files += [str(c) for c in sorted(root.glob("seg-*/crashes")) if any(c.iterdir())]
         data = root / ".coverage"
         data.unlink(missing_ok=True)
-        src = ",".join(p.replace(".", "/") if "." in p else p for p in INSTRUMENT[name])
+        src = ",".join(INSTRUMENT[name])        # packages and modules by name
         t0 = time.monotonic()
-        subprocess.run([sys.executable, "-m", "coverage", "run", f"--data-file={data}", f"--source={src}", "-m",
-                        "fuzz", "replay", name, *files, "--random", str(sample), "--seed", str(seed)],
-                       cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=False)
+        with open(root / "coverage-replay.log", "wb") as logf:
+            subprocess.run([sys.executable, "-m", "coverage", "run", f"--data-file={data}", f"--source={src}", "-m",
+                            "fuzz", "replay", name, *files, "--random", str(sample), "--seed", str(seed)],
+                           cwd=REPO, stdout=logf, stderr=subprocess.STDOUT, check=False)
         rep = root / "coverage.json"
         subprocess.run([sys.executable, "-m", "coverage", "json", f"--data-file={data}", "-o", str(rep), "-q"],
                        cwd=REPO, check=False, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
