@@ -17,11 +17,20 @@ count written in the test.
 
 from __future__ import annotations
 
+import signal
 import subprocess
 from pathlib import Path
 
 import pytest
 from hypothesis import settings
+
+# A suite started in the background by a non-interactive shell (`make test-all &`,
+# nohup) inherits SIGINT ignored, and an ignored signal stays ignored across
+# exec: every node the tests start would ignore the Ctrl-C some tests press.
+# A Python handler is reset to the default in an exec'd child, so this gives
+# the children back the default.
+if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 settings.register_profile("dev", max_examples=10)
 settings.register_profile("ci", max_examples=100)
