@@ -95,7 +95,7 @@ class TargetState:
                 "violations": violations, "escaped": escaped,
                 "memory_findings": findings.get("memory", 0),
                 "findings": dict(sorted(findings.items())), "finding_inputs": examples,
-                "seconds": round(wall, 1), "cpu_s": round(cpu, 1),
+                "seconds": round(wall, 1), "cpu_s": round(cpu, 3),
                 "inputs_per_s": round(inputs / wall, 1) if wall > 0 else None,
                 "inputs_per_cpu_s": round(inputs / cpu, 1) if cpu > 0 else None,
                 "rss_growth_kib_max": rss_growth,

@@ -171,7 +171,7 @@ class Campaign:
             "target": self.name, "engine": self.engine, "seed": self.seed, "inputs": self.done,
             "inputs_planned": self.inputs, "seconds": round(dt, 1),
             "inputs_per_s": round(self.done / dt, 1) if dt > 0 else None,
-            "cpu_s": round(cpu, 1), "inputs_per_cpu_s": round(self.done / cpu, 1) if cpu > 0 else None,
+            "cpu_s": round(cpu, 3), "inputs_per_cpu_s": round(self.done / cpu, 1) if cpu > 0 else None,
             "load_avg_start": list(self.load0), "load_avg_now": list(os.getloadavg()),
             "findings": dict(sorted(self.findings.items())), "finding_inputs": self.examples,
             "escaped": sum(v for k, v in self.findings.items() if not k.startswith("Finding") and k != "memory"),

@@ -25,7 +25,7 @@ def test_a_campaign_counts_its_segments_and_resumes(tmp_path):
     assert s["all_done"] and s["violations"] == 0 and s["escaped"] == 0
     for name in ("hub", "inject_plan"):
         t = s["targets"][name]
-        assert t["inputs"] == 500 and t["done"] and t["inputs_per_cpu_s"] > 0
+        assert t["inputs"] == 500 and t["done"] and t["inputs_per_s"] > 0 and t["cpu_s"] >= 0
         # 300 + 200, each segment with its own recorded seed
         assert [g["inputs"] for g in t["segments"]] == [300, 200]
         assert [g["seed"] for g in t["segments"]] == [1000, 1001]
