@@ -28,6 +28,7 @@ import can
 from bus import e2e
 from bus.codec import Codec
 from bus.dbc import load_database
+from bus.inproc import CaptureBus
 from firmware import faults as F
 from firmware.config import load_params
 from firmware.isr import RESYNC_FRAMES
@@ -49,24 +50,13 @@ PERIOD_US = 300
 K0 = 5600            # inside the working window: Start closes the loop
 
 
-class RecordingBus:
-    def __init__(self) -> None:
-        self.sent: list[tuple[int, bytes]] = []
-
-    def send(self, msg, timeout=None) -> None:  # noqa: ARG002
-        self.sent.append((msg.arbitration_id, bytes(msg.data)))
-
-    def recv(self, timeout=None):  # noqa: ARG002
-        return None
-
-
 class Rig:
     """A FirmwareNode fed frame by frame with explicit time; the sensor
     node's count ``k`` is where the crank is, ``offset`` what its count
     carries on top (0: honest)."""
 
     def __init__(self) -> None:
-        self.bus = RecordingBus()
+        self.bus = CaptureBus()
         self.t = 0
         self.node = FirmwareNode(self.bus, IMAGE, dataclasses.replace(load_params(), auto_start=False), DB,
                                  lockstep=False, measure=False, clock_us=lambda: self.t)
