@@ -15,6 +15,8 @@ import time
 from bus import codec as codec_mod
 from bus.dbc import load_database
 
+from .bench_codec import _row
+
 
 def _best_us(fn, n: int, repeats: int) -> float:
     best = float("inf")
@@ -23,11 +25,6 @@ def _best_us(fn, n: int, repeats: int) -> float:
         fn()
         best = min(best, (time.perf_counter() - t0) / n)
     return best * 1e6
-
-
-def _row(benchmark, figure, value, baseline, base_value, note=""):
-    return {"benchmark": benchmark, "figure": figure, "value": value, "unit": "us", "baseline": baseline,
-            "baseline_value": base_value, "ratio": base_value / value if value else None, "note": note}
 
 
 def run(quick: bool = False) -> list[dict]:
