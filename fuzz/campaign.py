@@ -14,7 +14,10 @@ segment goes to the target nearest to its end at the rate it had so far
 Resuming: a campaign started again on the same ``--out`` counts the inputs
 every segment's stats.json holds (a child writes it every 10 s and at its
 end, so a killed one loses at most 10 s of counting) and goes on with new
-segments until each target has ``inputs``.
+segments until each target has ``inputs``.  Each segment records the
+commit it ran (``code.json``: ``git describe --always --dirty`` of the
+repository), and the summary lists the commits per target, so a campaign
+resumed across a change says which inputs ran on which code.
 
 ``<out>/summary.json`` (written at every segment's end and every 30 s):
 per target the inputs, violations (failed checks), escaped exceptions,
@@ -86,7 +89,8 @@ class TargetState:
                 g = st["rss_kib"]["growth"]
                 if g is not None:
                     rss_growth = g if rss_growth is None else max(rss_growth, g)
-                segs.append({"dir": seg.name, "seed": st["seed"], "inputs": st["inputs"],
+                code = _code_of(seg)
+                segs.append({"dir": seg.name, "seed": st["seed"], "inputs": st["inputs"], "code": code,
                              "inputs_per_s": st["inputs_per_s"], "load_avg_start": st["load_avg_start"]})
             c = _last_cov(seg / "log.txt")
             if c is not None:
@@ -102,6 +106,7 @@ class TargetState:
                 "coverage": {"instrumented": list(INSTRUMENT[self.name]),
                              "libfuzzer_cov": cov[0] if cov else None, "libfuzzer_ft": cov[1] if cov else None,
                              **self._lines()},
+                "code": sorted({s["code"] for s in segs if s["code"]}),
                 "segments": segs}
 
 
@@ -111,6 +116,23 @@ class TargetState:
             return json.loads((self.root / "line-coverage.json").read_text())
         except (OSError, ValueError):
             return {}
+
+
+def code_version(repo: Path = REPO) -> str | None:
+    """``git describe --always --dirty`` of the repository the children run from (None outside git)."""
+    try:
+        p = subprocess.run(["git", "-C", str(repo), "describe", "--always", "--dirty"], capture_output=True,
+                           text=True, timeout=10)
+    except (OSError, subprocess.TimeoutExpired):
+        return None
+    return p.stdout.strip() or None if p.returncode == 0 else None
+
+
+def _code_of(seg: Path) -> str | None:
+    try:
+        return json.loads((seg / "code.json").read_text()).get("code")
+    except (OSError, ValueError, AttributeError):
+        return None
 
 
 def _last_cov(log: Path) -> tuple[int, int] | None:
@@ -138,6 +160,7 @@ class Runner:
         self.running: dict[str, tuple[subprocess.Popen, Path, float]] = {}
         self.failed: dict[str, list[str]] = {}      # segments that counted nothing (exit code, log tail)
         self.started = _now()
+        self.code = code_version()
         self.t0 = time.monotonic()
         self.summary_path = out / "summary.json"
         prev = self._previous()
@@ -154,6 +177,7 @@ class Runner:
         idx = len(st.segments())
         seg = st.root / f"seg-{idx:04d}"
         seg.mkdir()
+        (seg / "code.json").write_text(json.dumps({"code": self.code}) + "\n")
         n = min(self.segment, self.inputs - done)
         seed = self.seed * 1000 + idx
         cmd = [sys.executable, "-m", "fuzz", "run", name, "--inputs", str(n), "--engine", self.engine_of[name],

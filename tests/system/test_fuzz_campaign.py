@@ -7,6 +7,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from fuzz.campaign import code_version
+
 REPO = Path(__file__).resolve().parents[2]
 
 
@@ -29,6 +31,8 @@ def test_a_campaign_counts_its_segments_and_resumes(tmp_path):
         # 300 + 200, each segment with its own recorded seed
         assert [g["inputs"] for g in t["segments"]] == [300, 200]
         assert [g["seed"] for g in t["segments"]] == [1000, 1001]
+        # the code each segment ran is recorded (this checkout's commit)
+        assert t["code"] == [code_version()] and all(g["code"] == code_version() for g in t["segments"])
     assert s["targets"]["hub"]["engine"] == "random" and s["targets"]["hub"]["coverage"]["libfuzzer_cov"] is None
     assert s["targets"]["inject_plan"]["coverage"]["libfuzzer_cov"] > 0      # the coverage-guided engine's counters
     assert any((out / "inject_plan" / "corpus").iterdir())
