@@ -24,6 +24,8 @@ States and the crank's equation in each (plant/crank_drive.py):
 
     ENGAGED ──request──▶ RESPONDING ──response_ms──▶ BRAKING ──w = 0──▶ STOPPED
     drive equation         drive equation          J_b w' = -T_b - c w - T_L   held
+       ▲                                                                        │
+       └──────────────────────── engage (the operator's run command) ───────────┘
 
 * RESPONDING: the relay and the valve's exhaust time, ``response_ms``; the
   clutch still transmits.  The switch to BRAKING is taken at the first pulse
@@ -37,9 +39,16 @@ States and the crank's equation in each (plant/crank_drive.py):
   pulse turned is kept in ``stop_fraction``); the static brake holds it
   (its torque is well above any load torque the linkage reflects at rest:
   ram weight and a pressed blank give a few hundred N m at most).  The
-  flywheel keeps turning: re-engaging is the operator's run command on a real
-  press and is not modelled -- a stopped press stays stopped until the plant
-  restarts.
+  flywheel keeps turning.
+* engage: the operator's run command (``PressPlant.reengage``): the valve
+  closes the clutch on the standing crank side, an instantaneous lock-up
+  with the flywheel side (``CrankDrive.lock_up``); the next pulse edge is a
+  whole pulse from the edge where the crank stood (the fraction turned past
+  it, under 0.036 deg, is dropped).  With the amplifier's alarm still
+  standing the safety relay drops the valve again at the first pulse: the
+  relay decides, not the run command.  Each engagement after a stop is
+  counted (``engagements``) and the stop it ends is kept in ``stops`` (the
+  last ``STOPS_KEPT``: a soak re-engages thousands of times).
 
 Figures (`press faults`, 20 r/min, as shipped): a request is followed by a
 stop within about ten degrees of crank; the `crank-stop` tests carry the
@@ -48,11 +57,13 @@ measured numbers.
 
 from __future__ import annotations
 
+import collections
 from dataclasses import dataclass
 
 from core.units import crank_angle_deg
 
 ENGAGED, RESPONDING, BRAKING, STOPPED = 0, 1, 2, 3
+STOPS_KEPT = 16
 STATE_NAMES = ("engaged", "responding", "braking", "stopped")
 
 
@@ -89,6 +100,8 @@ class ClutchBrake:
         self.stopped_pulse: int | None = None
         self.stop_fraction = 0.0          # of a pulse, turned after the last edge
         self.requests: dict[str, float] = {}   # every channel that asked, at its first request (s)
+        self.engagements = 0              # run commands after a stop
+        self.stops: collections.deque[dict] = collections.deque(maxlen=STOPS_KEPT)   # the last ones ended
 
     @property
     def coupled(self) -> bool:
@@ -127,10 +140,26 @@ class ClutchBrake:
         self.stopped_pulse = pulse
         self.stop_fraction = fraction
 
+    def engage(self, pulses_per_rev: int) -> None:
+        """STOPPED -> ENGAGED (the run command); the stop is kept in ``stops``
+        and the record starts again for the next one."""
+        if self.state != STOPPED:
+            raise RuntimeError(f"engage() in state {STATE_NAMES[self.state]} (allowed: stopped)")
+        self.stops.append(self.summary(pulses_per_rev))
+        self.state = ENGAGED
+        self.reason = ""
+        self.requested_at_s = self.requested_pulse = self.requested_rpm = None
+        self.released_at_s = self.stopped_at_s = self.stopped_pulse = None
+        self.stop_fraction = 0.0
+        self.requests = {}
+        self.engagements += 1
+
     def summary(self, pulses_per_rev: int) -> dict:
         s = {"state": STATE_NAMES[self.state], "reason": self.reason or None,
              "response_ms": self.p.response_s * 1e3, "brake_torque_nm": self.p.brake_torque_nm,
              "stop_on_amplifier_alarm": self.p.stop_on_amplifier_alarm}
+        if self.engagements:
+            s["engagements"] = self.engagements
         if self.requested_at_s is not None:
             s.update(requests=dict(self.requests), requested_at_s=self.requested_at_s, requested_pulse=self.requested_pulse,
                      requested_crank_rpm=self.requested_rpm, released_at_s=self.released_at_s)

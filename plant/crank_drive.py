@@ -113,6 +113,19 @@ class CrankDrive:
         self.load_torque_nm = load_torque_nm
         return t
 
+    # -- clutch closed again (plant/clutch_brake.py, ``engage``) -----------------
+    def lock_up(self, crank_side_kgm2: float) -> float:
+        """The clutch closes on a standing crank side (J_b at rest) while the
+        flywheel side (J - J_b, motor and flywheel) turns at the drive's idle
+        equilibrium A/B: an instantaneous lock-up that keeps the angular
+        momentum, w = A/B (J - J_b) / J (the slip energy goes into the
+        clutch lining).  Sets and returns the crank speed (rad/s)."""
+        j = self.p.inertia_kgm2
+        jb = min(max(crank_side_kgm2, 0.0), j)
+        self.omega = (self.A / self.B) * (j - jb) / j
+        self.load_torque_nm = 0.0
+        return self.omega
+
     # -- clutch open: the crank side against the brake (plant/clutch_brake.py) --
     def advance_angle_braked(self, dtheta: float, load_torque_nm: float, inertia_kgm2: float,
                              brake_torque_nm: float, loss_nms: float) -> tuple[float, float | None]:

@@ -345,6 +345,36 @@ class PlantNode(NodeBase):
             while not self.done:
                 self._stand_step()
 
+    def resume(self) -> None:
+        """Lockstep, after the clutch-brake stopped the crank and the stand
+        time ran (``done``): the operator's run command.  The clutch
+        re-engages (``PressPlant.reengage``), the press steps to the next
+        pulse edge and publishes its SensorFrame, and the cycles go on.  The
+        amplifier, the sensor node and their E2E counters run on: nothing
+        boots (a new PlantNode would, and its boot-up heartbeat and its
+        first counter would read as a servo restart and a lost frame).
+        Frames already received are handled first, as while the crank stood
+        (their E2E checked; a CrankStopRequest on a standing crank, a
+        command for no pulse: not acted on)."""
+        p = self.plant
+        if not self.lockstep:
+            raise RuntimeError("resume() in real time (allowed: lockstep)")
+        if not p.crank_stopped:
+            raise RuntimeError("resume() while the crank turns (allowed: after the clutch-brake stopped it)")
+        recv = self.bus.recv            # what came while the crank stood: checked, not acted on
+        while (msg := recv(0)) is not None:
+            self.handle(msg)
+        p.reengage()
+        self.meta["reengaged"] = self.meta.get("reengaged", 0) + 1
+        if str(self.meta.get("stopped_by", "")).startswith("crank stopped"):
+            del self.meta["stopped_by"]     # the next stop, or the end of the cycles, says it again
+        self.done = False
+        self._stand_end = math.inf
+        if p.advance() is None:         # stopped again within one pulse (not with a lock-up at speed)
+            self._crank_stood()
+            return
+        self._after_advance()
+
     def _stand_step(self) -> None:
         p = self.plant
         dt = min(self._stand_dt, self._stand_end - p.t)

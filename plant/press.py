@@ -298,6 +298,17 @@ class PressPlant:
         """The clutch-brake has stopped the crank (no more pulse edges)."""
         return self.clutch.stopped
 
+    def reengage(self) -> float:
+        """The operator's run command on a stopped crank (plant/clutch_brake.py,
+        engage): the clutch locks the crank side up with the flywheel; the
+        next ``advance`` runs a whole pulse from the edge where the crank
+        stood.  Everything else -- amplifier, slider, encoders, the blank --
+        runs on.  Returns the crank speed after the lock-up (rad/s)."""
+        if not self.clutch.stopped:
+            raise RuntimeError("reengage() while the crank turns (allowed: crank_stopped)")
+        self.clutch.engage(self.N)
+        return self.crank.lock_up(self.clutch.p.inertia_kgm2)
+
     def stand(self, dt: float) -> SensorReading:
         """The crank stands (``crank_stopped``): run the servo, the slider and
         the punch on for ``dt`` s of time with the commands posted so far;

@@ -10,11 +10,13 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
+from bus import e2e
 from bus.dbc import load_database
+from bus.wiring import Wiring
 from plant.amplifier import QUICK_STOP
 from plant.clutch_brake import BRAKING, ENGAGED, RESPONDING, STOPPED
 from plant.crank_drive import CrankDrive, CrankDriveParams
-from plant.node import PlantNode
+from plant.node import NMT_BOOTUP, NMT_OPERATIONAL, PlantNode
 from plant.press import PressPlant
 from core.config import load_machine
 
@@ -149,3 +151,121 @@ def test_the_node_ends_the_run_where_the_crank_stood(machine):
     assert tr["t_s"][-1] == pytest.approx(cb["stopped_at_s"] + 0.3, abs=1e-9)
     assert (tr["crank_rpm"][st] == 0.0).all()
     assert sent == cb["stopped_pulse"] - 8700 + 1
+
+
+def _stopped(machine):
+    """A crank stopped by a request, the servo disabled (no command: no watchdog alarm)."""
+    p = _plant(machine)
+    for _ in range(30):
+        p.step_pulse(None)
+    p.clutch.request(p.t, p.pulse, p.crank_speed_rpm, "test")
+    while p.advance() is not None:
+        pass
+    p.stand(0.05)
+    return p
+
+
+def test_reengage_locks_the_crank_up_with_the_flywheel(machine):
+    p = _stopped(machine)
+    k, pulse, mode, slider = p.crank_count, p.pulse, p.amp.mode, p.slider_mm
+    stopped_pulse = p.clutch.stopped_pulse
+    w = p.reengage()
+    # momentum kept: the flywheel side at the drive's idle speed, the crank side at rest
+    J, Jb = p.params.crank.inertia_kgm2, p.clutch.p.inertia_kgm2
+    w_idle = 2.0 * math.pi * p.params.idle_rpm / 60.0
+    assert 0.0 < Jb < J
+    assert w == pytest.approx(w_idle * (J - Jb) / J, rel=1e-12) and p.crank.omega == w
+    cb = p.clutch
+    assert cb.state == ENGAGED and cb.engagements == 1 and cb.requested_at_s is None
+    assert len(cb.stops) == 1 and cb.stops[0]["stopped_pulse"] == stopped_pulse
+    assert cb.stops[0]["reason"] == "test"
+    # the next edge is one pulse on; the amplifier and the slider ran on, nothing reset
+    assert p.amp.mode == mode and p.slider_mm == slider
+    r = p.step_pulse(None)
+    assert r is not None and p.pulse == pulse + 1 and r.crank_count == (k + 1) % N
+    for _ in range(2000):                           # back towards idle speed, the crank turns on
+        assert p.step_pulse(None) is not None
+    assert w < p.crank.omega <= w_idle * 1.001
+    assert p.clutch.summary(N)["engagements"] == 1
+
+
+def test_reengage_only_on_a_stopped_crank(machine):
+    p = _plant(machine)
+    with pytest.raises(RuntimeError, match="allowed: crank_stopped"):
+        p.reengage()
+
+
+def test_a_standing_alarm_stops_the_reengaged_crank_again(machine):
+    """The safety relay decides, not the run command."""
+    p = _plant(machine)
+    p.step_pulse(p.servo_position_cu, True, False)
+    for _ in range(4):
+        p.step_pulse(p.last_target_cu, True, True)      # QuickStop: the alarm stands
+    while p.advance() is not None:
+        pass
+    assert p.amp.mode == QUICK_STOP
+    p.reengage()
+    p.advance()
+    assert p.clutch.state == RESPONDING and p.clutch.reason == "amplifier quick stop"
+
+
+def test_the_node_resumes_without_a_boot(machine):
+    """Lockstep: after the stop, resume() publishes the next pulse's
+    SensorFrame; its E2E counter and crank count follow the last frame
+    (a fresh checker that saw every frame passes them all), the heartbeats
+    stay operational, and frames that came while the crank stood are
+    handled first (a CrankStopRequest then is not acted on)."""
+    db = load_database()
+    w = Wiring(db)
+    sensor = w.packer("SensorFrame")
+    check = e2e.lean_checker_for(db, "SensorFrame")
+    hb = w.packer("AmplifierHeartbeat")
+    status, prot = w.packer("ControllerStatus"), w.protector("ControllerStatus")
+    ch = "clutch-node-resume"
+    plant = _plant(machine)
+    frames, beats = [], []
+
+    def drain(peer):
+        while (m := peer.recv(0)) is not None:
+            if m.arbitration_id == sensor.frame_id:
+                frames.append(bytes(m.data))
+            elif m.arbitration_id == hb.frame_id:
+                beats.append(hb.unpack(m.data)[0])
+
+    with can.Bus(interface="virtual", channel=ch) as bus, can.Bus(interface="virtual", channel=ch) as peer:
+        node = PlantNode(bus, plant, db)
+        node.start()
+        for _ in range(30):
+            node._lockstep_step(None, True, False)
+        plant.clutch.request(plant.t, plant.pulse, plant.crank_speed_rpm, "test")
+        while not node.done:
+            node._lockstep_step(None, True, False)
+        drain(peer)
+        n_before = len(frames)
+        fields = [0] * len(status.index)
+        fields[status.index["CrankStopRequest"]] = 1
+        peer.send(can.Message(arbitration_id=status.frame_id, is_extended_id=False,
+                              data=prot.seal(status.pack(*fields))))
+        node.resume()
+        assert not node.done and plant.clutch.state == ENGAGED   # the stop request came while it stood
+        assert node.controller_status_rejected == 0
+        for _ in range(50):
+            node._lockstep_step(None, True, False)
+        drain(peer)
+        s = node.summary()
+    assert len(frames) == n_before + 51
+    counts = [sensor.unpack(f)[sensor.index["CrankCount"]] for f in frames]
+    assert all((b - a) % N == 1 for a, b in zip(counts, counts[1:]))
+    assert [check.check(bytearray(f)) for f in frames] == [int(e2e.E2EStatus.OK)] * len(frames)
+    assert beats[0] == NMT_BOOTUP and len(beats) > 2 and set(beats[1:]) == {NMT_OPERATIONAL}  # one boot-up
+    assert s.meta["reengaged"] == 1 and "stopped_by" not in s.meta
+    assert s.clutch_brake["engagements"] == 1
+
+
+def test_resume_refuses_a_turning_crank(machine):
+    db = load_database()
+    with can.Bus(interface="virtual", channel="clutch-node-refuse") as bus:
+        node = PlantNode(bus, _plant(machine), db)
+        node.start()
+        with pytest.raises(RuntimeError, match="allowed: after the clutch-brake stopped it"):
+            node.resume()
