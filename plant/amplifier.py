@@ -42,7 +42,10 @@ scenarios' invariant.
 State machine (CiA 402 flavoured): DISABLED --Enable--> ENABLED;
 ENABLED --QuickStop, timeout or following error--> QUICK_STOP;
 ENABLED --not Enable--> DISABLED; QUICK_STOP --a command with Enable = 0 and
-QuickStop = 0--> DISABLED (clears the fault); from there Enable again.
+QuickStop = 0--> DISABLED (clears the fault); from there Enable again.  A
+fault found while DISABLED (a command conflict: ``command_fault``) sets the
+FaultCode only, and the next command with Enable = 0 and QuickStop = 0 clears
+it the same way (without that an alarm raised in DISABLED stood for good).
 """
 
 from __future__ import annotations
@@ -180,6 +183,8 @@ class Amplifier:
             return
         if mode == DISABLED:
             if not enable or quick_stop:
+                if not enable and not quick_stop:
+                    self.fault = FAULT_NONE     # a fault found while disabled clears the same way
                 return
             self.mode = ENABLED
             self.integral = 0.0

@@ -19,7 +19,7 @@ import pytest
 from bus import e2e
 from bus.codec import Codec
 from bus.dbc import load_database
-from plant.amplifier import ENABLED, FAULT_COMMAND_REJECTED, QUICK_STOP
+from plant.amplifier import DISABLED, ENABLED, FAULT_COMMAND_REJECTED, FAULT_NONE, QUICK_STOP
 from plant.node import PlantNode
 from plant.press import PressPlant
 from core.config import load_machine
@@ -150,3 +150,25 @@ def test_quick_stop_decelerates_from_the_actual_speed():
     assert max(speeds) <= w0 + a_max * (plant.params.command_latency_s + 300e-6)
     # before the fix the ramp started at the saturated reference: 17 mm of travel at up to 1640 r/min
     assert abs(plant.slider_mm - s0) < 0.5 and speeds[-1] < 0.5
+
+
+def test_a_fault_found_while_disabled_clears_like_a_quick_stop():
+    """A command conflict while DISABLED sets the FaultCode only (the
+    amplifier's alarm); the next disabled command without QuickStop clears
+    it, as it clears a quick stop.  It used to stand for good: the crank's
+    safety relay then stopped the press at every run command."""
+    plant = PressPlant.from_machine(MACHINE, slider_mm=30.0)
+    here = round(30.0 * UNITS_PER_MM)
+    amp = plant.amp
+    plant.step_pulse(here, False, False)
+    amp.command_fault(FAULT_COMMAND_REJECTED, 0.0)
+    assert amp.mode == DISABLED and amp.fault == FAULT_COMMAND_REJECTED
+    plant.step_pulse(here, False, True)             # QuickStop still set: stays
+    plant.step_pulse(here, False, True)
+    assert amp.fault == FAULT_COMMAND_REJECTED
+    for _ in range(3):
+        plant.step_pulse(here, False, False)
+    assert amp.mode == DISABLED and amp.fault == FAULT_NONE
+    for _ in range(3):
+        plant.step_pulse(here, True, False)         # and Enable works again
+    assert amp.mode == ENABLED
