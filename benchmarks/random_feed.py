@@ -17,7 +17,9 @@ The feed (one frame per 300 µs of the node's injected clock, seed printed):
   0: no honest ServoPosition, only the random ones, as in the first feed): an
   AmplifierHeartbeat (Operational) every 100 ms, every 10 ms a ServoPosition
   of a servo standing where it was last commanded (sealed when the DBC
-  protects it), and every 30 ms valid OperatorCommands: one time in ten
+  protects it) and a ServoStatus of a healthy amplifier (no Fault, no
+  QuickStopActive, Enabled as last commanded: the random ones bring the
+  alarms, which block arming until a healthy one), and every 30 ms valid OperatorCommands: one time in ten
   Reset, Arm, Start in a row, else one drawn from Reset, Arm, Start, Stop, so that arming, RUNNING and the FAULT retract are
   reachable at all (the random frames latch faults in INIT that block
   arming until a Reset).
@@ -73,11 +75,14 @@ def feed(seed: int, frames: int, position_every: int = POSITION_EVERY) -> dict:
     sensor, command = codec.packer("SensorFrame"), codec.packer("ServoCommand")
     operator = codec.packer("OperatorCommand")
     position = codec.packer("ServoPosition")
+    status = codec.packer("ServoStatus")
     en, qs, tgt = command.index["Enable"], command.index["QuickStop"], command.index["TargetPosition"]
     ids = sorted(m.frame_id for m in db.messages) + list(UNKNOWN_IDS)
     length = {m.frame_id: m.length for m in db.messages}
     prot = {m.frame_id: e2e.protector_for(db, m.name) for m in db.messages if e2e_data_id(m) is not None}
     pos_prot = prot.get(position.frame_id)
+    st_prot = prot.get(status.frame_id)
+    last_enable = 0
     clock = [0]
     bus = CaptureBus()
     node = FirmwareNode(bus, image, load_params(), db, lockstep=False, measure=False, clock_us=lambda: clock[0])
@@ -101,6 +106,8 @@ def feed(seed: int, frames: int, position_every: int = POSITION_EVERY) -> dict:
         if position_every and i % position_every == 0:
             raw = position.pack(*([0, 0] if pos_prot else []), last_target, 0)
             deliver(position.frame_id, pos_prot.seal(raw) if pos_prot else raw)
+            raw = status.pack(0, 0, 1, last_enable, 0, 0, 0, 0, 0, 0)
+            deliver(status.frame_id, st_prot.seal(raw) if st_prot else raw)
         if i % OPERATOR_EVERY == OPERATOR_EVERY // 2:
             # sometimes the operator's Reset, Arm, Start in a row, else one button
             for cmd in (3, 5, 1) if rnd.random() < OPERATOR_SEQUENCE else (rnd.choice(OPERATOR_CHOICES),):
@@ -136,6 +143,7 @@ def feed(seed: int, frames: int, position_every: int = POSITION_EVERY) -> dict:
                 continue
             c = command.unpack(data)
             counts["commands"] += 1
+            last_enable = c[en]
             if not c[en]:
                 continue
             counts["enabled"] += 1

@@ -210,7 +210,8 @@ def _array(struct: str, name: str):
     return property(get)
 
 
-SUP_BOOLS = ("image_ok", "auto_pending", "start_pending", "hb_seen", "servo_ready", "servo_enabled_seen",
+SUP_BOOLS = ("image_ok", "auto_pending", "start_pending", "hb_seen", "servo_ready", "servo_alarm",
+             "servo_enabled_seen",
              "sensor_seen", "pos_seen")
 SUP_INTS = ("state", "mode_request", "hb_last_us", "hb_nmt", "hb_timeout_us", "pos_last_us", "pos_max_age_us",
             "servo_fault_code",

@@ -302,7 +302,9 @@ def events_for(actions, image, params, k0, t0, db=None):
             evs.append(("servo_position", [INT32_MAX - v % 3, uc + far if v & 32 else uc - far,
                                            uc + (v % 4001) - 2000, uc + (v % 4001) - 2000, uc0][v % 5], t))
         elif act == "servo_status":
-            evs.append(("servo_status", v & 1, (v >> 1) % 5 == 0, (v >> 4) % 7, t, (v >> 8) & 1, (v >> 9) % 3 == 0))
+            # an alarm (Fault or QuickStopActive) in about one status of five: it blocks arming until
+            # the next status without one
+            evs.append(("servo_status", v & 1, (v >> 1) % 9 == 0, (v >> 4) % 7, t, (v >> 8) & 1, (v >> 9) % 9 == 0))
         elif act == "safe_command":
             evs.append(("safe_command", 1 + v % 1000, t))
         elif act == "stage":

@@ -13,8 +13,11 @@ States (DBC ControllerState):
   alive, a ServoPosition the ISR accepted and confirmed (E2E-valid,
   plausible and, the servo disabled, within ``servo_pos_still_cu`` of the one
   before: ``Isr.on_servo_position``) is at most ``servo_pos_max_age_us`` old -- the
-  held target starts there -- and no fault flag is set.  The same conditions
-  decide whether a FaultReset re-arms.
+  held target starts there --, no fault flag is set and the amplifier
+  reports no alarm (Fault or QuickStopActive in its last valid ServoStatus).
+  The same conditions decide whether a FaultReset re-arms; under the
+  amplifier's alarm it goes to INIT, whose Enable = 0 commands clear the
+  amplifier's quick stop (plant/amplifier.py), and Arm follows.
 * ARMED: Enable with the open-loop feed-forward u_c(k) and zero correction
   (``armed_output: feedforward``), or hold the last target (``hold``).  A
   hybrid press's crank keeps turning while armed, so the slider follows the
@@ -62,8 +65,8 @@ STATE_NAMES = ("INIT", "ARMED", "RUNNING", "FAULT")
 CMD_NONE, CMD_START, CMD_STOP, CMD_RESET, CMD_SETMODE, CMD_ARM = 0, 1, 2, 3, 4, 5
 #: why arming is refused (``arm_blocker``), in the order checked; the node's
 #: summary counts refused Arm commands and re-arms by these names
-ARM_OK, ARM_BAD_IMAGE, ARM_FAULTS, ARM_HEARTBEAT, ARM_SERVO_POSITION = 0, 1, 2, 3, 4
-ARM_BLOCKERS = ("ok", "bad_image", "faults", "heartbeat", "servo_position")
+ARM_OK, ARM_BAD_IMAGE, ARM_FAULTS, ARM_HEARTBEAT, ARM_SERVO_POSITION, ARM_SERVO_ALARM = 0, 1, 2, 3, 4, 5
+ARM_BLOCKERS = ("ok", "bad_image", "faults", "heartbeat", "servo_position", "servo_alarm")
 NMT_BOOTUP, NMT_STOPPED, NMT_OPERATIONAL, NMT_PREOP = 0, 4, 5, 127
 
 
@@ -79,7 +82,7 @@ class Supervisor:
     __slots__ = (
         "state", "faults", "image_ok", "auto_pending", "start_pending", "mode_request",
         "hb_seen", "hb_last_us", "hb_nmt", "hb_timeout_us", "pos_seen", "pos_last_us", "pos_max_age_us",
-        "servo_fault_code", "servo_ready", "servo_enabled_seen",
+        "servo_fault_code", "servo_ready", "servo_alarm", "servo_enabled_seen",
         "timeout_pulses", "timeout_max_us",
         "sensor_seen", "sensor_last_us", "period_us", "last_k",
         "rejected", "transitions", "arm_refused",
@@ -101,6 +104,7 @@ class Supervisor:
         self.pos_max_age_us = params.servo_pos_max_age_us
         self.servo_fault_code = 0
         self.servo_ready = False
+        self.servo_alarm = False          # the last valid ServoStatus: Fault or QuickStopActive
         self.servo_enabled_seen = False   # ServoStatus Enabled seen since arming
         self.timeout_pulses = params.timeout_pulses
         self.timeout_max_us = params.timeout_max_us
@@ -126,7 +130,10 @@ class Supervisor:
     def arm_blocker(self, now_us: int) -> int:
         """What keeps the controller from arming now (ARM_OK: nothing): the
         image, a fault flag, the amplifier's heartbeat (none, too old or
-        Stopped), or no accepted ServoPosition at most ``pos_max_age_us`` old."""
+        Stopped), no accepted ServoPosition at most ``pos_max_age_us`` old, or
+        the amplifier's alarm (its last valid ServoStatus had Fault or
+        QuickStopActive: only a disabled command clears it, and INIT sends
+        those, so a FaultReset under the alarm goes to INIT)."""
         if not self.image_ok:
             return ARM_BAD_IMAGE
         if self.faults.flags != 0:
@@ -136,6 +143,8 @@ class Supervisor:
             return ARM_HEARTBEAT
         if not self.pos_seen or _wrapdiff(now_us, self.pos_last_us) > self.pos_max_age_us:
             return ARM_SERVO_POSITION
+        if self.servo_alarm:
+            return ARM_SERVO_ALARM
         return ARM_OK
 
     def can_arm(self, now_us: int) -> bool:
@@ -175,6 +184,7 @@ class Supervisor:
         the amplifier stopped under a controller that commands it to move
         (its STO or another node), with or without a fault code."""
         self.servo_ready = bool(ready)
+        self.servo_alarm = bool(fault) or bool(quick_stop)
         if fault:
             self.servo_fault_code = fault_code
             self.latch(F.SERVO_FAULT, self.last_k, now_us)

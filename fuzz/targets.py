@@ -397,8 +397,10 @@ class FirmwareTarget(Target):
             elif op == 13 and w.realtime:       # time passes
                 w.t_us += r.pick((r.int(0, 1000), r.int(0, 100_000), r.int(0, 3_000_000)))
                 self._step(w, lambda: node.timers(node.now_us()))
-            elif op == 14:                      # arm and start (the servo at the plan, reported twice)
+            elif op == 14:                      # arm and start (a healthy servo at the plan, reported twice)
                 self._handle(w, self.msgs.frame(self.ids["AmplifierHeartbeat"], bytes([5])))
+                self._handle(w, self.msgs.frame(self.ids["ServoStatus"], w.msgs.payload(
+                    "ServoStatus", r, seal=1, Ready=1, Enabled=0, QuickStopActive=0, Fault=0, FaultCode=0)))
                 for _ in range(2):
                     self._handle(w, self.msgs.frame(self.ids["ServoPosition"], w.msgs.payload(
                         "ServoPosition", r, seal=1, ActualPosition=self.image.uc[w.k % self.n], PositionError=0)))

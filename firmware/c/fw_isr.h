@@ -32,7 +32,7 @@
 #define FW_SEG_TABLE 16384      /* CrankCount is 14 bits: k < 16384 */
 #define FW_N_E2E 6              /* bus.e2e statuses */
 #define FW_RECORD_FIELDS 20     /* firmware/telemetry.py FIELDS */
-#define FW_N_ARM_BLOCKERS 5     /* supervisor.py ARM_BLOCKERS */
+#define FW_N_ARM_BLOCKERS 6     /* supervisor.py ARM_BLOCKERS */
 #define FW_APPROACH_CAP (1 << 24) /* isr.py APPROACH_CAP, cu */
 #define FW_RESYNC_FRAMES 8      /* isr.py RESYNC_FRAMES: failing frames that re-reference the crank count */
 
@@ -47,7 +47,8 @@ enum { FW_F_SENSOR_TIMEOUT = 0, FW_F_E2E = 1, FW_F_ENCODER_JUMP = 2, FW_F_FOLLOW
        FW_F_COMMAND_SPOOF = 8, FW_F_SENSOR_PLAUSIBILITY = 9, FW_F_OPERATOR_STOP = 10 };
 
 /* why arming is refused (supervisor.py ARM_*), in the order checked */
-enum { FW_ARM_OK = 0, FW_ARM_BAD_IMAGE = 1, FW_ARM_FAULTS = 2, FW_ARM_HEARTBEAT = 3, FW_ARM_SERVO_POSITION = 4 };
+enum { FW_ARM_OK = 0, FW_ARM_BAD_IMAGE = 1, FW_ARM_FAULTS = 2, FW_ARM_HEARTBEAT = 3, FW_ARM_SERVO_POSITION = 4,
+       FW_ARM_SERVO_ALARM = 5 };
 /* fw_on_servo_position results (isr.py POS_*) */
 enum { FW_POS_OK = 0, FW_POS_RANGE = 1, FW_POS_DISAGREE = 2, FW_POS_UNCONFIRMED = 3 };
 
@@ -92,7 +93,7 @@ struct fw_faults { FW_FAULTS_FIELDS(FW_DECLARE) };
     X(int32_t, state, ) X(int32_t, image_ok, ) X(int32_t, auto_pending, ) X(int32_t, start_pending, ) \
     X(int32_t, mode_request, ) X(int32_t, hb_seen, ) X(int32_t, hb_last_us, ) X(int32_t, hb_nmt, ) \
     X(int32_t, hb_timeout_us, ) X(int32_t, pos_seen, ) X(int32_t, pos_last_us, ) X(int32_t, pos_max_age_us, ) \
-    X(int32_t, servo_fault_code, ) X(int32_t, servo_ready, ) \
+    X(int32_t, servo_fault_code, ) X(int32_t, servo_ready, ) X(int32_t, servo_alarm, ) \
     X(int32_t, servo_enabled_seen, ) X(int32_t, timeout_pulses, ) X(int32_t, timeout_max_us, ) \
     X(int32_t, sensor_seen, ) X(int32_t, sensor_last_us, ) X(int32_t, period_us, ) X(int32_t, last_k, ) \
     X(int32_t, rejected, ) X(int32_t, transitions, ) X(int32_t, arm_refused, [FW_N_ARM_BLOCKERS])

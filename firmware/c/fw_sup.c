@@ -55,7 +55,8 @@ void fw_sup_latch(struct fw_isr *isr, int32_t bit, int32_t k, int32_t now_us)
 
 /* What keeps the controller from arming at now_us (FW_ARM_OK: nothing), in
  * supervisor.py's order: image, fault flags, amplifier heartbeat (none, too
- * old, Stopped), no accepted ServoPosition at most pos_max_age_us old. */
+ * old, Stopped), no accepted ServoPosition at most pos_max_age_us old, the
+ * amplifier's alarm (last valid ServoStatus: Fault or QuickStopActive). */
 int32_t fw_sup_arm_blocker(const struct fw_isr *isr, int32_t now_us)
 {
     const struct fw_sup *s = &isr->sup;
@@ -67,6 +68,8 @@ int32_t fw_sup_arm_blocker(const struct fw_isr *isr, int32_t now_us)
         return FW_ARM_HEARTBEAT;
     if (!s->pos_seen || fw_sub_wrap(now_us, s->pos_last_us) > s->pos_max_age_us)
         return FW_ARM_SERVO_POSITION;
+    if (s->servo_alarm)
+        return FW_ARM_SERVO_ALARM;
     return FW_ARM_OK;
 }
 
@@ -114,6 +117,7 @@ void fw_sup_on_servo_status(struct fw_isr *isr, int32_t ready, int32_t fault, in
     struct fw_sup *s = &isr->sup;
     int32_t st;
     s->servo_ready = ready ? 1 : 0;
+    s->servo_alarm = (fault || quick_stop) ? 1 : 0;
     if (fault) {
         s->servo_fault_code = fault_code;
         fw_sup_latch(isr, FW_F_SERVO_FAULT, s->last_k, now_us);

@@ -206,7 +206,7 @@ def test_sequences_reach_every_status_and_state(clib):
     """The generator above is not idle: one long sequence visits every
     supervisor state and every E2E status, saturates the PID and the soft
     limits, and both implementations agree throughout."""
-    acts = sil.random_actions(5, 3000)
+    acts = sil.random_actions(5, 6000)
     params = sil.sequence_params(GOLDEN_PARAMS)
     states, statuses, flags, positions, refused = set(), set(), 0, set(), set()
     span = max(IMAGE.uc) - min(IMAGE.uc)
@@ -234,7 +234,7 @@ def test_sequences_reach_every_status_and_state(clib):
     assert flags & (1 << 3) or flags & (1 << 4)              # PID output saturated
     assert flags & (1 << 7) or flags & (1 << 8)              # soft limit clamp
     assert positions == {pyisr.POS_OK, pyisr.POS_RANGE, pyisr.POS_DISAGREE, pyisr.POS_UNCONFIRMED}
-    assert refused >= {S.ARM_FAULTS, S.ARM_SERVO_POSITION}    # arming refused, by reason
+    assert refused >= {S.ARM_FAULTS, S.ARM_SERVO_POSITION, S.ARM_SERVO_ALARM}    # arming refused, by reason
 
 
 def test_crank_count_glitch_and_resync_at_the_wrap_bit_exact(clib):

@@ -45,6 +45,7 @@ def test_random_feed_same_frames_from_both_nodes():
     image = synthetic_image()
     sensor, command = codec.packer("SensorFrame"), codec.packer("ServoCommand")
     operator, position = codec.packer("OperatorCommand"), codec.packer("ServoPosition")
+    status = codec.packer("ServoStatus")
     ids = sorted(m.frame_id for m in db.messages) + [0x000, 0x283, 0x7FF]
     length = {m.frame_id: m.length for m in db.messages}
     prot = {m.frame_id: e2e.protector_for(db, m.name) for m in db.messages if e2e_data_id(m) is not None}
@@ -56,6 +57,7 @@ def test_random_feed_same_frames_from_both_nodes():
     py, cc = nodes["python"], nodes["c"]
     assert isinstance(cc.isr, c_isr.CIsr) and not isinstance(py.isr, c_isr.CIsr)
     k, last_target, states, sent, enabled = 2000, image.uc[2000], set(), 0, 0
+    last_enable = 0
 
     def deliver(fid: int, data: bytes) -> None:
         for n in (py, cc):
@@ -68,6 +70,8 @@ def test_random_feed_same_frames_from_both_nodes():
             deliver(0x702, bytes([5]))
         if i % 33 == 0:
             deliver(position.frame_id, prot[position.frame_id].seal(position.pack(0, 0, last_target, 0)))
+            # a healthy amplifier's status beside it (the random frames below bring alarms)
+            deliver(status.frame_id, prot[status.frame_id].seal(status.pack(0, 0, 1, last_enable, 0, 0, 0, 0, 0, 0)))
         if i % 100 == 50:
             for cmd in (3, 5, 1) if rnd.random() < 0.1 else (rnd.choice((3, 3, 5, 5, 5, 1, 1, 2)),):
                 deliver(operator.frame_id, prot[operator.frame_id].seal(operator.pack(0, 0, cmd, 0)))
@@ -89,6 +93,8 @@ def test_random_feed_same_frames_from_both_nodes():
         assert py.bus.sent == cc.bus.sent, f"frame {i}: the nodes sent different frames"
         sent += len(py.bus.sent)
         for fid, data in py.bus.sent:
+            if fid == command.frame_id and len(data) == 8:
+                last_enable = command.unpack(data)[command.index["Enable"]]
             if fid == command.frame_id and len(data) == 8 and command.unpack(data)[command.index["Enable"]]:
                 last_target = command.unpack(data)[command.index["TargetPosition"]]
                 enabled += 1

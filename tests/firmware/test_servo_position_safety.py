@@ -27,6 +27,7 @@ from __future__ import annotations
 import dataclasses
 
 import can
+import pytest
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
@@ -48,6 +49,8 @@ SENSOR = CODEC.packer("SensorFrame")
 COMMAND = CODEC.packer("ServoCommand")
 OPERATOR = CODEC.packer("OperatorCommand")
 POSITION = CODEC.packer("ServoPosition")
+STATUS = CODEC.packer("ServoStatus")
+QUICK_STOP_BIT = COMMAND.index["QuickStop"]
 ENABLE, TARGET = COMMAND.index["Enable"], COMMAND.index["TargetPosition"]
 IDS = sorted(m.frame_id for m in DB.messages)
 PROTECTED = {m.frame_id: m.name for m in DB.messages if e2e_data_id(m) is not None}
@@ -70,11 +73,11 @@ class Rig:
     senders' E2E protectors (one per protected message: resealed frames
     carry a valid CRC and the next alive counter)."""
 
-    def __init__(self, **over) -> None:
+    def __init__(self, impl: str = "python", **over) -> None:
         params = dataclasses.replace(load_params(), **over)
         self.bus = RecordingBus()
         self.node = FirmwareNode(self.bus, IMAGE, params, DB, lockstep=False, measure=False,
-                                 clock_us=lambda: self.t)
+                                 clock_us=lambda: self.t, impl=impl)
         self.isr = self.node.isr
         self.sup = self.node.sup
         self.prot = {fid: e2e.protector_for(DB, name) for fid, name in PROTECTED.items()}
@@ -102,6 +105,11 @@ class Rig:
                 self.sealed(POSITION.frame_id, raw)
             else:
                 self.frame(POSITION.frame_id, raw)
+
+    def status(self, fault: int = 0, code: int = 0, enabled: int = 1, quick_stop: int = 0) -> None:
+        """A ServoStatus (Ready = no fault)."""
+        self.sealed(STATUS.frame_id, STATUS.pack(0, 0, 0 if fault else 1, enabled, quick_stop, fault, code,
+                                                 0, 0, 0))
 
     def operator(self, cmd: int, mode: int = 0) -> None:
         self.sealed(OPERATOR.frame_id, OPERATOR.pack(0, 0, cmd, mode))
@@ -141,7 +149,8 @@ def test_garbage_servo_position_in_init_then_arm_then_fault_sends_nothing_outsid
     r.operator(CMD_ARM)
     assert r.sup.state == INIT and r.sup.rejected == rejected + 1     # no plausible, fresh position: no arming
     summ = r.node.summary()
-    assert summ.arm_refused == {"bad_image": 0, "faults": 0, "heartbeat": 0, "servo_position": 1}
+    assert summ.arm_refused == {"bad_image": 0, "faults": 0, "heartbeat": 0, "servo_position": 1,
+                                "servo_alarm": 0}
     assert summ.arm_blocker == "servo_position"                         # the reason, in the summary
     r.sensor(offset=500)                            # a jump (would trip the fault)
     r.sensor(enc_fault=1)
@@ -396,3 +405,47 @@ def test_the_frame_mix_reaches_armed_running_and_fault():
                 ("sensor", 1, 100_000, 0)] + [("sensor", 1, 0, 0)] * 30 + [("wait", 5000)], r)
     assert {INIT, ARMED, RUNNING, FAULT} <= r.states and r.sup.state == FAULT
     assert r.enabled_outside() == [] and r.node.safe_commands > 0
+
+
+@pytest.fixture(scope="module")
+def c_library():
+    """The C port built once (before the fast tier's no-child-process guard)."""
+    from firmware import c_isr
+    c_isr.lib("host")
+
+
+@pytest.mark.parametrize("impl", ["python", "c"])
+def test_a_reset_under_the_amplifier_alarm_goes_to_init_and_clears_it(impl, c_library):
+    """The amplifier in its quick stop with a fault (its command watchdog):
+    it leaves it only on a command with Enable = 0 and QuickStop = 0.  A
+    FaultReset must not re-arm under the alarm (ARMED sends Enable = 1, the
+    alarm would stand for ever and latch ServoFault at every re-arm): it goes
+    to INIT, whose disabled commands clear the alarm; a healthy status then
+    lets Arm through."""
+    r = Rig(impl)
+    r.heartbeat()
+    r.status()
+    r.position(IMAGE.uc[K0], times=2)
+    r.sensor()
+    r.operator(CMD_ARM)
+    assert r.sup.state == ARMED
+    r.sensor()
+    r.status(enabled=1)
+    r.status(fault=1, code=1, enabled=0, quick_stop=1)      # CommandTimeout: the amplifier's quick stop
+    assert r.sup.state == FAULT
+    r.position(IMAGE.uc[K0], times=2)
+    r.operator(CMD_RESET)
+    assert r.sup.state == INIT                               # not re-armed under the alarm
+    summ = r.node.summary()
+    assert summ.arm_refused["servo_alarm"] == 1 and summ.arm_blocker == "servo_alarm"
+    cmd = r.sensor()
+    assert cmd[ENABLE] == 0 and cmd[QUICK_STOP_BIT] == 0       # what clears the amplifier's quick stop
+    r.operator(CMD_ARM)
+    assert r.sup.state == INIT                               # the alarm still reported
+    r.status(enabled=0)                                      # cleared: disabled, no fault
+    r.position(IMAGE.uc[K0], times=2)
+    r.operator(CMD_ARM)
+    assert r.sup.state == ARMED and r.node.summary().arm_blocker == "ok"
+    # a quick stop without a fault code blocks arming the same way
+    r.status(enabled=0, quick_stop=1)
+    assert r.node.summary().arm_blocker == "servo_alarm"
