@@ -1,9 +1,10 @@
 """`press soak`: the firmware and plant nodes in lockstep at full speed under a seeded random fault plan.
 
 One process, one thread, python-can ``virtual`` channel (as rig/bench.py): a
-``FirmwareNode`` that lives for the whole soak and a ``PlantNode`` that is
-restarted when its press stopped (the clutch-brake stopped the crank: the
-operator's run command, which the plant does not model).  The run is a
+``FirmwareNode`` and a ``PlantNode`` that live for the whole soak.  When the
+clutch-brake stopped the crank, the operator resets the controller and gives
+the run command (``PlantNode.resume``: the clutch re-engages where the crank
+stands; the amplifier and the sensor node run on, nothing boots).  The run is a
 sequence of quiet stretches and fault episodes drawn from
 ``random.Random(seed)``; each episode puts one ``bus.inject`` rule in front
 of one node for a window of the soak's simulated time:
@@ -165,11 +166,8 @@ class Soak:
         self.tap = CommandTap(self.raw_fw, self.inv, lambda: self.fw.sup.state)
         params = dataclasses.replace(load_params(), auto_start=True)
         self.fw = FirmwareNode(self.tap, image, params, db, lockstep=True, measure=False)
-        self.t_base = 0.0                 # simulated time of the plants before this one
         self.t_wall = 0.0                 # the plant's deadline counter
-        self.pn: PlantNode | None = None
-        self.plant: PressPlant | None = None
-        self.restarts = -1
+        self.restarts = 0
         self._new_plant()
         # the run's record
         self.cycles = 0
@@ -196,36 +194,32 @@ class Soak:
     def _new_plant(self) -> None:
         m = self.machine
         n = m.crank_encoder.pulses_per_rev
-        if self.plant is None:
-            start_k = self.rng.randrange(n)
-            start_pulse = (start_k + m.crank_encoder.index_offset_pulses) % n
-            slider = float(f"{float(self.plan.s_pulse[start_pulse]):.6f}")
-        else:       # the press restarts where its crank and slider stand
-            self.t_base += self.plant.t
-            start_pulse = (self.plant.pulse + 1) % n
-            slider = float(self.plant.slider_mm)
+        start_k = self.rng.randrange(n)
+        start_pulse = (start_k + m.crank_encoder.index_offset_pulses) % n
+        slider = float(f"{float(self.plan.s_pulse[start_pulse]):.6f}")
         self.plant = PressPlant.from_machine(m, start_pulse=start_pulse, seed=self.rng.randrange(1 << 31),
                                              slider_mm=slider)
-        bus = self.pn.bus if self.pn is not None else self.raw_pl
-        self.pn = PlantNode(bus, self.plant, self.db, mode=PL_LOCK, deadline_s=DEADLINE_S, clock=lambda: self.t_wall)
+        self.pn = PlantNode(self.raw_pl, self.plant, self.db, mode=PL_LOCK, deadline_s=DEADLINE_S,
+                            clock=lambda: self.t_wall)
         self._trace_i = 0
-        self.restarts += 1
         self.pn.start()
 
     def _restart_press(self) -> None:
         """The press stopped (its crank): the operator resets the controller
-        first (its CrankStopRequest would stop the press again), then
-        restarts the press where it stands (a reset into ARMED with the
-        crank stopped ends in SensorTimeout, which does not stop the crank)."""
+        first (its CrankStopRequest would stop the press again), then gives
+        the run command (``PlantNode.resume``).  Lockstep time stands still
+        while no SensorFrame comes, so the reset controller sees no sensor
+        timeout before the first pulse; an amplifier alarm that still stands
+        stops the crank again at once (plant/clutch_brake.py), and the next
+        pass retries after the controller's answer to that pulse."""
         if self.fw.sup.state == FAULT:
             self.operator(CMD_RESET, "fault_reset")
             self._fw_pass()
-        while self.raw_pl.recv(0) is not None:     # sent while the press was off: not seen
-            pass
-        self._new_plant()
+        self.pn.resume()
+        self.restarts += 1
 
     def sim_t(self) -> float:
-        return self.t_base + self.plant.t
+        return self.plant.t
 
     # -- the operator ------------------------------------------------------------
     def operator(self, cmd: int, name: str, mode: int = 0) -> None:
