@@ -33,9 +33,12 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 import yaml
 
 
-class _Loader(yaml.SafeLoader):
+class _Loader(getattr(yaml, "CSafeLoader", yaml.SafeLoader)):
     """SafeLoader that also reads YAML 1.2 floats such as ``1.0e6`` (YAML 1.1,
-    PyYAML's default, needs a signed exponent and would return a string)."""
+    PyYAML's default, needs a signed exponent and would return a string).
+    libyaml's parser when PyYAML was built with it (the wheels are; about four
+    times faster on the machine file), the pure-Python one otherwise: the
+    resolvers and constructors are the same Python classes either way."""
 
 
 _Loader.add_implicit_resolver(

@@ -71,7 +71,7 @@ def test_profile_point_cannot_take_velocity_and_acceleration():
 def test_yaml_errors_and_missing_file(tmp_path):
     bad = tmp_path / "bad.yaml"
     bad.write_text("servo: [1, 2\n")
-    with pytest.raises(ConfigError, match=r"bad\.yaml:2: not valid YAML \(column 1\): expected ',' or ']'"):
+    with pytest.raises(ConfigError, match=r"bad\.yaml:2: not valid YAML \(column 1\): (did not find )?expected ',' or ']'"):
         load_machine(bad)
     with pytest.raises(ConfigError, match="file not found"):
         load_machine(tmp_path / "none.yaml")
