@@ -26,8 +26,11 @@ column below, plus ``columns`` and a ``meta`` JSON string).  Columns:
                    (plant/clutch_brake.py; once stopped, rows follow in time
                    steps with the same pulse)
 
-Rows are appended to ``array`` columns (cheap per pulse, no numpy in the
-hot path) and converted once at the end.
+Rows are appended to two interleaved ``array`` buffers, one of the integer
+columns and one of the float ones (two ``extend`` calls per pulse, no numpy
+in the hot path), and split into the columns once at the end
+(``arrays``, with each column's own type); ``column(name, start)`` reads one
+column while the run goes on.
 """
 
 from __future__ import annotations
@@ -48,41 +51,49 @@ NAMES = tuple(n for n, _ in COLUMNS)
 CMD_NONE, CMD_TAKEN, CMD_LATE, CMD_REJECTED = 0, 1, 2, 3
 
 
+INT_NAMES = tuple(n for n, c in COLUMNS if c != "d")
+FLOAT_NAMES = tuple(n for n, c in COLUMNS if c == "d")
+_TYPE = dict(COLUMNS)
+_WHERE = {n: (False, INT_NAMES.index(n)) for n in INT_NAMES} | {n: (True, FLOAT_NAMES.index(n)) for n in FLOAT_NAMES}
+_NI, _NF = len(INT_NAMES), len(FLOAT_NAMES)
+_RPM = 9.549296585513721            # 60 / 2 pi
+
+
 class TruthTrace:
     def __init__(self) -> None:
-        self.cols = {n: array(code) for n, code in COLUMNS}
-        a = self.cols
-        self._appends = tuple(a[n].append for n in NAMES)
+        self._i = array("q")            # rows of INT_NAMES
+        self._f = array("d")            # rows of FLOAT_NAMES
+        self._ext_i, self._ext_f = self._i.extend, self._f.extend
 
     def __len__(self) -> int:
-        return len(self.cols["pulse"])
+        return len(self._i) // _NI
 
     def record(self, plant, target_cu: int, command: int) -> None:
         """Append the plant's state at its current pulse."""
-        (ap_pulse, ap_k, ap_t, ap_y, ap_yr, ap_s, ap_x, ap_crank, ap_srpm, ap_tq, ap_f, ap_lin, ap_tgt, ap_cmd,
-         ap_mode, ap_fault, ap_clutch) = self._appends
         rd = plant.reading
-        ap_pulse(plant.pulse)
-        ap_k(rd.crank_count)
-        ap_t(plant.t)
-        ap_y(plant.punch_y)
-        ap_yr(plant.y_rigid)
-        ap_s(plant.slider_mm)
-        ap_x(plant.x_rad * plant.r_mm)
-        ap_crank(plant.crank.omega * 9.549296585513721)       # 60 / 2 pi
-        ap_srpm(plant.servo_speed_rad_s * 9.549296585513721)
-        ap_tq(plant.servo_torque_nm)
-        ap_f(plant.forming_force_n)
-        ap_lin(rd.linear_count)
-        ap_tgt(target_cu)
-        ap_cmd(command)
-        ap_mode(plant.amp.mode)
-        ap_fault(plant.amp.fault)
-        ap_clutch(plant.clutch.state)
+        amp = plant.amp
+        # INT_NAMES: pulse, k, linear_count, target_cu, command, amp_mode, amp_fault, clutch
+        self._ext_i((plant.pulse, rd.crank_count, rd.linear_count, target_cu, command, amp.mode, amp.fault,
+                     plant.clutch.state))
+        # FLOAT_NAMES: t_s, punch_y_mm, punch_rigid_mm, slider_mm, screw_mm, crank_rpm, servo_rpm,
+        # servo_torque_nm, forming_force_n
+        self._ext_f((plant.t, plant.punch_y, plant.y_rigid, plant.slider_mm, plant.x_rad * plant.r_mm,
+                     plant.crank.omega * _RPM, plant.servo_speed_rad_s * _RPM, plant.servo_torque_nm,
+                     plant.forming_force_n))
+
+    def column(self, name: str, start: int = 0) -> array:
+        """One column from row ``start`` on, as recorded so far (an ``array``
+        slice of the buffer: cheap while the run goes on)."""
+        is_f, j = _WHERE[name]
+        if is_f:
+            return self._f[start * _NF + j::_NF]
+        return self._i[start * _NI + j::_NI]
 
     def arrays(self) -> dict[str, np.ndarray]:
-        return {n: np.frombuffer(self.cols[n], dtype=self.cols[n].typecode).copy() if len(self.cols[n])
-                else np.zeros(0, dtype=self.cols[n].typecode) for n in NAMES}
+        """Every column as a numpy array of its own type."""
+        ri = np.frombuffer(self._i, dtype=np.int64).reshape(-1, _NI) if len(self._i) else np.zeros((0, _NI), np.int64)
+        rf = np.frombuffer(self._f, dtype=np.float64).reshape(-1, _NF) if len(self._f) else np.zeros((0, _NF))
+        return {n: (rf if _WHERE[n][0] else ri)[:, _WHERE[n][1]].astype(_TYPE[n]) for n in NAMES}
 
     def write(self, path: str | Path, meta: dict | None = None) -> Path:
         path = Path(path)

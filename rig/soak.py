@@ -345,11 +345,11 @@ class Soak:
             self.quick_stops += 1
         self._last_amp_mode = mode
         tr = self.pn.trace
-        s = tr.cols["slider_mm"]
-        if len(s) > self._trace_i:
-            chunk = s[self._trace_i:]
+        n = len(tr)
+        if n > self._trace_i:
+            chunk = tr.column("slider_mm", self._trace_i)
             self.inv.on_slider(min(chunk), max(chunk), f"cycle {self.cycles}")   # once per excursion
-            self._trace_i = len(s)
+            self._trace_i = n
             if self._trace_i >= TRACE_KEEP:      # checked: let the rows go (bounded memory)
                 self.pn.trace = TruthTrace()
                 self._trace_i = 0
