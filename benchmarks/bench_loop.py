@@ -12,6 +12,9 @@ Rows:
     plant step from benchmarks/bench_plant.py (in-process, the default
     plant), the ISR median from the same lockstep run's firmware timing;
     target: within 3x (ratio >= 0.33) and >= 10,000 pulses/s;
+  * the same loop with both nodes polling the bus for ``POLL_US`` before
+    blocking (``--lockstep-poll-us``), against the blocking loop of the same
+    run: what the host's wake-up latency costs the loop;
   * the same loop over the hub (three processes), once with python-can's
     stock ``socketcand`` client and once with ``press_socketcand``
     (bus/socketcand.py), each against a bare python-can ping-pong over the
@@ -84,14 +87,16 @@ def floor_rate(n: int, interface: str = "socketcand") -> float:
     return res["rate"]
 
 
-def lockstep_rate(cycles: float, interface: str = "socketcand") -> tuple[float, dict]:
+def lockstep_rate(cycles: float, interface: str = "socketcand", poll_us: float = 0.0) -> tuple[float, dict]:
     """Pulses per second of the cross-process lockstep loop (steady part);
     ``interface`` press_ipc: the run's own press_ipc channel, else the hub
-    with that client."""
+    with that client; ``poll_us``: both nodes poll the bus that long before
+    blocking (``--lockstep-poll-us``)."""
 
     with tempfile.TemporaryDirectory(prefix="bench-loop-") as tmp:
         spec = RunSpec(name="loop", runs_dir=Path(tmp), mode="lockstep", cycles=cycles, plots=False, progress=False,
                        record=False, firmware_args=["--measure"], hub=interface != "press_ipc",
+                       lockstep_poll_us=poll_us,
                        hub_client=interface if interface != "press_ipc" else "socketcand")
         run_dir, s = execute(spec, log=lambda *a: None)
         if s.get("status") != "completed":
@@ -105,6 +110,7 @@ def lockstep_rate(cycles: float, interface: str = "socketcand") -> tuple[float, 
                       "isr_median_us": float(np.median(isr[lo:hi][isr[lo:hi] > 0])) / 1e3}
 
 
+POLL_US = 200.0          # the polled row's --lockstep-poll-us: above a pulse's round trip, far below a deadline
 CLIENTS = (("socketcand", "python-can's socketcand client"), ("press_socketcand", "bus/socketcand.py client"))
 
 
@@ -125,14 +131,16 @@ def run(quick: bool = False) -> list[dict]:
     # press_ipc: the loop against ping-pong + plant step + ISR, all from this run
     rtt = plant_us = None
     ipc = {"loop": 0.0, "info": {}}
+    polled = {"loop": 0.0, "info": {}}
     for _ in range(reps):
         f = _ipc_floor(n_floor)
         rtt = f if rtt is None else min(rtt, f)
         pu = _plant_step_us(n_floor)
         plant_us = pu if plant_us is None else min(plant_us, pu)
-        r, info = lockstep_rate(cycles, "press_ipc")
-        if r > ipc["loop"]:
-            ipc["loop"], ipc["info"] = r, info
+        for best, poll in ((ipc, 0.0), (polled, POLL_US)):     # alternate: the load hits both alike
+            r, info = lockstep_rate(cycles, "press_ipc", poll)
+            if r > best["loop"]:
+                best["loop"], best["info"] = r, info
     loop, isr_us = ipc["loop"], ipc["info"]["isr_median_us"]
     bound = 1e6 / (rtt + plant_us + isr_us)
     rows.append(
@@ -142,6 +150,14 @@ def run(quick: bool = False) -> list[dict]:
          "note": f"{1e6 / loop:.0f} us per pulse vs {rtt:.0f} us round trip + {plant_us:.0f} us plant step + "
                  f"{isr_us:.0f} us ISR = {1e6 / bound:.0f} us (targets: >= 10,000 pulses/s, ratio >= 0.33); "
                  f"{loop / REAL_TIME_PULSES_S:.2f}x real time at 20 r/min; plant missed {ipc['info'].get('missed')}"})
+    p_loop = polled["loop"]
+    rows.append(
+        {"benchmark": "cross-process lockstep", "figure": f"pulses/s on press_ipc, nodes polling {POLL_US:g} us",
+         "value": p_loop, "unit": "pulses/s", "baseline": "the same loop, nodes blocking (row above)",
+         "baseline_value": loop, "ratio": p_loop / loop,
+         "note": f"--lockstep-poll-us {POLL_US:g} on both nodes: {1e6 / p_loop:.0f} us per pulse against "
+                 f"{1e6 / bound:.0f} us of round trip + plant step + ISR (ratio {p_loop / bound:.2f}); each node "
+                 f"keeps a core busy; plant missed {polled['info'].get('missed')}"})
     best = {c: {"loop": 0.0, "floor": 0.0, "info": {}} for c, _ in CLIENTS}
     for _ in range(reps):
         for c, _ in CLIENTS:             # alternate: the machine's load hits all alike

@@ -18,12 +18,33 @@ rig on a loaded host) slows the run instead of losing frames.  A peer that
 stays above for ``give_up_s`` (a stuck or stopped reader) is left to drop
 from then on, and counted.  A bus without ``unread_bytes`` (other
 interfaces, an injector's wrapper) makes ``hold`` a no-op.
+
+``poll_recv(bus, budget_ns, stop)``: lockstep, before a blocking ``recv``:
+``recv(0)`` in a loop, yielding the CPU between polls, for at most
+``budget_ns`` (or until ``stop()``).  A frame that comes within the budget
+is picked up without the host's wake-up latency (tens of microseconds on a
+virtual machine, twice per crank pulse across two processes), for the CPU
+of the poll; the caller blocks as before when it returns None.
 """
 
 from __future__ import annotations
 
+import os
 import select
 import time
+
+
+def poll_recv(bus, budget_ns: int, stop=lambda: False, clock_ns=time.perf_counter_ns):
+    """The first frame ``bus.recv(0)`` gives within ``budget_ns``, else None (module docstring)."""
+    recv, yield_ = bus.recv, os.sched_yield
+    end = clock_ns() + budget_ns
+    while True:
+        msg = recv(0)
+        if msg is not None:
+            return msg
+        if clock_ns() >= end or stop():
+            return None
+        yield_()
 
 
 def readable_waiter(bus):

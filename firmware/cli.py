@@ -12,7 +12,7 @@ from bus.dbc import DEFAULT_DBC, load_database
 from bus.inject import FaultyBus, add_inject_arguments, plan_from_args
 from bus.transport import add_bus_arguments, bus_from_args
 from core import rtsetup
-from core.cliargs import existing_file, from_node, number
+from core.cliargs import add_lockstep_poll, existing_file, from_node, number
 from core.config import CRANK_SPEED_RPM, REPO_ROOT, load_machine
 from core.schema import ConfigError
 
@@ -44,6 +44,7 @@ def register(sub) -> None:
     p.add_argument("--lockstep", action="store_true",
                    help="timers from the crank tick count, not the clock (bit-for-bit reproducible)")
     p.add_argument("--measure", action="store_true", help="measure ISR time and latency in lockstep mode too")
+    add_lockstep_poll(p)
     p.add_argument("--auto-start", action="store_true", help="arm and start without an operator station")
     p.add_argument("--impl", choices=("python", "c"), default="python",
                    help="ISR implementation: the Python firmware or its C port (firmware/c, built on first use); "
@@ -125,7 +126,7 @@ def cmd_firmware(args) -> int:
         node = FirmwareNode(bus, image, params, db, lockstep=args.lockstep, spin=args.rt_spin,
                             measure=True if args.measure else None, out_dir=args.out, image_error=err,
                             meta={"config": args.config, "image": args.image, "argv": sys.argv[1:]},
-                            impl=args.impl)
+                            impl=args.impl, lockstep_poll_s=args.lockstep_poll_us * 1e-6)
         if plan is not None:
             bus.clock = lambda: node.now_us() * 1e-6      # injector events in the node's time base
             node.meta["inject"] = {"seed": bus.seed, "plan": plan.source, "rules": plan.describe()}

@@ -81,7 +81,7 @@ import numpy as np
 
 from bus import e2e
 from bus.node_runner import NodeBase, TimingLog, atomic_savez, atomic_write_json, monotonic_us, run_node
-from bus.waiting import readable_waiter
+from bus.waiting import poll_recv, readable_waiter
 from bus.wiring import Wiring
 from core.pacing import calibrate
 from core.units import pulse_period_us
@@ -135,9 +135,12 @@ class FirmwareNode(NodeBase):
                  measure: bool | None = None, out_dir: str | Path | None = None,
                  image_error: str | None = None, meta: dict | None = None,
                  clock_us: Callable[[], int] | None = None, perf_ns: Callable[[], int] = time.perf_counter_ns,
-                 wall_s: Callable[[], float] = time.time, spin: bool = False, impl: str = "python") -> None:
+                 wall_s: Callable[[], float] = time.time, spin: bool = False, impl: str = "python",
+                 lockstep_poll_s: float = 0.0) -> None:
         super().__init__(bus, meta)
         self.spin = spin and not lockstep
+        # lockstep: poll the bus this long before blocking (bus/waiting.py poll_recv; 0: block at once)
+        self.lockstep_poll_ns = int(lockstep_poll_s * 1e9) if lockstep else 0
         self.db = db
         w = self.wiring = Wiring(db)
         self.codec = w.codec
@@ -555,8 +558,12 @@ class FirmwareNode(NodeBase):
         # waking at 1 kHz (which on a slow or emulated CPU starves the
         # peer starting beside it).
         wait = 0.05 if lockstep else 0.001
+        poll_ns = self.lockstep_poll_ns
+        stop = lambda: self.stop_requested      # noqa: E731
         while not self.stop_requested:
-            msg = self.bus.recv(timeout=wait)
+            msg = poll_recv(self.bus, poll_ns, stop) if poll_ns else None
+            if msg is None:
+                msg = self.bus.recv(timeout=wait)
             if msg is not None:
                 self.handle(msg)
                 # A stop request ends the drain at once: a controller being

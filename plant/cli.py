@@ -11,7 +11,7 @@ from bus.dbc import load_database
 from bus.inject import FaultyBus, add_inject_arguments, plan_from_args
 from bus.transport import add_bus_arguments, bus_from_args
 from core import rtsetup
-from core.cliargs import deadline_ms_arg, existing_file, from_node, number
+from core.cliargs import add_lockstep_poll, deadline_ms_arg, existing_file, from_node, number
 from core.config import CRANK_SPEED_RPM, DEFAULT_MACHINE, load_machine
 from core.schema import ConfigError
 
@@ -46,6 +46,7 @@ def register(sub) -> None:
     p.add_argument("--deadline-ms", type=deadline_ms_arg, default=200.0,
                    help="lockstep: wall time to wait for a pulse's command before counting a missed "
                         "deadline (default: %(default)s)")
+    add_lockstep_poll(p)
     p.add_argument("--ideal", action="store_true",
                    help="the ideal plant: nominal linkage, rigid frame, no backlash, ideal servo, no noise")
     p.add_argument("--linger", action="store_true",
@@ -98,7 +99,8 @@ def cmd_plant(args: argparse.Namespace) -> int:
         print(f"press plant: injecting faults ({plan.describe()}), seed {bus.seed}", file=sys.stderr, flush=True)
     try:
         node = PlantNode(bus, plant, db, mode=args.mode, cycles=args.cycles, deadline_s=args.deadline_ms / 1e3,
-                         out_dir=args.out, meta=meta, answer_poll_max_s=args.answer_poll_max_us * 1e-6)
+                         out_dir=args.out, meta=meta, answer_poll_max_s=args.answer_poll_max_us * 1e-6,
+                         lockstep_poll_s=args.lockstep_poll_us * 1e-6)
         node.meta["timing_setup"] = rtsetup.apply_from_args(args)
         rc = node.run(duration_s=args.duration, linger=args.linger, hooks=hooks)
     finally:

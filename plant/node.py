@@ -78,7 +78,7 @@ import numpy as np
 
 from bus import e2e
 from bus.node_runner import NodeBase, TimingLog, atomic_write_json, run_node
-from bus.waiting import ReaderBackpressure, readable_waiter
+from bus.waiting import ReaderBackpressure, poll_recv, readable_waiter
 from bus.wiring import Wiring
 from core.pacing import Pacer
 from core.units import sat, wrap32
@@ -112,7 +112,8 @@ class PlantNode(NodeBase):
                  cycles: float | None = None, deadline_s: float = DEFAULT_DEADLINE_S,
                  out_dir: str | Path | None = None, meta: dict | None = None,
                  clock: Callable[[], float] = time.monotonic, wall_s: Callable[[], float] = time.time,
-                 pacer: Pacer | None = None, answer_poll_max_s: float = ANSWER_SPIN_MAX_S) -> None:
+                 pacer: Pacer | None = None, answer_poll_max_s: float = ANSWER_SPIN_MAX_S,
+                 lockstep_poll_s: float = 0.0) -> None:
         if mode not in (LOCKSTEP, REALTIME):
             raise ValueError(f"mode {mode!r} (allowed: {LOCKSTEP}, {REALTIME})")
         super().__init__(bus, meta)
@@ -172,6 +173,8 @@ class PlantNode(NodeBase):
         self._send_lead_s = 0.0         # the send starts this much before the due time
         self._answer_s = 50e-6          # moving average: publish -> its answer handled
         self.answer_poll_max_s = answer_poll_max_s   # poll for the answer at most this long (0: sleep)
+        # lockstep: poll the bus this long before blocking (bus/waiting.py poll_recv; 0: block at once)
+        self.lockstep_poll_ns = int(lockstep_poll_s * 1e9) if self.lockstep else 0
         self.after_cutoff = 0           # commands for a pulse that came after its physics was computed
         self.epilogue = False           # real time, linger: publishing on after the cycles, nothing recorded
         self.epilogue_pulses = 0
@@ -733,6 +736,8 @@ class PlantNode(NodeBase):
             self._run_realtime(end, linger)
             return
         recv = self.bus.recv
+        poll_ns = self.lockstep_poll_ns
+        stop = lambda: self.stop_requested or self.finish_requested      # noqa: E731
         while not (self.done or self.stop_requested):
             if self.finish_requested:
                 self.done = True
@@ -743,7 +748,9 @@ class PlantNode(NodeBase):
                 self.meta.setdefault("stopped_by", "duration")
                 break
             wait = self._wait_since + self.deadline_s - now
-            msg = recv(timeout=min(max(wait, 0.0), 0.05))
+            msg = poll_recv(self.bus, poll_ns, stop) if poll_ns else None
+            if msg is None:
+                msg = recv(timeout=min(max(wait, 0.0), 0.05))
             if msg is not None:
                 self.handle(msg)
             self.poll()

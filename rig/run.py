@@ -56,7 +56,7 @@ from bus.mirror import add_mirror_arguments, bus_args_from, open_mirror
 from bus.node_runner import atomic_write_json
 from bus.recorder import BusLog
 from bus.transport import interface_name
-from core.cliargs import deadline_ms_arg, existing_file, from_node, number
+from core.cliargs import MAX_LOCKSTEP_POLL_US, add_lockstep_poll, deadline_ms_arg, existing_file, from_node, number
 from core.config import CRANK_SPEED_RPM, DEFAULT_MACHINE, DEFAULT_PROFILE, REPO_ROOT, load_machine, load_profile
 from core.schema import ConfigError
 from firmware.config import load_controller
@@ -121,6 +121,7 @@ def check_spec(spec: "RunSpec") -> None:
         raise ConfigError("--controller", "", f"{spec.controller_mode!r} is not allowed (allowed: {', '.join(MODES)})")
     _in(spec.cycles, cycles_arg, "--cycles")
     _in(spec.deadline_ms, deadline_ms_arg, "--deadline-ms")
+    _in(spec.lockstep_poll_us, number(0.0, MAX_LOCKSTEP_POLL_US, "us"), "--lockstep-poll-us")
     if spec.rpm is not None:
         _in(spec.rpm, rpm_arg, "--rpm")
     if spec.seed is not None:
@@ -159,6 +160,7 @@ class RunSpec:
     progress: bool = True
     image_dir: Path = REPO_ROOT / "out" / "plan"
     deadline_ms: float = 1000.0
+    lockstep_poll_us: float = 0.0        # lockstep: both nodes poll the bus this long before blocking
     startup_timeout_s: float = 30.0      # wait for the firmware's first heartbeat (an emulated guest needs more)
     stop_grace_s: float = 10.0           # SIGTERM to SIGKILL: time a node has to write its telemetry and summary
     mirror: dict | None = None           # forward the bus to a second python-can bus (bus/mirror.py)
@@ -311,11 +313,13 @@ def _execute(spec: RunSpec, ses: RunSession, log, rpm: float, image_src: Path, t
                     boost_listener(watcher._notifier, fifo)   # real time: the recorder keeps reading
 
             # 4. firmware (up when its heartbeat is on the bus), then plant
+            poll = (["--lockstep-poll-us", f"{spec.lockstep_poll_us:g}"]
+                    if spec.mode == "lockstep" and spec.lockstep_poll_us > 0 else [])
             fw_argv = press_argv(
                 "firmware", "--config", str(controller_file), "--image", str(image),
                 "--machine", str(spec.machine), "--rpm", f"{rpm:g}",
                 "--out", str(run_dir / "firmware"), "--auto-start", "--impl", spec.impl,
-                *(["--lockstep"] if spec.mode == "lockstep" else []), *bus_args, *rt["firmware"],
+                *(["--lockstep"] if spec.mode == "lockstep" else []), *poll, *bus_args, *rt["firmware"],
                 *spec.firmware_args,
                 *inject_argv.get("firmware", []),
             )
@@ -324,7 +328,7 @@ def _execute(spec: RunSpec, ses: RunSession, log, rpm: float, image_src: Path, t
                 "plant", "--machine", str(spec.machine), "--mode", spec.mode, "--cycles", f"{spec.cycles:g}",
                 "--seed", str(seed), "--slider-mm", f"{start_slider:.6f}", "--out", str(run_dir / "plant"),
                 "--deadline-ms", f"{spec.deadline_ms:g}", "--linger",
-                "--rpm", f"{rpm:g}", *bus_args, *rt["plant"], *spec.plant_args,
+                "--rpm", f"{rpm:g}", *poll, *bus_args, *rt["plant"], *spec.plant_args,
                 *inject_argv.get("plant", []),
             )
             plant = ses.start_node("plant", plant_argv)
@@ -463,6 +467,7 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
                    help="bus.log timestamps in seconds from the first frame (default: Unix epoch)")
     p.add_argument("--no-progress", action="store_true",
                    help="no progress bar (shown in cycles only when stderr is a terminal)")
+    add_lockstep_poll(p)
     add_node_bus_arguments(p)
     add_fifo_argument(p)
     add_mirror_arguments(p)
@@ -545,6 +550,7 @@ def spec_from_args(args) -> RunSpec:
         relative_timestamps=args.relative_timestamps, progress=not args.no_progress and sys.stderr.isatty(),
         mirror=bus_args_from(args), impl=getattr(args, "impl", "python"), overrides=overrides,
         inject_seed=getattr(args, "inject_seed", None),
+        lockstep_poll_us=getattr(args, "lockstep_poll_us", 0.0),
         **inject,
     )
     check_spec(spec)

@@ -1,8 +1,13 @@
-"""bus/waiting.py ReaderBackpressure on a fake bus and a fake clock."""
+"""bus/waiting.py: ReaderBackpressure on a fake bus and a fake clock; poll_recv on an in-process bus."""
 
 from __future__ import annotations
 
-from bus.waiting import ReaderBackpressure
+import threading
+
+import can
+
+from bus.inproc import InProcBus
+from bus.waiting import ReaderBackpressure, poll_recv
 
 
 class _Bus:
@@ -51,3 +56,34 @@ def test_a_bus_without_backlog_figures_never_holds():
     for _ in range(10):
         bp.hold()
     assert t[0] == 0.0 and bp.waits == 0
+
+
+def test_poll_recv_picks_up_a_frame_that_comes_within_the_budget():
+    a, b = InProcBus("poll-recv"), InProcBus("poll-recv")
+    try:
+        t = threading.Timer(0.02, lambda: a.send(can.Message(arbitration_id=0x10, data=b"\x01")))
+        t.start()
+        msg = poll_recv(b, 2_000_000_000)                       # within 2 s: the frame, long before
+        t.join()
+        assert msg is not None and msg.arbitration_id == 0x10 and bytes(msg.data) == b"\x01"
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
+def test_poll_recv_gives_up_after_its_budget_or_on_stop():
+    b = InProcBus("poll-recv-empty")
+    now = [0]
+
+    def clock():                                                # each read moves 10 us on
+        now[0] += 10_000
+        return now[0]
+
+    try:
+        assert poll_recv(b, 100_000, clock_ns=clock) is None
+        assert now[0] <= 130_000                                # about ten polls, not more
+        calls = []
+        assert poll_recv(b, 10**12, stop=lambda: calls.append(1) or len(calls) > 3, clock_ns=clock) is None
+        assert len(calls) == 4
+    finally:
+        b.shutdown()
