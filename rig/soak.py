@@ -285,8 +285,10 @@ class Soak:
             self._next_episode = self.cycles + self.rng.randint(*self.spec.quiet_pulses)
             return
         side, rule = self._rule(kind)
+        # no event log (the soak counts what each rule applied): up to 2,000 dicts per episode,
+        # made and let go 3,000 times an hour, only churned the allocator's arenas
         fb = FaultyBus(self.raw_fw if side == "fw" else self.raw_pl, InjectPlan(rules=[rule]),
-                       self.rng.randrange(1 << 31), clock=self.sim_t, db=self.db, name=side)
+                       self.rng.randrange(1 << 31), clock=self.sim_t, db=self.db, name=side, max_events=0)
         if side == "fw":
             self.tap.inner = fb
         else:
