@@ -122,6 +122,18 @@ def test_unwired_alarm_leaves_the_crank_turning(machine):
     assert p.amp.mode == QUICK_STOP and p.clutch.state == ENGAGED and not p.crank_stopped
 
 
+def _node_stopped_by_request(bus, plant, db) -> PlantNode:
+    """A lockstep node run 30 pulses (no commands), then its crank stopped by a request and the stand time run."""
+    node = PlantNode(bus, plant, db)
+    node.start()
+    for _ in range(30):
+        node._lockstep_step(None, True, False)
+    plant.clutch.request(plant.t, plant.pulse, plant.crank_speed_rpm, "test")
+    while not node.done:
+        node._lockstep_step(None, True, False)
+    return node
+
+
 def test_the_node_ends_the_run_where_the_crank_stood(machine):
     """Lockstep: after the stop no SensorFrame goes out; the trace runs on in
     nominal pulse periods for record_after_stop_ms, then the node is done."""
@@ -129,13 +141,7 @@ def test_the_node_ends_the_run_where_the_crank_stood(machine):
     ch = "clutch-node-test"
     plant = _plant(machine)
     with can.Bus(interface="virtual", channel=ch) as bus, can.Bus(interface="virtual", channel=ch) as peer:
-        node = PlantNode(bus, plant, db)
-        node.start()
-        for _ in range(30):
-            node._lockstep_step(None, True, False)
-        plant.clutch.request(plant.t, plant.pulse, plant.crank_speed_rpm, "test")
-        while not node.done:
-            node._lockstep_step(None, True, False)
+        node = _node_stopped_by_request(bus, plant, db)
         sent = node.tx["SensorFrame"]
         node.poll()
         assert node.tx["SensorFrame"] == sent
@@ -233,13 +239,7 @@ def test_the_node_resumes_without_a_boot(machine):
                 beats.append(hb.unpack(m.data)[0])
 
     with can.Bus(interface="virtual", channel=ch) as bus, can.Bus(interface="virtual", channel=ch) as peer:
-        node = PlantNode(bus, plant, db)
-        node.start()
-        for _ in range(30):
-            node._lockstep_step(None, True, False)
-        plant.clutch.request(plant.t, plant.pulse, plant.crank_speed_rpm, "test")
-        while not node.done:
-            node._lockstep_step(None, True, False)
+        node = _node_stopped_by_request(bus, plant, db)
         drain(peer)
         n_before = len(frames)
         fields = [0] * len(status.index)
