@@ -55,11 +55,23 @@ _Loader.add_implicit_resolver(
 )
 
 
+def one_line(text: str) -> str:
+    """``text`` with line breaks and other control characters escaped
+    (``\\n``, ``\\x07``): what a file held, echoed in an error, cannot
+    break the error's one line."""
+    if text.isprintable():
+        return text
+    return "".join(c if c.isprintable() else c.encode("unicode_escape").decode("ascii") for c in text)
+
+
 class ConfigError(ValueError):
-    """A configuration file is missing, unreadable or holds a bad value."""
+    """A configuration file is missing, unreadable or holds a bad value.
+    One line by construction: the key path and the message have their
+    control characters escaped (``one_line``), whatever value they quote."""
 
     def __init__(self, file: str | Path, path: str, message: str, line: int | None = None):
         self.file = str(file)
+        path, message = one_line(str(path)), one_line(str(message))
         self.key_path = path
         self.detail = message
         self.line = line

@@ -157,7 +157,7 @@ def _resolve_names(plan: InjectPlan, db, source: str) -> None:
             for k, (m, s) in r.options["copy"].items():
                 src = names.get(m)
                 if src is None or s not in {x.name for x in src.signals}:
-                    raise ConfigError(source, f"rules[{i}].copy.{k}", f"{m}.{s} is not a signal of the DBC")
+                    raise ConfigError(source, f"rules[{i}].copy.{k}", f"{m + '.' + s!r} is not a signal of the DBC")
         if r.action == "offset":
             sig = r.options["signal"]
             if not any(sig in {s.name for s in m.signals} for m in db.messages):

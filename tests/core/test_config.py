@@ -113,3 +113,12 @@ def test_any_wild_machine_value_is_rejected_with_its_key(leaf, bad):
     with pytest.raises(ConfigError) as exc:
         load_machine(DEFAULT_MACHINE, data=machine_with(leaf, bad))
     assert f"{leaf[0]}.{leaf[1]}" in str(exc.value)
+
+
+def test_a_config_error_is_one_line_whatever_value_it_quotes():
+    """A value read from a file can hold line breaks or control characters
+    (the fuzzer's plan: a signal name 'SensorFrame.Crank' + ten newlines +
+    'Count'); the error stays one line and shows them escaped."""
+    e = ConfigError("plan.yaml", "rules[0].copy.X", "SensorFrame.Crank\n\n\rCount\x07 is not a signal", 15)
+    assert str(e) == "plan.yaml:15: rules[0].copy.X: SensorFrame.Crank\\n\\n\\rCount\\x07 is not a signal"
+    assert ConfigError("f.yaml", "k", "caf\u00e9 \u00fc").detail == "caf\u00e9 \u00fc"   # printable text unchanged
