@@ -160,7 +160,6 @@ class Runner:
         self.running: dict[str, tuple[subprocess.Popen, Path, float]] = {}
         self.failed: dict[str, list[str]] = {}      # segments that counted nothing (exit code, log tail)
         self.started = _now()
-        self.code = code_version()
         self.t0 = time.monotonic()
         self.summary_path = out / "summary.json"
         prev = self._previous()
@@ -177,7 +176,8 @@ class Runner:
         idx = len(st.segments())
         seg = st.root / f"seg-{idx:04d}"
         seg.mkdir()
-        (seg / "code.json").write_text(json.dumps({"code": self.code}) + "\n")
+        # the code on disk when this child starts (a tree updated under a running campaign shows)
+        (seg / "code.json").write_text(json.dumps({"code": code_version()}) + "\n")
         n = min(self.segment, self.inputs - done)
         seed = self.seed * 1000 + idx
         cmd = [sys.executable, "-m", "fuzz", "run", name, "--inputs", str(n), "--engine", self.engine_of[name],
