@@ -47,6 +47,12 @@ def poll_recv(bus, budget_ns: int, stop=lambda: False, clock_ns=time.perf_counte
         yield_()
 
 
+def recv_polled(bus, poll_ns: int, timeout: float | None, stop=lambda: False):
+    """``poll_recv`` for ``poll_ns`` (0: not at all), then ``bus.recv(timeout)``."""
+    msg = poll_recv(bus, poll_ns, stop) if poll_ns else None
+    return bus.recv(timeout=timeout) if msg is None else msg
+
+
 def readable_waiter(bus):
     try:
         fd = bus.fileno()

@@ -81,7 +81,7 @@ import numpy as np
 
 from bus import e2e
 from bus.node_runner import NodeBase, TimingLog, atomic_savez, atomic_write_json, monotonic_us, run_node
-from bus.waiting import poll_recv, readable_waiter
+from bus.waiting import readable_waiter, recv_polled
 from bus.wiring import Wiring
 from core.pacing import calibrate
 from core.units import pulse_period_us
@@ -561,9 +561,7 @@ class FirmwareNode(NodeBase):
         poll_ns = self.lockstep_poll_ns
         stop = lambda: self.stop_requested      # noqa: E731
         while not self.stop_requested:
-            msg = poll_recv(self.bus, poll_ns, stop) if poll_ns else None
-            if msg is None:
-                msg = self.bus.recv(timeout=wait)
+            msg = recv_polled(self.bus, poll_ns, wait, stop)
             if msg is not None:
                 self.handle(msg)
                 # A stop request ends the drain at once: a controller being

@@ -78,7 +78,7 @@ import numpy as np
 
 from bus import e2e
 from bus.node_runner import NodeBase, TimingLog, atomic_write_json, run_node
-from bus.waiting import ReaderBackpressure, poll_recv, readable_waiter
+from bus.waiting import ReaderBackpressure, readable_waiter, recv_polled
 from bus.wiring import Wiring
 from core.pacing import Pacer
 from core.units import sat, wrap32
@@ -735,7 +735,6 @@ class PlantNode(NodeBase):
         if not self.lockstep:
             self._run_realtime(end, linger)
             return
-        recv = self.bus.recv
         poll_ns = self.lockstep_poll_ns
         stop = lambda: self.stop_requested or self.finish_requested      # noqa: E731
         while not (self.done or self.stop_requested):
@@ -748,9 +747,7 @@ class PlantNode(NodeBase):
                 self.meta.setdefault("stopped_by", "duration")
                 break
             wait = self._wait_since + self.deadline_s - now
-            msg = poll_recv(self.bus, poll_ns, stop) if poll_ns else None
-            if msg is None:
-                msg = recv(timeout=min(max(wait, 0.0), 0.05))
+            msg = recv_polled(self.bus, poll_ns, min(max(wait, 0.0), 0.05), stop)
             if msg is not None:
                 self.handle(msg)
             self.poll()
