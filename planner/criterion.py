@@ -27,6 +27,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.interpolate import CubicSpline
 from scipy.optimize import linprog
 
 from .errors import RevisionError
@@ -192,6 +193,29 @@ def _pick_point(worst: int, protected: np.ndarray, moved: set[int], n: int) -> i
 
 # -- the jerk-aware optimal revision ---------------------------------------------
 
+@dataclass(frozen=True)
+class DwellHold:
+    """The dwell as the firmware's table plays it: crank angles of the pulses
+    inside the dwell (deg), the slider there by inverse kinematics of the
+    dwell depth (mm), and the slider tolerance that keeps the punch within
+    ``tol_counts`` linear-encoder counts of that depth (mm of slider:
+    tol_counts x mm per count / |dy/ds|)."""
+    pulse_deg: np.ndarray
+    s_mm: np.ndarray
+    tol_mm: np.ndarray
+    tol_counts: float
+
+    def weights(self, n: int) -> np.ndarray:
+        """Rows: the periodic cubic spline through n points 360/n deg apart,
+        evaluated at ``pulse_deg``, as weights of the n point values."""
+        x = np.arange(n + 1) * (360.0 / n)
+        eye = np.vstack([np.eye(n), np.eye(n)[:1]])
+        return CubicSpline(x, eye, bc_type="periodic")(self.pulse_deg)
+
+    def holds(self, s: np.ndarray) -> bool:
+        return bool(np.all(np.abs(self.weights(len(s)) @ s - self.s_mm) <= self.tol_mm))
+
+
 def revise_optimal(
     s: np.ndarray,
     protected: np.ndarray,
@@ -203,6 +227,7 @@ def revise_optimal(
     angles_deg: np.ndarray,
     margin: float = 0.995,
     outside_weight: float = 0.02,
+    hold: "DwellHold | None" = None,
 ) -> tuple[np.ndarray, list[Revision], int]:
     """The smallest change of the movable slider points that puts every point
     inside the criterion box (acceleration AND jerk), as one linear program.
@@ -224,12 +249,18 @@ def revise_optimal(
     the paper's revision does.  A point whose stencil touches no variable and
     violates, or an infeasible program, raises RevisionError naming the points.
     ``margin`` keeps the solution strictly inside the box (round-off).
+    ``hold`` (``DwellHold``) adds the dwell between the grid points: the
+    table's periodic cubic spline through the points is linear in them, so
+    |spline(theta_p) - s_dwell(theta_p)| <= tol_p at every crank pulse p of
+    the dwell is a set of linear inequalities too (the dwell points alone do
+    not hold the spline between them and the free points next to the dwell).
     Returns (s revised, one Revision per moved point (pass 1), 1), or
     (s, [], 0) when nothing violates."""
     s0 = np.array(s, float)
     n = len(s0)
     box = criterion_box(s0, dt, lead_mm, a_max, j_max)
-    if len(box.violators) == 0:
+    held = hold is None or hold.holds(s0)
+    if len(box.violators) == 0 and held:
         return s0, [], 0
     k = 2.0 * np.pi / lead_mm
     var = np.flatnonzero(~protected)
@@ -266,6 +297,12 @@ def revise_optimal(
         raise RevisionError(
             f"criterion box: points {pts} ({', '.join(f'{angles_deg[i]:.2f}' for i in fixed_bad[:8])} deg) "
             "violate and depend only on dwell points, which no revision moves", pts)
+    if hold is not None:
+        w = hold.weights(n)                      # spline values = w @ s
+        const = w[:, protected] @ s0[protected]
+        for sign in (1.0, -1.0):
+            A.extend(sign * w[:, var])
+            b.extend(hold.tol_mm + sign * (hold.s_mm - const))
     # [x, t]: minimise sum t, t >= x - x0, t >= x0 - x
     A = np.array(A)
     I = np.eye(nv)
@@ -274,6 +311,10 @@ def revise_optimal(
     b_ub = np.concatenate([np.array(b), x0, -x0])
     c = np.concatenate([np.zeros(nv), np.where(movable[var], 1.0, outside_weight)])
     res = linprog(c, A_ub=A_ub, b_ub=b_ub, bounds=[(None, None)] * (2 * nv), method="highs")
+    if res.status != 0 and len(box.violators) == 0:
+        raise RevisionError(
+            f"dwell: no revision of the {nv} non-dwell slider points holds the table's slider within "
+            f"{hold.tol_counts:g} count of the dwell between the grid points (linprog: {res.message})", [])
     if res.status != 0:
         pts = [int(i) + 1 for i in box.violators]
         detail = ", ".join(

@@ -44,11 +44,19 @@ from plant.mechanism import Mechanism, nominal_mechanism
 from core.config import file_sha256, load_machine, load_profile
 from core.units import counts_from_mm, crank_count, cu_per_mm
 
-from .criterion import BoxResult, Revision, RevisionError, criterion_box, revise, revise_optimal
+from .criterion import BoxResult, DwellHold, Revision, RevisionError, criterion_box, revise, revise_optimal
 from .errors import PlanInfeasible
 from .punch import PunchPath
 from .servo import RAD, SliderTrajectory, timing
 from .torque import forming_force_n, rising_after_lowest, servo_torque
+
+
+# The table's punch reference inside a dwell: the optimal revision holds it
+# within DWELL_HOLD_COUNTS of the dwell depth at every crank pulse, and the
+# ``dwell_hold`` check refuses a plan outside DWELL_CHECK_COUNTS (half a
+# count: beyond it the reference alone takes a dwell tick off the depth).
+DWELL_HOLD_COUNTS = 0.25
+DWELL_CHECK_COUNTS = 0.5
 
 
 @dataclass
@@ -143,6 +151,32 @@ class Plan:
         )
 
 
+def dwell_pulses(machine, punch: PunchPath) -> tuple[np.ndarray, np.ndarray]:
+    """(crank angle deg, dwell depth mm) of every crank pulse inside a dwell."""
+    n = machine.crank_encoder.pulses_per_rev
+    deg = np.arange(n) * (360.0 / n)
+    inside = np.zeros(n, bool)
+    depth = np.zeros(n)
+    for d0, d1, y in punch.dwell_ranges():
+        m = (deg >= d0 - 1e-9) & (deg <= d1 + 1e-9)
+        inside |= m
+        depth[m] = y
+    return deg[inside], depth[inside]
+
+
+def dwell_hold(machine, mech: Mechanism, punch: PunchPath, tol_counts: float = DWELL_HOLD_COUNTS) -> DwellHold | None:
+    """The dwell between the grid points as a constraint of the optimal
+    revision (criterion.DwellHold): the slider of every dwell pulse by
+    inverse kinematics, within tol_counts of punch."""
+    deg, y = dwell_pulses(machine, punch)
+    if not len(deg):
+        return None
+    s = mech.inverse(deg * RAD, y)
+    _, dy_ds = mech.jacobian(deg * RAD, s)
+    tol = tol_counts * machine.linear_encoder.mm_per_count / np.abs(dy_ds)
+    return DwellHold(deg, s, tol, tol_counts)
+
+
 def plan(machine, profile, mech: Mechanism | None = None, rpm: float | None = None) -> Plan:
     """Plan ``profile`` at ``rpm`` (default: the profile's crank_speed_rpm)."""
     t0 = time.perf_counter()
@@ -188,7 +222,8 @@ def plan(machine, profile, mech: Mechanism | None = None, rpm: float | None = No
     else:
         in_window = (grid >= w[0] - 1e-9) & (grid <= w[1] + 1e-9)
         s_rev, revisions, passes = revise_optimal(
-            s_opt, protected, in_window, dt, lead, lim.max_accel_rad_s2, lim.max_jerk_rad_s3, grid)
+            s_opt, protected, in_window, dt, lead, lim.max_accel_rad_s2, lim.max_jerk_rad_s3, grid,
+            hold=dwell_hold(machine, mech, punch))
     box_after = criterion_box(s_rev, dt, lead, lim.max_accel_rad_s2, lim.max_jerk_rad_s3)
 
     # 6. Torque at the grid (before and after revision).
@@ -272,6 +307,14 @@ def _checks(p: Plan, spline: CubicSpline) -> list[dict]:
                       _where(np.flatnonzero(box.accel_violators), p.grid_deg)))
     out.append(_check("servo jerk (criterion box)", float(j.max()), lim.max_jerk_rad_s3, "rad/s^3",
                       _where(np.flatnonzero(box.jerk_violators), p.grid_deg)))
+    inside = np.zeros(len(p.pulse_deg), bool)
+    off = np.zeros(len(p.pulse_deg))
+    for d0, d1, y in p.punch.dwell_ranges():
+        mk = (p.pulse_deg >= d0 - 1e-9) & (p.pulse_deg <= d1 + 1e-9)
+        inside |= mk
+        off[mk] = np.abs(p.y_ref_pulse[mk] - y) / m.linear_encoder.mm_per_count
+    out.append(_check("punch reference on the dwell depth", float(off[inside].max()) if inside.any() else 0.0,
+                      DWELL_CHECK_COUNTS, "counts", pulse_pts(off > DWELL_CHECK_COUNTS)))
     tq = np.abs(p.torque_pulse_nm)
     tmax = m.servo.max_torque_nm
     out.append(_check("servo torque (per pulse)", float(tq.max()), tmax, "N*m",

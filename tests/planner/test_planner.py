@@ -11,7 +11,7 @@ from scipy.interpolate import CubicSpline
 from firmware.table_image import FORMAT_VERSION, ImageError, TableImage
 from planner.criterion import RevisionError, criterion_box, revise
 from core.units import counts_from_mm
-from planner.plan import plan, require_feasible
+from planner.plan import infeasible_message, plan, require_feasible
 from planner.punch import PunchPath
 from planner.servo import RAD, timing
 from planner.spline import CubicHermiteSpline, EndCondition
@@ -202,12 +202,54 @@ def test_plan_cli_writes_everything(tmp_path):
 
 def test_every_check_is_reported_and_30_rpm_plans(machine, profile):
     p = plan(machine, profile, rpm=30.0)
-    assert len(p.checks) == 6 and p.feasible
+    assert len(p.checks) == 7 and p.feasible
     assert p.rpm == 30.0 and p.image(DEFAULT_PROFILE, DEFAULT_MACHINE).crank_speed_mrpm == 30000
     box = criterion_box(p.s_rev, p.dt, machine.ballscrew.lead_mm, profile.servo_limits.max_accel_rad_s2,
                         profile.servo_limits.max_jerk_rad_s3)
     assert len(box.violators) == 0 and len(p.revisions) > 0
     assert np.all(p.s_rev[p.protected] == p.s_opt[p.protected])        # the dwell never moves
+
+
+def _family(tmp_path, dwell, depth, method=None):
+    import yaml
+    from core.config import load_profile
+    from rig.profile_family import family_profile
+    raw = family_profile(dwell, depth)
+    if method:
+        raw["revision"]["method"] = method
+    path = tmp_path / "member.yaml"
+    path.write_text(yaml.safe_dump(raw, sort_keys=False))
+    return load_profile(path)
+
+
+def _dwell_offset_counts(p):
+    (d0, d1, y), = p.punch.dwell_ranges()
+    inside = (p.pulse_deg >= d0) & (p.pulse_deg <= d1)
+    return np.abs(p.y_ref_pulse[inside] - y).max() / p.machine.linear_encoder.mm_per_count
+
+
+def test_the_table_holds_the_dwell_between_the_grid_points(machine, tmp_path):
+    # A 30 deg dwell at the blank's full depth, 10 r/min: the criterion box has
+    # no violator, and the table's spline through the grid points left the
+    # dwell depth by 2.4 counts next to the dwell's edges (a controller
+    # tracking it perfectly still missed the dwell by 2 counts).  The optimal
+    # revision holds every dwell pulse within DWELL_HOLD_COUNTS.
+    from planner.plan import DWELL_HOLD_COUNTS
+    p = plan(machine, _family(tmp_path, 30.0, -784.0), rpm=10.0)
+    assert p.feasible
+    assert _dwell_offset_counts(p) <= DWELL_HOLD_COUNTS + 1e-3
+    assert np.all(p.s_rev[p.protected] == p.s_opt[p.protected])        # the dwell points never move
+    assert len(p.revisions) > 0                                          # the points next to it did
+
+
+def test_the_paper_method_is_refused_where_its_table_leaves_the_dwell(machine, tmp_path):
+    p = plan(machine, _family(tmp_path, 30.0, -784.0, method="paper"), rpm=10.0)
+    # (the acceleration-only method also leaves a jerk violator here)
+    bad = {c["check"]: c for c in p.checks if not c["ok"]}
+    dwell = bad["punch reference on the dwell depth"]
+    assert dwell["value"] > 2.0 and dwell["where"]
+    assert all(165.0 <= w["angle_deg"] <= 195.0 for w in dwell["where"])
+    assert "punch reference on the dwell depth" in infeasible_message(p)
 
 
 def test_soft_limit_refusal_names_where(machine, profile):

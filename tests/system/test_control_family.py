@@ -21,10 +21,10 @@ from rig.control_figures import torque_figures
 from rig.profile_family import GRID, write_family_profile
 
 MACHINE = load_machine(DEFAULT_MACHINE)
-# members measured to miss the dwell target: the deepest 30 deg dwell at 10 r/min
-# holds 2 counts (truth 2.4) at the dwell's first and last ticks, where the blank
-# loads and unloads the frame (docs/control.md)
-DWELL_MISSES: set = {(30.0, -784.0, 10.0)}
+# members measured to miss the dwell target (none: the 30 deg dwell at -784 mm,
+# 10 r/min, held 2 counts while the table's reference left the dwell depth by
+# 2.4 counts between the grid points; the revision now holds it, docs/control.md)
+DWELL_MISSES: set = set()
 
 
 @pytest.fixture(scope="module")
