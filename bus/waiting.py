@@ -25,6 +25,15 @@ interfaces, an injector's wrapper) makes ``hold`` a no-op.
 is picked up without the host's wake-up latency (tens of microseconds on a
 virtual machine, twice per crank pulse across two processes), for the CPU
 of the poll; the caller blocks as before when it returns None.
+
+``AdaptivePoll(budget_ns)``: ``recv_polled`` that stops polling where it
+does not pay.  A poll that runs its budget out (the peer did not answer in
+time: it is starved of CPU, or slow) counts a miss; ``miss_limit``
+consecutive misses make the next ``backoff`` receives block at once, each
+further run of misses doubling the back-off (to ``max_backoff``), and a hit
+resets it.  On a host with a free core per node every poll hits and the loop
+runs without wake-ups; on a loaded one the poll soon stops taking the CPU
+that the peer needs.  ``stats()``: polls, hits, misses, back-offs.
 """
 
 from __future__ import annotations
@@ -47,10 +56,44 @@ def poll_recv(bus, budget_ns: int, stop=lambda: False, clock_ns=time.perf_counte
         yield_()
 
 
-def recv_polled(bus, poll_ns: int, timeout: float | None, stop=lambda: False):
-    """``poll_recv`` for ``poll_ns`` (0: not at all), then ``bus.recv(timeout)``."""
-    msg = poll_recv(bus, poll_ns, stop) if poll_ns else None
-    return bus.recv(timeout=timeout) if msg is None else msg
+class AdaptivePoll:
+    """``recv_polled`` with a back-off when polling does not pay (module docstring)."""
+
+    def __init__(self, budget_ns: int, miss_limit: int = 4, backoff: int = 64, max_backoff: int = 4096,
+                 clock_ns=time.perf_counter_ns) -> None:
+        self.budget_ns = int(budget_ns)
+        self.miss_limit, self.backoff0, self.max_backoff = miss_limit, backoff, max_backoff
+        self._clock_ns = clock_ns
+        self._run = 0               # consecutive misses
+        self._backoff = backoff     # the next back-off's length
+        self._left = 0              # receives left to block at once
+        self.polls = self.hits = self.misses = self.backoffs = 0
+
+    def recv(self, bus, timeout: float | None, stop=lambda: False):
+        if not self.budget_ns:
+            return bus.recv(timeout=timeout)
+        if self._left:
+            self._left -= 1
+            return bus.recv(timeout=timeout)
+        self.polls += 1
+        msg = poll_recv(bus, self.budget_ns, stop, self._clock_ns)
+        if msg is not None:
+            self.hits += 1
+            self._run = 0
+            self._backoff = self.backoff0
+            return msg
+        self.misses += 1
+        self._run += 1
+        if self._run >= self.miss_limit:
+            self._run = 0
+            self._left = self._backoff
+            self._backoff = min(2 * self._backoff, self.max_backoff)
+            self.backoffs += 1
+        return bus.recv(timeout=timeout)
+
+    def stats(self) -> dict:
+        return {"budget_us": self.budget_ns / 1000, "polls": self.polls, "hits": self.hits,
+                "misses": self.misses, "backoffs": self.backoffs}
 
 
 def readable_waiter(bus):

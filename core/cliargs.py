@@ -84,20 +84,23 @@ MAX_DEADLINE_MS = 3_600_000.0
 deadline_ms_arg = number(0.0, MAX_DEADLINE_MS, "ms", lo_open=True)
 
 
-#: --lockstep-poll-us (both nodes, lockstep): poll the bus this long before blocking
-#: (bus/waiting.py poll_recv); 0 blocks at once, the default.
+#: --lockstep-poll-us (both nodes, lockstep): poll the bus this long before blocking,
+#: backing off where the polls run out (bus/waiting.py AdaptivePoll); 0 blocks at once.
 MAX_LOCKSTEP_POLL_US = 100_000.0
+DEFAULT_LOCKSTEP_POLL_US = 200.0        # above a pulse's round trip, far below a deadline
 LOCKSTEP_POLL_HELP = ("lockstep: poll the bus this long for the next frame, yielding the CPU between polls, "
                       "before blocking in it: the peer's frame is then picked up without the host's wake-up "
-                      "latency, for a core kept busy (worth it with a free core per node); 0: block at once "
+                      "latency; after 4 polls in a row that run out (a loaded host) the node blocks at once "
+                      "for a while, so the polls do not take the CPU its peer needs; 0: always block at once "
                       "(default: %(default)g)")
 
 
 def add_lockstep_poll(p: argparse.ArgumentParser) -> None:
     """``--lockstep-poll-us`` on a node's or a run's parser (``args.lockstep_poll_us``)."""
-    p.add_argument("--lockstep-poll-us", type=number(0.0, MAX_LOCKSTEP_POLL_US, "us"), default=0.0, metavar="US",
+    p.add_argument("--lockstep-poll-us", type=number(0.0, MAX_LOCKSTEP_POLL_US, "us"), default=DEFAULT_LOCKSTEP_POLL_US, metavar="US",
                    help=LOCKSTEP_POLL_HELP)
 
 
 __all__ = ["number", "from_node", "existing_file", "deadline_ms_arg", "MAX_DEADLINE_MS", "add_lockstep_poll",
+           "DEFAULT_LOCKSTEP_POLL_US",
            "MAX_LOCKSTEP_POLL_US"]

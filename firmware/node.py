@@ -81,7 +81,7 @@ import numpy as np
 
 from bus import e2e
 from bus.node_runner import NodeBase, TimingLog, atomic_savez, atomic_write_json, monotonic_us, run_node
-from bus.waiting import readable_waiter, recv_polled
+from bus.waiting import AdaptivePoll, readable_waiter
 from bus.wiring import Wiring
 from core.pacing import calibrate
 from core.units import pulse_period_us
@@ -139,8 +139,10 @@ class FirmwareNode(NodeBase):
                  lockstep_poll_s: float = 0.0) -> None:
         super().__init__(bus, meta)
         self.spin = spin and not lockstep
-        # lockstep: poll the bus this long before blocking (bus/waiting.py poll_recv; 0: block at once)
-        self.lockstep_poll_ns = int(lockstep_poll_s * 1e9) if lockstep else 0
+        # lockstep: poll the bus this long before blocking, backing off where
+        # it does not pay (bus/waiting.py AdaptivePoll; 0: block at once)
+        self.lockstep_poll_ns = int(round(lockstep_poll_s * 1e9)) if lockstep else 0
+        self.poller = AdaptivePoll(self.lockstep_poll_ns)
         self.db = db
         w = self.wiring = Wiring(db)
         self.codec = w.codec
@@ -558,10 +560,10 @@ class FirmwareNode(NodeBase):
         # waking at 1 kHz (which on a slow or emulated CPU starves the
         # peer starting beside it).
         wait = 0.05 if lockstep else 0.001
-        poll_ns = self.lockstep_poll_ns
+        recv, bus = self.poller.recv, self.bus
         stop = lambda: self.stop_requested      # noqa: E731
         while not self.stop_requested:
-            msg = recv_polled(self.bus, poll_ns, wait, stop)
+            msg = recv(bus, wait, stop)
             if msg is not None:
                 self.handle(msg)
                 # A stop request ends the drain at once: a controller being
@@ -723,7 +725,7 @@ class FirmwareNode(NodeBase):
             sensor_e2e_counts=dict(zip([s.name for s in e2e.E2EStatus], self._sensor_counts())),
             telemetry=TelemetryInfo(records=int(len(recs)), dropped=isr.ring.dropped, fields=list(T.NAMES)),
             image_error=self.image_error,
-            meta=self.meta,
+            meta={**self.meta, **({"lockstep_poll": self.poller.stats()} if self.lockstep_poll_ns else {})},
         )
 
     def _sensor_counts(self) -> list[int]:

@@ -78,7 +78,7 @@ import numpy as np
 
 from bus import e2e
 from bus.node_runner import NodeBase, TimingLog, atomic_write_json, run_node
-from bus.waiting import ReaderBackpressure, readable_waiter, recv_polled
+from bus.waiting import AdaptivePoll, ReaderBackpressure, readable_waiter
 from bus.wiring import Wiring
 from core.pacing import Pacer
 from core.units import sat, wrap32
@@ -173,8 +173,10 @@ class PlantNode(NodeBase):
         self._send_lead_s = 0.0         # the send starts this much before the due time
         self._answer_s = 50e-6          # moving average: publish -> its answer handled
         self.answer_poll_max_s = answer_poll_max_s   # poll for the answer at most this long (0: sleep)
-        # lockstep: poll the bus this long before blocking (bus/waiting.py poll_recv; 0: block at once)
-        self.lockstep_poll_ns = int(lockstep_poll_s * 1e9) if self.lockstep else 0
+        # lockstep: poll the bus this long before blocking, backing off where
+        # it does not pay (bus/waiting.py AdaptivePoll; 0: block at once)
+        self.lockstep_poll_ns = int(round(lockstep_poll_s * 1e9)) if self.lockstep else 0
+        self.poller = AdaptivePoll(self.lockstep_poll_ns)
         self.after_cutoff = 0           # commands for a pulse that came after its physics was computed
         self.epilogue = False           # real time, linger: publishing on after the cycles, nothing recorded
         self.epilogue_pulses = 0
@@ -735,7 +737,7 @@ class PlantNode(NodeBase):
         if not self.lockstep:
             self._run_realtime(end, linger)
             return
-        poll_ns = self.lockstep_poll_ns
+        recv, bus = self.poller.recv, self.bus
         stop = lambda: self.stop_requested or self.finish_requested      # noqa: E731
         while not (self.done or self.stop_requested):
             if self.finish_requested:
@@ -747,7 +749,7 @@ class PlantNode(NodeBase):
                 self.meta.setdefault("stopped_by", "duration")
                 break
             wait = self._wait_since + self.deadline_s - now
-            msg = recv_polled(self.bus, poll_ns, min(max(wait, 0.0), 0.05), stop)
+            msg = recv(bus, min(max(wait, 0.0), 0.05), stop)
             if msg is not None:
                 self.handle(msg)
             self.poll()
@@ -776,6 +778,8 @@ class PlantNode(NodeBase):
         a = p.amp
         if self._backpressure is not None and self._backpressure.waits:
             self.meta["reader_backpressure"] = self._backpressure.stats()
+        if self.lockstep_poll_ns:
+            self.meta["lockstep_poll"] = self.poller.stats()
         return PlantSummary(
             mode=self.mode,
             seed=P.seed,

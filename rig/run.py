@@ -56,7 +56,7 @@ from bus.mirror import add_mirror_arguments, bus_args_from, open_mirror
 from bus.node_runner import atomic_write_json
 from bus.recorder import BusLog
 from bus.transport import interface_name
-from core.cliargs import MAX_LOCKSTEP_POLL_US, add_lockstep_poll, deadline_ms_arg, existing_file, from_node, number
+from core.cliargs import DEFAULT_LOCKSTEP_POLL_US, MAX_LOCKSTEP_POLL_US, add_lockstep_poll, deadline_ms_arg, existing_file, from_node, number
 from core.config import CRANK_SPEED_RPM, DEFAULT_MACHINE, DEFAULT_PROFILE, REPO_ROOT, load_machine, load_profile
 from core.schema import ConfigError
 from firmware.config import load_controller
@@ -160,7 +160,8 @@ class RunSpec:
     progress: bool = True
     image_dir: Path = REPO_ROOT / "out" / "plan"
     deadline_ms: float = 1000.0
-    lockstep_poll_us: float = 0.0        # lockstep: both nodes poll the bus this long before blocking
+    # lockstep: both nodes poll the bus this long before blocking (bus/waiting.py AdaptivePoll; 0: block)
+    lockstep_poll_us: float = DEFAULT_LOCKSTEP_POLL_US
     startup_timeout_s: float = 30.0      # wait for the firmware's first heartbeat (an emulated guest needs more)
     stop_grace_s: float = 10.0           # SIGTERM to SIGKILL: time a node has to write its telemetry and summary
     mirror: dict | None = None           # forward the bus to a second python-can bus (bus/mirror.py)
@@ -313,8 +314,7 @@ def _execute(spec: RunSpec, ses: RunSession, log, rpm: float, image_src: Path, t
                     boost_listener(watcher._notifier, fifo)   # real time: the recorder keeps reading
 
             # 4. firmware (up when its heartbeat is on the bus), then plant
-            poll = (["--lockstep-poll-us", f"{spec.lockstep_poll_us:g}"]
-                    if spec.mode == "lockstep" and spec.lockstep_poll_us > 0 else [])
+            poll = ["--lockstep-poll-us", f"{spec.lockstep_poll_us:g}"] if spec.mode == "lockstep" else []
             fw_argv = press_argv(
                 "firmware", "--config", str(controller_file), "--image", str(image),
                 "--machine", str(spec.machine), "--rpm", f"{rpm:g}",
@@ -550,7 +550,7 @@ def spec_from_args(args) -> RunSpec:
         relative_timestamps=args.relative_timestamps, progress=not args.no_progress and sys.stderr.isatty(),
         mirror=bus_args_from(args), impl=getattr(args, "impl", "python"), overrides=overrides,
         inject_seed=getattr(args, "inject_seed", None),
-        lockstep_poll_us=getattr(args, "lockstep_poll_us", 0.0),
+        lockstep_poll_us=getattr(args, "lockstep_poll_us", DEFAULT_LOCKSTEP_POLL_US),
         **inject,
     )
     check_spec(spec)

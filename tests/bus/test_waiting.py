@@ -1,4 +1,5 @@
-"""bus/waiting.py: ReaderBackpressure on a fake bus and a fake clock; poll_recv on an in-process bus."""
+"""bus/waiting.py: ReaderBackpressure on a fake bus and a fake clock; poll_recv on an in-process bus;
+AdaptivePoll on a scripted bus."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ import threading
 import can
 
 from bus.inproc import InProcBus
-from bus.waiting import ReaderBackpressure, poll_recv
+from bus.waiting import AdaptivePoll, ReaderBackpressure, poll_recv
 
 
 class _Bus:
@@ -87,3 +88,63 @@ def test_poll_recv_gives_up_after_its_budget_or_on_stop():
         assert len(calls) == 4
     finally:
         b.shutdown()
+
+
+class _Scripted:
+    """recv(0) answers from a script (True: a frame at the first poll, False:
+    none within the poll); recv(timeout) is the blocking receive, counted."""
+
+    def __init__(self, script):
+        self.script = list(script)
+        self.polling = None
+        self.blocking = 0
+        self.polls = 0
+
+    def recv(self, timeout=None):
+        if timeout == 0:
+            self.polls += 1
+            return "frame" if self.polling else None
+        self.blocking += 1
+        return "frame"
+
+
+def _adaptive_run(script, **kw):
+    bus = _Scripted(script)
+    now = [0]
+
+    def clock():                                    # each read moves 50 us on
+        now[0] += 50_000
+        return now[0]
+
+    ap = AdaptivePoll(200_000, clock_ns=clock, **kw)
+    polled = []
+    for hit in script:
+        bus.polling = hit
+        before = bus.polls
+        assert ap.recv(bus, 0.05) == "frame"
+        polled.append(bus.polls > before)
+    return ap, bus, polled
+
+
+def test_adaptive_poll_keeps_polling_while_the_polls_hit():
+    ap, bus, polled = _adaptive_run([True] * 50)
+    assert all(polled) and bus.blocking == 0
+    assert ap.stats() == {"budget_us": 200.0, "polls": 50, "hits": 50, "misses": 0, "backoffs": 0}
+
+
+def test_adaptive_poll_backs_off_after_misses_and_doubles_the_back_off():
+    # 4 misses in a row: the next 8 receives block at once; 4 more misses: 16
+    ap, bus, polled = _adaptive_run([False] * 4 + [False] * 8 + [False] * 4 + [True] * 16 + [True] * 3,
+                                    backoff=8, max_backoff=64)
+    assert polled[:4] == [True] * 4 and not any(polled[4:12])
+    assert polled[12:16] == [True] * 4 and not any(polled[16:32])
+    assert all(polled[32:])                         # a hit resets the back-off
+    assert ap.backoffs == 2 and ap.hits == 3 and ap.misses == 8
+    assert bus.blocking == 8 + 8 + 16               # every miss and every backed-off receive blocked
+
+
+def test_adaptive_poll_with_no_budget_always_blocks():
+    bus = _Scripted([True])
+    bus.polling = True
+    ap = AdaptivePoll(0)
+    assert ap.recv(bus, 0.05) == "frame" and bus.polls == 0 and bus.blocking == 1
