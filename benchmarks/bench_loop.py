@@ -3,19 +3,20 @@
 Rows:
   * ``cross-process lockstep`` on ``press_ipc`` (the default bus: no broker,
     the firmware and the plant as two processes, rig/run.py without the
-    rig's recorder): crank pulses per second from the firmware's receive
-    stamps of the sensor frames over the steady part of the run
-    (``--measure``).  Baseline: what a bare ping-pong on the same bus plus
+    rig's recorder), with the nodes' default bus poll (``--lockstep-poll-us``
+    200, bus/waiting.py ``AdaptivePoll``): crank pulses per second from the
+    firmware's receive stamps of the sensor frames over the steady part of
+    the run (``--measure``).  Baseline: what a bare ping-pong on the same bus plus
     the plant's and the ISR's own time per pulse allows,
     ``1 / (round trip + plant step + ISR)``: the round trip from
     benchmarks/bench_ipc.py (two python-can processes on press_ipc), the
     plant step from benchmarks/bench_plant.py (in-process, the default
     plant), the ISR median from the same lockstep run's firmware timing;
     target: within 3x (ratio >= 0.33) and >= 10,000 pulses/s;
-  * the same loop with both nodes polling the bus for ``POLL_US`` before
-    blocking (``--lockstep-poll-us``), against the blocking loop of the same
-    run: what the host's wake-up latency costs the loop;
-  * the same loop over the hub (three processes), once with python-can's
+  * the same loop with both nodes blocking in ``recv`` (``--lockstep-poll-us
+    0``), against the default loop of the same run: what the host's wake-up
+    latency costs the loop;
+  * the same loop over the hub, nodes blocking (three processes), once with python-can's
     stock ``socketcand`` client and once with ``press_socketcand``
     (bus/socketcand.py), each against a bare python-can ping-pong over the
     same hub and client (``python -m benchmarks.bench_loop ping|pong``): one
@@ -43,6 +44,7 @@ from benchmarks.bench_ipc import ipc_round_trip
 from benchmarks.bench_plant import _plant_rate, _tables
 from rig.run import RunSpec, execute
 from bus.transport import open_bus
+from core.cliargs import DEFAULT_LOCKSTEP_POLL_US
 
 REPO = Path(__file__).resolve().parent.parent
 REAL_TIME_PULSES_S = 10000 * 20.0 / 60.0
@@ -110,7 +112,7 @@ def lockstep_rate(cycles: float, interface: str = "socketcand", poll_us: float =
                       "isr_median_us": float(np.median(isr[lo:hi][isr[lo:hi] > 0])) / 1e3}
 
 
-POLL_US = 200.0          # the polled row's --lockstep-poll-us: above a pulse's round trip, far below a deadline
+POLL_US = DEFAULT_LOCKSTEP_POLL_US   # the default row's --lockstep-poll-us
 CLIENTS = (("socketcand", "python-can's socketcand client"), ("press_socketcand", "bus/socketcand.py client"))
 
 
@@ -141,23 +143,26 @@ def run(quick: bool = False) -> list[dict]:
             r, info = lockstep_rate(cycles, "press_ipc", poll)
             if r > best["loop"]:
                 best["loop"], best["info"] = r, info
-    loop, isr_us = ipc["loop"], ipc["info"]["isr_median_us"]
+    # the default (--lockstep-poll-us 200, the adaptive poll) against the
+    # ping-pong + plant step + ISR bound, and the blocking loop beside it
+    loop, isr_us = polled["loop"], polled["info"]["isr_median_us"]
     bound = 1e6 / (rtt + plant_us + isr_us)
     rows.append(
-        {"benchmark": "cross-process lockstep", "figure": "pulses/s on press_ipc (2 processes, no broker)",
+        {"benchmark": "cross-process lockstep",
+         "figure": f"pulses/s on press_ipc (2 processes, no broker; default poll {POLL_US:g} us)",
          "value": loop, "unit": "pulses/s", "baseline": "1 / (bare press_ipc round trip + plant step + ISR)",
          "baseline_value": bound, "ratio": loop / bound,
          "note": f"{1e6 / loop:.0f} us per pulse vs {rtt:.0f} us round trip + {plant_us:.0f} us plant step + "
                  f"{isr_us:.0f} us ISR = {1e6 / bound:.0f} us (targets: >= 10,000 pulses/s, ratio >= 0.33); "
-                 f"{loop / REAL_TIME_PULSES_S:.2f}x real time at 20 r/min; plant missed {ipc['info'].get('missed')}"})
-    p_loop = polled["loop"]
+                 f"{loop / REAL_TIME_PULSES_S:.2f}x real time at 20 r/min; the bare round trip blocks, the "
+                 f"loop's nodes poll (bus/waiting.py AdaptivePoll); plant missed {polled['info'].get('missed')}"})
+    b_loop = ipc["loop"]
     rows.append(
-        {"benchmark": "cross-process lockstep", "figure": f"pulses/s on press_ipc, nodes polling {POLL_US:g} us",
-         "value": p_loop, "unit": "pulses/s", "baseline": "the same loop, nodes blocking (row above)",
-         "baseline_value": loop, "ratio": p_loop / loop,
-         "note": f"--lockstep-poll-us {POLL_US:g} on both nodes: {1e6 / p_loop:.0f} us per pulse against "
-                 f"{1e6 / bound:.0f} us of round trip + plant step + ISR (ratio {p_loop / bound:.2f}); each node "
-                 f"keeps a core busy; plant missed {polled['info'].get('missed')}"})
+        {"benchmark": "cross-process lockstep", "figure": "pulses/s on press_ipc, nodes blocking (poll 0)",
+         "value": b_loop, "unit": "pulses/s", "baseline": "the default loop (row above)",
+         "baseline_value": loop, "ratio": b_loop / loop,
+         "note": f"--lockstep-poll-us 0 on both nodes: {1e6 / b_loop:.0f} us per pulse, each frame waking "
+                 f"its receiver; plant missed {ipc['info'].get('missed')}"})
     best = {c: {"loop": 0.0, "floor": 0.0, "info": {}} for c, _ in CLIENTS}
     for _ in range(reps):
         for c, _ in CLIENTS:             # alternate: the machine's load hits all alike
