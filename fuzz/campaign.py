@@ -17,7 +17,9 @@ end, so a killed one loses at most 10 s of counting) and goes on with new
 segments until each target has ``inputs``.  Each segment records the
 commit it ran (``code.json``: ``git describe --always --dirty`` of the
 repository), and the summary lists the commits per target, so a campaign
-resumed across a change says which inputs ran on which code.
+resumed across a change says which inputs ran on which code.  A campaign
+resumed on some of its targets keeps the others in the summary, read back
+from their segments.
 
 ``<out>/summary.json`` (written at every segment's end and every 30 s):
 per target the inputs, violations (failed checks), escaped exceptions,
@@ -25,8 +27,8 @@ findings by signature with an input that shows each, wall and CPU seconds,
 inputs/s and inputs per CPU second, the largest RSS growth of a segment,
 the coverage (libFuzzer's ``cov``/``ft`` counters of the target's
 instrumented packages, read from the children's logs) and an estimated
-finish time at the current rate.  Exit 0 when every target reached its
-inputs with no finding.
+finish time at the current rate.  Exit 0 when every target of this run
+reached its inputs with no finding.
 """
 
 from __future__ import annotations
@@ -164,6 +166,11 @@ class Runner:
         self.summary_path = out / "summary.json"
         prev = self._previous()
         self.first_started = prev.get("first_started", self.started) if prev else self.started
+        # targets an earlier run of this campaign had that this one does not
+        # run: still in the summary, read back from their segments on disk
+        prev_targets = (prev or {}).get("targets") or {}
+        self.others = {t: (int(r.get("inputs_planned") or inputs), r.get("engine") or engine)
+                       for t, r in prev_targets.items() if t not in self.states and (out / t).is_dir()}
 
     def _previous(self) -> dict | None:
         try:
@@ -200,10 +207,12 @@ class Runner:
 
     def summary(self) -> dict:
         per = {t: s.read() for t, s in self.states.items()}
+        for t, (planned, _) in self.others.items():
+            per[t] = TargetState(t, self.out, planned).read()
         for t, r in per.items():
             left = r["inputs_planned"] - r["inputs"]
             rate = r["inputs_per_s"]
-            r["engine"] = self.engine_of[t]
+            r["engine"] = self.engine_of[t] if t in self.engine_of else self.others[t][1]
             r["running_pid"] = self.running[t][0].pid if t in self.running else None
             r["failed_segments"] = self.failed.get(t, [])
             r["eta_s"] = 0 if left <= 0 else (round(left / rate) if rate else None)
@@ -271,7 +280,8 @@ class Runner:
                      f"exceptions, {r['memory_findings']} memory findings, {r['inputs_per_s']} inputs/s, "
                      f"cov {r['coverage']['libfuzzer_cov']}")
         self.log(f"fuzz campaign: {self.summary_path}")
-        bad = s["violations"] or s["escaped"] or s["memory_findings"] or not s["all_done"]
+        ran = [s["targets"][t] for t in self.states]        # the exit status: this run's targets
+        bad = any(r["violations"] or r["escaped"] or r["memory_findings"] or not r["done"] for r in ran)
         return 1 if bad else 0
 
 

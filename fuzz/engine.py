@@ -169,7 +169,7 @@ class Campaign:
         last = self.rss[-1][1] if self.rss else rss_kib()
         st = {
             "target": self.name, "engine": self.engine, "seed": self.seed, "inputs": self.done,
-            "inputs_planned": self.inputs, "seconds": round(dt, 1),
+            "inputs_planned": self.inputs, "seconds": round(dt, 3),
             "inputs_per_s": round(self.done / dt, 1) if dt > 0 else None,
             "cpu_s": round(cpu, 3), "inputs_per_cpu_s": round(self.done / cpu, 1) if cpu > 0 else None,
             "load_avg_start": list(self.load0), "load_avg_now": list(os.getloadavg()),

@@ -46,6 +46,17 @@ def test_a_campaign_counts_its_segments_and_resumes(tmp_path):
         assert t["inputs"] == 700 and [g["inputs"] for g in t["segments"]] == [300, 200, 200]
     assert "500 done before" in p.stdout
 
+    # resumed on one of its targets: the other stays in the summary as it is
+    p = subprocess.run([sys.executable, "-m", "fuzz", "campaign", "hub", "--inputs", "800", "--segment", "300",
+                        "--engine", "random", "--nice", "0", "--out", str(out)],
+                       cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stdout + p.stderr
+    s = json.loads((out / "summary.json").read_text())
+    assert s["targets"]["hub"]["inputs"] == 800
+    kept = s["targets"]["inject_plan"]
+    assert kept["inputs"] == 700 and kept["engine"] == "atheris" and len(kept["segments"]) == 3
+    assert s["all_done"]                # each to its own plan: inject_plan 700, hub 800
+
     # line coverage of the instrumented packages over the corpus and sampled inputs
     p = subprocess.run([sys.executable, "-m", "fuzz", "coverage", "inject_plan", "--out", str(out), "--random", "50"],
                        cwd=REPO, capture_output=True, text=True, timeout=600)
