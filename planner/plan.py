@@ -12,14 +12,17 @@ Steps, in the order ``plan`` runs them:
      and jerk of the servo in time at the crank speed.
   5. Criterion box (Fig. 8) and revision of the violators: the paper's
      100-candidate method (Figs. 9-11, ``revision.method: paper``) or the
-     jerk-aware optimal revision (``optimal``, the default).
+     jerk-aware optimal revision (``optimal``, the default), which also
+     holds the table's spline on the dwell depth between the grid points
+     (``dwell_hold``: the path is only C1 at a dwell's edges).
   6. Kineto-static servo torque (Fig. 7) with the profile's forming load,
      held down to and through the dwell and gone once the punch rises
      (planner/torque.py); on the grid (the paper's figure) and per crank
      pulse on the table's spline (the prediction a run is held to, and the
      torque check).
   6b. The machine checks (``Plan.checks``): slider soft limits, servo speed,
-     acceleration, jerk and torque, each with its margin; ``require_feasible``
+     acceleration, jerk, the punch reference on the dwell depth and torque,
+     each with its margin; ``require_feasible``
      raises PlanInfeasible naming the points, angles and limit of every
      failing one (``press plan`` and ``press run`` exit 1 on it).
   7. Per crank pulse (10,000 per revolution): the slider by a periodic C2
