@@ -26,8 +26,9 @@ is picked up without the host's wake-up latency (tens of microseconds on a
 virtual machine, twice per crank pulse across two processes), for the CPU
 of the poll; the caller blocks as before when it returns None.
 
-``AdaptivePoll(budget_ns)``: ``recv_polled`` that stops polling where it
-does not pay.  A poll that runs its budget out (the peer did not answer in
+``AdaptivePoll(budget_ns).recv(bus, timeout, stop)``: ``poll_recv`` for
+the budget, then a blocking ``bus.recv(timeout)``, and it stops polling
+where that does not pay.  A poll that runs its budget out (the peer did not answer in
 time: it is starved of CPU, or slow) counts a miss; ``miss_limit``
 consecutive misses make the next ``backoff`` receives block at once, each
 further run of misses doubling the back-off (to ``max_backoff``), and a hit
@@ -57,7 +58,7 @@ def poll_recv(bus, budget_ns: int, stop=lambda: False, clock_ns=time.perf_counte
 
 
 class AdaptivePoll:
-    """``recv_polled`` with a back-off when polling does not pay (module docstring)."""
+    """Poll, then block; with a back-off when polling does not pay (module docstring)."""
 
     def __init__(self, budget_ns: int, miss_limit: int = 4, backoff: int = 64, max_backoff: int = 4096,
                  clock_ns=time.perf_counter_ns) -> None:

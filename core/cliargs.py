@@ -97,8 +97,8 @@ LOCKSTEP_POLL_HELP = ("lockstep: poll the bus this long for the next frame, yiel
 
 def add_lockstep_poll(p: argparse.ArgumentParser) -> None:
     """``--lockstep-poll-us`` on a node's or a run's parser (``args.lockstep_poll_us``)."""
-    p.add_argument("--lockstep-poll-us", type=number(0.0, MAX_LOCKSTEP_POLL_US, "us"), default=DEFAULT_LOCKSTEP_POLL_US, metavar="US",
-                   help=LOCKSTEP_POLL_HELP)
+    p.add_argument("--lockstep-poll-us", type=number(0.0, MAX_LOCKSTEP_POLL_US, "us"),
+                   default=DEFAULT_LOCKSTEP_POLL_US, metavar="US", help=LOCKSTEP_POLL_HELP)
 
 
 __all__ = ["number", "from_node", "existing_file", "deadline_ms_arg", "MAX_DEADLINE_MS", "add_lockstep_poll",

@@ -212,9 +212,6 @@ class DwellHold:
         eye = np.vstack([np.eye(n), np.eye(n)[:1]])
         return CubicSpline(x, eye, bc_type="periodic")(self.pulse_deg)
 
-    def holds(self, s: np.ndarray) -> bool:
-        return bool(np.all(np.abs(self.weights(len(s)) @ s - self.s_mm) <= self.tol_mm))
-
 
 def revise_optimal(
     s: np.ndarray,
@@ -259,7 +256,8 @@ def revise_optimal(
     s0 = np.array(s, float)
     n = len(s0)
     box = criterion_box(s0, dt, lead_mm, a_max, j_max)
-    held = hold is None or hold.holds(s0)
+    hw = None if hold is None else hold.weights(n)         # the table's spline at the dwell pulses = hw @ s
+    held = hw is None or bool(np.all(np.abs(hw @ s0 - hold.s_mm) <= hold.tol_mm))
     if len(box.violators) == 0 and held:
         return s0, [], 0
     k = 2.0 * np.pi / lead_mm
@@ -297,11 +295,10 @@ def revise_optimal(
         raise RevisionError(
             f"criterion box: points {pts} ({', '.join(f'{angles_deg[i]:.2f}' for i in fixed_bad[:8])} deg) "
             "violate and depend only on dwell points, which no revision moves", pts)
-    if hold is not None:
-        w = hold.weights(n)                      # spline values = w @ s
-        const = w[:, protected] @ s0[protected]
+    if hw is not None:
+        const = hw[:, protected] @ s0[protected]
         for sign in (1.0, -1.0):
-            A.extend(sign * w[:, var])
+            A.extend(sign * hw[:, var])
             b.extend(hold.tol_mm + sign * (hold.s_mm - const))
     # [x, t]: minimise sum t, t >= x - x0, t >= x0 - x
     A = np.array(A)

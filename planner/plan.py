@@ -56,8 +56,9 @@ from .torque import forming_force_n, rising_after_lowest, servo_torque
 
 # The table's punch reference inside a dwell: the optimal revision holds it
 # within DWELL_HOLD_COUNTS of the dwell depth at every crank pulse, and the
-# ``dwell_hold`` check refuses a plan outside DWELL_CHECK_COUNTS (half a
-# count: beyond it the reference alone takes a dwell tick off the depth).
+# check "punch reference on the dwell depth" refuses a plan outside
+# DWELL_CHECK_COUNTS (half a count: beyond it the reference alone takes a
+# dwell tick off the depth).
 DWELL_HOLD_COUNTS = 0.25
 DWELL_CHECK_COUNTS = 0.5
 
@@ -155,7 +156,8 @@ class Plan:
 
 
 def dwell_pulses(machine, punch: PunchPath) -> tuple[np.ndarray, np.ndarray]:
-    """(crank angle deg, dwell depth mm) of every crank pulse inside a dwell."""
+    """(mask of the crank pulses p after TDC inside a dwell, the dwell depth
+    mm at each pulse, 0 outside)."""
     n = machine.crank_encoder.pulses_per_rev
     deg = np.arange(n) * (360.0 / n)
     inside = np.zeros(n, bool)
@@ -164,16 +166,18 @@ def dwell_pulses(machine, punch: PunchPath) -> tuple[np.ndarray, np.ndarray]:
         m = (deg >= d0 - 1e-9) & (deg <= d1 + 1e-9)
         inside |= m
         depth[m] = y
-    return deg[inside], depth[inside]
+    return inside, depth
 
 
 def dwell_hold(machine, mech: Mechanism, punch: PunchPath, tol_counts: float = DWELL_HOLD_COUNTS) -> DwellHold | None:
     """The dwell between the grid points as a constraint of the optimal
     revision (criterion.DwellHold): the slider of every dwell pulse by
     inverse kinematics, within tol_counts of punch."""
-    deg, y = dwell_pulses(machine, punch)
-    if not len(deg):
+    inside, depth = dwell_pulses(machine, punch)
+    if not inside.any():
         return None
+    deg = np.flatnonzero(inside) * (360.0 / len(inside))
+    y = depth[inside]
     s = mech.inverse(deg * RAD, y)
     _, dy_ds = mech.jacobian(deg * RAD, s)
     tol = tol_counts * machine.linear_encoder.mm_per_count / np.abs(dy_ds)
@@ -310,12 +314,8 @@ def _checks(p: Plan, spline: CubicSpline) -> list[dict]:
                       _where(np.flatnonzero(box.accel_violators), p.grid_deg)))
     out.append(_check("servo jerk (criterion box)", float(j.max()), lim.max_jerk_rad_s3, "rad/s^3",
                       _where(np.flatnonzero(box.jerk_violators), p.grid_deg)))
-    inside = np.zeros(len(p.pulse_deg), bool)
-    off = np.zeros(len(p.pulse_deg))
-    for d0, d1, y in p.punch.dwell_ranges():
-        mk = (p.pulse_deg >= d0 - 1e-9) & (p.pulse_deg <= d1 + 1e-9)
-        inside |= mk
-        off[mk] = np.abs(p.y_ref_pulse[mk] - y) / m.linear_encoder.mm_per_count
+    inside, depth = dwell_pulses(m, p.punch)
+    off = np.where(inside, np.abs(p.y_ref_pulse - depth), 0.0) / m.linear_encoder.mm_per_count
     out.append(_check("punch reference on the dwell depth", float(off[inside].max()) if inside.any() else 0.0,
                       DWELL_CHECK_COUNTS, "counts", pulse_pts(off > DWELL_CHECK_COUNTS)))
     tq = np.abs(p.torque_pulse_nm)

@@ -56,7 +56,8 @@ from bus.mirror import add_mirror_arguments, bus_args_from, open_mirror
 from bus.node_runner import atomic_write_json
 from bus.recorder import BusLog
 from bus.transport import interface_name
-from core.cliargs import DEFAULT_LOCKSTEP_POLL_US, MAX_LOCKSTEP_POLL_US, add_lockstep_poll, deadline_ms_arg, existing_file, from_node, number
+from core.cliargs import (DEFAULT_LOCKSTEP_POLL_US, MAX_LOCKSTEP_POLL_US, add_lockstep_poll, deadline_ms_arg,
+                          existing_file, from_node, number)
 from core.config import CRANK_SPEED_RPM, DEFAULT_MACHINE, DEFAULT_PROFILE, REPO_ROOT, load_machine, load_profile
 from core.schema import ConfigError
 from firmware.config import load_controller
