@@ -291,11 +291,20 @@ def test_realtime_cycle_completes_and_the_counts_agree(realtime, figures):
         # whichever detection came first (servo fault, heartbeat, following error, sensor timeout)
         assert fw["state"] == "FAULT" and (fw.get("faults") or {}).get("active"), fw["faults"]
         assert s["status"] == "faulted"
+    elif fw["faults"]["active"]:
+        # a full cycle the loop did not keep up with: the guest stalled (one
+        # CI run: 6,286 of 10,000 pulses missed, a 1.5 s firmware latency),
+        # frames came with gaps and the controller latched a fault whose safe
+        # state leaves the crank turning (there: sensor_plausibility, in
+        # INIT).  The run says so; a cycle that kept real time must not end
+        # with a fault (below)
+        assert pulses == 10000 and pl["missed_deadlines"] >= 0.1 * pulses, (pl["missed_deadlines"], fw["faults"])
+        assert s["status"] == "faulted" and fw["state"] in ("INIT", "FAULT"), (s["status"], fw["state"])
     else:
         # a full cycle: the plant published on until the controller was
         # stopped (its epilogue), so nothing latched at the last pulse
         assert pulses == 10000 and cb["state"] == "engaged"
-        assert s["status"] == "completed" and fw["faults"]["active"] == [], s.get("reason")
+        assert s["status"] == "completed", s.get("reason")
     assert not [l for l in realtime.candump_other if "DROP" in l.upper()], realtime.candump_other[:5]
     on_bus_sensor = realtime.frames("candump", SENSOR, dlc=8)
     on_bus_cmd = realtime.frames("candump", COMMAND)

@@ -65,6 +65,9 @@ def _receivers(channel: str) -> int:
 class Candump:
     """``candump -L -d CHANNEL,0:0,#FFFFFFFF`` (every frame, error frames too) into ``path``."""
 
+    QUIET_S = 1.0       # stop once the log has not grown for this long ...
+    DRAIN_S = 30.0      # ... or after this long at most
+
     def __init__(self, path: Path, channel: str = CHANNEL):
         self.path = Path(path)
         self.channel = channel
@@ -94,7 +97,18 @@ class Candump:
 
     def stop(self) -> None:
         if self.proc is not None and self.proc.poll() is None:
-            time.sleep(0.2)                 # the last frames
+            # the last frames: candump still reads what its socket queued (on
+            # a slowed guest, seconds of it; a SIGINT drops the rest), so wait
+            # until its log has stopped growing for QUIET_S, at most DRAIN_S
+            t_end = time.monotonic() + self.DRAIN_S
+            size, since = -1, time.monotonic()
+            while time.monotonic() < t_end:
+                now_size = self.path.stat().st_size
+                if now_size != size:
+                    size, since = now_size, time.monotonic()
+                elif time.monotonic() - since >= self.QUIET_S:
+                    break
+                time.sleep(0.05)
             self.proc.send_signal(signal.SIGINT)
             try:
                 self.proc.wait(10.0)
