@@ -169,8 +169,9 @@ class Runner:
         # targets an earlier run of this campaign had that this one does not
         # run: still in the summary, read back from their segments on disk
         prev_targets = (prev or {}).get("targets") or {}
-        self.others = {t: (int(r.get("inputs_planned") or inputs), r.get("engine") or engine)
+        self.others = {t: TargetState(t, out, int(r.get("inputs_planned") or inputs))
                        for t, r in prev_targets.items() if t not in self.states and (out / t).is_dir()}
+        self.engine_of.update({t: prev_targets[t].get("engine") or engine for t in self.others})
 
     def _previous(self) -> dict | None:
         try:
@@ -206,13 +207,11 @@ class Runner:
                  f"{done} done before")
 
     def summary(self) -> dict:
-        per = {t: s.read() for t, s in self.states.items()}
-        for t, (planned, _) in self.others.items():
-            per[t] = TargetState(t, self.out, planned).read()
+        per = {t: s.read() for t, s in {**self.states, **self.others}.items()}
         for t, r in per.items():
             left = r["inputs_planned"] - r["inputs"]
             rate = r["inputs_per_s"]
-            r["engine"] = self.engine_of[t] if t in self.engine_of else self.others[t][1]
+            r["engine"] = self.engine_of[t]
             r["running_pid"] = self.running[t][0].pid if t in self.running else None
             r["failed_segments"] = self.failed.get(t, [])
             r["eta_s"] = 0 if left <= 0 else (round(left / rate) if rate else None)
@@ -303,7 +302,7 @@ def run_campaign(targets, inputs: int, jobs: int, engine: str, seed: int, segmen
     r = Runner(names, inputs, jobs, engine, seed, segment, out, nice, max_len,
                log=lambda s: print(s, flush=True), engine_of=engine_of)
     print(f"fuzz campaign: {len(names)} targets x {inputs} inputs, engine {engine} "
-          f"({', '.join(f'{t} {e}' for t, e in r.engine_of.items() if e != engine) or 'every target'}), seed {seed}, {jobs} jobs, "
+          f"({', '.join(f'{t} {e}' for t, e in r.engine_of.items() if t in r.states and e != engine) or 'every target'}), seed {seed}, {jobs} jobs, "
           f"nice {nice}, out {out} (pid {os.getpid()})", flush=True)
     return r.run()
 
